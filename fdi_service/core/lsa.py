@@ -1,0 +1,333 @@
+"""The local statistical approach: calibration and the chi-square tests (Section 10.5.5).
+
+Notation (DESIGN §3): primary residuals H_k (p,), reference mean h_bar, the monitored
+normalised residual
+
+.. math::  X = N^{-1/2} \\sum_k (H_k - \\bar h),
+
+sensitivity matrix M = (1/N) J^T J (Eq. 10.198) and covariance (Eq. 10.199, corrected)
+
+.. math::
+
+    S = \\frac1N \\sum_k H_k H_k^T + \\sum_{m=1}^{I} \\frac1{N-m}
+        \\sum_k (H_k H_{k+m}^T + H_{k+m} H_k^T).
+
+The chapter's 10.199 lacks the 1/N of the first term and runs the lag sum to N; here lag
+products are taken only within one track (one filter and ship), normalised by their count.
+
+The tests are computed in whitened coordinates (S = L L^T, X~ = L^{-1} X, M~ = L^{-1} M), where
+each is the squared norm of a projection of X~:
+
+- global (Eq. 10.200):       t = |P_{M~} X~|^2,           chi2(rank M)
+- sensitivity (Eq. 10.203):  t_phi = |P_{M~_phi} X~|^2,   chi2(dim phi)
+- min-max (Eq. 10.212):      tau*_phi = |P_{(I - P_{M~_psi}) M~_phi} X~|^2, chi2(dim phi)
+
+which equal the chapter's formulas with its slips corrected (10.206/10.208: an extra
+Sigma^{-1}, minimum vs argmin). Identity used in the tests: t = t_psi + tau*_phi.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+from scipy import stats
+
+from .errors import CalibrationError, DimensionError
+
+Array = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+
+
+@dataclass(frozen=True)
+class ChiSquareResult:
+    """Result of one chi-square test (scipy.stats style)."""
+
+    statistic: float
+    dof: int
+    threshold: float
+    pvalue: float
+    alpha: float
+
+    @property
+    def exceeded(self) -> bool:
+        return self.statistic > self.threshold
+
+
+def chi2_result(statistic: float, dof: int, alpha: float) -> ChiSquareResult:
+    """Threshold lambda with P(chi2(dof) > lambda) = alpha (Eq. 10.201) and the p-value."""
+    return ChiSquareResult(
+        statistic=float(statistic),
+        dof=int(dof),
+        threshold=float(stats.chi2.isf(alpha, dof)),
+        pvalue=float(stats.chi2.sf(statistic, dof)),
+        alpha=float(alpha),
+    )
+
+
+# ------------------------------------------------------------------ lag structure
+def _lag_pairs(track: IntArray, step: IntArray, m: int) -> tuple[IntArray, IntArray]:
+    """Index pairs (a, b) of samples of the same track ``m`` steps apart (data sorted)."""
+    if m == 0:
+        idx = np.arange(track.size)
+        return idx, idx
+    same = (track[m:] == track[:-m]) & (step[m:] - step[:-m] == m)
+    a = np.nonzero(same)[0]
+    return a, a + m
+
+
+def _sort(h: Array, track: IntArray, step: IntArray) -> tuple[Array, IntArray, IntArray]:
+    order = np.lexsort((step, track))
+    return h[order], track[order], step[order]
+
+
+def autocorrelation(h: Array, track: IntArray, step: IntArray, max_lag: int) -> Array:
+    """Per-component autocorrelation of centred H within tracks, lags 0..max_lag: (I+1, p)."""
+    h, track, step = _sort(h, track, step)
+    var = np.mean(h * h, axis=0)
+    var = np.where(var > 0, var, 1.0)
+    out = np.zeros((max_lag + 1, h.shape[1]))
+    for m in range(max_lag + 1):
+        a, b = _lag_pairs(track, step, m)
+        if a.size:
+            out[m] = np.mean(h[a] * h[b], axis=0) / var
+    return out
+
+
+def choose_lag_depth(
+    h: Array,
+    track: IntArray,
+    step: IntArray,
+    *,
+    max_lag: int = 200,
+    smooth: int = 10,
+    patience: int = 20,
+) -> tuple[int, str]:
+    """Lag depth I of Eq. 10.199 chosen where the residual autocorrelation dies out.
+
+    The autocorrelation of each component of H is averaged over the components and over a
+    moving window of ``smooth`` lags; I is the smallest lag after which this mean stays
+    inside the band 2 / sqrt(smooth * n) for ``patience`` further lags. Averaging matters:
+    a persistent correlation of 0.01 over 50 lags doubles the variance of X yet hides inside
+    the white-noise band 2 / sqrt(n) of single lags (n = 12,000: 0.018).
+
+    Returns
+    -------
+    I : int
+        Chosen lag depth [samples].
+    reason : str
+        Why, in words (reported in the calibration info).
+    """
+    n = h.shape[0]
+    max_lag = int(min(max_lag, max(1, n // 20)))
+    rho = autocorrelation(h, track, step, max_lag + patience + smooth).mean(axis=1)
+    kern = np.ones(smooth) / smooth
+    sm = np.convolve(rho[1:], kern, mode="valid")  # sm[j] = mean of rho[j+1 .. j+smooth]
+    band = 2.0 / np.sqrt(smooth * n)
+    for m in range(0, max_lag + 1):
+        if np.all(np.abs(sm[m : m + patience]) < band):
+            return m, (
+                f"mean autocorrelation of H (over components, {smooth}-lag windows) inside "
+                f"+-{band:.2g} from lag {m + 1} to {m + patience + smooth}"
+            )
+    return max_lag, (
+        f"mean autocorrelation of H still outside +-{band:.2g} at lag {max_lag}; "
+        f"capped at I = {max_lag}"
+    )
+
+
+def lagged_covariance(
+    h: Array, track: IntArray, step: IntArray, lag_depth: int, *, bartlett: bool = False
+) -> Array:
+    """S of Eq. 10.199 (corrected, module docstring) from centred H, lags within tracks.
+
+    With ``bartlett`` the lag-m term is weighted by 1 - m / (I + 1) (Newey-West), which keeps
+    S positive semi-definite.
+    """
+    h, track, step = _sort(h, track, step)
+    s = h.T @ h / h.shape[0]
+    for m in range(1, lag_depth + 1):
+        a, b = _lag_pairs(track, step, m)
+        if a.size == 0:
+            continue
+        g = h[a].T @ h[b] / a.size
+        s += (1.0 - m / (lag_depth + 1) if bartlett else 1.0) * (g + g.T)
+    return s
+
+
+def _make_pd(s: Array, floor: float | None = None) -> tuple[Array, bool]:
+    """Symmetrise; clip eigenvalues below ``floor`` (default 1e-10 of the largest)."""
+    s = 0.5 * (s + s.T)
+    vals, vecs = np.linalg.eigh(s)
+    if floor is None:
+        floor = 1e-10 * max(float(vals.max()), np.finfo(float).tiny)
+    if vals.min() >= floor:
+        return s, False
+    vals = np.maximum(vals, floor)
+    return (vecs * vals) @ vecs.T, True
+
+
+# ------------------------------------------------------------------ calibration
+@dataclass(frozen=True)
+class Calibration:
+    """Reference statistics of one monitored parameter vector (fused model or one filter)."""
+
+    h_mean: Array  # (p,)
+    s: Array  # (p, p)
+    m: Array  # (p, p)
+    lag_depth: int
+    lag_reason: str
+    n: int
+    regularised: bool
+
+    @property
+    def p(self) -> int:
+        return int(self.h_mean.size)
+
+
+def calibrate(
+    h: Array,
+    gram: Array,
+    track: IntArray,
+    step: IntArray,
+    *,
+    lag_depth: int | None = None,
+    max_lag: int = 200,
+) -> Calibration:
+    """Reference mean, S and M from fault-free reference data.
+
+    Parameters
+    ----------
+    h : (n, p) array
+        Primary residuals of the reference samples.
+    gram : (p, p) array
+        J^T J summed over the reference samples (M = gram / n, Eq. 10.198).
+    track, step : (n,) int arrays
+        Track id (filter-and-ship) and step of each sample; lags are taken within tracks.
+    lag_depth : int, optional
+        Fixed I; by default chosen from the data (:func:`choose_lag_depth`).
+    max_lag : int
+        Largest I the data-driven choice may return.
+    """
+    n, p = h.shape
+    if n < 5 * p:
+        raise CalibrationError(f"{n} reference samples are too few for p = {p} (need >= {5 * p})")
+    if gram.shape != (p, p):
+        raise DimensionError(f"gram {gram.shape} does not match p = {p}")
+    h_mean = h.mean(axis=0)
+    hc = h - h_mean
+    if lag_depth is None:
+        lag_depth, reason = choose_lag_depth(hc, track, step, max_lag=max_lag)
+    else:
+        reason = f"fixed by configuration (I = {lag_depth})"
+    s0 = hc.T @ hc / n
+    # The truncated sum of Eq. 10.199 need not be positive definite; eigenvalues below a
+    # tenth of the smallest eigenvalue of the lag-0 covariance (positive definite) are
+    # clipped to it: those directions' long-run variance is not resolved by the data.
+    floor = 0.1 * float(np.linalg.eigvalsh(s0).min())
+    if floor <= 0:
+        raise CalibrationError("the reference primary residuals are linearly dependent")
+    s, reg = _make_pd(lagged_covariance(hc, track, step, lag_depth), floor)
+    if reg:
+        reason += "; indefinite directions of S clipped"
+    m = gram / n
+    if np.linalg.matrix_rank(m) < p:
+        raise CalibrationError(f"sensitivity matrix M has rank < p = {p}")
+    return Calibration(h_mean, s, m, int(lag_depth), reason, int(n), reg)
+
+
+# ------------------------------------------------------------------ tests
+def window_statistics(
+    cal: Calibration, h_sum: Array, gram_sum: Array, n: int
+) -> tuple[Array, Array, Array]:
+    """X, its covariance V under H0 and the window's M, from a window's running sums.
+
+    Parameters
+    ----------
+    cal : Calibration
+        Reference statistics (theta0 and h_bar were estimated on ``cal.n`` samples).
+    h_sum : (p,) array
+        Sum of the primary residuals H_k over the window.
+    gram_sum : (p, p) array
+        Sum of J_k^T J_k over the window.
+    n : int
+        Number of samples N in the window.
+
+    Returns
+    -------
+    x : (p,) array
+        X = N^{-1/2} sum_k (H_k - h_bar) (Eq. 10.196).
+    v : (p, p) array
+        Cov(X) under H0. theta0 (least squares) and h_bar (a mean) carry estimation error
+        from the N_ref reference samples, which enters X as an independent term
+        -sqrt(N) M_w (theta0_hat - theta0) of covariance (N / N_ref) M_w M^-1 S M^-1 M_w, with
+        M_w the window's sensitivity matrix (Eq. 10.198 over the window) and M the
+        reference's: V = S + (N / N_ref) M_w M^-1 S M^-1 M_w. When the window's regressors
+        are distributed as the reference's, M_w = M and V = (1 + N / N_ref) S. Without the
+        term, a window of N = N_ref / 4 carries 25 % excess variance, and far more where the
+        traffic in the window differs from the reference's.
+    m_w : (p, p) array
+        The window's sensitivity matrix M_w = gram_sum / N.
+    """
+    if n <= 0:
+        raise ValueError("no samples in the window")
+    x = (h_sum - n * cal.h_mean) / np.sqrt(n)
+    m_w = gram_sum / n
+    a = np.linalg.solve(cal.m, m_w)  # M^-1 M_w
+    v = cal.s + (n / cal.n) * (a.T @ cal.s @ a)
+    v, _ = _make_pd(v)
+    return x, v, m_w
+
+
+class LocalTests:
+    """The global, sensitivity and min-max tests for X ~ N(M dtheta, V) (module docstring)."""
+
+    def __init__(self, v: Array, m: Array) -> None:
+        self.p = int(v.shape[0])
+        self._chol = np.linalg.cholesky(v)
+        self._mt = self._whiten(m)
+        self._q_all = self._basis(self._mt)
+
+    @classmethod
+    def for_window(
+        cls, cal: Calibration, h_sum: Array, gram_sum: Array, n: int
+    ) -> tuple[Array, LocalTests]:
+        """X and the tests of one window (see :func:`window_statistics`)."""
+        x, v, m_w = window_statistics(cal, h_sum, gram_sum, n)
+        return x, cls(v, m_w)
+
+    def _whiten(self, a: Array) -> Array:
+        from scipy.linalg import solve_triangular
+
+        return np.asarray(solve_triangular(self._chol, a, lower=True))
+
+    @staticmethod
+    def _basis(a: Array) -> Array:
+        """Orthonormal basis of col(a) (rank-revealing through the SVD)."""
+        u, sv, _ = np.linalg.svd(a, full_matrices=False)
+        rank = int(np.sum(sv > sv.max() * max(a.shape) * np.finfo(float).eps)) if sv.size else 0
+        return u[:, :rank]
+
+    def global_test(self, x: Array, alpha: float) -> ChiSquareResult:
+        """Global chi-square test, Eq. 10.200."""
+        proj = self._q_all.T @ self._whiten(x)
+        return chi2_result(float(proj @ proj), self._q_all.shape[1], alpha)
+
+    def sensitivity_test(self, x: Array, cols: npt.ArrayLike, alpha: float) -> ChiSquareResult:
+        """Sensitivity test for the parameter subset ``cols``, Eq. 10.203."""
+        q = self._basis(self._mt[:, np.asarray(cols)])
+        proj = q.T @ self._whiten(x)
+        return chi2_result(float(proj @ proj), q.shape[1], alpha)
+
+    def minmax_test(self, x: Array, cols: npt.ArrayLike, alpha: float) -> ChiSquareResult:
+        """Min-max test for the subset ``cols``, robust to the other parameters, Eq. 10.212."""
+        cols = np.asarray(cols)
+        rest = np.setdiff1d(np.arange(self.p), cols)
+        a = self._mt[:, cols]
+        if rest.size:
+            qb = self._basis(self._mt[:, rest])
+            a = a - qb @ (qb.T @ a)
+        q = self._basis(a)
+        proj = q.T @ self._whiten(x)
+        return chi2_result(float(proj @ proj), q.shape[1], alpha)

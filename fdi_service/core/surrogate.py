@@ -1,0 +1,353 @@
+"""The Takagi-Sugeno / ARMAX surrogate of the fuzzy Kalman filter (Eqs. 10.171, 10.177, 10.213).
+
+Rule ``l`` (local filter ``l``), output channel ``i``:
+
+.. math::
+
+    \\bar y_{l,i}(k) = a_1 y_{l,i}(k-1) + a_2 y_{l,i}(k-2) + a_3 y_{l,i}(k-3)
+                     + b^T u^*(k-1) + c_1 \\varepsilon_{l,i}(k-1),
+
+with :math:`u^* = R(\\psi)\\tau` the earth-frame input (Eq. 10.177, one step shifted so that the
+predicted sample is ``k``). Seven consequents per rule and channel. The fused output is
+:math:`\\hat y_{TS} = \\sum_l w_l \\bar y_l` (Eq. 10.214).
+
+Two bases for the autoregressive block are offered:
+
+``levels``
+    The chapter's AR(3) on the outputs, in the well-conditioned basis
+    :math:`[y(k-1), \\Delta y(k-1), \\Delta^2 y(k-1)]` (DESIGN §3.2).
+``increments`` (default)
+    AR(3) on the increments :math:`\\Delta y`, predicting :math:`y(k) - y(k-1)` from
+    :math:`[\\Delta y(k-1), \\Delta y(k-2), \\Delta y(k-3)]`. This is the levels model of order 4
+    with a unit root imposed. Why: the exact ARMAX form of a local KF of the ship has a unit
+    root in every output channel (positions and heading integrate velocities, Eq. 10.162), and
+    the level regressors are non-stationary (positions sweep the area, the unwrapped heading
+    grows by 2 pi per lap), so in the levels basis any error of the fitted level coefficient
+    times the level shift between reference and test window biases X and miscalibrates the
+    test. The increments basis keeps seven consequents per rule and channel.
+
+Parameters are handled in a scaled coordinate (each regressor divided by its RMS on the
+reference data); every test statistic is invariant to that reparametrisation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import numpy.typing as npt
+
+from .errors import CalibrationError, DimensionError
+from .fusion import output_centre_gradient
+
+Array = npt.NDArray[np.float64]
+Basis = Literal["increments", "levels"]
+
+CHANNELS: tuple[str, ...] = ("x", "y", "psi")
+N_CONSEQUENTS = 7
+HISTORY = 4  # past outputs needed per sample: y(k-4) ... y(k-1)
+
+
+def channel_indices(channels: tuple[str, ...] | list[str]) -> list[int]:
+    """Indices of named output channels (``x``, ``y``, ``psi``)."""
+    out = []
+    for c in channels:
+        if c not in CHANNELS:
+            raise ValueError(f"unknown channel {c!r}; choose from {CHANNELS}")
+        out.append(CHANNELS.index(c))
+    if not out or len(set(out)) != len(out):
+        raise ValueError(f"channels {channels!r} must be a non-empty set")
+    return out
+
+
+def regressors(
+    hist: Array, u: Array, eps: Array, basis: Basis = "increments"
+) -> tuple[Array, Array]:
+    """Regressors of the ARMAX consequents for predicting sample ``k``.
+
+    Parameters
+    ----------
+    hist : (..., 4, C) array
+        Past outputs y(k-4), ..., y(k-1) of the channels [m or rad].
+    u : (..., 3) array
+        Earth-frame input u*(k-1) [N, N, N m].
+    eps : (..., C) array
+        Innovations at k-1 [m or rad].
+    basis : {"increments", "levels"}
+        Autoregressive basis (module docstring).
+
+    Returns
+    -------
+    phi : (..., C, 7) array
+        Regressors per channel.
+    base : (..., C) array
+        The part of the prediction that carries no parameter: y(k-1) for ``increments``
+        (prediction = base + phi @ theta), 0 for ``levels``.
+    """
+    hist = np.asarray(hist, float)
+    if hist.shape[-2] != HISTORY:
+        raise DimensionError(f"hist must hold {HISTORY} past outputs, got shape {hist.shape}")
+    c = hist.shape[-1]
+    y1, y2, y3, y4 = (hist[..., HISTORY - j, :] for j in (1, 2, 3, 4))
+    if basis == "increments":
+        ar = np.stack([y1 - y2, y2 - y3, y3 - y4], axis=-1)
+        base = y1
+    elif basis == "levels":
+        ar = np.stack([y1, y1 - y2, y1 - 2.0 * y2 + y3], axis=-1)
+        base = np.zeros_like(y1)
+    else:
+        raise ValueError(f"unknown basis {basis!r}")
+    uu = np.broadcast_to(np.asarray(u, float)[..., None, :], (*ar.shape[:-1], 3))
+    phi = np.concatenate([ar, uu, np.asarray(eps, float)[..., None]], axis=-1)
+    if phi.shape[-2] != c:
+        raise DimensionError("eps and hist disagree on the number of channels")
+    return phi, base
+
+
+def _rms_scale(cols: Array) -> Array:
+    s = np.sqrt(np.mean(cols * cols, axis=0))
+    return np.where(s > 0, s, 1.0)
+
+
+def _lstsq(a: Array, b: Array) -> Array:
+    if a.shape[0] < a.shape[1]:
+        raise CalibrationError(f"{a.shape[0]} reference samples for {a.shape[1]} consequents")
+    sol, _res, rank, _sv = np.linalg.lstsq(a, b, rcond=None)
+    if rank < a.shape[1]:
+        raise CalibrationError(f"reference regressors have rank {rank} < {a.shape[1]}")
+    return np.asarray(sol)
+
+
+# ------------------------------------------------------------------ one filter (the bank)
+@dataclass(frozen=True)
+class LocalSurrogate:
+    """One local filter's own ARMAX model: all tested channels, 7 consequents each.
+
+    ``theta`` and ``scale`` have shape (C, 7); the scaled parameter is ``theta * scale``.
+    """
+
+    theta: Array
+    scale: Array
+
+    @property
+    def p(self) -> int:
+        return int(self.theta.size)
+
+    def residual(self, phi: Array, base: Array, target: Array) -> Array:
+        """e = prediction - target, shape (n, C) [m or rad]."""
+        return base + np.einsum("nij,ij->ni", phi, self.theta) - target
+
+    def gradient(self, phi: Array) -> Array:
+        """d(prediction)/d(scaled theta): (n, C, p), block-diagonal over channels."""
+        n, c, q = phi.shape
+        g = np.zeros((n, c, c, q))
+        idx = np.arange(c)
+        g[:, idx, idx, :] = phi / self.scale
+        return g.reshape(n, c, c * q)
+
+    def gram(self, phi: Array) -> Array:
+        """sum_k J_k^T J_k over the samples (block-diagonal), (p, p)."""
+        ps = phi / self.scale
+        c, q = self.theta.shape
+        out = np.zeros((c, q, c, q))
+        for i in range(c):
+            out[i, :, i, :] = ps[:, i, :].T @ ps[:, i, :]
+        return out.reshape(c * q, c * q)
+
+    def primary(self, phi: Array, base: Array, target: Array) -> Array:
+        """Primary residual H = sum_i e_i d(y_i)/d(theta) (Eq. 10.193), shape (n, p)."""
+        e = self.residual(phi, base, target)
+        return (e[..., None] * phi / self.scale).reshape(phi.shape[0], -1)
+
+
+def fit_local(phi: Array, base: Array, target: Array) -> LocalSurrogate:
+    """Least-squares consequents per channel on reference data (the chapter's theta*)."""
+    n, c, q = phi.shape
+    scale = np.stack([_rms_scale(phi[:, i, :]) for i in range(c)])
+    theta = np.stack(
+        [_lstsq(phi[:, i, :] / scale[i], target[:, i] - base[:, i]) / scale[i] for i in range(c)]
+    )
+    return LocalSurrogate(theta=theta, scale=scale)
+
+
+# ------------------------------------------------------------------ the fused TS model
+@dataclass(frozen=True)
+class FusedSurrogate:
+    """The fuzzy-weighted ARMAX model of the whole fuzzy KF (Eq. 10.214).
+
+    theta = consequents (C, L, 7) followed by the rule centres (L, 2): p = 7 C L + 2 L.
+    ``scale`` holds the RMS scale of each parameter's gradient (p,).
+    """
+
+    theta: Array  # (C, L, q)
+    centres: Array  # (L, 2) [m]
+    spread: float  # [m]
+    scale: Array  # (p,)
+
+    @property
+    def n_rules(self) -> int:
+        return int(self.centres.shape[0])
+
+    @property
+    def p(self) -> int:
+        return int(self.theta.size + self.centres.size)
+
+    def rule_columns(self, l: int) -> npt.NDArray[np.intp]:
+        """Indices in theta of rule ``l``'s parameters (its consequents and its centre)."""
+        c, nl, q = self.theta.shape
+        cons = np.arange(c * nl * q).reshape(c, nl, q)[:, l, :].ravel()
+        cen = c * nl * q + np.arange(2 * nl).reshape(nl, 2)[l]
+        return np.concatenate([cons, cen])
+
+    def evaluate(self, phi: Array, base: Array, w: Array) -> tuple[Array, Array]:
+        """Rule outputs (n, L, C) and TS output (n, C); phi is (n, L, C, q), base (n, L, C)."""
+        ybar = base + np.einsum("nlcq,clq->nlc", phi, self.theta)
+        return ybar, np.einsum("nl,nlc->nc", w, ybar)
+
+    def gradient(self, phi: Array, base: Array, w: Array, pos: Array) -> tuple[Array, Array]:
+        """TS output (n, C) and its gradient w.r.t. the scaled theta, (n, C, p)."""
+        n, nl, c, q = phi.shape
+        ybar, yts = self.evaluate(phi, base, w)
+        g_cons = np.zeros((n, c, c, nl, q))
+        idx = np.arange(c)
+        g_cons[:, idx, idx] = np.moveaxis(w[:, :, None, None] * phi, 2, 1)
+        gc = output_centre_gradient(pos, self.centres, self.spread, w)  # (n, L, 2)
+        g_cen = gc[:, None, :, :] * (ybar - yts[:, None, :]).transpose(0, 2, 1)[..., None]
+        g = np.concatenate([g_cons.reshape(n, c, -1), g_cen.reshape(n, c, -1)], axis=2)
+        return yts, g / self.scale
+
+    def primary(self, phi: Array, base: Array, w: Array, pos: Array, target: Array) -> Array:
+        """Primary residual H (n, p) of Eq. 10.193 with e = y_TS - target."""
+        yts, g = self.gradient(phi, base, w, pos)
+        return np.einsum("nc,ncp->np", yts - target, g)
+
+
+def fit_fused(
+    phi: Array, base: Array, w: Array, pos: Array, target: Array, centres: Array, spread: float
+) -> FusedSurrogate:
+    """Least-squares consequents of the TS model with the centres kept nominal (DESIGN §3.4).
+
+    Parameters
+    ----------
+    phi : (n, L, C, 7) array
+        Regressors of every rule (zero where a filter does not track the ship).
+    base : (n, L, C) array
+        Parameter-free part of each rule's prediction [m or rad].
+    w : (n, L) array
+        Fuzzy weights at the antecedent position [-].
+    pos : (n, 2) array
+        Antecedent positions [m].
+    target : (n, C) array
+        The residual target (fused output F or fused measurement Z) [m or rad].
+    centres : (L, 2) array
+        Nominal rule centres [m].
+    spread : float
+        Membership spread [m].
+    """
+    n, nl, c, q = phi.shape
+    thetas = []
+    for i in range(c):
+        a = (w[:, :, None] * phi[:, :, i, :]).reshape(n, nl * q)
+        s = _rms_scale(a)
+        b = target[:, i] - np.einsum("nl,nl->n", w, base[:, :, i])
+        thetas.append((_lstsq(a / s, b) / s).reshape(nl, q))
+    provisional = FusedSurrogate(
+        theta=np.stack(thetas), centres=np.asarray(centres, float), spread=float(spread),
+        scale=np.ones(c * nl * q + 2 * nl),
+    )  # fmt: skip
+    _, g = provisional.gradient(phi, base, w, pos)
+    scale = _rms_scale(g.reshape(-1, g.shape[-1]))
+    return FusedSurrogate(
+        theta=provisional.theta, centres=provisional.centres, spread=provisional.spread,
+        scale=scale,
+    )  # fmt: skip
+
+
+# ------------------------------------------------------------------ body-frame bank model
+N_BODY = 28
+
+
+def rotate_to_body(psi: Array, v: Array) -> Array:
+    """R(psi)^T v for the plane part of (..., 3) vectors (heading component unchanged).
+
+    Why the fused model is by default written in the body frame: the local filters' dynamics
+    are time-invariant in the ship's body frame but their earth-frame coefficients turn with
+    the heading (m11 != m22, d11/m11 != d22/m22), so a constant-coefficient earth-frame ARMAX
+    (the chapter's, Eq. 10.177) leaves a slowly varying deterministic residual. Summed over a
+    window of N samples it grows like N, not sqrt(N), and swamps the test: on the
+    figure-eight the earth-frame fused global statistic ran at 10-50 times its chi-square
+    threshold with no fault. Rotating increments, inputs and innovations into the ship's
+    heading first keeps the chapter's structure (7 consequents per rule and channel) and
+    removes that residual. ``psi`` [rad] broadcasts against ``v[..., 0]``.
+    """
+    c, s = np.cos(psi), np.sin(psi)
+    out = v.copy()
+    out[..., 0] = c * v[..., 0] + s * v[..., 1]
+    out[..., 1] = -s * v[..., 0] + c * v[..., 1]
+    return out
+
+
+def body_regressors(hy: Array, he: Array, hu: Array, z: Array | None = None) -> tuple[Array, Array]:
+    """Regressors and target of a local filter's own-output model in its body frame.
+
+    The local KF of the ship (Eqs. 10.161-10.162) is linear and time-invariant in the body
+    frame (M nu_dot + D nu = R^T u); in the earth frame its coefficients turn with the heading,
+    which a constant-coefficient ARMAX cannot follow (a deterministic residual some 100 times
+    larger than the effect of a 1 % parameter change). So the bank model works on the output
+    increments rotated into the filter's own predicted heading:
+
+    .. math::
+
+        \\beta(j) = R(\\hat\\psi(j-1))^T (\\hat y(j) - \\hat y(j-1)),
+
+    predicting beta(k) (surge, sway, yaw increments) from beta(k-1), beta(k-2), the body-frame
+    inputs R^T u*(k-1), R^T u*(k-2), the body-frame innovations at k-1, k-2 (18 linear terms:
+    the exact ARMAX of a 2nd-order channel with innovation feedback, Eq. 10.168) and 10
+    bilinear terms of the turning frame (yaw increment times plane increment, input and
+    innovation; plane increment times heading innovation): 28 regressors shared by the three
+    outputs. The bilinear terms cut the fault-free residual of the sway channel by 3.7x and
+    of surge by 1.4x on the figure-eight.
+
+    Parameters
+    ----------
+    hy, he, hu : (..., 5, 3) arrays
+        Outputs y_pred, innovations and earth-frame inputs at k-4 ... k [m, rad, N, N m].
+    z : (..., 3) array, optional
+        Measurement at k (unwrapped heading); if given, the target is the measured increment.
+
+    Returns
+    -------
+    phi : (..., 3, 20) array
+    target : (..., 3) array
+    """
+    psi = hy[..., :, 2]
+
+    def beta(j: int) -> Array:
+        return rotate_to_body(psi[..., j - 1], hy[..., j, :] - hy[..., j - 1, :])
+
+    k = 4
+    target = beta(k) if z is None else rotate_to_body(psi[..., k - 1], z - hy[..., k - 1, :])
+    b1, b2 = beta(k - 1), beta(k - 2)
+    u1, u2 = (
+        rotate_to_body(psi[..., k - 1], hu[..., k - 1, :]),
+        rotate_to_body(psi[..., k - 2], hu[..., k - 2, :]),
+    )
+    e1, e2 = (
+        rotate_to_body(psi[..., k - 1], he[..., k - 1, :]),
+        rotate_to_body(psi[..., k - 2], he[..., k - 2, :]),
+    )
+    r1 = b1[..., 2:3]
+    # the frame turns: by the yaw increment between samples, and by the heading correction
+    # K eps_psi of the measurement update (the filter moves along its posterior heading)
+    turn = np.concatenate(
+        [
+            r1 * b1[..., 1:2], -r1 * b1[..., 0:1],
+            b1[..., 0:2] * e1[..., 2:3], b1[..., 0:2] * e2[..., 2:3],
+            r1 * u1[..., 0:2], r1 * e1[..., 0:2],
+        ],
+        axis=-1,
+    )  # fmt: skip
+    reg = np.concatenate([b1, b2, u1, u2, e1, e2, turn], axis=-1)
+    phi = np.broadcast_to(reg[..., None, :], (*reg.shape[:-1], 3, N_BODY)).copy()
+    return phi, target

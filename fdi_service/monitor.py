@@ -1,0 +1,552 @@
+"""Messages -> arrays -> core -> reports. Per-fleet state; no I/O of its own.
+
+For each fleet the monitor
+
+1. aligns the estimate batches of every local filter per step (a step is processed when all
+   filters of the grid have reported it, or when a batch ``max_delay_steps`` newer arrives);
+2. keeps per (filter, ship) track the last outputs (heading unwrapped), innovation and input;
+3. builds the TS-ARMAX regressors of every sample and, during the reference period, stores
+   them; at the end of the reference period it fits theta0 and calibrates S and M
+   (:mod:`fdi_service.core`);
+4. afterwards accumulates running sums of the primary residuals and, per window of N samples
+   pooled over ships, runs the tests and returns a :class:`~fdi_service.schema.Diagnosis`.
+
+Tests per window (alpha = family-wise significance):
+
+- detection family, Bonferroni over L + 1 tests at alpha / (L + 1) each: the fused global
+  chi-square (Eq. 10.200) and, for each local filter, the bank test -- the filter's own
+  surrogate on its own outputs (or measurements), global chi-square on its 21 consequents;
+- isolation, at alpha / L each: sensitivity (Eq. 10.203) and min-max (Eq. 10.212) tests of each
+  rule's parameters in the fused model.
+
+Isolated filters: those whose bank test fired, by increasing p-value; if only the fused test
+fired, those whose min-max (else sensitivity) test fired.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import defaultdict
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import numpy.typing as npt
+from scipy import stats
+
+from .core.errors import CalibrationError
+from .core.fusion import weights, wrap_angle
+from .core.lsa import Calibration, ChiSquareResult, LocalTests, calibrate
+from .core.surrogate import (
+    HISTORY,
+    N_BODY,
+    FusedSurrogate,
+    LocalSurrogate,
+    body_regressors,
+    channel_indices,
+    fit_fused,
+    fit_local,
+    regressors,
+    rotate_to_body,
+)
+from .schema import (
+    CalibrationInfo,
+    Diagnosis,
+    EstimateArrays,
+    FilterDescriptor,
+    FilterStatus,
+    FilterTestResult,
+    TestResult,
+)
+
+log = logging.getLogger(__name__)
+Array = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+
+
+@dataclass(frozen=True)
+class MonitorConfig:
+    """Options of the method (README "Method options").
+
+    alpha : family-wise significance of the detection tests [-].
+    window : N, samples pooled over ships per test window (fused samples) [-].
+    calibration_steps : length of the reference period [steps].
+    calibration_start : first step of the reference period; None = first usable step.
+    warmup : track age before a track's samples count [steps].
+    target : residual target of the fused test, "F" (fused output) or "Z" (measurement).
+    channels : output channels of the fused test.
+    bank_target : "output" (own next output) or "measurement" (own next measurement).
+    bank_channels : output channels of the bank tests.
+    ar_basis : "increments" or "levels" (see core.surrogate); the fused model's AR basis in
+        the earth frame.
+    frame : "body" (default) or "earth": the frame of the fused model's regressors and target.
+        "earth" is the chapter's; "body" rotates each ship's data into the fuzzy-weighted
+        heading of its filters first (see core.surrogate.rotate_to_body).
+    lag_depth : fixed I of Eq. 10.199, or None to choose it from the data.
+    max_lag : largest data-chosen I.
+    max_delay_steps : how far a step may lag behind the newest before it is processed.
+    """
+
+    alpha: float = 0.01
+    window: int = 2000
+    calibration_steps: int = 1500
+    calibration_start: int | None = None
+    warmup: int = 100
+    target: Literal["F", "Z"] = "Z"
+    channels: tuple[str, ...] = ("x", "y", "psi")
+    bank_target: Literal["output", "measurement"] = "measurement"
+    bank_channels: tuple[str, ...] = ("x", "y", "psi")
+    ar_basis: Literal["increments", "levels"] = "increments"
+    frame: Literal["body", "earth"] = "body"
+    fused_model: Literal["chapter", "extended"] = "chapter"
+    lag_depth: int | None = None
+    max_lag: int = 200
+    max_delay_steps: int = 3
+
+
+def _fields(r: ChiSquareResult) -> dict[str, float | int | bool]:
+    return dict(
+        statistic=r.statistic, dof=r.dof, threshold=r.threshold, p_value=r.pvalue,
+        alpha=r.alpha, exceeded=r.exceeded,
+    )  # fmt: skip
+
+
+def _result(r: ChiSquareResult) -> TestResult:
+    return TestResult.model_validate(_fields(r))
+
+
+def _filter_result(r: ChiSquareResult, filter_id: int) -> FilterTestResult:
+    return FilterTestResult.model_validate({**_fields(r), "filter_id": filter_id})
+
+
+def _log_pvalue(r: TestResult) -> float:
+    """log P(chi2 > t): ranks tests whose p-values underflow to 0."""
+    return float(stats.chi2.logsf(r.statistic, r.dof))
+
+
+class _Store:
+    """Reference rows of one model (lists of arrays, concatenated at calibration)."""
+
+    def __init__(self) -> None:
+        self.parts: dict[str, list[Array]] = defaultdict(list)
+
+    def add(self, **arrays: Array) -> None:
+        for k, v in arrays.items():
+            self.parts[k].append(v)
+
+    def get(self, key: str) -> Array:
+        return np.concatenate(self.parts[key], axis=0)
+
+    @property
+    def n(self) -> int:
+        return int(sum(a.shape[0] for a in self.parts.get("track", [])))
+
+
+@dataclass
+class _Window:
+    index: int = 0
+    fused_sum: Array | None = None
+    fused_gram: Array | None = None
+    fused_n: int = 0
+    bank_sum: dict[int, Array] = field(default_factory=dict)
+    bank_gram: dict[int, Array] = field(default_factory=dict)
+    bank_n: dict[int, int] = field(default_factory=dict)
+    t_start: float | None = None
+    t_end: float = 0.0
+    step_end: int = 0
+
+
+class FleetMonitor:
+    """Monitoring state of one fleet."""
+
+    def __init__(self, fleet: str, cfg: MonitorConfig, descriptors: list[FilterDescriptor]):
+        self.fleet = fleet
+        self.cfg = cfg
+        self.n_filters = descriptors[0].n_filters
+        self.centres = np.zeros((self.n_filters, 2))
+        self.spread = float(descriptors[0].cell_spread)
+        self.known: set[int] = set()
+        for d in descriptors:
+            self.add_descriptor(d)
+        self.ch = channel_indices(cfg.channels)
+        self.bch = channel_indices(cfg.bank_channels)
+        # the bank's detection directions: each output's coefficients on its own two past
+        # increments (body-frame velocity and its change), see the module docstring
+        self._bank_cols = np.array(
+            [i * N_BODY + j for i, c in enumerate(self.bch) for j in (c, 3 + c)], np.intp
+        )
+        nl = self.n_filters
+        self.ship_ids = np.zeros(0, np.int64)
+        # rings of the last HISTORY + 1 steps per (filter, ship): outputs (heading unwrapped),
+        # innovations, inputs; index HISTORY is the current step
+        self.hy = np.zeros((nl, 0, HISTORY + 1, 3))
+        self.he = np.zeros((nl, 0, HISTORY + 1, 3))
+        self.hu = np.zeros((nl, 0, HISTORY + 1, 3))
+        self.last_step = np.zeros((nl, 0), np.int64)
+        self.run = np.zeros((nl, 0), np.int64)
+        self.pending: dict[int, dict[int, EstimateArrays]] = {}
+        self.last_processed = -1
+        self.state: Literal["calibrating", "monitoring"] = "calibrating"
+        self.ref_first: int | None = None
+        self.ref_steps: tuple[int, int] = (0, 0)
+        self.ref_fused = _Store()
+        self.ref_bank = {l: _Store() for l in range(nl)}
+        self.fused: FusedSurrogate | None = None
+        self.fused_cal: Calibration | None = None
+        self.bank: dict[int, LocalSurrogate] = {}
+        self.bank_cal: dict[int, Calibration] = {}
+        self.calibration: CalibrationInfo | None = None
+        self.window = _Window()
+        self.status: dict[int, FilterStatus] = dict.fromkeys(range(nl), "calibrating")
+        self.latest: Diagnosis | None = None
+        self.samples_seen = 0
+        self.counters: dict[str, int] = defaultdict(int)
+
+    # ---------------------------------------------------------------- bookkeeping
+    def add_descriptor(self, d: FilterDescriptor) -> None:
+        if d.n_filters != self.n_filters or not 0 <= d.filter_id < self.n_filters:
+            raise ValueError(f"descriptor of filter {d.filter_id} disagrees with the grid")
+        self.centres[d.filter_id] = d.cell_centre
+        self.known.add(d.filter_id)
+
+    def _slots(self, ids: IntArray) -> npt.NDArray[np.intp]:
+        pos = np.searchsorted(self.ship_ids, ids)
+        pos_c = np.minimum(pos, max(self.ship_ids.size - 1, 0))
+        new = ids[self.ship_ids[pos_c] != ids] if self.ship_ids.size else ids
+        if new.size:
+            self._grow(np.unique(new))
+            pos = np.searchsorted(self.ship_ids, ids)
+        return pos.astype(np.intp)
+
+    def _grow(self, new: IntArray) -> None:
+        ids = np.concatenate([self.ship_ids, new])
+        order = np.argsort(ids, kind="stable")
+        n_old = self.ship_ids.size
+
+        def grow(a: npt.NDArray[np.generic], fill: float) -> npt.NDArray[np.generic]:
+            extra = np.full((a.shape[0], new.size, *a.shape[2:]), fill, a.dtype)
+            return np.concatenate([a, extra], axis=1)[:, order]
+
+        self.hy = grow(self.hy, 0.0)  # type: ignore[assignment]
+        self.he = grow(self.he, 0.0)  # type: ignore[assignment]
+        self.hu = grow(self.hu, 0.0)  # type: ignore[assignment]
+        self.last_step = grow(self.last_step, -2)  # type: ignore[assignment]
+        self.run = grow(self.run, 0)  # type: ignore[assignment]
+        self.ship_ids = ids[order]
+        _ = n_old
+
+    # ---------------------------------------------------------------- ingest
+    def ingest(self, b: EstimateArrays) -> list[Diagnosis]:
+        """Take one batch; return the diagnoses of the windows it closed."""
+        if b.filter_id not in self.known:
+            self.counters["unknown_filter"] += 1
+            return []
+        if b.step <= self.last_processed:
+            self.counters["late_step"] += 1
+            return []
+        slot = self.pending.setdefault(b.step, {})
+        if b.filter_id in slot:
+            self.counters["duplicate"] += 1
+            return []
+        slot[b.filter_id] = b
+        self.counters["accepted"] += 1
+        out: list[Diagnosis] = []
+        newest = max(self.pending)
+        while self.pending:
+            s = min(self.pending)
+            if len(self.pending[s]) < self.n_filters and newest - s < self.cfg.max_delay_steps:
+                break
+            out.extend(self._process(s, self.pending.pop(s)))
+            self.last_processed = s
+        return out
+
+    def flush(self) -> list[Diagnosis]:
+        out: list[Diagnosis] = []
+        for s in sorted(self.pending):
+            out.extend(self._process(s, self.pending.pop(s)))
+            self.last_processed = s
+        return out
+
+    # ---------------------------------------------------------------- one step
+    def _process(self, k: int, batches: dict[int, EstimateArrays]) -> list[Diagnosis]:
+        nl = self.n_filters
+        all_ids = np.unique(np.concatenate([b.ship_ids for b in batches.values()] + [[]]))
+        all_ids = all_ids.astype(np.int64)
+        self._slots(all_ids)
+        ns = self.ship_ids.size
+        valid = np.zeros((nl, ns), bool)
+        z_cur = np.zeros((nl, ns, 3))
+        t = None
+        for l, b in batches.items():
+            t = b.time
+            if b.ship_ids.size == 0:
+                continue
+            idx = self._slots(b.ship_ids)
+            contig = self.last_step[l, idx] == k - 1
+            self.run[l, idx] = np.where(contig, self.run[l, idx] + 1, 1)
+            self.last_step[l, idx] = k
+            for ring in (self.hy, self.he, self.hu):
+                r = ring[l, idx]
+                r[:, :-1] = r[:, 1:]
+                ring[l, idx] = r
+            y = b.y_pred.copy()
+            prev_psi = self.hy[l, idx, HISTORY - 1, 2]
+            y[:, 2] = np.where(contig, prev_psi + wrap_angle(y[:, 2] - prev_psi), y[:, 2])
+            self.hy[l, idx, HISTORY] = y
+            self.he[l, idx, HISTORY] = b.innovation
+            self.hu[l, idx, HISTORY] = b.u
+            z_cur[l, idx] = y + b.innovation
+            valid[l, idx] = (self.run[l, idx] > HISTORY) & (b.track_age >= self.cfg.warmup)
+        if valid.any() and t is not None:
+            return self._samples(k, float(t), valid, z_cur)
+        return []
+
+    def _samples(self, k: int, t: float, valid: npt.NDArray[np.bool_], z: Array) -> list[Diagnosis]:
+        cfg = self.cfg
+        ships = np.nonzero(valid.any(axis=0))[0]
+        v = valid[:, ships]  # (L, m)
+        hy, he, hu = self.hy[:, ships], self.he[:, ships], self.hu[:, ships]  # (L, m, 5, 3)
+        phi_all, base_all = regressors(
+            hy[:, :, :HISTORY, :],
+            hu[:, :, HISTORY - 1, :],
+            he[:, :, HISTORY - 1, :],
+            cfg.ar_basis,
+        )  # (L, m, 3, 7), (L, m, 3)
+        y_now = hy[:, :, HISTORY, :]
+        phi_b, tgt_b = body_regressors(
+            hy, he, hu, None if cfg.bank_target == "output" else z[:, ships]
+        )  # (L, m, 3, 20), (L, m, 3)
+        base_b = np.zeros_like(tgt_b)
+        track = (np.arange(self.n_filters)[:, None] * 10_000_019 + ships[None, :]).astype(np.int64)
+        self.samples_seen += int(v.sum())
+        if self.state == "calibrating":
+            if self.ref_first is None:
+                if cfg.calibration_start is not None and k < cfg.calibration_start:
+                    return []
+                self.ref_first = k
+        # ---- bank rows
+        bank_rows = {}
+        for l in range(self.n_filters):
+            sel = np.nonzero(v[l])[0]
+            if sel.size:
+                bank_rows[l] = (
+                    phi_b[l, sel][:, self.bch], base_b[l, sel][:, self.bch],
+                    tgt_b[l, sel][:, self.bch], track[l, sel],
+                )  # fmt: skip
+        # ---- fused rows
+        ch = self.ch
+        mask = v.T  # (m, L)
+        pos_src = y_now if cfg.target == "F" else hy[:, :, HISTORY - 1, :]
+        cnt = np.maximum(mask.sum(axis=1, keepdims=True), 1)
+        pos = np.einsum("ml,lmd->md", mask, pos_src[:, :, :2]) / cnt
+        w = weights(pos, self.centres, self.spread, mask)
+        tgt_src = y_now if cfg.target == "F" else z[:, ships]
+        if cfg.frame == "body":
+            # one frame per ship: the fuzzy-weighted (circular) mean of the filters' headings
+            psi_c = np.angle(np.einsum("ml,lm->m", w, np.exp(1j * hy[:, :, HISTORY - 1, 2])))
+            ref = hy[:, :, HISTORY - 1 : HISTORY, :]
+            rot = lambda a: rotate_to_body(psi_c[None, :, None], a)  # noqa: E731
+            phi_all, base_all = regressors(
+                rot(hy[:, :, :HISTORY, :] - ref), rot(hu[:, :, HISTORY - 1 : HISTORY, :])[:, :, 0],
+                rot(he[:, :, HISTORY - 1 : HISTORY, :])[:, :, 0], "increments",
+            )  # fmt: skip
+            tgt_src = rotate_to_body(psi_c[None, :], tgt_src - ref[:, :, 0])
+            if cfg.fused_model == "extended":
+                phi_all, base_all = phi_b, base_b
+        phi_f = np.transpose(phi_all, (1, 0, 2, 3))[:, :, ch] * mask[:, :, None, None]
+        base_f = np.transpose(base_all, (1, 0, 2))[:, :, ch] * mask[:, :, None]
+        target_f = np.einsum("ml,mlc->mc", w, np.transpose(tgt_src, (1, 0, 2))[:, :, ch])
+        ftrack = ships.astype(np.int64)
+
+        if self.state == "calibrating":
+            steps = np.full(ships.size, k, np.int64)
+            self.ref_fused.add(
+                phi=phi_f, base=base_f, w=w, pos=pos, target=target_f, track=ftrack, step=steps
+            )
+            for l, (ph, ba, tg, tr) in bank_rows.items():
+                self.ref_bank[l].add(
+                    phi=ph, base=ba, target=tg, track=tr, step=np.full(tr.size, k, np.int64)
+                )
+            assert self.ref_first is not None
+            if k - self.ref_first + 1 >= cfg.calibration_steps:
+                self.ref_steps = (self.ref_first, k)
+                self._calibrate()
+            return []
+
+        win = self.window
+        if win.t_start is None:
+            win.t_start = t
+        win.t_end, win.step_end = t, k
+        assert self.fused is not None
+        yts, g = self.fused.gradient(phi_f, base_f, w, pos)
+        hf = np.einsum("nc,ncp->p", yts - target_f, g)
+        gf = np.einsum("ncp,ncq->pq", g, g)
+        win.fused_sum = hf if win.fused_sum is None else win.fused_sum + hf
+        win.fused_gram = gf if win.fused_gram is None else win.fused_gram + gf
+        win.fused_n += g.shape[0]
+        for l, (ph, ba, tg, _tr) in bank_rows.items():
+            if l in self.bank:
+                sur = self.bank[l]
+                hb = sur.primary(ph, ba, tg).sum(axis=0)
+                gb = sur.gram(ph)
+                win.bank_sum[l] = hb + win.bank_sum[l] if l in win.bank_sum else hb
+                win.bank_gram[l] = gb + win.bank_gram[l] if l in win.bank_gram else gb
+                win.bank_n[l] = win.bank_n.get(l, 0) + ph.shape[0]
+        if win.fused_n >= cfg.window:
+            return [self._close_window()]
+        return []
+
+    # ---------------------------------------------------------------- calibration
+    def _calibrate(self) -> None:
+        cfg = self.cfg
+        rf = self.ref_fused
+        phi, base, w, pos, target = (rf.get(k) for k in ("phi", "base", "w", "pos", "target"))
+        track, step = rf.get("track"), rf.get("step")
+        self.fused = fit_fused(phi, base, w, pos, target, self.centres, self.spread)
+        yts, g = self.fused.gradient(phi, base, w, pos)
+        h = np.einsum("nc,ncp->np", yts - target, g)
+        gram = np.einsum("ncp,ncq->pq", g, g)
+        cal_f = calibrate(h, gram, track, step, lag_depth=cfg.lag_depth, max_lag=cfg.max_lag)
+        self.fused_cal = cal_f
+        lags = []
+        for l, st in self.ref_bank.items():
+            if st.n == 0:
+                lags.append(-1)
+                continue
+            ph, ba, tg = st.get("phi"), st.get("base"), st.get("target")
+            try:
+                sur = fit_local(ph, ba, tg)
+                cal = calibrate(
+                    sur.primary(ph, ba, tg), sur.gram(ph),
+                    st.get("track"), st.get("step"), lag_depth=cfg.lag_depth, max_lag=cfg.max_lag,
+                )  # fmt: skip
+            except CalibrationError as exc:
+                log.warning("fleet %s filter %d: bank not calibrated: %s", self.fleet, l, exc)
+                lags.append(-1)
+                continue
+            self.bank[l] = sur
+            self.bank_cal[l] = cal
+            lags.append(cal.lag_depth)
+        self.calibration = CalibrationInfo(
+            reference_steps=self.ref_steps,
+            n_samples=int(h.shape[0]),
+            p_fused=cal_f.p,
+            p_bank=N_BODY * len(self.bch),
+            lag_depth_fused=cal_f.lag_depth,
+            lag_depth_bank=lags,
+            lag_reason=cal_f.lag_reason,
+            target=cfg.target,
+            channels=list(cfg.channels),
+            ar_basis=cfg.ar_basis,
+        )
+        self.ref_fused = _Store()
+        self.ref_bank = {l: _Store() for l in range(self.n_filters)}
+        self.state = "monitoring"
+        self.status = dict.fromkeys(range(self.n_filters), "healthy")
+        log.info(
+            "fleet %s calibrated on steps %s: p=%d, I=%d (%s)",
+            self.fleet, self.ref_steps, cal_f.p, cal_f.lag_depth, cal_f.lag_reason,
+        )  # fmt: skip
+
+    # ---------------------------------------------------------------- a window's tests
+    def _close_window(self) -> Diagnosis:
+        cfg, win = self.cfg, self.window
+        assert self.fused_cal is not None and self.fused is not None
+        assert win.fused_sum is not None and win.fused_gram is not None
+        nl = self.n_filters
+        a_det = cfg.alpha / (nl + 1)
+        a_iso = cfg.alpha / nl
+        x, fused_tests = LocalTests.for_window(
+            self.fused_cal, win.fused_sum, win.fused_gram, win.fused_n
+        )
+        g = fused_tests.global_test(x, a_det)
+        bank: list[FilterTestResult] = []
+        bank_global: list[FilterTestResult] = []
+        sens: list[FilterTestResult] = []
+        mm: list[FilterTestResult] = []
+        for l in range(nl):
+            cols = self.fused.rule_columns(l)
+            sens.append(_filter_result(fused_tests.sensitivity_test(x, cols, a_iso), l))
+            mm.append(_filter_result(fused_tests.minmax_test(x, cols, a_iso), l))
+            if l in self.bank_cal and win.bank_n.get(l, 0) > 0:
+                xb, bt = LocalTests.for_window(
+                    self.bank_cal[l], win.bank_sum[l], win.bank_gram[l], win.bank_n[l]
+                )
+                bank.append(_filter_result(bt.sensitivity_test(xb, self._bank_cols, a_det), l))
+                bank_global.append(_filter_result(bt.global_test(xb, a_det), l))
+
+        def ranked(results: list[FilterTestResult]) -> list[int]:
+            fired = [r for r in results if r.exceeded]
+            return [r.filter_id for r in sorted(fired, key=lambda r: _log_pvalue(r))]
+
+        isolated = ranked(bank)
+        raised = (["global"] if g.exceeded else []) + [f"bank:{l}" for l in isolated]
+        alarm = bool(raised)
+        if alarm and not isolated:
+            for family, results in (("minmax", mm), ("sensitivity", sens)):
+                isolated = ranked(results)
+                if isolated:
+                    raised += [f"{family}:{l}" for l in isolated]
+                    break
+        self.status = {l: ("faulty" if l in isolated else "healthy") for l in range(nl)}
+        if not alarm:
+            summary = "no fault detected"
+        elif isolated:
+            summary = f"fault detected by {', '.join(raised)}; isolated filter(s) " + ", ".join(
+                map(str, isolated)
+            )
+        else:
+            summary = "fault detected by the fused global test; no filter isolated"
+        d = Diagnosis(
+            fleet=self.fleet,
+            window_index=win.index,
+            window_start=float(win.t_start or 0.0),
+            window_end=float(win.t_end),
+            step_end=int(win.step_end),
+            n_samples=int(win.fused_n),
+            alarm=alarm,
+            global_=_result(g),
+            isolated=isolated,
+            raised_by=raised,
+            bank=bank,
+            bank_global=bank_global,
+            sensitivity=sens,
+            minmax=mm,
+            status={str(k): v for k, v in self.status.items()},
+            summary=summary,
+        )
+        self.latest = d
+        self.window = _Window(index=win.index + 1)
+        return d
+
+
+class Monitor:
+    """All fleets. Fleets start when the descriptors of their filters are known."""
+
+    def __init__(self, cfg: MonitorConfig | None = None) -> None:
+        self.cfg = cfg or MonitorConfig()
+        self.fleets: dict[str, FleetMonitor] = {}
+        self.descriptors: dict[str, dict[int, FilterDescriptor]] = defaultdict(dict)
+        self.counters: dict[str, int] = defaultdict(int)
+
+    def add_descriptor(self, d: FilterDescriptor) -> None:
+        known = self.descriptors[d.fleet]
+        if known and next(iter(known.values())).n_filters != d.n_filters:
+            raise ValueError(f"fleet {d.fleet}: descriptor disagrees on the number of filters")
+        known[d.filter_id] = d
+        if d.fleet in self.fleets:
+            self.fleets[d.fleet].add_descriptor(d)
+        else:
+            self.fleets[d.fleet] = FleetMonitor(d.fleet, self.cfg, [d])
+
+    def ingest(self, b: EstimateArrays) -> list[Diagnosis]:
+        fm = self.fleets.get(b.fleet)
+        if fm is None:
+            self.counters["unknown_fleet"] += 1
+            return []
+        before = dict(fm.counters)
+        out = fm.ingest(b)
+        for k, v in fm.counters.items():
+            if k != "accepted" and v != before.get(k, 0):
+                self.counters[k] += v - before.get(k, 0)
+        return out

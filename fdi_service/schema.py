@@ -1,0 +1,437 @@
+"""The wire contract of fleet-fdi: what simulator, service and clients say to each other.
+
+Every message carries ``schema_version``; a reader rejects a version it does not know.
+Estimate batches (the hot path, one per local filter per step) travel in a compact binary
+encoding (:func:`encode_estimates` / :func:`decode_estimates`); everything else is JSON from
+the pydantic models below.
+
+This module is imported by ``vessel_sim`` and ``clients``; it imports nothing of theirs.
+
+Zenoh key space (version 1, see the README):
+
+- ``fleet/{fleet}/filters/{filter}/descriptor``  -- :class:`FilterDescriptor` (JSON; queryable)
+- ``fleet/{fleet}/filters/{filter}/estimates``   -- estimate batch (binary)
+- ``fleet/{fleet}/ships/{ship}/truth``            -- :class:`ShipTruth` (JSON, evaluation only)
+- ``fleet/{fleet}/control/faults``               -- :class:`FaultCommand` (JSON; queryable
+  replying :class:`FaultAck`)
+- ``fdi/{fleet}/alarms/{filter}``                -- :class:`AlarmEvent` (JSON)
+"""
+
+from __future__ import annotations
+
+import re
+import struct
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import numpy.typing as npt
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+SCHEMA_VERSION = 1
+
+PHYSICAL_PARAMETERS: tuple[str, ...] = (
+    "m11", "m22", "m23", "m33", "d11", "d22", "d23", "d32", "d33",
+)  # fmt: skip
+ParameterName = Literal["m11", "m22", "m23", "m33", "d11", "d22", "d23", "d32", "d33"]
+FilterStatus = Literal["calibrating", "healthy", "faulty"]
+
+_NAME_RE = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
+
+
+def check_fleet_name(name: str) -> str:
+    """Return ``name`` if it is a valid fleet id (letters, digits, ``_``, ``-``; 1-64 chars)."""
+    if not _NAME_RE.match(name):
+        raise ValueError(f"fleet name {name!r} must match {_NAME_RE.pattern}")
+    return name
+
+
+# ---------------------------------------------------------------- key space
+def descriptor_key(fleet: str, filter_id: int | str) -> str:
+    return f"fleet/{fleet}/filters/{filter_id}/descriptor"
+
+
+def estimates_key(fleet: str, filter_id: int | str) -> str:
+    return f"fleet/{fleet}/filters/{filter_id}/estimates"
+
+
+def truth_key(fleet: str, ship: int | str) -> str:
+    return f"fleet/{fleet}/ships/{ship}/truth"
+
+
+def faults_key(fleet: str) -> str:
+    return f"fleet/{fleet}/control/faults"
+
+
+def alarms_key(fleet: str, filter_id: int | str) -> str:
+    return f"fdi/{fleet}/alarms/{filter_id}"
+
+
+class _Message(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    schema_version: int = SCHEMA_VERSION
+
+    @field_validator("schema_version")
+    @classmethod
+    def _known_version(cls, v: int) -> int:
+        if v != SCHEMA_VERSION:
+            raise ValueError(f"unsupported schema_version {v} (this reader knows {SCHEMA_VERSION})")
+        return v
+
+
+# ---------------------------------------------------------------- descriptors
+class Grid(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    rows: int = Field(ge=1, le=64)
+    cols: int = Field(ge=1, le=64)
+    cell_size: float = Field(gt=0, description="Side of a square cell [m]")
+    origin: tuple[float, float] = Field(description="South-west corner of the area [m]")
+
+
+class FilterDescriptor(_Message):
+    """What a fusion centre knows of one local filter (JSON)."""
+
+    fleet: str
+    filter_id: int = Field(ge=0)
+    n_filters: int = Field(ge=1, description="Number of local filters in the fleet's grid")
+    grid: Grid
+    cell_centre: tuple[float, float] = Field(description="Centre of the filter's cell [m]")
+    cell_spread: float = Field(gt=0, description="Spread v of the Gaussian membership [m]")
+    coverage: tuple[float, float, float, float] = Field(
+        description="Area the filter tracks ships in: x_min, x_max, y_min, y_max [m]"
+    )
+    model_kind: Literal["ship3dof"] = "ship3dof"
+    filter_kind: str = "sdkf-ekf"
+    parameters: dict[str, float] = Field(description="Nominal model parameters (SI units)")
+    ts: float = Field(gt=0, description="Sampling period Ts [s]")
+    process_noise: list[list[float]] = Field(description="Q, 6x6 (SI units)")
+    measurement_noise: list[list[float]] = Field(description="R, 3x3 [m^2, rad^2]")
+
+    @field_validator("fleet")
+    @classmethod
+    def _fleet(cls, v: str) -> str:
+        return check_fleet_name(v)
+
+    @field_validator("parameters")
+    @classmethod
+    def _params(cls, v: dict[str, float]) -> dict[str, float]:
+        missing = [p for p in PHYSICAL_PARAMETERS if p not in v]
+        if missing:
+            raise ValueError(f"parameters lack {missing}")
+        return v
+
+
+# ---------------------------------------------------------------- estimates
+class ShipEstimate(BaseModel):
+    """One ship's entry in an estimate batch (JSON form; the wire uses the binary form)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    ship_id: int = Field(ge=0, lt=2**62)
+    track_age: int = Field(ge=0, description="Steps since the filter started this track")
+    y_pred: tuple[float, float, float] = Field(description="C x(k|k-1): x [m], y [m], psi [rad]")
+    innovation: tuple[float, float, float] = Field(description="z(k) - y_pred [m, m, rad]")
+    innovation_cov: list[list[float]] = Field(description="S(k), 3x3 [m^2, rad^2]")
+    u: tuple[float, float, float] = Field(description="Earth-frame input tau* [N, N, N m]")
+    z: tuple[float, float, float] = Field(description="Measurement [m, m, rad]")
+
+
+class EstimateBatch(_Message):
+    """One local filter's output for one step, batched over the ships it tracks."""
+
+    fleet: str
+    filter_id: int = Field(ge=0, lt=2**31)
+    step: int = Field(ge=0)
+    time: float = Field(description="Simulated time of the step [s]")
+    ships: list[ShipEstimate]
+
+    @field_validator("fleet")
+    @classmethod
+    def _fleet(cls, v: str) -> str:
+        return check_fleet_name(v)
+
+
+@dataclass(frozen=True, slots=True)
+class EstimateArrays:
+    """The array form of an :class:`EstimateBatch` (what the monitor works on).
+
+    Shapes: ``n`` ships; ``ship_ids (n,)``, ``track_age (n,)``, ``y_pred, innovation, u, z (n, 3)``,
+    ``innovation_cov (n, 3, 3)``.
+    """
+
+    fleet: str
+    filter_id: int
+    step: int
+    time: float
+    ship_ids: npt.NDArray[np.int64]
+    track_age: npt.NDArray[np.int64]
+    y_pred: npt.NDArray[np.float64]
+    innovation: npt.NDArray[np.float64]
+    innovation_cov: npt.NDArray[np.float64]
+    u: npt.NDArray[np.float64]
+    z: npt.NDArray[np.float64]
+
+    def to_model(self) -> EstimateBatch:
+        ships = [
+            ShipEstimate(
+                ship_id=int(self.ship_ids[i]),
+                track_age=int(self.track_age[i]),
+                y_pred=tuple(self.y_pred[i]),
+                innovation=tuple(self.innovation[i]),
+                innovation_cov=self.innovation_cov[i].tolist(),
+                u=tuple(self.u[i]),
+                z=tuple(self.z[i]),
+            )
+            for i in range(self.ship_ids.size)
+        ]
+        return EstimateBatch(
+            fleet=self.fleet, filter_id=self.filter_id, step=self.step, time=self.time, ships=ships
+        )
+
+    @classmethod
+    def from_model(cls, m: EstimateBatch) -> EstimateArrays:
+        n = len(m.ships)
+
+        def col(name: str) -> npt.NDArray[np.float64]:
+            return np.array([getattr(s, name) for s in m.ships], dtype=float).reshape(n, 3)
+
+        return cls(
+            fleet=m.fleet,
+            filter_id=m.filter_id,
+            step=m.step,
+            time=m.time,
+            ship_ids=np.array([s.ship_id for s in m.ships], dtype=np.int64),
+            track_age=np.array([s.track_age for s in m.ships], dtype=np.int64),
+            y_pred=col("y_pred"),
+            innovation=col("innovation"),
+            innovation_cov=np.array([s.innovation_cov for s in m.ships], float).reshape(n, 3, 3),
+            u=col("u"),
+            z=col("z"),
+        )
+
+
+class DecodeError(ValueError):
+    """A malformed estimate payload; ``reason`` is a short key used in the drop counters."""
+
+    def __init__(self, reason: str, message: str) -> None:
+        super().__init__(f"{reason}: {message}")
+        self.reason = reason
+
+
+_MAGIC = b"FDIE"
+_HEAD = struct.Struct("<4sHHIqdIH")  # magic, version, flags, filter, step, time, n, fleet len
+_TRIU = np.triu_indices(3)
+_FLOATS_PER_SHIP = 3 + 3 + 6 + 3 + 3
+MAX_SHIPS_PER_BATCH = 100_000
+
+
+def encode_estimates(b: EstimateArrays) -> bytes:
+    """Binary form of an estimate batch: a fixed header, then int64 ids/ages and float64 rows.
+
+    Layout (little-endian): ``<4sHHIqdIH`` header (magic ``FDIE``, schema version, flags,
+    filter id, step, time [s], n ships, fleet-name length), the UTF-8 fleet name, ``int64[n]``
+    ship ids, ``int64[n]`` track ages, then ``float64[n, 18]`` rows of y_pred (3), innovation (3),
+    the upper triangle of S (xx, xy, xpsi, yy, ypsi, psipsi), u (3) and z (3).
+    """
+    fleet = b.fleet.encode()
+    n = int(b.ship_ids.size)
+    rows = np.concatenate(
+        [
+            b.y_pred.reshape(n, 3),
+            b.innovation.reshape(n, 3),
+            b.innovation_cov.reshape(n, 3, 3)[:, _TRIU[0], _TRIU[1]],
+            b.u.reshape(n, 3),
+            b.z.reshape(n, 3),
+        ],
+        axis=1,
+    )
+    head = _HEAD.pack(_MAGIC, SCHEMA_VERSION, 0, b.filter_id, b.step, b.time, n, len(fleet))
+    return b"".join(
+        [
+            head,
+            fleet,
+            np.ascontiguousarray(b.ship_ids, dtype="<i8").tobytes(),
+            np.ascontiguousarray(b.track_age, dtype="<i8").tobytes(),
+            np.ascontiguousarray(rows, dtype="<f8").tobytes(),
+        ]
+    )
+
+
+def decode_estimates(payload: bytes) -> EstimateArrays:
+    """Parse and validate a binary estimate batch.
+
+    Raises
+    ------
+    DecodeError
+        With ``reason`` one of ``truncated``, ``bad_magic``, ``bad_version``, ``too_large``,
+        ``bad_length``, ``bad_fleet``, ``bad_ids``, ``non_finite``, ``bad_covariance``.
+    """
+    if len(payload) < _HEAD.size:
+        raise DecodeError("truncated", f"{len(payload)} bytes is shorter than the header")
+    magic, version, _flags, filter_id, step, time, n, flen = _HEAD.unpack_from(payload)
+    if magic != _MAGIC:
+        raise DecodeError("bad_magic", f"magic {magic!r} is not {_MAGIC!r}")
+    if version != SCHEMA_VERSION:
+        raise DecodeError("bad_version", f"schema version {version}, expected {SCHEMA_VERSION}")
+    if n > MAX_SHIPS_PER_BATCH:
+        raise DecodeError("too_large", f"{n} ships in one batch (max {MAX_SHIPS_PER_BATCH})")
+    expected = _HEAD.size + flen + 16 * n + 8 * _FLOATS_PER_SHIP * n
+    if len(payload) != expected:
+        raise DecodeError("bad_length", f"{len(payload)} bytes, header implies {expected}")
+    off = _HEAD.size
+    try:
+        fleet = check_fleet_name(payload[off : off + flen].decode())
+    except (UnicodeDecodeError, ValueError) as exc:
+        raise DecodeError("bad_fleet", str(exc)) from None
+    off += flen
+    ids = np.frombuffer(payload, "<i8", n, off).astype(np.int64)
+    off += 8 * n
+    age = np.frombuffer(payload, "<i8", n, off).astype(np.int64)
+    off += 8 * n
+    rows = np.frombuffer(payload, "<f8", n * _FLOATS_PER_SHIP, off).reshape(n, _FLOATS_PER_SHIP)
+    if step < 0 or (n and (ids.min() < 0 or age.min() < 0)):
+        raise DecodeError("bad_ids", "negative step, ship id or track age")
+    if n and np.unique(ids).size != n:
+        raise DecodeError("bad_ids", "duplicate ship id in one batch")
+    if not (np.isfinite(rows).all() and np.isfinite(time)):
+        raise DecodeError("non_finite", "NaN or inf in the batch")
+    cov = np.empty((n, 3, 3))
+    cov[:, _TRIU[0], _TRIU[1]] = rows[:, 6:12]
+    cov[:, _TRIU[1], _TRIU[0]] = rows[:, 6:12]
+    if n:
+        # Sylvester's criterion on the 3x3 stacks: leading minors all positive.
+        m1 = cov[:, 0, 0]
+        m2 = m1 * cov[:, 1, 1] - cov[:, 0, 1] ** 2
+        m3 = np.linalg.det(cov)
+        if not ((m1 > 0).all() and (m2 > 0).all() and (m3 > 0).all()):
+            raise DecodeError("bad_covariance", "innovation covariance not positive definite")
+    return EstimateArrays(
+        fleet=fleet,
+        filter_id=int(filter_id),
+        step=int(step),
+        time=float(time),
+        ship_ids=ids,
+        track_age=age,
+        y_pred=rows[:, 0:3].copy(),
+        innovation=rows[:, 3:6].copy(),
+        innovation_cov=cov,
+        u=rows[:, 12:15].copy(),
+        z=rows[:, 15:18].copy(),
+    )
+
+
+# ---------------------------------------------------------------- truth
+class ShipTruth(_Message):
+    """Simulator ground truth (evaluation only; the service never uses it)."""
+
+    fleet: str
+    ship_id: int
+    step: int
+    time: float
+    eta: tuple[float, float, float] = Field(description="x [m], y [m], psi [rad]")
+    nu: tuple[float, float, float] = Field(description="u [m/s], v [m/s], r [rad/s] (body)")
+    eta_ref: tuple[float, float, float] = Field(description="Reference pose [m, m, rad]")
+
+
+# ---------------------------------------------------------------- faults
+class FaultCommand(_Message):
+    """Change one local filter's model parameter by a relative amount from a time on.
+
+    The real ship is unchanged: only the filter's model is wrong.
+    """
+
+    fleet: str = "default"
+    filter_id: int = Field(ge=0)
+    param: ParameterName
+    change: float = Field(gt=-0.5, lt=0.5, description="Relative change, e.g. 0.005 = +0.5 %")
+    at: float | None = Field(
+        default=None, ge=0, description="Simulated time the fault starts [s]; None = now"
+    )
+    end: float | None = Field(default=None, ge=0, description="Time it is repaired [s]")
+
+    @field_validator("fleet")
+    @classmethod
+    def _fleet(cls, v: str) -> str:
+        return check_fleet_name(v)
+
+
+class FaultAck(_Message):
+    accepted: bool
+    message: str
+    command: FaultCommand | None = None
+    start_step: int | None = Field(default=None, description="First step the fault acts on")
+
+
+# ---------------------------------------------------------------- diagnosis
+class TestResult(BaseModel):
+    """A chi-square test: statistic, degrees of freedom, threshold at the test's alpha, p-value."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    statistic: float
+    dof: int
+    threshold: float
+    p_value: float
+    alpha: float
+    exceeded: bool
+
+
+class FilterTestResult(TestResult):
+    filter_id: int
+
+
+class CalibrationInfo(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    reference_steps: tuple[int, int] = Field(description="First and last step of the reference")
+    n_samples: int
+    p_fused: int
+    p_bank: int
+    lag_depth_fused: int
+    lag_depth_bank: list[int]
+    lag_reason: str
+    target: Literal["F", "Z"]
+    channels: list[str]
+    ar_basis: Literal["increments", "levels"]
+
+
+class Diagnosis(BaseModel):
+    """The report of one test window for a fleet."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    schema_version: int = SCHEMA_VERSION
+    fleet: str
+    window_index: int
+    window_start: float = Field(description="Simulated time of the window's first sample [s]")
+    window_end: float = Field(description="Simulated time of the window's last sample [s]")
+    step_end: int
+    n_samples: int
+    alarm: bool
+    global_: TestResult = Field(alias="global")
+    isolated: list[int] = Field(description="Filter ids judged faulty, most significant first")
+    raised_by: list[str] = Field(description="Tests over threshold, e.g. 'bank:2', 'global'")
+    bank: list[FilterTestResult] = Field(
+        description="Per-filter detection test (own-measurement model, own-increment directions)"
+    )
+    bank_global: list[FilterTestResult] = Field(
+        default_factory=list, description="Per-filter global test over all its consequents"
+    )
+    sensitivity: list[FilterTestResult]
+    minmax: list[FilterTestResult]
+    status: dict[str, FilterStatus]
+    summary: str
+
+    model_config = ConfigDict(extra="forbid", populate_by_name=True)
+
+
+class AlarmEvent(_Message):
+    fleet: str
+    filter_id: int
+    window_index: int
+    window_end: float
+    status: FilterStatus
+    raised_by: list[str]
+    summary: str

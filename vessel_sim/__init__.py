@@ -1,0 +1,1 @@
+"""fleet-fdi fleet simulator: vessels, controllers, grid-partitioned local filters, faults."""

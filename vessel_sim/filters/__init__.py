@@ -1,0 +1,1 @@
+"""Local filters (one documented predict/update contract, variants behind it)."""

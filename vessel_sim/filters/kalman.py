@@ -1,0 +1,142 @@
+"""The local filters of the grid: the state-dependent KF of Eqs. 10.161-10.162, EKF covariance.
+
+One filter per grid cell; each tracks every ship inside its coverage. All filters and ships
+are stepped together as stacked arrays (shape (L, n, ...)), with solves instead of inverses.
+
+Contract, per step k, for each tracked ship:
+
+- ``y_pred = C x(k|k-1)`` with C = [I 0], the innovation ``eps = z(k) - y_pred`` (heading
+  wrapped), its covariance ``S = C P(k|k-1) C^T + R``;
+- measurement update ``x(k|k) = x(k|k-1) + K eps``, ``K = P C^T S^-1``, Joseph-form P;
+- time update with the earth-frame input u*(k): the filter's *own* ship model (Eq. 10.162,
+  integrated by RK4 over Ts, which propagates with the yaw rate along the interval rather than
+  freezing it, DESIGN §3) and P(k+1|k) = F P F^T + Q with F the exact Jacobian of that step.
+
+A new track starts at the first measurement inside the coverage (position and heading from
+the measurement, zero velocity, large velocity variance); ``track_age`` counts steps since.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from ..models.ship import ShipParameters, rk4_step, wrap_angle
+
+Array = npt.NDArray[np.float64]
+BoolArray = npt.NDArray[np.bool_]
+
+
+@dataclass(frozen=True)
+class FilterOutput:
+    """What the filters produced this step: arrays over (L, n); valid where ``tracked``."""
+
+    tracked: BoolArray
+    track_age: npt.NDArray[np.int64]
+    y_pred: Array
+    innovation: Array
+    innovation_cov: Array
+
+
+class GridKalmanFilters:
+    """L state-dependent Kalman filters, each with its own model parameters, over n ships.
+
+    Parameters
+    ----------
+    parameters : sequence of ShipParameters
+        One model per filter (the nominal ship unless a fault is injected).
+    n_ships : int
+    q : (6, 6) array
+        Process noise covariance per step [m^2, rad^2, m^2/s^2, rad^2/s^2].
+    r : (3, 3) array
+        Measurement noise covariance [m^2, m^2, rad^2].
+    ts : float
+        Sampling period [s].
+    p0_velocity : float
+        Initial velocity variance of a new track [m^2/s^2].
+    """
+
+    def __init__(
+        self,
+        parameters: Sequence[ShipParameters],
+        n_ships: int,
+        q: Array,
+        r: Array,
+        ts: float,
+        *,
+        p0_velocity: float = 4.0,
+    ) -> None:
+        self.n_filters = len(parameters)
+        self.n_ships = n_ships
+        self.q = np.asarray(q, float)
+        self.r = np.asarray(r, float)
+        self.ts = float(ts)
+        self.m_inv = np.zeros((self.n_filters, 3, 3))
+        self.d = np.zeros((self.n_filters, 3, 3))
+        for l, p in enumerate(parameters):
+            self.set_parameters(l, p)
+        shape = (self.n_filters, n_ships)
+        self.x = np.zeros((*shape, 6))
+        self.p = np.zeros((*shape, 6, 6))
+        self.tracked = np.zeros(shape, bool)
+        self.age = np.zeros(shape, np.int64)
+        self._p0 = np.zeros((6, 6))
+        self._p0[:3, :3] = self.r
+        self._p0[3:5, 3:5] = np.eye(2) * p0_velocity
+        self._p0[5, 5] = p0_velocity * 1e-4
+
+    def set_parameters(self, l: int, params: ShipParameters) -> None:
+        """Replace filter ``l``'s model (fault injection or repair)."""
+        self.m_inv[l] = np.linalg.inv(params.mass_matrix())
+        self.d[l] = params.damping_matrix()
+
+    def step(self, z: Array, u: Array, coverage: BoolArray) -> FilterOutput:
+        """Measurement update with z (L, n, 3), then time update with u (n, 3).
+
+        Returns the outputs of the measurement update for the ships tracked before it.
+        """
+        stop = self.tracked & ~coverage
+        self.tracked &= ~stop
+        start = coverage & ~self.tracked
+        old = self.tracked.copy()
+
+        y_pred = self.x[..., :3].copy()
+        s = self.p[..., :3, :3] + self.r
+        eps = z - y_pred
+        eps[..., 2] = wrap_angle(eps[..., 2])
+        out = FilterOutput(
+            tracked=old, track_age=self.age.copy(), y_pred=y_pred, innovation=eps,
+            innovation_cov=s,
+        )  # fmt: skip
+
+        idx = np.nonzero(old)
+        if idx[0].size:
+            p = self.p[idx]
+            kt = np.linalg.solve(s[idx], p[:, :3, :])  # K^T, (m, 3, 6)
+            k = np.swapaxes(kt, 1, 2)
+            self.x[idx] = self.x[idx] + np.einsum("mij,mj->mi", k, eps[idx])
+            ikc = np.broadcast_to(np.eye(6), p.shape).copy()
+            ikc[:, :, :3] -= k
+            self.p[idx] = ikc @ p @ np.swapaxes(ikc, 1, 2) + k @ self.r @ kt
+        if start.any():
+            si = np.nonzero(start)
+            self.x[si] = 0.0
+            self.x[si[0], si[1], :3] = z[si]
+            self.p[si] = self._p0
+            self.age[si] = 0
+            self.tracked |= start
+
+        act = np.nonzero(self.tracked)
+        if act[0].size:
+            xn, f = rk4_step(
+                self.x[act], u[act[1]], self.m_inv[act[0]], self.d[act[0]], self.ts,
+                with_jacobian=True,
+            )  # fmt: skip
+            assert f is not None
+            self.x[act] = xn
+            self.p[act] = f @ self.p[act] @ np.swapaxes(f, 1, 2) + self.q
+            self.age[act] += 1
+        return out

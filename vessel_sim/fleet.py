@@ -1,0 +1,230 @@
+"""The fleet simulation: ships, controllers, disturbances, sensors, grid filters and faults.
+
+Pure computation (no I/O): :meth:`Fleet.step` advances one sampling period and returns what
+each local filter publishes, as :class:`fdi_service.schema.EstimateArrays`.
+
+Per step k (t = k Ts):
+
+1. each cell's own sensor measures every ship: z_l = eta + v_l, v_l ~ N(0, R) independent per
+   filter and ship, heading wrapped;
+2. the local filters update with z_l and predict with the earth-frame input u*(k) = tau*(k) +
+   d_hat(k), the force the ship reports (control plus its own bias estimate);
+3. the real ship moves over [k, k+1) under tau*(k) + d(k) + w(k): bias d is a slowly varying
+   earth-frame force (a constant per ship plus a Gauss-Markov variation: current and wind),
+   w a random body-frame force; the ship's bias estimate d_hat is a first-order lag of d (a
+   disturbance observer of that bandwidth).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+
+from fdi_service.schema import (
+    SCHEMA_VERSION,
+    EstimateArrays,
+    FaultAck,
+    FaultCommand,
+    FilterDescriptor,
+)
+from fdi_service.schema import Grid as GridModel
+
+from .control.feedback_linearization import FeedbackLinearizingController
+from .faults import Fault, FaultSchedule
+from .filters.kalman import GridKalmanFilters
+from .grid import Grid
+from .models.ship import SUPPLY_VESSEL, ShipParameters, rk4_step, rotation, wrap_angle
+from .references import make_paths
+
+Array = npt.NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class FleetConfig:
+    """Everything that defines a simulated fleet (SI units; angles [rad])."""
+
+    fleet: str = "default"
+    ships: int = 8
+    rows: int = 2
+    cols: int = 2
+    cell_size: float = 1000.0
+    path: str = "eight"
+    seed: int = 0
+    ts: float = 1.0
+    vessel: ShipParameters = SUPPLY_VESSEL
+    sigma_pos: float = 1.0
+    sigma_psi: float = float(np.deg2rad(0.2))
+    force_noise: tuple[float, float, float] = (4.0e3, 4.0e3, 2.0e5)
+    bias_mean_sd: tuple[float, float, float] = (1.0e4, 1.0e4, 1.0e6)
+    bias_sd: tuple[float, float, float] = (1.0e3, 1.0e3, 1.0e5)
+    bias_tau: float = 600.0
+    observer_tau: float = 20.0
+    substeps: int = 4
+    speed_range: tuple[float, float] = (1.0, 1.8)
+    controller_omega: float = 0.05
+    extra: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def grid(self) -> Grid:
+        w, h = self.cols * self.cell_size, self.rows * self.cell_size
+        return Grid(
+            rows=self.rows, cols=self.cols, cell_size=self.cell_size,
+            origin=(-0.5 * w, -0.5 * h), margin=self.cell_size, spread=0.75 * self.cell_size,
+        )  # fmt: skip
+
+    def measurement_noise(self) -> Array:
+        return np.diag([self.sigma_pos**2, self.sigma_pos**2, self.sigma_psi**2])
+
+    def process_noise(self) -> Array:
+        """Q for the filters: the random force as a piecewise-constant acceleration over Ts."""
+        p = self.vessel
+        a_xy = max(self.force_noise[0] / p.m11, self.force_noise[1] / p.m22)
+        a_psi = self.force_noise[2] / p.m33
+        t = self.ts
+        q = np.zeros((6, 6))
+        for i, a in ((0, a_xy), (1, a_xy), (2, a_psi)):
+            q[i, i] = a * a * t**4 / 4
+            q[i, i + 3] = q[i + 3, i] = a * a * t**3 / 2
+            q[i + 3, i + 3] = a * a * t**2
+        return q
+
+
+@dataclass(frozen=True)
+class StepResult:
+    step: int
+    time: float
+    estimates: list[EstimateArrays]
+    eta: Array
+    nu: Array
+    eta_ref: Array
+
+
+class Fleet:
+    """A fleet of ships on a grid of local filters (see module docstring)."""
+
+    def __init__(self, cfg: FleetConfig) -> None:
+        self.cfg = cfg
+        self.grid = cfg.grid
+        self.rng = np.random.default_rng(cfg.seed)
+        n, nl = cfg.ships, self.grid.n_cells
+        half = 0.5 * min(cfg.rows, cfg.cols) * cfg.cell_size
+        self.paths = make_paths(
+            cfg.path, n, centre=self.grid.centre, size=0.8 * half, speed=cfg.speed_range,
+            rng=self.rng,
+        )  # fmt: skip
+        self.m = cfg.vessel.mass_matrix()
+        self.m_inv = np.linalg.inv(self.m)
+        self.d_mat = cfg.vessel.damping_matrix()
+        self.controller = FeedbackLinearizingController.critically_damped(
+            self.m, self.d_mat, cfg.controller_omega
+        )
+        eta, eta_dot, _ = self.paths.pose(0.0)
+        self.x = np.concatenate([eta, eta_dot], axis=1)
+        self.bias_mean = self.rng.normal(0, 1, (n, 3)) * np.asarray(cfg.bias_mean_sd)
+        self.bias = self.bias_mean.copy()
+        self.bias_hat = self.bias.copy()
+        self.faults = FaultSchedule(cfg.vessel, nl)
+        self.filters = GridKalmanFilters(
+            [cfg.vessel] * nl, n, cfg.process_noise(), cfg.measurement_noise(), cfg.ts
+        )
+        self.step_index = 0
+        self._r_chol = np.linalg.cholesky(cfg.measurement_noise())
+
+    # ---------------------------------------------------------------- descriptors, faults
+    def descriptors(self) -> list[FilterDescriptor]:
+        g = self.grid
+        centres, bounds = g.cell_centres(), g.coverage_bounds()
+        return [
+            FilterDescriptor(
+                schema_version=SCHEMA_VERSION,
+                fleet=self.cfg.fleet,
+                filter_id=l,
+                n_filters=g.n_cells,
+                grid=GridModel(rows=g.rows, cols=g.cols, cell_size=g.cell_size, origin=g.origin),
+                cell_centre=(float(centres[l, 0]), float(centres[l, 1])),
+                cell_spread=g.spread,
+                coverage=tuple(float(v) for v in bounds[l]),  # type: ignore[arg-type]
+                parameters=self.cfg.vessel.as_dict(),
+                ts=self.cfg.ts,
+                process_noise=self.cfg.process_noise().tolist(),
+                measurement_noise=self.cfg.measurement_noise().tolist(),
+            )
+            for l in range(g.n_cells)
+        ]
+
+    def inject(self, cmd: FaultCommand) -> FaultAck:
+        """Schedule a fault; ``at``/``end`` are simulated times [s] (None = from now)."""
+        if cmd.fleet != self.cfg.fleet:
+            return FaultAck(accepted=False, message=f"this simulator runs fleet {self.cfg.fleet!r}")
+        start = self.step_index if cmd.at is None else int(np.ceil(cmd.at / self.cfg.ts))
+        start = max(start, self.step_index)
+        end = None if cmd.end is None else int(np.ceil(cmd.end / self.cfg.ts))
+        if end is not None and end <= start:
+            return FaultAck(accepted=False, message=f"end step {end} is not after start {start}")
+        try:
+            self.faults.add(Fault(cmd.filter_id, cmd.param, cmd.change, start, end))
+        except ValueError as exc:
+            return FaultAck(accepted=False, message=str(exc), command=cmd)
+        return FaultAck(
+            accepted=True, command=cmd, start_step=start,
+            message=(
+                f"filter {cmd.filter_id}: {cmd.param} {cmd.change * 100:+.3g} % from step {start}"
+                + ("" if end is None else f" to step {end}")
+            ),
+        )  # fmt: skip
+
+    # ---------------------------------------------------------------- the loop
+    def step(self) -> StepResult:
+        cfg, k = self.cfg, self.step_index
+        t = k * cfg.ts
+        n, nl = cfg.ships, self.grid.n_cells
+        for l in self.faults.changed_at(k):
+            self.filters.set_parameters(l, self.faults.parameters(l, k))
+
+        noise = self.rng.standard_normal((nl, n, 3)) @ self._r_chol.T
+        z = self.x[None, :, 0:3] + noise
+        z[..., 2] = wrap_angle(z[..., 2])
+        eta_d, eta_d_dot, eta_d_ddot = self.paths.pose(t)
+        tau_star = self.controller.earth_force(self.x, eta_d, eta_d_dot, eta_d_ddot, self.bias_hat)
+        u_pub = tau_star + self.bias_hat
+        coverage = self.grid.covers(self.x[:, 0:2])
+        out = self.filters.step(z, u_pub, coverage)
+
+        estimates = []
+        for l in range(nl):
+            sel = np.nonzero(out.tracked[l])[0]
+            estimates.append(
+                EstimateArrays(
+                    fleet=cfg.fleet,
+                    filter_id=l,
+                    step=k,
+                    time=t,
+                    ship_ids=sel.astype(np.int64),
+                    track_age=out.track_age[l, sel],
+                    y_pred=out.y_pred[l, sel],
+                    innovation=out.innovation[l, sel],
+                    innovation_cov=out.innovation_cov[l, sel],
+                    u=u_pub[sel],
+                    z=z[l, sel],
+                )  # fmt: skip
+            )
+        eta_now = self.x[:, 0:3].copy()
+        nu_now = np.einsum("nji,nj->ni", rotation(self.x[:, 2]), self.x[:, 3:6])
+
+        w_body = self.rng.standard_normal((n, 3)) * np.asarray(cfg.force_noise)
+        u_true = tau_star + self.bias + np.einsum("nij,nj->ni", rotation(self.x[:, 2]), w_body)
+        h = cfg.ts / cfg.substeps
+        for _ in range(cfg.substeps):
+            self.x, _j = rk4_step(self.x, u_true, self.m_inv, self.d_mat, h)
+        a = np.exp(-cfg.ts / cfg.bias_tau)
+        self.bias = (
+            self.bias_mean
+            + a * (self.bias - self.bias_mean)
+            + np.sqrt(1 - a * a) * np.asarray(cfg.bias_sd) * self.rng.standard_normal((n, 3))
+        )
+        b = np.exp(-cfg.ts / cfg.observer_tau)
+        self.bias_hat = b * self.bias_hat + (1 - b) * self.bias
+        self.step_index += 1
+        return StepResult(k, t, estimates, eta_now, nu_now, eta_d)

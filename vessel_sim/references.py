@@ -1,0 +1,122 @@
+"""Reference paths: circle, figure-eight and complex curve (Section 10.2.8), per ship.
+
+Each path is a sum of sinusoids in x and y, so all derivatives are analytic. The reference
+heading is the direction of the reference velocity, psi_d = atan2(y_dot, x_dot), with
+
+.. math::
+
+    \\dot\\psi_d = \\frac{\\dot x \\ddot y - \\dot y \\ddot x}{\\dot x^2 + \\dot y^2}, \\qquad
+    \\ddot\\psi_d = \\frac{(\\dot x \\dddot y - \\dot y \\dddot x)(\\dot x^2 + \\dot y^2)
+        - (\\dot x \\ddot y - \\dot y \\ddot x) \\, 2(\\dot x \\ddot x + \\dot y \\ddot y)}
+        {(\\dot x^2 + \\dot y^2)^2}.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import numpy.typing as npt
+
+Array = npt.NDArray[np.float64]
+PathKind = Literal["circle", "eight", "complex"]
+PATHS: tuple[str, ...] = ("circle", "eight", "complex")
+
+
+@dataclass(frozen=True)
+class HarmonicPaths:
+    """x_d(t) = cx + sum_k ax_k sin(wx_k t + px_k), same in y; arrays (n_ships, K).
+
+    Amplitudes [m], angular frequencies [rad/s], phases [rad], centres [m].
+    """
+
+    centre: Array  # (n, 2)
+    ax: Array
+    wx: Array
+    px: Array
+    ay: Array
+    wy: Array
+    py: Array
+
+    @property
+    def n(self) -> int:
+        return int(self.centre.shape[0])
+
+    @staticmethod
+    def _derivs(a: Array, w: Array, p: Array, t: float) -> Array:
+        """Derivatives 0..3 of sum_k a sin(w t + p): (4, n)."""
+        return np.stack(
+            [np.sum(a * w**k * np.sin(w * t + p + k * np.pi / 2), axis=1) for k in range(4)]
+        )
+
+    def pose(self, t: float) -> tuple[Array, Array, Array]:
+        """Reference eta_d, eta_d_dot, eta_d_ddot at time t [s], each (n, 3)."""
+        dx = self._derivs(self.ax, self.wx, self.px, t)
+        dy = self._derivs(self.ay, self.wy, self.py, t)
+        x0, x1, x2, x3 = dx
+        y0, y1, y2, y3 = dy
+        sp2 = np.maximum(x1 * x1 + y1 * y1, 1e-12)
+        num = x1 * y2 - y1 * x2
+        psi = np.arctan2(y1, x1)
+        psi_d = num / sp2
+        psi_dd = ((x1 * y3 - y1 * x3) * sp2 - num * 2 * (x1 * x2 + y1 * y2)) / sp2**2
+        eta = np.stack([self.centre[:, 0] + x0, self.centre[:, 1] + y0, psi], axis=1)
+        return eta, np.stack([x1, y1, psi_d], axis=1), np.stack([x2, y2, psi_dd], axis=1)
+
+
+def make_paths(
+    kind: str,
+    n_ships: int,
+    *,
+    centre: tuple[float, float],
+    size: float,
+    speed: tuple[float, float] = (1.0, 1.8),
+    rng: np.random.Generator,
+) -> HarmonicPaths:
+    """Paths of one kind for ``n_ships`` ships spread over an area.
+
+    Every ship's path is centred near ``centre`` and spans about ``size`` [m] so that it
+    crosses every cell of a grid of that extent; phases, scale and speed differ per ship.
+
+    Parameters
+    ----------
+    kind : {"circle", "eight", "complex"}
+    n_ships : int
+    centre : (float, float)
+        Centre of the area [m].
+    size : float
+        Half-extent of the paths [m].
+    speed : (float, float)
+        Range of the ships' typical speeds [m/s].
+    rng : numpy Generator
+    """
+    n = n_ships
+    scale = size * rng.uniform(0.75, 1.0, n)
+    v = rng.uniform(*speed, n)
+    ph = rng.uniform(0, 2 * np.pi, n)
+    sense = rng.choice([-1.0, 1.0], n)
+    c = np.asarray(centre, float) + rng.uniform(-0.08, 0.08, (n, 2)) * size
+    if kind == "circle":
+        w = sense * v / scale
+        return HarmonicPaths(
+            c, scale[:, None], w[:, None], (ph + np.pi / 2)[:, None],
+            scale[:, None], w[:, None], ph[:, None],
+        )  # fmt: skip
+    if kind == "eight":
+        # x = A sin(wt), y = (A/2) sin(2wt): peak speed w A sqrt(2)
+        w = sense * v / (scale * np.sqrt(2.0))
+        return HarmonicPaths(
+            c, scale[:, None], w[:, None], ph[:, None],
+            0.5 * scale[:, None], 2 * w[:, None], 2 * ph[:, None],
+        )  # fmt: skip
+    if kind == "complex":
+        w = sense * v / (1.3 * scale)
+        return HarmonicPaths(
+            c,
+            np.stack([0.8 * scale, 0.2 * scale], 1), np.stack([w, 3 * w], 1),
+            np.stack([ph + np.pi / 2, 2 * ph], 1),
+            np.stack([0.7 * scale, 0.25 * scale], 1), np.stack([w, 2 * w], 1),
+            np.stack([ph, 3 * ph + 1.0], 1),
+        )  # fmt: skip
+    raise ValueError(f"unknown path {kind!r}; choose from {PATHS}")
