@@ -1,0 +1,109 @@
+"""``fdi-service``: the monitoring service (Zenoh in, HTTP and Zenoh alarms out)."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import logging
+from collections.abc import AsyncIterator, Sequence
+
+from fastapi import FastAPI
+
+from .api import create_app
+from .bus import ServiceBus
+from .monitor import Monitor
+from .settings import Settings
+from .store import ReportStore
+from .zenoh_config import DEFAULT_ENDPOINT, zenoh_config
+
+
+def split_hostport(text: str) -> tuple[str, int]:
+    host, _, port = text.rpartition(":")
+    if not host or not port.isdigit():
+        raise argparse.ArgumentTypeError(f"--http wants HOST:PORT, got {text!r}")
+    return host, int(port)
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="fdi-service", description=__doc__)
+    p.add_argument("--fleet", default="default", help="fleet to monitor ('*' = all)")
+    p.add_argument("--zenoh-listen", action="append", metavar="ENDPOINT",
+                   help=f"Zenoh endpoint to listen on (default {DEFAULT_ENDPOINT})")  # fmt: skip
+    p.add_argument("--zenoh-connect", action="append", metavar="ENDPOINT", default=[],
+                   help="Zenoh endpoint to connect to (repeatable)")  # fmt: skip
+    p.add_argument("--http", type=split_hostport, default=("127.0.0.1", 8000),
+                   metavar="HOST:PORT", help="HTTP bind address (default 127.0.0.1:8000)")  # fmt: skip
+    p.add_argument("--db", default="data/fdi.sqlite", help="SQLite file of the reports")
+    p.add_argument("--alpha", type=float, default=0.01, help="family-wise significance")
+    p.add_argument("--window", type=int, default=2000, help="samples N per test window")
+    p.add_argument("--calibration-steps", type=int, default=1500,
+                   help="length of the healthy reference period [steps]")  # fmt: skip
+    p.add_argument("--calibration-start", type=int, default=None,
+                   help="first step of the reference period (default: first usable)")  # fmt: skip
+    p.add_argument("--target", choices=["F", "Z"], default="Z",
+                   help="residual target of the fused test")  # fmt: skip
+    p.add_argument("--frame", choices=["body", "earth"], default="body",
+                   help="frame of the fused TS-ARMAX model")  # fmt: skip
+    p.add_argument("--lag-depth", type=int, default=None, help="fixed I (default: from data)")
+    p.add_argument("--log-level", default="INFO")
+    return p
+
+
+def settings_from_args(argv: Sequence[str] | None = None) -> Settings:
+    a = parser().parse_args(argv)
+    return Settings(
+        fleet=a.fleet,
+        zenoh_listen=a.zenoh_listen if a.zenoh_listen is not None else [DEFAULT_ENDPOINT],
+        zenoh_connect=a.zenoh_connect,
+        http_host=a.http[0],
+        http_port=a.http[1],
+        db=a.db,
+        alpha=a.alpha,
+        window=a.window,
+        calibration_steps=a.calibration_steps,
+        calibration_start=a.calibration_start,
+        target=a.target,
+        frame=a.frame,
+        lag_depth=a.lag_depth,
+        log_level=a.log_level,
+    )
+
+
+def build(settings: Settings) -> FastAPI:
+    """Wire monitor, store, Zenoh bus and HTTP app; the bus runs in the app's lifespan."""
+    store = ReportStore(settings.db)
+    monitor = Monitor(settings.monitor_config())
+    conf = zenoh_config(listen=settings.zenoh_listen, connect=settings.zenoh_connect)
+    bus = ServiceBus(conf, settings.fleet, monitor, store, queue_size=settings.queue_size)
+
+    @contextlib.asynccontextmanager
+    async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
+        bus.start()
+        try:
+            yield
+        finally:
+            bus.stop()
+            store.close()
+
+    return create_app(bus, store, lifespan=lifespan)
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    import uvicorn
+
+    settings = settings_from_args(argv)
+    logging.basicConfig(
+        level=settings.log_level.upper(),
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+    app = build(settings)
+    logging.getLogger(__name__).info(
+        "fdi-service: fleet %s, zenoh listen %s connect %s, http %s:%d, db %s",
+        settings.fleet, settings.zenoh_listen, settings.zenoh_connect, settings.http_host,
+        settings.http_port, settings.db,
+    )  # fmt: skip
+    uvicorn.run(app, host=settings.http_host, port=settings.http_port, log_level="warning")
+
+
+if __name__ == "__main__":
+    main()

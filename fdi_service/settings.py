@@ -1,0 +1,47 @@
+"""Service settings: one object, from the command line or ``FDI_*`` environment variables."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from .monitor import MonitorConfig
+from .zenoh_config import DEFAULT_ENDPOINT
+
+
+class Settings(BaseSettings):
+    """Settings of ``fdi-service`` (environment prefix ``FDI_``)."""
+
+    model_config = SettingsConfigDict(env_prefix="FDI_", extra="forbid")
+
+    fleet: str = Field("default", description="Fleet to monitor; '*' for every fleet")
+    zenoh_listen: list[str] = Field(default_factory=lambda: [DEFAULT_ENDPOINT])
+    zenoh_connect: list[str] = Field(default_factory=list)
+    http_host: str = "127.0.0.1"
+    http_port: int = Field(8000, ge=0, le=65535)
+    db: Path = Path("data/fdi.sqlite")
+    alpha: float = Field(0.01, gt=0, lt=0.5)
+    window: int = Field(2000, ge=50)
+    calibration_steps: int = Field(1500, ge=50)
+    calibration_start: int | None = Field(None, ge=0)
+    warmup: int = Field(100, ge=0)
+    target: Literal["F", "Z"] = "Z"
+    frame: Literal["body", "earth"] = "body"
+    lag_depth: int | None = Field(None, ge=0)
+    queue_size: int = Field(10_000, ge=10)
+    log_level: str = "INFO"
+
+    def monitor_config(self) -> MonitorConfig:
+        return MonitorConfig(
+            alpha=self.alpha,
+            window=self.window,
+            calibration_steps=self.calibration_steps,
+            calibration_start=self.calibration_start,
+            warmup=self.warmup,
+            target=self.target,
+            frame=self.frame,
+            lag_depth=self.lag_depth,
+        )

@@ -1,0 +1,112 @@
+"""``fleet-sim``: the fleet simulator (ships, grid of local filters, faults) on Zenoh."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+from collections.abc import Sequence
+
+from fdi_service.schema import FaultCommand
+from fdi_service.zenoh_config import DEFAULT_ENDPOINT, zenoh_config
+
+from .faults import parse_change, parse_fault_spec
+from .fleet import Fleet, FleetConfig
+from .references import PATHS
+
+log = logging.getLogger("vessel_sim")
+
+
+def parse_grid(text: str) -> tuple[int, int]:
+    try:
+        r, c = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--grid wants RxC, e.g. 2x2, got {text!r}") from None
+    if not (1 <= r <= 64 and 1 <= c <= 64):
+        raise argparse.ArgumentTypeError("grid rows and columns must be in 1..64")
+    return r, c
+
+
+def fault_command(spec: str, fleet: str) -> FaultCommand:
+    """``filter=2,param=d11,change=0.5%,at=1200[,end=3000]`` -> FaultCommand."""
+    f = parse_fault_spec(spec)
+    return FaultCommand(
+        fleet=fleet,
+        filter_id=int(f["filter"]),
+        param=f["param"],  # type: ignore[arg-type]
+        change=parse_change(f["change"]),
+        at=float(f["at"]) if "at" in f else None,
+        end=float(f["end"]) if "end" in f else None,
+    )
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="fleet-sim", description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("run", help="simulate a fleet and publish it on Zenoh")
+    r.add_argument("--fleet", default="default", help="fleet id")
+    r.add_argument("--ships", type=int, default=8, help="number of ships")
+    r.add_argument("--grid", type=parse_grid, default=(2, 2), metavar="RxC",
+                   help="grid of local filters (default 2x2)")  # fmt: skip
+    r.add_argument("--path", choices=PATHS, default="eight", help="reference trajectory")
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--speed", type=float, default=1.0,
+                   help="real-time factor; 0 = as fast as possible")  # fmt: skip
+    r.add_argument("--steps", type=int, default=None, help="steps to run (default: forever)")
+    r.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                   help="filter=2,param=d11,change=0.5%%,at=1200[,end=T] (at, end in "
+                   "simulated seconds; repeatable)")  # fmt: skip
+    r.add_argument("--zenoh-connect", action="append", metavar="ENDPOINT",
+                   help=f"Zenoh endpoint to connect to (default {DEFAULT_ENDPOINT})")  # fmt: skip
+    r.add_argument("--zenoh-listen", action="append", metavar="ENDPOINT", default=[])
+    r.add_argument("--no-truth", action="store_true", help="do not publish ground truth")
+    r.add_argument("--wait-subscribers", type=float, default=10.0, metavar="SECONDS",
+                   help="wait this long for the monitor to subscribe before starting")  # fmt: skip
+    r.add_argument("--log-level", default="INFO")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    a = parser().parse_args(argv)
+    logging.basicConfig(level=a.log_level.upper(), format="%(asctime)s %(name)s: %(message)s")
+    from .bus import SimulatorBus
+
+    if a.ships < 1:
+        print("fleet-sim: --ships must be >= 1", file=sys.stderr)
+        return 2
+    try:
+        faults = [fault_command(s, a.fleet) for s in a.fault]
+    except ValueError as exc:
+        print(f"fleet-sim: bad --fault: {exc}", file=sys.stderr)
+        return 2
+    cfg = FleetConfig(
+        fleet=a.fleet, ships=a.ships, rows=a.grid[0], cols=a.grid[1], path=a.path, seed=a.seed
+    )
+    fleet = Fleet(cfg)
+    connect = a.zenoh_connect if a.zenoh_connect is not None else [DEFAULT_ENDPOINT]
+    conf = zenoh_config(listen=a.zenoh_listen, connect=connect)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    with SimulatorBus(conf, fleet, publish_truth=not a.no_truth) as bus:
+        for cmd in faults:
+            ack = bus.apply(cmd)
+            if not ack.accepted:
+                print(f"fleet-sim: fault rejected: {ack.message}", file=sys.stderr)
+                return 2
+        if not bus.wait_for_subscribers(a.wait_subscribers):
+            log.warning("no subscriber on every estimate key after %.0f s; running anyway",
+                        a.wait_subscribers)  # fmt: skip
+        log.info("fleet %s: %d ships, %dx%d grid, %s path, speed %g", a.fleet, a.ships,
+                 a.grid[0], a.grid[1], a.path, a.speed)  # fmt: skip
+        try:
+            n = bus.run(a.steps if a.steps is not None else 2**62, speed=a.speed, stop=stop)
+        except KeyboardInterrupt:
+            n = fleet.step_index
+        log.info("simulated %d steps", n)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
