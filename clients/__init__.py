@@ -1,0 +1,1 @@
+"""fleet-fdi clients: Python API client, the ``fdi`` CLI, Zenoh helpers."""
