@@ -40,6 +40,8 @@ def parser() -> argparse.ArgumentParser:
                    help="length of the healthy reference period [steps]")  # fmt: skip
     p.add_argument("--calibration-start", type=int, default=None,
                    help="first step of the reference period (default: first usable)")  # fmt: skip
+    p.add_argument("--warmup", type=int, default=300,
+                   help="track age before its samples count [steps]")  # fmt: skip
     p.add_argument("--target", choices=["F", "Z"], default="Z",
                    help="residual target of the fused test")  # fmt: skip
     p.add_argument("--frame", choices=["body", "earth"], default="body",
@@ -62,6 +64,7 @@ def settings_from_args(argv: Sequence[str] | None = None) -> Settings:
         window=a.window,
         calibration_steps=a.calibration_steps,
         calibration_start=a.calibration_start,
+        warmup=a.warmup,
         target=a.target,
         frame=a.frame,
         lag_depth=a.lag_depth,

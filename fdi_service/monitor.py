@@ -91,7 +91,7 @@ class MonitorConfig:
     window: int = 2000
     calibration_steps: int = 1500
     calibration_start: int | None = None
-    warmup: int = 100
+    warmup: int = 300
     target: Literal["F", "Z"] = "Z"
     channels: tuple[str, ...] = ("x", "y", "psi")
     bank_target: Literal["output", "measurement"] = "measurement"

@@ -27,7 +27,7 @@ class Settings(BaseSettings):
     window: int = Field(2000, ge=50)
     calibration_steps: int = Field(1500, ge=50)
     calibration_start: int | None = Field(None, ge=0)
-    warmup: int = Field(100, ge=0)
+    warmup: int = Field(300, ge=0)
     target: Literal["F", "Z"] = "Z"
     frame: Literal["body", "earth"] = "body"
     lag_depth: int | None = Field(None, ge=0)

@@ -323,7 +323,7 @@ class LocalTests:
     def minmax_test(self, x: Array, cols: npt.ArrayLike, alpha: float) -> ChiSquareResult:
         """Min-max test for the subset ``cols``, robust to the other parameters, Eq. 10.212."""
         cols = np.asarray(cols)
-        rest = np.setdiff1d(np.arange(self.p), cols)
+        rest = np.setdiff1d(np.arange(self._mt.shape[1]), cols)
         a = self._mt[:, cols]
         if rest.size:
             qb = self._basis(self._mt[:, rest])

@@ -1,0 +1,110 @@
+"""Chi-square calibration of the LSA tests on synthetic Gaussian primary residuals.
+
+Tolerances follow from the sample size: with R windows, the mean of a chi2(p) statistic has
+standard error sqrt(2p / R) and a false-alarm rate a has binomial standard error
+sqrt(a (1 - a) / R); checks are at 4 standard errors.
+"""
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+from scipy import stats
+
+from fdi_service.core.lsa import (
+    LocalTests,
+    calibrate,
+    choose_lag_depth,
+    chi2_result,
+    window_statistics,
+)
+
+
+def _ar1(rng, n, p, rho, chol):
+    e = rng.standard_normal((n, p)) @ chol.T
+    h = np.empty_like(e)
+    h[0] = e[0] / np.sqrt(1 - rho**2)
+    for k in range(1, n):
+        h[k] = rho * h[k - 1] + e[k]
+    return h
+
+
+@pytest.mark.parametrize("rho", [0.0, 0.5])
+def test_global_test_is_chi2_calibrated(rng, rho):
+    p, n_ref, n_win, reps = 6, 40_000, 2_000, 400
+    a = rng.normal(size=(p, p))
+    chol = np.linalg.cholesky(a @ a.T + p * np.eye(p))
+    m = a @ a.T / p + np.eye(p)
+    tracks = 8
+    href = np.concatenate([_ar1(rng, n_ref // tracks, p, rho, chol) for _ in range(tracks)])
+    track = np.repeat(np.arange(tracks), n_ref // tracks)
+    step = np.tile(np.arange(n_ref // tracks), tracks)
+    cal = calibrate(href, m * n_ref, track, step)
+    if rho > 0:
+        assert cal.lag_depth >= 8, cal.lag_reason
+    ts = []
+    for _ in range(reps):
+        hw = np.concatenate([_ar1(rng, n_win // tracks, p, rho, chol) for _ in range(tracks)])
+        x, tests = LocalTests.for_window(cal, hw.sum(axis=0), m * n_win, n_win)
+        ts.append(tests.global_test(x, 0.05).statistic)
+    ts = np.array(ts)
+    assert abs(ts.mean() - p) < 4 * np.sqrt(2 * p / reps)
+    fa = np.mean(ts > stats.chi2.isf(0.05, p))
+    assert abs(fa - 0.05) < 4 * np.sqrt(0.05 * 0.95 / reps)
+
+
+def test_square_m_gives_mahalanobis(rng):
+    p = 5
+    a = rng.normal(size=(p, p))
+    v = a @ a.T + np.eye(p)
+    m = rng.normal(size=(p, p))
+    x = rng.normal(size=p)
+    t = LocalTests(v, m).global_test(x, 0.01)
+    assert_allclose(t.statistic, x @ np.linalg.solve(v, x))
+    assert t.dof == p
+
+
+def test_minmax_and_sensitivity_identities(rng):
+    p = 8
+    a = rng.normal(size=(p, p))
+    v = a @ a.T + np.eye(p)
+    m = rng.normal(size=(p, 6))  # 6 parameters
+    x = rng.normal(size=p)
+    tests = LocalTests(v, m)
+    phi, psi = np.array([0, 2, 3]), np.array([1, 4, 5])
+    t = tests.global_test(x, 0.01).statistic
+    t_psi = tests.sensitivity_test(x, psi, 0.01).statistic
+    t_phi = tests.sensitivity_test(x, phi, 0.01).statistic
+    tau_phi = tests.minmax_test(x, phi, 0.01).statistic
+    assert_allclose(t, t_psi + tau_phi)  # projection onto col(M) splits orthogonally
+    assert t_phi <= t + 1e-12
+    # the chapter's formulas (Eqs. 10.200, 10.203, 10.209-10.212, corrected)
+    vi = np.linalg.inv(v)
+    f = m.T @ vi @ m
+    assert_allclose(t, x @ vi @ m @ np.linalg.solve(f, m.T @ vi @ x))
+    mp = m[:, phi]
+    assert_allclose(t_phi, x @ vi @ mp @ np.linalg.solve(mp.T @ vi @ mp, mp.T @ vi @ x))
+    fpp, fps, fss = f[np.ix_(phi, phi)], f[np.ix_(phi, psi)], f[np.ix_(psi, psi)]
+    y = m.T @ vi @ x
+    xs = y[phi] - fps @ np.linalg.solve(fss, y[psi])
+    fs = fpp - fps @ np.linalg.solve(fss, fps.T)
+    assert_allclose(tau_phi, xs @ np.linalg.solve(fs, xs))
+
+
+def test_threshold_is_quantile_not_mean():
+    r = chi2_result(50.0, 40, 0.05)
+    assert_allclose(r.threshold, 55.758, atol=1e-3)  # DESIGN §3.7: not "threshold = p"
+    assert not r.exceeded
+
+
+def test_window_covariance_includes_reference_estimation(rng):
+    p, n_ref, n = 3, 1000, 500
+    h = rng.normal(size=(n_ref, p))
+    cal = calibrate(h, np.eye(p) * n_ref, np.zeros(n_ref, np.int64), np.arange(n_ref))
+    _, v, _ = window_statistics(cal, np.zeros(p), np.eye(p) * n, n)
+    assert_allclose(v, cal.s * (1 + n / n_ref))
+
+
+def test_lag_depth_zero_for_white_noise(rng):
+    h = rng.normal(size=(20_000, 4))
+    lag, _ = choose_lag_depth(h, np.zeros(20_000, np.int64), np.arange(20_000))
+    assert lag <= 3

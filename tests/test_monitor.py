@@ -1,0 +1,72 @@
+"""The monitor on the in-process fleet: alignment, bookkeeping, calibration, isolation."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from fdi_service.monitor import Monitor, MonitorConfig
+from fdi_service.schema import FaultCommand
+from vessel_sim.fleet import Fleet, FleetConfig
+
+
+def _run(fleet, mon, steps, *, shuffle=None):
+    out = []
+    for _ in range(steps):
+        est = fleet.step().estimates
+        if shuffle is not None:
+            shuffle.shuffle(est)
+        for e in est:
+            out.extend(mon.ingest(e))
+    return out
+
+
+@pytest.fixture
+def small():
+    cfg = MonitorConfig(window=1200, calibration_steps=800, warmup=300)
+    fleet = Fleet(FleetConfig(ships=6, path="eight", seed=5))
+    mon = Monitor(cfg)
+    for d in fleet.descriptors():
+        mon.add_descriptor(d)
+    return fleet, mon
+
+
+def test_alignment_counts_bad_input(small):
+    fleet, mon = small
+    fm = mon.fleets["default"]
+    r0 = fleet.step().estimates
+    for e in r0:
+        mon.ingest(e)
+    mon.ingest(r0[0])  # late: step 0 already processed
+    r1 = fleet.step().estimates
+    mon.ingest(r1[0])
+    mon.ingest(r1[0])  # duplicate
+    mon.ingest(dataclasses.replace(r1[1], filter_id=17))  # not in the grid
+    assert fm.counters["late_step"] == 1
+    assert fm.counters["duplicate"] == 1
+    assert fm.counters["unknown_filter"] == 1
+
+
+def test_missing_filter_does_not_stall(small):
+    fleet, mon = small
+    fm = mon.fleets["default"]
+    for _ in range(10):
+        for e in fleet.step().estimates:
+            if e.filter_id != 3:  # filter 3 is silent
+                mon.ingest(e)
+    assert fm.last_processed >= 10 - 1 - fm.cfg.max_delay_steps
+    assert fm.state == "calibrating"
+
+
+def test_calibrates_and_tests_out_of_order_batches(small):
+    fleet, mon = small
+    fleet.inject(FaultCommand(filter_id=1, param="d11", change=0.02, at=1500))
+    diags = _run(fleet, mon, 2700, shuffle=np.random.default_rng(0))
+    fm = mon.fleets["default"]
+    assert fm.calibration is not None and fm.calibration.reference_steps == (300, 1099)
+    before = [d for d in diags if d.window_end < 1500]
+    after = [d for d in diags if d.window_start >= 1500]
+    assert before and not any(d.alarm for d in before)
+    assert after and all(d.isolated[:1] == [1] for d in after)
+    assert "bank:1" in after[0].raised_by
+    assert after[0].status["1"] == "faulty"

@@ -1,0 +1,63 @@
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+
+from fdi_service.schema import FaultCommand
+from vessel_sim.faults import parse_change, parse_fault_spec
+from vessel_sim.fleet import Fleet, FleetConfig
+from vessel_sim.grid import Grid
+
+
+def test_grid_ids_row_major():
+    g = Grid(rows=2, cols=3, cell_size=100.0, origin=(0.0, 0.0), margin=0.0)
+    c = g.cell_centres()
+    assert_allclose(c[0], [50, 50])  # cell (0, 0) = filter 0, south-west
+    assert_allclose(c[1], [150, 50])  # next column
+    assert_allclose(c[3], [50, 150])  # next row
+    cov = g.covers(np.array([[10.0, 10.0], [290.0, 190.0]]))
+    assert cov[:, 0].tolist() == [True, False, False, False, False, False]
+    assert cov[:, 1].tolist() == [False, False, False, False, False, True]
+
+
+def test_parse_fault_specs():
+    assert parse_change("0.5%") == pytest.approx(0.005)
+    assert parse_change("-1%") == pytest.approx(-0.01)
+    assert parse_fault_spec("filter=2,param=d11,change=0.5%,at=1200") == {
+        "filter": "2", "param": "d11", "change": "0.5%", "at": "1200",
+    }  # fmt: skip
+    with pytest.raises(ValueError):
+        parse_fault_spec("filter=2,param=d11")
+    with pytest.raises(ValueError):
+        parse_change("80%")
+
+
+def test_healthy_filters_are_consistent():
+    """Time-averaged NIS (Eq. 10.190) of every healthy filter near m = 3."""
+    f = Fleet(FleetConfig(ships=6, path="eight", seed=3))
+    nis = []
+    for k in range(1200):
+        r = f.step()
+        if k < 200:
+            continue
+        for e in r.estimates:
+            nis.append(np.einsum("ni,ni->n", e.innovation,
+                                 np.linalg.solve(e.innovation_cov, e.innovation[..., None])[..., 0]))  # fmt: skip
+    nis = np.concatenate(nis)
+    assert abs(nis.mean() - 3.0) < 0.15
+
+
+def test_fault_changes_only_the_filter_model():
+    f = Fleet(FleetConfig(ships=2, seed=1))
+    ack = f.inject(FaultCommand(filter_id=2, param="d11", change=0.01, at=5, end=10))
+    assert ack.accepted and ack.start_step == 5
+    truth_d = f.d_mat.copy()
+    for _ in range(6):
+        f.step()
+    assert f.filters.d[2, 0, 0] == pytest.approx(1.01 * f.cfg.vessel.d11)
+    assert f.filters.d[1, 0, 0] == pytest.approx(f.cfg.vessel.d11)
+    assert_allclose(f.d_mat, truth_d)
+    for _ in range(5):
+        f.step()
+    assert f.filters.d[2, 0, 0] == pytest.approx(f.cfg.vessel.d11)  # repaired
+    bad = f.inject(FaultCommand(filter_id=9, param="d11", change=0.01))
+    assert not bad.accepted
