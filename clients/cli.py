@@ -218,7 +218,7 @@ def cmd_demo(a: argparse.Namespace) -> int:
             print(f"  simulator: {' '.join(sim_cmd[1:])}")
             with open(logs / "demo-sim.log", "w") as sim_log:
                 sim = subprocess.Popen(sim_cmd, stdout=sim_log, stderr=subprocess.STDOUT, env=env)
-            return _demo_loop(a, c, api, t_start)
+            return _demo_loop(a, c, api, t_start, endpoint)
     finally:
         for proc in (sim, svc):
             if proc is not None and proc.poll() is None:
@@ -229,10 +229,14 @@ def cmd_demo(a: argparse.Namespace) -> int:
                     proc.kill()
 
 
-def _demo_loop(a: argparse.Namespace, c: FdiClient, api: str, t_start: float) -> int:
+def _demo_loop(
+    a: argparse.Namespace, c: FdiClient, api: str, t_start: float, endpoint: str
+) -> int:
+    import zenoh
+
     injected_at: float | None = None
     last_state, last_window = "", -1
-    with _session(a) as session:
+    with zenoh.open(zenoh_config(connect=[endpoint])) as session:
         while time.monotonic() - t_start < a.deadline:
             time.sleep(0.25)
             try:

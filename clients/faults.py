@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 from fdi_service.schema import FaultAck, FaultCommand, faults_key
@@ -14,13 +15,24 @@ class NoSimulator(RuntimeError):
 def inject(session: Any, cmd: FaultCommand, *, timeout: float = 5.0) -> FaultAck:
     """Query ``fleet/{fleet}/control/faults`` with ``cmd``; return the simulator's ack.
 
+    A session that has just opened may not yet have discovered the simulator's queryable
+    (peers find each other by gossip through the service), so the query waits until a
+    queryable matches, within the same ``timeout`` [s].
+
     Raises
     ------
     NoSimulator
-        If no queryable answered within ``timeout`` [s].
+        If no queryable answered within ``timeout``.
     """
-    for reply in session.get(faults_key(cmd.fleet), payload=cmd.model_dump_json(),
-                             timeout=timeout):  # fmt: skip
-        if reply.ok is not None:
-            return FaultAck.model_validate_json(reply.ok.payload.to_bytes())
-    raise NoSimulator(f"no simulator answered on {faults_key(cmd.fleet)} within {timeout} s")
+    key = faults_key(cmd.fleet)
+    deadline = time.monotonic() + timeout
+    querier = session.declare_querier(key, timeout=timeout)
+    try:
+        while not querier.matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.02)
+        for reply in querier.get(payload=cmd.model_dump_json()):
+            if reply.ok is not None:
+                return FaultAck.model_validate_json(reply.ok.payload.to_bytes())
+    finally:
+        querier.undeclare()
+    raise NoSimulator(f"no simulator answered on {key} within {timeout} s")

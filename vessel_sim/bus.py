@@ -120,8 +120,10 @@ class SimulatorBus:
                 query.reply(key, body)
 
     def publish_descriptors(self) -> None:
+        import zenoh
+
         for key, body in self._descriptors.items():
-            self._session.put(key, body)
+            self._session.put(key, body, congestion_control=zenoh.CongestionControl.BLOCK)
 
     # ---------------------------------------------------------------- the loop
     def wait_for_subscribers(self, timeout: float) -> bool:
