@@ -30,8 +30,12 @@ def _common() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(add_help=False)
     p.add_argument("--fleet", default="default", help="fleet id (default: default)")
     p.add_argument("--api", default=DEFAULT_API, help=f"service URL (default {DEFAULT_API})")
-    p.add_argument("--zenoh-connect", action="append", metavar="ENDPOINT",
-                   help=f"Zenoh endpoint to connect to (default {DEFAULT_ENDPOINT})")  # fmt: skip
+    p.add_argument(
+        "--zenoh-connect",
+        action="append",
+        metavar="ENDPOINT",
+        help=f"Zenoh endpoint to connect to (default {DEFAULT_ENDPOINT})",
+    )
     p.add_argument("--zenoh-listen", action="append", metavar="ENDPOINT", default=[])
     p.add_argument("--json", action="store_true", help="print JSON")
     return p
@@ -66,8 +70,11 @@ def parser() -> argparse.ArgumentParser:
     d.add_argument("--fault-change", default="1%")
     d.add_argument("--speed", type=float, default=0.0, help="simulator real-time factor")
     d.add_argument("--deadline", type=float, default=170.0, help="give up after [s] wall time")
-    d.add_argument("--exit-after-diagnosis", action="store_true",
-                   help="exit 0 once the injected filter is isolated (1 at the deadline)")  # fmt: skip
+    d.add_argument(
+        "--exit-after-diagnosis",
+        action="store_true",
+        help="exit 0 once the injected filter is isolated (1 at the deadline)",
+    )
     return p
 
 
@@ -84,10 +91,14 @@ def _fmt_test(t: dict[str, Any] | None) -> str:
 
 def print_diagnosis(d: Diagnosis) -> None:
     g = d.global_
-    print(f"fleet {d.fleet}  window {d.window_index}  [{d.window_start:.0f} s, "
-          f"{d.window_end:.0f} s]  N={d.n_samples}  alarm={'YES' if d.alarm else 'no'}")  # fmt: skip
-    print(f"  fused global chi2: {g.statistic:.1f} (dof {g.dof}, threshold {g.threshold:.1f}, "
-          f"p={g.p_value:.3g})")  # fmt: skip
+    print(
+        f"fleet {d.fleet}  window {d.window_index}  [{d.window_start:.0f} s, "
+        f"{d.window_end:.0f} s]  N={d.n_samples}  alarm={'YES' if d.alarm else 'no'}"
+    )
+    print(
+        f"  fused global chi2: {g.statistic:.1f} (dof {g.dof}, threshold {g.threshold:.1f}, "
+        f"p={g.p_value:.3g})"
+    )
     print(f"  {d.summary}")
     print(f"  {'filter':>6} {'status':>11} {'bank':>16} {'sensitivity':>16} {'min-max':>16}")
     for l_str, status in d.status.items():
@@ -107,8 +118,10 @@ def cmd_health(a: argparse.Namespace, c: FdiClient) -> int:
     else:
         ing = h["ingest"]
         print(f"status {h['status']}  uptime {h['uptime_s']:.0f} s  fleets {h['fleets']}")
-        print(f"received {ing['received']}  processed {ing['processed']}  "
-              f"dropped {ing['dropped_total']} {ing['dropped']}  queue {ing['queue_depth']}")  # fmt: skip
+        print(
+            f"received {ing['received']}  processed {ing['processed']}  "
+            f"dropped {ing['dropped_total']} {ing['dropped']}  queue {ing['queue_depth']}"
+        )
     return 0
 
 
@@ -139,9 +152,11 @@ def cmd_reports(a: argparse.Namespace, c: FdiClient) -> int:
         _print_json([r.model_dump(by_alias=True) for r in rows])
     else:
         for d in reversed(rows):
-            print(f"window {d.window_index:>4} [{d.window_start:>7.0f}, {d.window_end:>7.0f}] s  "
-                  f"alarm={'YES' if d.alarm else 'no ':3}  isolated={d.isolated}  "
-                  f"raised_by={d.raised_by}")  # fmt: skip
+            print(
+                f"window {d.window_index:>4} [{d.window_start:>7.0f}, {d.window_end:>7.0f}] s  "
+                f"alarm={'YES' if d.alarm else 'no ':3}  isolated={d.isolated}  "
+                f"raised_by={d.raised_by}"
+            )
     return 0
 
 
@@ -149,9 +164,13 @@ def _fault(a: argparse.Namespace, filter_id: int, param: str, change: str) -> Fa
     from vessel_sim.faults import parse_change
 
     return FaultCommand(
-        fleet=a.fleet, filter_id=filter_id, param=param,  # type: ignore[arg-type]
-        change=parse_change(change), at=getattr(a, "at", None), end=getattr(a, "end", None),
-    )  # fmt: skip
+        fleet=a.fleet,
+        filter_id=filter_id,
+        param=param,
+        change=parse_change(change),
+        at=getattr(a, "at", None),
+        end=getattr(a, "end", None),
+    )
 
 
 def _session(a: argparse.Namespace) -> Any:
@@ -193,11 +212,39 @@ def cmd_demo(a: argparse.Namespace) -> int:
         Path(str(db) + suffix).unlink(missing_ok=True)
     logs = db.parent
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    svc_cmd = [sys.executable, "-m", "fdi_service", "--fleet", a.fleet, "--db", str(db),
-               "--http", a.http, "--zenoh-listen", endpoint]  # fmt: skip
-    sim_cmd = [sys.executable, "-m", "vessel_sim", "run", "--fleet", a.fleet,
-               "--ships", str(a.ships), "--path", a.path, "--seed", str(a.seed),
-               "--speed", str(a.speed), "--steps", "100000", "--zenoh-connect", endpoint]  # fmt: skip
+    svc_cmd = [
+        sys.executable,
+        "-m",
+        "fdi_service",
+        "--fleet",
+        a.fleet,
+        "--db",
+        str(db),
+        "--http",
+        a.http,
+        "--zenoh-listen",
+        endpoint,
+    ]
+    sim_cmd = [
+        sys.executable,
+        "-m",
+        "vessel_sim",
+        "run",
+        "--fleet",
+        a.fleet,
+        "--ships",
+        str(a.ships),
+        "--path",
+        a.path,
+        "--seed",
+        str(a.seed),
+        "--speed",
+        str(a.speed),
+        "--steps",
+        "100000",
+        "--zenoh-connect",
+        endpoint,
+    ]
     print(f"fleet-fdi demo: {a.ships} ships on a {a.path}, 2x2 grid of local Kalman filters")
     print(f"  service : {' '.join(svc_cmd[1:])}  (log {logs / 'demo-service.log'})")
     with open(logs / "demo-service.log", "w") as svc_log:
@@ -229,9 +276,7 @@ def cmd_demo(a: argparse.Namespace) -> int:
                     proc.kill()
 
 
-def _demo_loop(
-    a: argparse.Namespace, c: FdiClient, api: str, t_start: float, endpoint: str
-) -> int:
+def _demo_loop(a: argparse.Namespace, c: FdiClient, api: str, t_start: float, endpoint: str) -> int:
     import zenoh
 
     injected_at: float | None = None
@@ -252,8 +297,10 @@ def _demo_loop(
                 continue
             if injected_at is None:
                 cal = c.calibration(a.fleet)
-                print(f"  calibrated on steps {cal['reference_steps']}: fused p={cal['p_fused']}, "
-                      f"lag depth {cal['lag_depth_fused']}; bank p={cal['p_bank']}")  # fmt: skip
+                print(
+                    f"  calibrated on steps {cal['reference_steps']}: fused p={cal['p_fused']}, "
+                    f"lag depth {cal['lag_depth_fused']}; bank p={cal['p_bank']}"
+                )
                 try:
                     ack = inject(session, _fault(a, a.fault_filter, a.fault_param, a.fault_change))
                 except NoSimulator as exc:
@@ -270,22 +317,28 @@ def _demo_loop(
             if d.window_index == last_window:
                 continue
             last_window = d.window_index
-            print(f"[{time.monotonic() - t_start:5.1f} s] window {d.window_index} "
-                  f"[{d.window_start:.0f}-{d.window_end:.0f} s]: {d.summary}")  # fmt: skip
+            print(
+                f"[{time.monotonic() - t_start:5.1f} s] window {d.window_index} "
+                f"[{d.window_start:.0f}-{d.window_end:.0f} s]: {d.summary}"
+            )
             if d.window_start >= injected_at and a.fault_filter in d.isolated[:1]:
                 print()
                 print_diagnosis(d)
-                print(f"\nfilter {a.fault_filter} isolated "
-                      f"{d.window_end - injected_at:.0f} simulated s after the fault; "
-                      f"API at {api}/api/v1/fleets/{a.fleet}/diagnosis")  # fmt: skip
+                print(
+                    f"\nfilter {a.fault_filter} isolated "
+                    f"{d.window_end - injected_at:.0f} simulated s after the fault; "
+                    f"API at {api}/api/v1/fleets/{a.fleet}/diagnosis"
+                )
                 if a.exit_after_diagnosis:
                     return 0
                 print("running on; Ctrl-C to stop")
                 a.exit_after_diagnosis = False
                 a.deadline = float("inf")
                 injected_at = float("inf")
-    print(f"deadline of {a.deadline:.0f} s passed before filter {a.fault_filter} was isolated",
-          file=sys.stderr)  # fmt: skip
+    print(
+        f"deadline of {a.deadline:.0f} s passed before filter {a.fault_filter} was isolated",
+        file=sys.stderr,
+    )
     return 1
 
 

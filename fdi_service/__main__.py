@@ -27,25 +27,53 @@ def split_hostport(text: str) -> tuple[str, int]:
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="fdi-service", description=__doc__)
     p.add_argument("--fleet", default="default", help="fleet to monitor ('*' = all)")
-    p.add_argument("--zenoh-listen", action="append", metavar="ENDPOINT",
-                   help=f"Zenoh endpoint to listen on (default {DEFAULT_ENDPOINT})")  # fmt: skip
-    p.add_argument("--zenoh-connect", action="append", metavar="ENDPOINT", default=[],
-                   help="Zenoh endpoint to connect to (repeatable)")  # fmt: skip
-    p.add_argument("--http", type=split_hostport, default=("127.0.0.1", 8000),
-                   metavar="HOST:PORT", help="HTTP bind address (default 127.0.0.1:8000)")  # fmt: skip
+    p.add_argument(
+        "--zenoh-listen",
+        action="append",
+        metavar="ENDPOINT",
+        help=f"Zenoh endpoint to listen on (default {DEFAULT_ENDPOINT})",
+    )
+    p.add_argument(
+        "--zenoh-connect",
+        action="append",
+        metavar="ENDPOINT",
+        default=[],
+        help="Zenoh endpoint to connect to (repeatable)",
+    )
+    p.add_argument(
+        "--http",
+        type=split_hostport,
+        default=("127.0.0.1", 8000),
+        metavar="HOST:PORT",
+        help="HTTP bind address (default 127.0.0.1:8000)",
+    )
     p.add_argument("--db", default="data/fdi.sqlite", help="SQLite file of the reports")
     p.add_argument("--alpha", type=float, default=0.01, help="family-wise significance")
     p.add_argument("--window", type=int, default=2000, help="samples N per test window")
-    p.add_argument("--calibration-steps", type=int, default=1500,
-                   help="length of the healthy reference period [steps]")  # fmt: skip
-    p.add_argument("--calibration-start", type=int, default=None,
-                   help="first step of the reference period (default: first usable)")  # fmt: skip
-    p.add_argument("--warmup", type=int, default=300,
-                   help="track age before its samples count [steps]")  # fmt: skip
-    p.add_argument("--target", choices=["F", "Z"], default="Z",
-                   help="residual target of the fused test")  # fmt: skip
-    p.add_argument("--frame", choices=["body", "earth"], default="body",
-                   help="frame of the fused TS-ARMAX model")  # fmt: skip
+    p.add_argument(
+        "--calibration-steps",
+        type=int,
+        default=1500,
+        help="length of the healthy reference period [steps]",
+    )
+    p.add_argument(
+        "--calibration-start",
+        type=int,
+        default=None,
+        help="first step of the reference period (default: first usable)",
+    )
+    p.add_argument(
+        "--warmup", type=int, default=300, help="track age before its samples count [steps]"
+    )
+    p.add_argument(
+        "--target", choices=["F", "Z"], default="Z", help="residual target of the fused test"
+    )
+    p.add_argument(
+        "--frame",
+        choices=["body", "earth"],
+        default="body",
+        help="frame of the fused TS-ARMAX model",
+    )
     p.add_argument("--lag-depth", type=int, default=None, help="fixed I (default: from data)")
     p.add_argument("--log-level", default="INFO")
     return p
@@ -102,9 +130,13 @@ def main(argv: Sequence[str] | None = None) -> None:
     app = build(settings)
     logging.getLogger(__name__).info(
         "fdi-service: fleet %s, zenoh listen %s connect %s, http %s:%d, db %s",
-        settings.fleet, settings.zenoh_listen, settings.zenoh_connect, settings.http_host,
-        settings.http_port, settings.db,
-    )  # fmt: skip
+        settings.fleet,
+        settings.zenoh_listen,
+        settings.zenoh_connect,
+        settings.http_host,
+        settings.http_port,
+        settings.db,
+    )
     uvicorn.run(app, host=settings.http_host, port=settings.http_port, log_level="warning")
 
 

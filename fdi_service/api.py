@@ -101,9 +101,12 @@ def create_app(bus: ServiceBus, store: ReportStore, *, lifespan: Any = None) -> 
         with bus.lock:
             return [
                 FleetInfo(
-                    fleet=f, n_filters=fm.n_filters, state=fm.state,
-                    samples_seen=fm.samples_seen, windows=fm.window.index,
-                )  # fmt: skip
+                    fleet=f,
+                    n_filters=fm.n_filters,
+                    state=fm.state,
+                    samples_seen=fm.samples_seen,
+                    windows=fm.window.index,
+                )
                 for f, fm in sorted(bus.monitor.fleets.items())
             ]
 
@@ -128,9 +131,7 @@ def create_app(bus: ServiceBus, store: ReportStore, *, lifespan: Any = None) -> 
             return [filter_health(fm, l) for l in range(fm.n_filters)]
 
     @app.get("/api/v1/fleets/{fleet}/filters/{filter_id}", response_model=FilterHealth)
-    def one_filter(
-        fleet: FleetPath, filter_id: FilterPath
-    ) -> FilterHealth:
+    def one_filter(fleet: FleetPath, filter_id: FilterPath) -> FilterHealth:
         with bus.lock:
             fm = fleet_monitor(fleet)
             if filter_id >= fm.n_filters:

@@ -266,8 +266,12 @@ class ServiceBus:
             session.put(alarms_key(d.fleet, l), ev.model_dump_json())
         if not d.isolated:
             ev = AlarmEvent(
-                fleet=d.fleet, filter_id=-1, window_index=d.window_index,
-                window_end=d.window_end, status="faulty", raised_by=d.raised_by,
+                fleet=d.fleet,
+                filter_id=-1,
+                window_index=d.window_index,
+                window_end=d.window_end,
+                status="faulty",
+                raised_by=d.raised_by,
                 summary=d.summary,
-            )  # fmt: skip
+            )
             session.put(alarms_key(d.fleet, "unisolated"), ev.model_dump_json())

@@ -28,7 +28,7 @@ from __future__ import annotations
 import logging
 from collections import defaultdict
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -98,7 +98,6 @@ class MonitorConfig:
     bank_channels: tuple[str, ...] = ("x", "y", "psi")
     ar_basis: Literal["increments", "levels"] = "increments"
     frame: Literal["body", "earth"] = "body"
-    fused_model: Literal["chapter", "extended"] = "chapter"
     lag_depth: int | None = None
     max_lag: int = 200
     max_delay_steps: int = 3
@@ -106,9 +105,13 @@ class MonitorConfig:
 
 def _fields(r: ChiSquareResult) -> dict[str, float | int | bool]:
     return dict(
-        statistic=r.statistic, dof=r.dof, threshold=r.threshold, p_value=r.pvalue,
-        alpha=r.alpha, exceeded=r.exceeded,
-    )  # fmt: skip
+        statistic=r.statistic,
+        dof=r.dof,
+        threshold=r.threshold,
+        p_value=r.pvalue,
+        alpha=r.alpha,
+        exceeded=r.exceeded,
+    )
 
 
 def _result(r: ChiSquareResult) -> TestResult:
@@ -128,13 +131,13 @@ class _Store:
     """Reference rows of one model (lists of arrays, concatenated at calibration)."""
 
     def __init__(self) -> None:
-        self.parts: dict[str, list[Array]] = defaultdict(list)
+        self.parts: dict[str, list[npt.NDArray[Any]]] = defaultdict(list)
 
-    def add(self, **arrays: Array) -> None:
+    def add(self, **arrays: npt.NDArray[Any]) -> None:
         for k, v in arrays.items():
             self.parts[k].append(v)
 
-    def get(self, key: str) -> Array:
+    def get(self, key: str) -> npt.NDArray[Any]:
         return np.concatenate(self.parts[key], axis=0)
 
     @property
@@ -311,7 +314,7 @@ class FleetMonitor:
             hu[:, :, HISTORY - 1, :],
             he[:, :, HISTORY - 1, :],
             cfg.ar_basis,
-        )  # (L, m, 3, 7), (L, m, 3)
+        )
         y_now = hy[:, :, HISTORY, :]
         phi_b, tgt_b = body_regressors(
             hy, he, hu, None if cfg.bank_target == "output" else z[:, ships]
@@ -330,9 +333,11 @@ class FleetMonitor:
             sel = np.nonzero(v[l])[0]
             if sel.size:
                 bank_rows[l] = (
-                    phi_b[l, sel][:, self.bch], base_b[l, sel][:, self.bch],
-                    tgt_b[l, sel][:, self.bch], track[l, sel],
-                )  # fmt: skip
+                    phi_b[l, sel][:, self.bch],
+                    base_b[l, sel][:, self.bch],
+                    tgt_b[l, sel][:, self.bch],
+                    track[l, sel],
+                )
         # ---- fused rows
         ch = self.ch
         mask = v.T  # (m, L)
@@ -345,14 +350,17 @@ class FleetMonitor:
             # one frame per ship: the fuzzy-weighted (circular) mean of the filters' headings
             psi_c = np.angle(np.einsum("ml,lm->m", w, np.exp(1j * hy[:, :, HISTORY - 1, 2])))
             ref = hy[:, :, HISTORY - 1 : HISTORY, :]
-            rot = lambda a: rotate_to_body(psi_c[None, :, None], a)  # noqa: E731
+
+            def rot(a: Array) -> Array:
+                return rotate_to_body(psi_c[None, :, None], a)
+
             phi_all, base_all = regressors(
-                rot(hy[:, :, :HISTORY, :] - ref), rot(hu[:, :, HISTORY - 1 : HISTORY, :])[:, :, 0],
-                rot(he[:, :, HISTORY - 1 : HISTORY, :])[:, :, 0], "increments",
-            )  # fmt: skip
+                rot(hy[:, :, :HISTORY, :] - ref),
+                rot(hu[:, :, HISTORY - 1 : HISTORY, :])[:, :, 0],
+                rot(he[:, :, HISTORY - 1 : HISTORY, :])[:, :, 0],
+                "increments",
+            )
             tgt_src = rotate_to_body(psi_c[None, :], tgt_src - ref[:, :, 0])
-            if cfg.fused_model == "extended":
-                phi_all, base_all = phi_b, base_b
         phi_f = np.transpose(phi_all, (1, 0, 2, 3))[:, :, ch] * mask[:, :, None, None]
         base_f = np.transpose(base_all, (1, 0, 2))[:, :, ch] * mask[:, :, None]
         target_f = np.einsum("ml,mlc->mc", w, np.transpose(tgt_src, (1, 0, 2))[:, :, ch])
@@ -417,9 +425,13 @@ class FleetMonitor:
             try:
                 sur = fit_local(ph, ba, tg)
                 cal = calibrate(
-                    sur.primary(ph, ba, tg), sur.gram(ph),
-                    st.get("track"), st.get("step"), lag_depth=cfg.lag_depth, max_lag=cfg.max_lag,
-                )  # fmt: skip
+                    sur.primary(ph, ba, tg),
+                    sur.gram(ph),
+                    st.get("track"),
+                    st.get("step"),
+                    lag_depth=cfg.lag_depth,
+                    max_lag=cfg.max_lag,
+                )
             except CalibrationError as exc:
                 log.warning("fleet %s filter %d: bank not calibrated: %s", self.fleet, l, exc)
                 lags.append(-1)
@@ -445,8 +457,12 @@ class FleetMonitor:
         self.status = dict.fromkeys(range(self.n_filters), "healthy")
         log.info(
             "fleet %s calibrated on steps %s: p=%d, I=%d (%s)",
-            self.fleet, self.ref_steps, cal_f.p, cal_f.lag_depth, cal_f.lag_reason,
-        )  # fmt: skip
+            self.fleet,
+            self.ref_steps,
+            cal_f.p,
+            cal_f.lag_depth,
+            cal_f.lag_reason,
+        )
 
     # ---------------------------------------------------------------- a window's tests
     def _close_window(self) -> Diagnosis:

@@ -31,8 +31,16 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 SCHEMA_VERSION = 1
 
 PHYSICAL_PARAMETERS: tuple[str, ...] = (
-    "m11", "m22", "m23", "m33", "d11", "d22", "d23", "d32", "d33",
-)  # fmt: skip
+    "m11",
+    "m22",
+    "m23",
+    "m33",
+    "d11",
+    "d22",
+    "d23",
+    "d32",
+    "d33",
+)
 ParameterName = Literal["m11", "m22", "m23", "m33", "d11", "d22", "d23", "d32", "d33"]
 FilterStatus = Literal["calibrating", "healthy", "faulty"]
 

@@ -57,10 +57,15 @@ class ReportStore:
                 "INSERT INTO reports (fleet, window_index, window_end, step_end, alarm, "
                 "created_at, body) VALUES (?, ?, ?, ?, ?, ?, ?)",
                 (
-                    d.fleet, d.window_index, d.window_end, d.step_end, int(d.alarm),
-                    datetime.now(UTC).isoformat(), body,
+                    d.fleet,
+                    d.window_index,
+                    d.window_end,
+                    d.step_end,
+                    int(d.alarm),
+                    datetime.now(UTC).isoformat(),
+                    body,
                 ),
-            )  # fmt: skip
+            )
 
     def reports(self, fleet: str, *, limit: int = 100, since: float | None = None) -> list[Any]:
         """Reports of ``fleet`` with window_end > since, newest first, at most ``limit``."""

@@ -56,10 +56,21 @@ def _start_service(tmp: Path) -> Service:
     db = tmp / "fdi.sqlite"
     log = open(tmp / "service.log", "w")  # closed in the fixture's teardown
     proc = subprocess.Popen(
-        [sys.executable, "-m", "fdi_service", "--db", str(db), "--http", f"127.0.0.1:{hp}",
-         "--zenoh-listen", endpoint],
-        stdout=log, stderr=subprocess.STDOUT, env=ENV,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "fdi_service",
+            "--db",
+            str(db),
+            "--http",
+            f"127.0.0.1:{hp}",
+            "--zenoh-listen",
+            endpoint,
+        ],
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        env=ENV,
+    )
     svc = Service(f"http://127.0.0.1:{hp}", endpoint, db, proc, log)
     deadline = time.monotonic() + 30
     while time.monotonic() < deadline:
@@ -84,17 +95,42 @@ def service(tmp_path: Path) -> Iterator[Service]:
 
 
 def _sim(svc: Service, *args: str, steps: int = STEPS, speed: float = 0.0) -> list[str]:
-    return [sys.executable, "-m", "vessel_sim", "run", "--speed", str(speed), "--steps",
-            str(steps), "--path", "eight", "--ships", "8", "--zenoh-connect", svc.endpoint,
-            *args]  # fmt: skip
+    return [
+        sys.executable,
+        "-m",
+        "vessel_sim",
+        "run",
+        "--speed",
+        str(speed),
+        "--steps",
+        str(steps),
+        "--path",
+        "eight",
+        "--ships",
+        "8",
+        "--zenoh-connect",
+        svc.endpoint,
+        *args,
+    ]
 
 
 def _fdi(svc: Service, *args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-m", "clients.cli", *args, "--api", svc.api,
-         "--zenoh-connect", svc.endpoint],
-        capture_output=True, text=True, timeout=60, env=ENV,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "clients.cli",
+            *args,
+            "--api",
+            svc.api,
+            "--zenoh-connect",
+            svc.endpoint,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=ENV,
+    )
 
 
 def test_d11_fault_in_filter_2_is_isolated(service: Service) -> None:
@@ -109,8 +145,11 @@ def test_d11_fault_in_filter_2_is_isolated(service: Service) -> None:
         )
         subprocess.run(
             _sim(service, "--fault", f"filter=2,param=d11,change=1%,at={ONSET}"),
-            check=True, timeout=120, capture_output=True, env=ENV,
-        )  # fmt: skip
+            check=True,
+            timeout=120,
+            capture_output=True,
+            env=ENV,
+        )
         reports = service.wait_window_end(STEPS - 51)
         time.sleep(0.5)
         sub.undeclare()
@@ -161,8 +200,12 @@ def test_fault_free_run_raises_no_alarm(service: Service) -> None:
 def test_bad_input_and_fault_commands(service: Service) -> None:
     import zenoh
 
-    sim = subprocess.Popen(_sim(service, steps=100_000, speed=20.0), env=ENV,
-                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    sim = subprocess.Popen(
+        _sim(service, steps=100_000, speed=20.0),
+        env=ENV,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     try:
         deadline = time.monotonic() + 30
         while service.get("/fleets").json() == [] and time.monotonic() < deadline:
@@ -180,11 +223,18 @@ def test_bad_input_and_fault_commands(service: Service) -> None:
         # Zenoh: malformed payloads are counted by reason and dropped
         rng = np.random.default_rng(0)
         good = EstimateArrays(
-            fleet="default", filter_id=1, step=10**9, time=0.0,
-            ship_ids=np.zeros(1, np.int64), track_age=np.zeros(1, np.int64),
-            y_pred=np.zeros((1, 3)), innovation=np.zeros((1, 3)),
-            innovation_cov=np.eye(3)[None], u=np.zeros((1, 3)), z=np.zeros((1, 3)),
-        )  # fmt: skip
+            fleet="default",
+            filter_id=1,
+            step=10**9,
+            time=0.0,
+            ship_ids=np.zeros(1, np.int64),
+            track_age=np.zeros(1, np.int64),
+            y_pred=np.zeros((1, 3)),
+            innovation=np.zeros((1, 3)),
+            innovation_cov=np.eye(3)[None],
+            u=np.zeros((1, 3)),
+            z=np.zeros((1, 3)),
+        )
         payload = bytearray(encode_estimates(good))
         nan = bytearray(payload)
         nan[-8:] = np.array([np.nan]).tobytes()
@@ -208,8 +258,9 @@ def test_bad_input_and_fault_commands(service: Service) -> None:
         assert h["status"] == "ok"
 
         # fault commands through the CLI (the far-future start keeps the run healthy)
-        r = _fdi(service, "inject", "--filter", "1", "--param", "d22", "--change", "0.5%",
-                 "--at", "1e7")  # fmt: skip
+        r = _fdi(
+            service, "inject", "--filter", "1", "--param", "d22", "--change", "0.5%", "--at", "1e7"
+        )
         assert r.returncode == 0 and r.stdout.startswith("accepted"), r.stderr
         r = _fdi(service, "inject", "--filter", "9", "--param", "d22", "--change", "0.5%")
         assert r.returncode == 1 and "rejected" in r.stdout
@@ -223,11 +274,26 @@ def test_bad_input_and_fault_commands(service: Service) -> None:
 def test_demo_isolates_the_injected_fault(tmp_path: Path) -> None:
     hp, zp = free_port(), free_port()
     r = subprocess.run(
-        [sys.executable, "-m", "clients.cli", "demo", "--exit-after-diagnosis",
-         "--http", f"127.0.0.1:{hp}", "--zenoh-listen", f"tcp/127.0.0.1:{zp}",
-         "--db", str(tmp_path / "demo.sqlite"),
-         "--deadline", "150"],
-        capture_output=True, text=True, timeout=170, env=ENV, cwd=tmp_path,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "clients.cli",
+            "demo",
+            "--exit-after-diagnosis",
+            "--http",
+            f"127.0.0.1:{hp}",
+            "--zenoh-listen",
+            f"tcp/127.0.0.1:{zp}",
+            "--db",
+            str(tmp_path / "demo.sqlite"),
+            "--deadline",
+            "150",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=170,
+        env=ENV,
+        cwd=tmp_path,
+    )
     assert r.returncode == 0, r.stdout + r.stderr
     assert "filter 2 isolated" in r.stdout

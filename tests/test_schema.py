@@ -16,12 +16,18 @@ from fdi_service.schema import (
 def _batch(rng, n=4):
     a = rng.normal(size=(n, 3, 3))
     return EstimateArrays(
-        fleet="north-sea_1", filter_id=3, step=42, time=42.0,
-        ship_ids=np.arange(n, dtype=np.int64) * 7, track_age=np.arange(n, dtype=np.int64),
-        y_pred=rng.normal(size=(n, 3)), innovation=rng.normal(size=(n, 3)),
-        innovation_cov=a @ np.swapaxes(a, 1, 2) + np.eye(3), u=rng.normal(size=(n, 3)),
+        fleet="north-sea_1",
+        filter_id=3,
+        step=42,
+        time=42.0,
+        ship_ids=np.arange(n, dtype=np.int64) * 7,
+        track_age=np.arange(n, dtype=np.int64),
+        y_pred=rng.normal(size=(n, 3)),
+        innovation=rng.normal(size=(n, 3)),
+        innovation_cov=a @ np.swapaxes(a, 1, 2) + np.eye(3),
+        u=rng.normal(size=(n, 3)),
         z=rng.normal(size=(n, 3)),
-    )  # fmt: skip
+    )
 
 
 def test_binary_roundtrip(rng):

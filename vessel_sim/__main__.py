@@ -35,7 +35,7 @@ def fault_command(spec: str, fleet: str) -> FaultCommand:
     return FaultCommand(
         fleet=fleet,
         filter_id=int(f["filter"]),
-        param=f["param"],  # type: ignore[arg-type]
+        param=f["param"],
         change=parse_change(f["change"]),
         at=float(f["at"]) if "at" in f else None,
         end=float(f["end"]) if "end" in f else None,
@@ -48,22 +48,42 @@ def parser() -> argparse.ArgumentParser:
     r = sub.add_parser("run", help="simulate a fleet and publish it on Zenoh")
     r.add_argument("--fleet", default="default", help="fleet id")
     r.add_argument("--ships", type=int, default=8, help="number of ships")
-    r.add_argument("--grid", type=parse_grid, default=(2, 2), metavar="RxC",
-                   help="grid of local filters (default 2x2)")  # fmt: skip
+    r.add_argument(
+        "--grid",
+        type=parse_grid,
+        default=(2, 2),
+        metavar="RxC",
+        help="grid of local filters (default 2x2)",
+    )
     r.add_argument("--path", choices=PATHS, default="eight", help="reference trajectory")
     r.add_argument("--seed", type=int, default=0)
-    r.add_argument("--speed", type=float, default=1.0,
-                   help="real-time factor; 0 = as fast as possible")  # fmt: skip
+    r.add_argument(
+        "--speed", type=float, default=1.0, help="real-time factor; 0 = as fast as possible"
+    )
     r.add_argument("--steps", type=int, default=None, help="steps to run (default: forever)")
-    r.add_argument("--fault", action="append", default=[], metavar="SPEC",
-                   help="filter=2,param=d11,change=0.5%%,at=1200[,end=T] (at, end in "
-                   "simulated seconds; repeatable)")  # fmt: skip
-    r.add_argument("--zenoh-connect", action="append", metavar="ENDPOINT",
-                   help=f"Zenoh endpoint to connect to (default {DEFAULT_ENDPOINT})")  # fmt: skip
+    r.add_argument(
+        "--fault",
+        action="append",
+        default=[],
+        metavar="SPEC",
+        help="filter=2,param=d11,change=0.5%%,at=1200[,end=T] (at, end in "
+        "simulated seconds; repeatable)",
+    )
+    r.add_argument(
+        "--zenoh-connect",
+        action="append",
+        metavar="ENDPOINT",
+        help=f"Zenoh endpoint to connect to (default {DEFAULT_ENDPOINT})",
+    )
     r.add_argument("--zenoh-listen", action="append", metavar="ENDPOINT", default=[])
     r.add_argument("--no-truth", action="store_true", help="do not publish ground truth")
-    r.add_argument("--wait-subscribers", type=float, default=10.0, metavar="SECONDS",
-                   help="wait this long for the monitor to subscribe before starting")  # fmt: skip
+    r.add_argument(
+        "--wait-subscribers",
+        type=float,
+        default=10.0,
+        metavar="SECONDS",
+        help="wait this long for the monitor to subscribe before starting",
+    )
     r.add_argument("--log-level", default="INFO")
     return p
 
@@ -96,10 +116,19 @@ def main(argv: Sequence[str] | None = None) -> int:
                 print(f"fleet-sim: fault rejected: {ack.message}", file=sys.stderr)
                 return 2
         if not bus.wait_for_subscribers(a.wait_subscribers):
-            log.warning("no subscriber on every estimate key after %.0f s; running anyway",
-                        a.wait_subscribers)  # fmt: skip
-        log.info("fleet %s: %d ships, %dx%d grid, %s path, speed %g", a.fleet, a.ships,
-                 a.grid[0], a.grid[1], a.path, a.speed)  # fmt: skip
+            log.warning(
+                "no subscriber on every estimate key after %.0f s; running anyway",
+                a.wait_subscribers,
+            )
+        log.info(
+            "fleet %s: %d ships, %dx%d grid, %s path, speed %g",
+            a.fleet,
+            a.ships,
+            a.grid[0],
+            a.grid[1],
+            a.path,
+            a.speed,
+        )
         try:
             n = bus.run(a.steps if a.steps is not None else 2**62, speed=a.speed, stop=stop)
         except KeyboardInterrupt:

@@ -70,8 +70,7 @@ class SimulatorBus:
             for l in range(self.fleet.grid.n_cells)
         ]
         self._descriptors = {
-            descriptor_key(name, d.filter_id): d.model_dump_json()
-            for d in self.fleet.descriptors()
+            descriptor_key(name, d.filter_id): d.model_dump_json() for d in self.fleet.descriptors()
         }
         self._entities = [
             s.declare_queryable(f"fleet/{name}/filters/*/descriptor", self._on_descriptor_query),
@@ -151,10 +150,14 @@ class SimulatorBus:
             if self.publish_truth:
                 for s_id in range(cfg.ships):
                     truth = ShipTruth(
-                        fleet=cfg.fleet, ship_id=s_id, step=r.step, time=r.time,
-                        eta=tuple(r.eta[s_id]), nu=tuple(r.nu[s_id]),
+                        fleet=cfg.fleet,
+                        ship_id=s_id,
+                        step=r.step,
+                        time=r.time,
+                        eta=tuple(r.eta[s_id]),
+                        nu=tuple(r.nu[s_id]),
                         eta_ref=tuple(r.eta_ref[s_id]),
-                    )  # fmt: skip
+                    )
                     self._session.put(truth_key(cfg.fleet, s_id), truth.model_dump_json())
             if (i + 1) % self.descriptor_every == 0:
                 self.publish_descriptors()

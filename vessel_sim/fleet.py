@@ -70,9 +70,13 @@ class FleetConfig:
     def grid(self) -> Grid:
         w, h = self.cols * self.cell_size, self.rows * self.cell_size
         return Grid(
-            rows=self.rows, cols=self.cols, cell_size=self.cell_size,
-            origin=(-0.5 * w, -0.5 * h), margin=self.cell_size, spread=0.75 * self.cell_size,
-        )  # fmt: skip
+            rows=self.rows,
+            cols=self.cols,
+            cell_size=self.cell_size,
+            origin=(-0.5 * w, -0.5 * h),
+            margin=self.cell_size,
+            spread=0.75 * self.cell_size,
+        )
 
     def measurement_noise(self) -> Array:
         return np.diag([self.sigma_pos**2, self.sigma_pos**2, self.sigma_psi**2])
@@ -111,11 +115,15 @@ class Fleet:
         n, nl = cfg.ships, self.grid.n_cells
         half = 0.5 * min(cfg.rows, cfg.cols) * cfg.cell_size
         self.paths = make_paths(
-            cfg.path, n, centre=self.grid.centre, size=0.8 * half, speed=cfg.speed_range,
+            cfg.path,
+            n,
+            centre=self.grid.centre,
+            size=0.8 * half,
+            speed=cfg.speed_range,
             rng=self.rng,
-        )  # fmt: skip
+        )
         self.m = cfg.vessel.mass_matrix()
-        self.m_inv = np.linalg.inv(self.m)
+        self.m_inv: Array = np.asarray(np.linalg.inv(self.m), float)
         self.d_mat = cfg.vessel.damping_matrix()
         self.controller = FeedbackLinearizingController.critically_damped(
             self.m, self.d_mat, cfg.controller_omega
@@ -145,7 +153,7 @@ class Fleet:
                 grid=GridModel(rows=g.rows, cols=g.cols, cell_size=g.cell_size, origin=g.origin),
                 cell_centre=(float(centres[l, 0]), float(centres[l, 1])),
                 cell_spread=g.spread,
-                coverage=tuple(float(v) for v in bounds[l]),  # type: ignore[arg-type]
+                coverage=(bounds[l, 0], bounds[l, 1], bounds[l, 2], bounds[l, 3]),
                 parameters=self.cfg.vessel.as_dict(),
                 ts=self.cfg.ts,
                 process_noise=self.cfg.process_noise().tolist(),
@@ -168,12 +176,14 @@ class Fleet:
         except ValueError as exc:
             return FaultAck(accepted=False, message=str(exc), command=cmd)
         return FaultAck(
-            accepted=True, command=cmd, start_step=start,
+            accepted=True,
+            command=cmd,
+            start_step=start,
             message=(
                 f"filter {cmd.filter_id}: {cmd.param} {cmd.change * 100:+.3g} % from step {start}"
                 + ("" if end is None else f" to step {end}")
             ),
-        )  # fmt: skip
+        )
 
     # ---------------------------------------------------------------- the loop
     def step(self) -> StepResult:
@@ -208,7 +218,7 @@ class Fleet:
                     innovation_cov=out.innovation_cov[l, sel],
                     u=u_pub[sel],
                     z=z[l, sel],
-                )  # fmt: skip
+                )
             )
         eta_now = self.x[:, 0:3].copy()
         nu_now = np.einsum("nji,nj->ni", rotation(self.x[:, 2]), self.x[:, 3:6])

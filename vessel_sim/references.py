@@ -100,23 +100,35 @@ def make_paths(
     if kind == "circle":
         w = sense * v / scale
         return HarmonicPaths(
-            c, scale[:, None], w[:, None], (ph + np.pi / 2)[:, None],
-            scale[:, None], w[:, None], ph[:, None],
-        )  # fmt: skip
+            c,
+            scale[:, None],
+            w[:, None],
+            (ph + np.pi / 2)[:, None],
+            scale[:, None],
+            w[:, None],
+            ph[:, None],
+        )
     if kind == "eight":
         # x = A sin(wt), y = (A/2) sin(2wt): peak speed w A sqrt(2)
         w = sense * v / (scale * np.sqrt(2.0))
         return HarmonicPaths(
-            c, scale[:, None], w[:, None], ph[:, None],
-            0.5 * scale[:, None], 2 * w[:, None], 2 * ph[:, None],
-        )  # fmt: skip
+            c,
+            scale[:, None],
+            w[:, None],
+            ph[:, None],
+            0.5 * scale[:, None],
+            2 * w[:, None],
+            2 * ph[:, None],
+        )
     if kind == "complex":
         w = sense * v / (1.3 * scale)
         return HarmonicPaths(
             c,
-            np.stack([0.8 * scale, 0.2 * scale], 1), np.stack([w, 3 * w], 1),
+            np.stack([0.8 * scale, 0.2 * scale], 1),
+            np.stack([w, 3 * w], 1),
             np.stack([ph + np.pi / 2, 2 * ph], 1),
-            np.stack([0.7 * scale, 0.25 * scale], 1), np.stack([w, 2 * w], 1),
+            np.stack([0.7 * scale, 0.25 * scale], 1),
+            np.stack([w, 2 * w], 1),
             np.stack([ph, 3 * ph + 1.0], 1),
-        )  # fmt: skip
+        )
     raise ValueError(f"unknown path {kind!r}; choose from {PATHS}")

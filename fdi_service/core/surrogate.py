@@ -253,15 +253,19 @@ def fit_fused(
         b = target[:, i] - np.einsum("nl,nl->n", w, base[:, :, i])
         thetas.append((_lstsq(a / s, b) / s).reshape(nl, q))
     provisional = FusedSurrogate(
-        theta=np.stack(thetas), centres=np.asarray(centres, float), spread=float(spread),
+        theta=np.stack(thetas),
+        centres=np.asarray(centres, float),
+        spread=float(spread),
         scale=np.ones(c * nl * q + 2 * nl),
-    )  # fmt: skip
+    )
     _, g = provisional.gradient(phi, base, w, pos)
     scale = _rms_scale(g.reshape(-1, g.shape[-1]))
     return FusedSurrogate(
-        theta=provisional.theta, centres=provisional.centres, spread=provisional.spread,
+        theta=provisional.theta,
+        centres=provisional.centres,
+        spread=provisional.spread,
         scale=scale,
-    )  # fmt: skip
+    )
 
 
 # ------------------------------------------------------------------ body-frame bank model
@@ -342,12 +346,15 @@ def body_regressors(hy: Array, he: Array, hu: Array, z: Array | None = None) -> 
     # K eps_psi of the measurement update (the filter moves along its posterior heading)
     turn = np.concatenate(
         [
-            r1 * b1[..., 1:2], -r1 * b1[..., 0:1],
-            b1[..., 0:2] * e1[..., 2:3], b1[..., 0:2] * e2[..., 2:3],
-            r1 * u1[..., 0:2], r1 * e1[..., 0:2],
+            r1 * b1[..., 1:2],
+            -r1 * b1[..., 0:1],
+            b1[..., 0:2] * e1[..., 2:3],
+            b1[..., 0:2] * e2[..., 2:3],
+            r1 * u1[..., 0:2],
+            r1 * e1[..., 0:2],
         ],
         axis=-1,
-    )  # fmt: skip
+    )
     reg = np.concatenate([b1, b2, u1, u2, e1, e2, turn], axis=-1)
     phi = np.broadcast_to(reg[..., None, :], (*reg.shape[:-1], 3, N_BODY)).copy()
     return phi, target

@@ -13,8 +13,8 @@ from scipy import stats
 from fdi_service.core.lsa import (
     LocalTests,
     calibrate,
-    choose_lag_depth,
     chi2_result,
+    choose_lag_depth,
     window_statistics,
 )
 

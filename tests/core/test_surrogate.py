@@ -51,9 +51,10 @@ def test_fit_fused_recovers_exact_consequents(rng):
     fit = fit_fused(phi, base, w, pos, target, CENTRES, 750.0)
     assert_allclose(fit.theta, theta, atol=1e-8)
     assert fit.p == 92
-    assert set(fit.rule_columns(2)) == set(
-        np.arange(84).reshape(3, 4, 7)[:, 2, :].ravel()
-    ) | {84 + 4, 84 + 5}
+    assert set(fit.rule_columns(2)) == set(np.arange(84).reshape(3, 4, 7)[:, 2, :].ravel()) | {
+        84 + 4,
+        84 + 5,
+    }
 
 
 def test_fit_local_and_primary_zero_mean_on_reference(rng):

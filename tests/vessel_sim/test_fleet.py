@@ -23,8 +23,11 @@ def test_parse_fault_specs():
     assert parse_change("0.5%") == pytest.approx(0.005)
     assert parse_change("-1%") == pytest.approx(-0.01)
     assert parse_fault_spec("filter=2,param=d11,change=0.5%,at=1200") == {
-        "filter": "2", "param": "d11", "change": "0.5%", "at": "1200",
-    }  # fmt: skip
+        "filter": "2",
+        "param": "d11",
+        "change": "0.5%",
+        "at": "1200",
+    }
     with pytest.raises(ValueError):
         parse_fault_spec("filter=2,param=d11")
     with pytest.raises(ValueError):
@@ -40,8 +43,13 @@ def test_healthy_filters_are_consistent():
         if k < 200:
             continue
         for e in r.estimates:
-            nis.append(np.einsum("ni,ni->n", e.innovation,
-                                 np.linalg.solve(e.innovation_cov, e.innovation[..., None])[..., 0]))  # fmt: skip
+            nis.append(
+                np.einsum(
+                    "ni,ni->n",
+                    e.innovation,
+                    np.linalg.solve(e.innovation_cov, e.innovation[..., None])[..., 0],
+                )
+            )
     nis = np.concatenate(nis)
     assert abs(nis.mean() - 3.0) < 0.15
 

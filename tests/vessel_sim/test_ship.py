@@ -22,9 +22,14 @@ def vessel(request):
 
 def _states(rng, n=5):
     x = np.concatenate(
-        [rng.uniform(-100, 100, (n, 2)), rng.uniform(-4, 4, (n, 1)), rng.normal(0, 1, (n, 2)),
-         rng.normal(0, 0.02, (n, 1))], axis=1,
-    )  # fmt: skip
+        [
+            rng.uniform(-100, 100, (n, 2)),
+            rng.uniform(-4, 4, (n, 1)),
+            rng.normal(0, 1, (n, 2)),
+            rng.normal(0, 0.02, (n, 1)),
+        ],
+        axis=1,
+    )
     return x
 
 
@@ -64,21 +69,25 @@ def test_earth_frame_model_matches_design_matrices(rng, vessel):
     u = rng.normal(size=3) * np.array([p.m11, p.m22, p.m33]) * 1e-3
     psi, r = x[2], x[5]
     s, c = np.sin(psi), np.cos(psi)
-    j = np.array([
-        [p.m11 * c * c + p.m22 * s * s, (p.m11 - p.m22) * s * c, -p.m23 * s],
-        [(p.m11 - p.m22) * s * c, p.m11 * s * s + p.m22 * c * c, p.m23 * c],
-        [-p.m23 * s, p.m23 * c, p.m33],
-    ])  # fmt: skip
+    j = np.array(
+        [
+            [p.m11 * c * c + p.m22 * s * s, (p.m11 - p.m22) * s * c, -p.m23 * s],
+            [(p.m11 - p.m22) * s * c, p.m11 * s * s + p.m22 * c * c, p.m23 * c],
+            [-p.m23 * s, p.m23 * c, p.m33],
+        ]
+    )
     rr = rotation(np.array(psi))
     rdot = r * np.array([[-s, -c, 0], [c, -s, 0], [0, 0, 0]])
     cmat = rr @ p.mass_matrix() @ rdot.T  # Eq. 10.14
     assert_allclose(cmat[0, 0], r * (p.m22 - p.m11) * s * c, atol=1e-9 * p.m11)
     assert_allclose(cmat[1, 1], r * (p.m11 - p.m22) * s * c, atol=1e-9 * p.m11)
-    f = np.array([
-        [p.d11 * c * c + p.d22 * s * s, (p.d11 - p.d22) * s * c, -p.d23 * s],
-        [(p.d11 - p.d22) * s * c, p.d11 * s * s + p.d22 * c * c, p.d23 * c],
-        [-p.d32 * s, p.d32 * c, p.d33],
-    ])  # fmt: skip
+    f = np.array(
+        [
+            [p.d11 * c * c + p.d22 * s * s, (p.d11 - p.d22) * s * c, -p.d23 * s],
+            [(p.d11 - p.d22) * s * c, p.d11 * s * s + p.d22 * c * c, p.d23 * c],
+            [-p.d32 * s, p.d32 * c, p.d33],
+        ]
+    )
     eta_ddot = dynamics(x[None], u[None], m_inv, d)[0, 3:]
     assert_allclose(j @ eta_ddot + (cmat + f) @ x[3:], u, rtol=1e-9, atol=1e-9 * abs(u).max())
 

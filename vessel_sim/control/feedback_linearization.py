@@ -39,7 +39,11 @@ class FeedbackLinearizingController:
     ) -> FeedbackLinearizingController:
         """Gains for a critically damped error with natural frequency ``omega`` [rad/s]."""
         return cls(
-            kp=np.full(3, omega**2), kd=np.full(3, 2 * omega), m=m, m_inv=np.linalg.inv(m), d=d
+            kp=np.full(3, omega**2),
+            kd=np.full(3, 2 * omega),
+            m=m,
+            m_inv=np.asarray(np.linalg.inv(m), float),
+            d=d,
         )
 
     def earth_force(

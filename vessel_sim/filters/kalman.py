@@ -108,9 +108,12 @@ class GridKalmanFilters:
         eps = z - y_pred
         eps[..., 2] = wrap_angle(eps[..., 2])
         out = FilterOutput(
-            tracked=old, track_age=self.age.copy(), y_pred=y_pred, innovation=eps,
+            tracked=old,
+            track_age=self.age.copy(),
+            y_pred=y_pred,
+            innovation=eps,
             innovation_cov=s,
-        )  # fmt: skip
+        )
 
         idx = np.nonzero(old)
         if idx[0].size:
@@ -132,9 +135,13 @@ class GridKalmanFilters:
         act = np.nonzero(self.tracked)
         if act[0].size:
             xn, f = rk4_step(
-                self.x[act], u[act[1]], self.m_inv[act[0]], self.d[act[0]], self.ts,
+                self.x[act],
+                u[act[1]],
+                self.m_inv[act[0]],
+                self.d[act[0]],
+                self.ts,
                 with_jacobian=True,
-            )  # fmt: skip
+            )
             assert f is not None
             self.x[act] = xn
             self.p[act] = f @ self.p[act] @ np.swapaxes(f, 1, 2) + self.q

@@ -61,13 +61,28 @@ class ShipParameters:
 
 #: Supply vessel, L = 76.2 m (Fossen, Sagatun & Sorensen 1996); valid below about 2 m/s.
 SUPPLY_VESSEL = ShipParameters(
-    m11=6.764e6, m22=1.134e7, m23=-3.402e7, m33=4.452e9,
-    d11=7.707e4, d22=2.547e5, d23=-2.034e6, d32=-6.726e5, d33=3.850e8,
-)  # fmt: skip
+    m11=6.764e6,
+    m22=1.134e7,
+    m23=-3.402e7,
+    m33=4.452e9,
+    d11=7.707e4,
+    d22=2.547e5,
+    d23=-2.034e6,
+    d32=-6.726e5,
+    d33=3.850e8,
+)
 #: CyberShip II model ship (1:70).
 CYBERSHIP_II = ShipParameters(
-    m11=25.8, m22=33.8, m23=1.0115, m33=2.76, d11=2.0, d22=7.0, d23=0.1, d32=0.1, d33=0.5,
-)  # fmt: skip
+    m11=25.8,
+    m22=33.8,
+    m23=1.0115,
+    m33=2.76,
+    d11=2.0,
+    d22=7.0,
+    d23=0.1,
+    d32=0.1,
+    d33=0.5,
+)
 
 
 def rotation(psi: Array) -> Array:
