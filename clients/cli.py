@@ -20,7 +20,7 @@ from typing import Any
 import httpx
 
 from fdi_service.schema import PHYSICAL_PARAMETERS, Diagnosis, FaultCommand
-from fdi_service.zenoh_config import DEFAULT_ENDPOINT, zenoh_config
+from fdi_service.zenoh_config import DEFAULT_ENDPOINT, add_zenoh_arguments, zenoh_config
 
 from .api_client import DEFAULT_API, ApiError, FdiClient
 from .faults import NoSimulator, inject
@@ -30,13 +30,7 @@ def _common() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(add_help=False)
     p.add_argument("--fleet", default="default", help="fleet id (default: default)")
     p.add_argument("--api", default=DEFAULT_API, help=f"service URL (default {DEFAULT_API})")
-    p.add_argument(
-        "--zenoh-connect",
-        action="append",
-        metavar="ENDPOINT",
-        help=f"Zenoh endpoint to connect to (default {DEFAULT_ENDPOINT})",
-    )
-    p.add_argument("--zenoh-listen", action="append", metavar="ENDPOINT", default=[])
+    add_zenoh_arguments(p, role="client")
     p.add_argument("--json", action="store_true", help="print JSON")
     return p
 
@@ -177,7 +171,7 @@ def _session(a: argparse.Namespace) -> Any:
     import zenoh
 
     connect = a.zenoh_connect if a.zenoh_connect else [DEFAULT_ENDPOINT]
-    return zenoh.open(zenoh_config(listen=a.zenoh_listen, connect=connect))
+    return zenoh.open(zenoh_config(listen=a.zenoh_listen or [], connect=connect))
 
 
 def cmd_inject(a: argparse.Namespace) -> int:

@@ -14,7 +14,7 @@ from .bus import ServiceBus
 from .monitor import Monitor
 from .settings import Settings
 from .store import ReportStore
-from .zenoh_config import DEFAULT_ENDPOINT, zenoh_config
+from .zenoh_config import DEFAULT_ENDPOINT, add_zenoh_arguments, zenoh_config
 
 
 def split_hostport(text: str) -> tuple[str, int]:
@@ -27,19 +27,7 @@ def split_hostport(text: str) -> tuple[str, int]:
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="fdi-service", description=__doc__)
     p.add_argument("--fleet", default="default", help="fleet to monitor ('*' = all)")
-    p.add_argument(
-        "--zenoh-listen",
-        action="append",
-        metavar="ENDPOINT",
-        help=f"Zenoh endpoint to listen on (default {DEFAULT_ENDPOINT})",
-    )
-    p.add_argument(
-        "--zenoh-connect",
-        action="append",
-        metavar="ENDPOINT",
-        default=[],
-        help="Zenoh endpoint to connect to (repeatable)",
-    )
+    add_zenoh_arguments(p, role="service")
     p.add_argument(
         "--http",
         type=split_hostport,
@@ -80,24 +68,12 @@ def parser() -> argparse.ArgumentParser:
 
 
 def settings_from_args(argv: Sequence[str] | None = None) -> Settings:
-    a = parser().parse_args(argv)
-    return Settings(
-        fleet=a.fleet,
-        zenoh_listen=a.zenoh_listen if a.zenoh_listen is not None else [DEFAULT_ENDPOINT],
-        zenoh_connect=a.zenoh_connect,
-        http_host=a.http[0],
-        http_port=a.http[1],
-        db=a.db,
-        alpha=a.alpha,
-        window=a.window,
-        calibration_steps=a.calibration_steps,
-        calibration_start=a.calibration_start,
-        warmup=a.warmup,
-        target=a.target,
-        frame=a.frame,
-        lag_depth=a.lag_depth,
-        log_level=a.log_level,
-    )
+    a = vars(parser().parse_args(argv))
+    host, port = a.pop("http")
+    if a["zenoh_listen"] is None:
+        a["zenoh_listen"] = [DEFAULT_ENDPOINT]
+    a["zenoh_connect"] = a["zenoh_connect"] or []
+    return Settings(http_host=host, http_port=port, **a)
 
 
 def build(settings: Settings) -> FastAPI:

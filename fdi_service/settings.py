@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Literal
 
@@ -35,13 +36,6 @@ class Settings(BaseSettings):
     log_level: str = "INFO"
 
     def monitor_config(self) -> MonitorConfig:
-        return MonitorConfig(
-            alpha=self.alpha,
-            window=self.window,
-            calibration_steps=self.calibration_steps,
-            calibration_start=self.calibration_start,
-            warmup=self.warmup,
-            target=self.target,
-            frame=self.frame,
-            lag_depth=self.lag_depth,
-        )
+        """The method's options among these settings (same names as MonitorConfig's)."""
+        names = {f.name for f in dataclasses.fields(MonitorConfig)} & set(type(self).model_fields)
+        return MonitorConfig(**{n: getattr(self, n) for n in names})

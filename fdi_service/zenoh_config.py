@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 from collections.abc import Sequence
 from typing import Any
@@ -30,3 +31,25 @@ def zenoh_config(
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
     return conf
+
+
+def add_zenoh_arguments(p: argparse.ArgumentParser, *, role: str) -> None:
+    """The common ``--zenoh-listen`` / ``--zenoh-connect`` flags (repeatable).
+
+    ``role`` is ``"service"`` (listens on :data:`DEFAULT_ENDPOINT` unless told) or
+    ``"client"`` (connects to it unless told); unset flags stay None for the caller's default.
+    """
+    listen = f" (default {DEFAULT_ENDPOINT})" if role == "service" else ""
+    connect = f" (default {DEFAULT_ENDPOINT})" if role == "client" else ""
+    p.add_argument(
+        "--zenoh-listen",
+        action="append",
+        metavar="ENDPOINT",
+        help=f"Zenoh endpoint to listen on{listen}; repeatable",
+    )
+    p.add_argument(
+        "--zenoh-connect",
+        action="append",
+        metavar="ENDPOINT",
+        help=f"Zenoh endpoint to connect to{connect}; repeatable",
+    )

@@ -10,7 +10,7 @@ import threading
 from collections.abc import Sequence
 
 from fdi_service.schema import FaultCommand
-from fdi_service.zenoh_config import DEFAULT_ENDPOINT, zenoh_config
+from fdi_service.zenoh_config import DEFAULT_ENDPOINT, add_zenoh_arguments, zenoh_config
 
 from .faults import parse_change, parse_fault_spec
 from .fleet import Fleet, FleetConfig
@@ -69,13 +69,7 @@ def parser() -> argparse.ArgumentParser:
         help="filter=2,param=d11,change=0.5%%,at=1200[,end=T] (at, end in "
         "simulated seconds; repeatable)",
     )
-    r.add_argument(
-        "--zenoh-connect",
-        action="append",
-        metavar="ENDPOINT",
-        help=f"Zenoh endpoint to connect to (default {DEFAULT_ENDPOINT})",
-    )
-    r.add_argument("--zenoh-listen", action="append", metavar="ENDPOINT", default=[])
+    add_zenoh_arguments(r, role="client")
     r.add_argument("--no-truth", action="store_true", help="do not publish ground truth")
     r.add_argument(
         "--wait-subscribers",
@@ -106,7 +100,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     fleet = Fleet(cfg)
     connect = a.zenoh_connect if a.zenoh_connect is not None else [DEFAULT_ENDPOINT]
-    conf = zenoh_config(listen=a.zenoh_listen, connect=connect)
+    conf = zenoh_config(listen=a.zenoh_listen or [], connect=connect)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     with SimulatorBus(conf, fleet, publish_truth=not a.no_truth) as bus:
