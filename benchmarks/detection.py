@@ -1,0 +1,136 @@
+"""Seeded Monte Carlo of the service's tests through the same core and monitor code.
+
+For each seed, a fleet (8 ships, 2x2 grid, independent sensors, Ts = 1 s) runs in process
+through :class:`fdi_service.monitor.Monitor` with the service's defaults (reference 300-1799,
+N = 2000, alpha = 1 %): fault-free, and with one parameter of a random filter changed by
+delta from t = 2000 s. Printed: the per-window false-alarm rate of every detection test with
+a binomial 95 % interval, and per (parameter, delta) the detection rate and the isolation
+success (the faulty filter ranked first) of the bank over the windows after the onset.
+
+    python -m benchmarks.detection --quick   # CI: d11 and d33 at 1 %, a few seeds
+    python -m benchmarks.detection           # more seeds, parameters and deltas
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import stats
+
+from fdi_service.monitor import Monitor, MonitorConfig
+from fdi_service.schema import FaultCommand
+from vessel_sim.fleet import Fleet, FleetConfig
+
+ONSET = 2000.0
+
+
+@dataclass(frozen=True)
+class Case:
+    seed: int
+    path: str
+    param: str | None
+    delta: float
+    steps: int
+
+
+@dataclass(frozen=True)
+class Outcome:
+    case: Case
+    faulty: int
+    windows: int  # windows entirely after the onset (or all, fault-free)
+    global_alarms: int
+    bank_alarms: int  # windows where any bank test fired
+    any_alarms: int
+    detected: int  # faulty runs: windows with an alarm
+    isolated: int  # faulty runs: windows with the faulty filter ranked first
+
+
+def run(case: Case) -> Outcome:
+    fleet = Fleet(FleetConfig(ships=8, path=case.path, seed=case.seed))
+    rng = np.random.default_rng(10_000 + case.seed)
+    faulty = int(rng.integers(0, 4))
+    if case.param is not None:
+        fleet.inject(FaultCommand(filter_id=faulty, param=case.param, change=case.delta, at=ONSET))  # type: ignore[arg-type]
+    mon = Monitor(MonitorConfig())
+    for d in fleet.descriptors():
+        mon.add_descriptor(d)
+    diags = []
+    for _ in range(case.steps):
+        for e in fleet.step().estimates:
+            diags.extend(mon.ingest(e))
+    if case.param is not None:
+        diags = [d for d in diags if d.window_start >= ONSET]
+    return Outcome(
+        case=case,
+        faulty=faulty,
+        windows=len(diags),
+        global_alarms=sum(d.global_.exceeded for d in diags),
+        bank_alarms=sum(any(b.exceeded for b in d.bank) for d in diags),
+        any_alarms=sum(d.alarm for d in diags),
+        detected=sum(d.alarm for d in diags),
+        isolated=sum(d.isolated[:1] == [faulty] for d in diags),
+    )
+
+
+def _ci(k: int, n: int) -> str:
+    lo, hi = stats.binomtest(k, n).proportion_ci(0.95) if n else (np.nan, np.nan)
+    return f"{k / max(n, 1):.3f} [{lo:.3f}, {hi:.3f}] ({k}/{n})"
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--quick", action="store_true", help="the short form CI runs")
+    p.add_argument("--seeds", type=int, default=None)
+    p.add_argument("--workers", type=int, default=2)
+    a = p.parse_args(argv)
+    seeds = a.seeds or (3 if a.quick else 12)
+    params = (
+        [("d11", 0.01), ("d33", 0.01)]
+        if a.quick
+        else [(p_, d) for p_ in ("d11", "d33", "m11", "d22") for d in (0.005, 0.01)]
+    )
+    steps = 3800
+    cases = [Case(s, "eight", None, 0.0, steps) for s in range(seeds)]
+    cases += [Case(100 + s, "eight", p_, d, steps) for p_, d in params for s in range(seeds)]
+    t0 = time.perf_counter()
+    with ProcessPoolExecutor(a.workers) as ex:
+        out = list(ex.map(run, cases))
+    wall = time.perf_counter() - t0
+    free = [o for o in out if o.case.param is None]
+    n = sum(o.windows for o in free)
+    print(
+        f"fleet-fdi detection benchmark: {len(cases)} runs, {wall:.0f} s wall, eight, 8 ships, "
+        "2x2 grid, N = 2000, alpha = 1 % (family-wise over L + 1 detection tests)"
+    )
+    print("\nfault-free, per window (target: the family's rate <= alpha = 0.01):")
+    print(f"  fused global (alpha/5) : {_ci(sum(o.global_alarms for o in free), n)}")
+    print(f"  any bank test (4 x alpha/5): {_ci(sum(o.bank_alarms for o in free), n)}")
+    print(f"  any alarm (the family) : {_ci(sum(o.any_alarms for o in free), n)}")
+    print("\nfaulty, per window after the onset (faulty filter drawn at random):")
+    print(f"  {'param':>5} {'delta':>6}  {'detected':>28}  {'isolated (ranked first)':>28}")
+    for p_, d in params:
+        rows = [o for o in out if o.case.param == p_ and o.case.delta == d]
+        m = sum(o.windows for o in rows)
+        print(
+            f"  {p_:>5} {d * 100:5.2f}%  {_ci(sum(o.detected for o in rows), m):>28}  "
+            f"{_ci(sum(o.isolated for o in rows), m):>28}"
+        )
+    if a.quick:
+        fa = sum(o.any_alarms for o in free) / max(n, 1)
+        d11 = [o for o in out if o.case.param == "d11"]
+        iso = sum(o.isolated for o in d11) / max(sum(o.windows for o in d11), 1)
+        ok = fa <= 0.05 and iso >= 0.8
+        print(
+            f"\nquick check: family false-alarm rate {fa:.3f} <= 0.05 and d11 1 % isolation "
+            f"{iso:.2f} >= 0.8: {'ok' if ok else 'FAILED'}"
+        )
+        return 0 if ok else 1
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
