@@ -21,7 +21,7 @@ from typing import Any
 
 from pydantic import ValidationError
 
-from .monitor import Monitor
+from .monitor import Monitor, Rejected
 from .schema import (
     AlarmEvent,
     DecodeError,
@@ -203,19 +203,14 @@ class ServiceBus:
         if len(parts) != 5 or parts[1] != b.fleet or parts[3] != str(b.filter_id):
             self.counters.drop("key_mismatch", f"payload of {b.fleet}/{b.filter_id} on {key}")
             return
-        with self.lock:
-            fm = self.monitor.fleets.get(b.fleet)
-            if fm is None or b.filter_id not in fm.known:
+        try:
+            with self.lock:
+                diagnoses = self.monitor.ingest(b)
+        except Rejected as r:
+            if r.reason in ("unknown_fleet", "unknown_filter"):
                 self._ask_descriptor(b.fleet, b.filter_id)
-                reason = "unknown_fleet" if fm is None else "unknown_filter"
-                self.counters.drop(reason, f"no descriptor yet for {b.fleet}/{b.filter_id}")
-                return
-            before = dict(fm.counters)
-            diagnoses = fm.ingest(b)
-            for reason in ("late_step", "duplicate"):
-                if fm.counters[reason] > before.get(reason, 0):
-                    self.counters.drop(reason, f"{b.fleet}/{b.filter_id} step {b.step}")
-                    return
+            self.counters.drop(r.reason, str(r))
+            return
         self.counters.process()
         for d in diagnoses:
             self.store.add(d)

@@ -103,6 +103,14 @@ class MonitorConfig:
     max_delay_steps: int = 3
 
 
+class Rejected(ValueError):
+    """A batch the monitor cannot use; ``reason`` is the drop counter's key."""
+
+    def __init__(self, reason: str, message: str) -> None:
+        super().__init__(message)
+        self.reason = reason
+
+
 def _fields(r: ChiSquareResult) -> dict[str, float | int | bool]:
     return dict(
         statistic=r.statistic,
@@ -203,7 +211,6 @@ class FleetMonitor:
         self.status: dict[int, FilterStatus] = dict.fromkeys(range(nl), "calibrating")
         self.latest: Diagnosis | None = None
         self.samples_seen = 0
-        self.counters: dict[str, int] = defaultdict(int)
 
     # ---------------------------------------------------------------- bookkeeping
     def add_descriptor(self, d: FilterDescriptor) -> None:
@@ -224,7 +231,6 @@ class FleetMonitor:
     def _grow(self, new: IntArray) -> None:
         ids = np.concatenate([self.ship_ids, new])
         order = np.argsort(ids, kind="stable")
-        n_old = self.ship_ids.size
 
         def grow(a: npt.NDArray[np.generic], fill: float) -> npt.NDArray[np.generic]:
             extra = np.full((a.shape[0], new.size, *a.shape[2:]), fill, a.dtype)
@@ -236,23 +242,18 @@ class FleetMonitor:
         self.last_step = grow(self.last_step, -2)  # type: ignore[assignment]
         self.run = grow(self.run, 0)  # type: ignore[assignment]
         self.ship_ids = ids[order]
-        _ = n_old
 
     # ---------------------------------------------------------------- ingest
     def ingest(self, b: EstimateArrays) -> list[Diagnosis]:
-        """Take one batch; return the diagnoses of the windows it closed."""
+        """Take one batch; return the diagnoses of the windows it closed (see Monitor.ingest)."""
         if b.filter_id not in self.known:
-            self.counters["unknown_filter"] += 1
-            return []
+            raise Rejected("unknown_filter", f"no descriptor of {self.fleet}/{b.filter_id} yet")
         if b.step <= self.last_processed:
-            self.counters["late_step"] += 1
-            return []
+            raise Rejected("late_step", f"{self.fleet}/{b.filter_id} step {b.step} came late")
         slot = self.pending.setdefault(b.step, {})
         if b.filter_id in slot:
-            self.counters["duplicate"] += 1
-            return []
+            raise Rejected("duplicate", f"{self.fleet}/{b.filter_id} step {b.step} twice")
         slot[b.filter_id] = b
-        self.counters["accepted"] += 1
         out: list[Diagnosis] = []
         newest = max(self.pending)
         while self.pending:
@@ -542,27 +543,22 @@ class Monitor:
     def __init__(self, cfg: MonitorConfig | None = None) -> None:
         self.cfg = cfg or MonitorConfig()
         self.fleets: dict[str, FleetMonitor] = {}
-        self.descriptors: dict[str, dict[int, FilterDescriptor]] = defaultdict(dict)
-        self.counters: dict[str, int] = defaultdict(int)
 
     def add_descriptor(self, d: FilterDescriptor) -> None:
-        known = self.descriptors[d.fleet]
-        if known and next(iter(known.values())).n_filters != d.n_filters:
-            raise ValueError(f"fleet {d.fleet}: descriptor disagrees on the number of filters")
-        known[d.filter_id] = d
         if d.fleet in self.fleets:
             self.fleets[d.fleet].add_descriptor(d)
         else:
             self.fleets[d.fleet] = FleetMonitor(d.fleet, self.cfg, [d])
 
     def ingest(self, b: EstimateArrays) -> list[Diagnosis]:
+        """Take one batch; return the diagnoses of the windows it closed.
+
+        Raises
+        ------
+        Rejected
+            With reason ``unknown_fleet``, ``unknown_filter``, ``late_step`` or ``duplicate``.
+        """
         fm = self.fleets.get(b.fleet)
         if fm is None:
-            self.counters["unknown_fleet"] += 1
-            return []
-        before = dict(fm.counters)
-        out = fm.ingest(b)
-        for k, v in fm.counters.items():
-            if k != "accepted" and v != before.get(k, 0):
-                self.counters[k] += v - before.get(k, 0)
-        return out
+            raise Rejected("unknown_fleet", f"no descriptor of fleet {b.fleet!r} yet")
+        return fm.ingest(b)

@@ -408,7 +408,7 @@ class CalibrationInfo(BaseModel):
 class Diagnosis(BaseModel):
     """The report of one test window for a fleet."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", populate_by_name=True)
 
     schema_version: int = SCHEMA_VERSION
     fleet: str
@@ -431,8 +431,6 @@ class Diagnosis(BaseModel):
     minmax: list[FilterTestResult]
     status: dict[str, FilterStatus]
     summary: str
-
-    model_config = ConfigDict(extra="forbid", populate_by_name=True)
 
 
 class AlarmEvent(_Message):

@@ -5,7 +5,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from fdi_service.monitor import Monitor, MonitorConfig
+from fdi_service.monitor import Monitor, MonitorConfig, Rejected
 from fdi_service.schema import FaultCommand
 from vessel_sim.fleet import Fleet, FleetConfig
 
@@ -31,20 +31,27 @@ def small():
     return fleet, mon
 
 
-def test_alignment_counts_bad_input(small):
+def test_alignment_rejects_bad_input(small):
     fleet, mon = small
-    fm = mon.fleets["default"]
     r0 = fleet.step().estimates
     for e in r0:
         mon.ingest(e)
-    mon.ingest(r0[0])  # late: step 0 already processed
+    with pytest.raises(Rejected) as late:
+        mon.ingest(r0[0])  # step 0 already processed
     r1 = fleet.step().estimates
     mon.ingest(r1[0])
-    mon.ingest(r1[0])  # duplicate
-    mon.ingest(dataclasses.replace(r1[1], filter_id=17))  # not in the grid
-    assert fm.counters["late_step"] == 1
-    assert fm.counters["duplicate"] == 1
-    assert fm.counters["unknown_filter"] == 1
+    with pytest.raises(Rejected) as dup:
+        mon.ingest(r1[0])
+    with pytest.raises(Rejected) as unknown:
+        mon.ingest(dataclasses.replace(r1[1], filter_id=17))  # not in the grid
+    with pytest.raises(Rejected) as fleetless:
+        mon.ingest(dataclasses.replace(r1[1], fleet="elsewhere"))
+    assert [e.value.reason for e in (late, dup, unknown, fleetless)] == [
+        "late_step",
+        "duplicate",
+        "unknown_filter",
+        "unknown_fleet",
+    ]
 
 
 def test_missing_filter_does_not_stall(small):

@@ -17,7 +17,7 @@ Per step k (t = k Ts):
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
@@ -64,7 +64,6 @@ class FleetConfig:
     substeps: int = 4
     speed_range: tuple[float, float] = (1.0, 1.8)
     controller_omega: float = 0.05
-    extra: dict[str, float] = field(default_factory=dict)
 
     @property
     def grid(self) -> Grid:
