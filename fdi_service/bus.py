@@ -6,7 +6,9 @@ is full the callback waits (back-pressure through Zenoh to the publisher) up to
 ``put_timeout`` seconds, then drops the message and counts it as ``overload``.
 
 Malformed messages are counted under ``dropped`` by reason, logged once per reason, and
-dropped; they never stop the worker.
+dropped; they never stop the worker. Estimates that arrive before their filter's descriptor
+(Zenoh orders messages per key, not across keys) wait in a bounded buffer per fleet and are
+replayed, in step order, when the descriptor comes; the service asks for it by a query.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ import logging
 import queue
 import threading
 import time
-from collections import defaultdict
+from collections import defaultdict, deque
 from collections.abc import Callable
 from typing import Any
 
@@ -26,6 +28,7 @@ from .schema import (
     AlarmEvent,
     DecodeError,
     Diagnosis,
+    EstimateArrays,
     FilterDescriptor,
     alarms_key,
     decode_estimates,
@@ -97,6 +100,7 @@ class ServiceBus:
         *,
         queue_size: int = 10_000,
         put_timeout: float = 5.0,
+        orphan_limit: int = 1_000,
         on_diagnosis: Callable[[Diagnosis], None] | None = None,
     ) -> None:
         self.conf = conf
@@ -112,6 +116,10 @@ class ServiceBus:
         self._entities: list[Any] = []
         self._worker: threading.Thread | None = None
         self._asked: dict[tuple[str, int], float] = {}
+        # estimates that overtook their filter's descriptor wait here (bounded) for it
+        self._orphans: dict[str, deque[EstimateArrays]] = defaultdict(
+            lambda: deque(maxlen=orphan_limit)
+        )
 
     # ---------------------------------------------------------------- lifecycle
     def start(self) -> None:
@@ -192,6 +200,10 @@ class ServiceBus:
                 self.counters.drop("bad_descriptor", str(exc))
                 return
         self.counters.process()
+        waiting = self._orphans.pop(d.fleet, None)
+        if waiting:
+            for b in sorted(waiting, key=lambda b: (b.step, b.filter_id)):
+                self._ingest(b, replay=True)
 
     def _estimates(self, key: str, payload: bytes) -> None:
         try:
@@ -203,12 +215,20 @@ class ServiceBus:
         if len(parts) != 5 or parts[1] != b.fleet or parts[3] != str(b.filter_id):
             self.counters.drop("key_mismatch", f"payload of {b.fleet}/{b.filter_id} on {key}")
             return
+        self._ingest(b)
+
+    def _ingest(self, b: EstimateArrays, *, replay: bool = False) -> None:
         try:
             with self.lock:
                 diagnoses = self.monitor.ingest(b)
         except Rejected as r:
-            if r.reason in ("unknown_fleet", "unknown_filter"):
+            if r.reason in ("unknown_fleet", "unknown_filter") and not replay:
                 self._ask_descriptor(b.fleet, b.filter_id)
+                orphans = self._orphans[b.fleet]
+                if len(orphans) == orphans.maxlen:
+                    self.counters.drop(r.reason, f"{r} (more than {orphans.maxlen} waiting)")
+                orphans.append(b)
+                return
             self.counters.drop(r.reason, str(r))
             return
         self.counters.process()
@@ -239,6 +259,7 @@ class ServiceBus:
             log.info("descriptor query %s failed: %s", selector, exc)
 
     def _enqueue_bytes(self, kind: str, payload: bytes) -> None:
+        self.counters.receive()
         try:
             self._q.put((kind, "", payload), timeout=self._put_timeout)
         except queue.Full:

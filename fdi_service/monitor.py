@@ -34,9 +34,15 @@ import numpy as np
 import numpy.typing as npt
 from scipy import stats
 
+from .core.consistency import (
+    WHITENESS_LAGS,
+    ConsistencySums,
+    consistency_tests,
+    whiten,
+)
 from .core.errors import CalibrationError
 from .core.fusion import weights, wrap_angle
-from .core.lsa import Calibration, ChiSquareResult, LocalTests, calibrate
+from .core.lsa import Calibration, ChiSquareResult, LocalTests, calibrate, chi2_result
 from .core.surrogate import (
     HISTORY,
     N_BODY,
@@ -51,6 +57,7 @@ from .core.surrogate import (
 )
 from .schema import (
     CalibrationInfo,
+    ConsistencyReport,
     Diagnosis,
     EstimateArrays,
     FilterDescriptor,
@@ -60,6 +67,7 @@ from .schema import (
 )
 
 log = logging.getLogger(__name__)
+_WLAG = max(WHITENESS_LAGS)
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 
@@ -162,6 +170,7 @@ class _Window:
     bank_sum: dict[int, Array] = field(default_factory=dict)
     bank_gram: dict[int, Array] = field(default_factory=dict)
     bank_n: dict[int, int] = field(default_factory=dict)
+    consistency: dict[int, ConsistencySums] = field(default_factory=dict)
     t_start: float | None = None
     t_end: float = 0.0
     step_end: int = 0
@@ -193,6 +202,7 @@ class FleetMonitor:
         self.hy = np.zeros((nl, 0, HISTORY + 1, 3))
         self.he = np.zeros((nl, 0, HISTORY + 1, 3))
         self.hu = np.zeros((nl, 0, HISTORY + 1, 3))
+        self.hw = np.zeros((nl, 0, _WLAG + 1, 3))  # whitened innovations, index _WLAG = now
         self.last_step = np.zeros((nl, 0), np.int64)
         self.run = np.zeros((nl, 0), np.int64)
         self.pending: dict[int, dict[int, EstimateArrays]] = {}
@@ -202,6 +212,7 @@ class FleetMonitor:
         self.ref_steps: tuple[int, int] = (0, 0)
         self.ref_fused = _Store()
         self.ref_bank = {l: _Store() for l in range(nl)}
+        self.ref_consistency: dict[int, ConsistencySums] = {}
         self.fused: FusedSurrogate | None = None
         self.fused_cal: Calibration | None = None
         self.bank: dict[int, LocalSurrogate] = {}
@@ -239,6 +250,7 @@ class FleetMonitor:
         self.hy = grow(self.hy, 0.0)  # type: ignore[assignment]
         self.he = grow(self.he, 0.0)  # type: ignore[assignment]
         self.hu = grow(self.hu, 0.0)  # type: ignore[assignment]
+        self.hw = grow(self.hw, 0.0)  # type: ignore[assignment]
         self.last_step = grow(self.last_step, -2)  # type: ignore[assignment]
         self.run = grow(self.run, 0)  # type: ignore[assignment]
         self.ship_ids = ids[order]
@@ -289,7 +301,7 @@ class FleetMonitor:
             contig = self.last_step[l, idx] == k - 1
             self.run[l, idx] = np.where(contig, self.run[l, idx] + 1, 1)
             self.last_step[l, idx] = k
-            for ring in (self.hy, self.he, self.hu):
+            for ring in (self.hy, self.he, self.hu, self.hw):
                 r = ring[l, idx]
                 r[:, :-1] = r[:, 1:]
                 ring[l, idx] = r
@@ -299,6 +311,7 @@ class FleetMonitor:
             self.hy[l, idx, HISTORY] = y
             self.he[l, idx, HISTORY] = b.innovation
             self.hu[l, idx, HISTORY] = b.u
+            self.hw[l, idx, _WLAG] = whiten(b.innovation, b.innovation_cov)
             z_cur[l, idx] = y + b.innovation
             valid[l, idx] = (self.run[l, idx] > HISTORY) & (b.track_age >= self.cfg.warmup)
         if valid.any() and t is not None:
@@ -338,6 +351,19 @@ class FleetMonitor:
                     base_b[l, sel][:, self.bch],
                     tgt_b[l, sel][:, self.bch],
                     track[l, sel],
+                )
+        # ---- consistency sums (reference: for the MSE baseline; windows: the tests)
+        lags = np.array(WHITENESS_LAGS)
+        run = self.run[:, ships]
+        for l in range(self.n_filters):
+            sel = np.nonzero(v[l])[0]
+            if sel.size:
+                hw = self.hw[l, ships[sel]]
+                sums = (
+                    self.ref_consistency if self.state == "calibrating" else self.window.consistency
+                )
+                sums.setdefault(l, ConsistencySums()).add(
+                    he[l, sel, HISTORY], hw[:, _WLAG], hw[:, _WLAG - lags], run[l, sel, None] > lags
                 )
         # ---- fused rows
         ch = self.ch
@@ -529,12 +555,36 @@ class FleetMonitor:
             bank_global=bank_global,
             sensitivity=sens,
             minmax=mm,
+            consistency=self._consistency(win),
             status={str(k): v for k, v in self.status.items()},
             summary=summary,
         )
         self.latest = d
         self.window = _Window(index=win.index + 1)
         return d
+
+    def _consistency(self, win: _Window) -> list[ConsistencyReport]:
+        out = []
+        for l, sums in sorted(win.consistency.items()):
+            ref = self.ref_consistency.get(l)
+            r = consistency_tests(sums, self.cfg.alpha, ref.mse if ref else float("nan"))
+            out.append(
+                ConsistencyReport(
+                    filter_id=l,
+                    n_samples=sums.n,
+                    nis_mean=r.nis_mean,
+                    nis_bounds=r.nis_bounds,
+                    nis_p_value=r.nis_pvalue,
+                    whiteness=_result(chi2_result(r.whiteness, r.whiteness_dof, self.cfg.alpha)),
+                    nme=_result(chi2_result(r.nme, 3, self.cfg.alpha)),
+                    mse=r.mse,
+                    mse_reference=r.mse_reference,
+                    mse_ratio=r.mse_ratio,
+                    mse_threshold=r.mse_threshold,
+                    failed=r.failed,
+                )
+            )
+        return out
 
 
 class Monitor:

@@ -390,6 +390,25 @@ class FilterTestResult(TestResult):
     filter_id: int
 
 
+class ConsistencyReport(BaseModel):
+    """Classical consistency tests of one local filter over a window (Section 10.5.4)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    filter_id: int
+    n_samples: int
+    nis_mean: float = Field(description="Time-averaged NIS (Eq. 10.190); m = 3 expected")
+    nis_bounds: tuple[float, float] = Field(description="[zeta1, zeta2] of Eq. 10.185")
+    nis_p_value: float
+    whiteness: TestResult = Field(description="Portmanteau over lags 1, 2, 5, 10 (10.191)")
+    nme: TestResult = Field(description="Normalised mean error, chi2(3) (Eq. 10.189)")
+    mse: float = Field(description="Mean squared innovation [m^2 + rad^2]")
+    mse_reference: float
+    mse_ratio: float
+    mse_threshold: float = Field(description="Ratio above which the MSE test flags")
+    failed: list[str] = Field(description="Which of nis, whiteness, nme, mse failed")
+
+
 class CalibrationInfo(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
@@ -429,6 +448,9 @@ class Diagnosis(BaseModel):
     )
     sensitivity: list[FilterTestResult]
     minmax: list[FilterTestResult]
+    consistency: list[ConsistencyReport] = Field(
+        default_factory=list, description="NIS, whiteness, NME and MSE per filter (baselines)"
+    )
     status: dict[str, FilterStatus]
     summary: str
 

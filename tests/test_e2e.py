@@ -164,7 +164,8 @@ def test_d11_fault_in_filter_2_is_isolated(service: Service) -> None:
     assert d["alarm"] and d["isolated"][0] == 2 and d["status"]["2"] == "faulty"
     assert {"statistic", "dof", "threshold", "p_value"} <= set(d["global"])
     assert [b["filter_id"] for b in d["bank"]] == [0, 1, 2, 3]
-    assert len(d["sensitivity"]) == len(d["minmax"]) == 4
+    assert len(d["sensitivity"]) == len(d["minmax"]) == len(d["consistency"]) == 4
+    assert all(2.5 < c["nis_mean"] < 3.5 for c in d["consistency"])
     f2 = service.get("/fleets/default/filters/2").json()
     assert f2["status"] == "faulty" and f2["bank"]["exceeded"]
     assert any(a.filter_id == 2 and a.status == "faulty" for a in alarms)
@@ -192,9 +193,8 @@ def test_fault_free_run_raises_no_alarm(service: Service) -> None:
     cal = service.get("/fleets/default/calibration").json()
     assert cal["reference_steps"] == [300, 1799] and cal["p_fused"] == 92
     h = service.get("/health").json()
-    # only estimates that overtook their filter's descriptor at start-up may be dropped
-    assert set(h["ingest"]["dropped"]) <= {"unknown_filter"}
-    assert h["ingest"]["dropped_total"] <= 12 and h["ingest"]["processed"] > 4 * STEPS
+    assert h["ingest"]["dropped_total"] == 0, h["ingest"]["dropped"]
+    assert h["ingest"]["processed"] == h["ingest"]["received"] >= 4 * STEPS
 
 
 def test_bad_input_and_fault_commands(service: Service) -> None:

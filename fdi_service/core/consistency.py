@@ -1,0 +1,140 @@
+"""Classical consistency tests of a Kalman filter (Section 10.5.4) and the MSE baseline.
+
+Per local filter, over a window of N samples pooled over the ships it tracks, from running
+sums (:class:`ConsistencySums`, mergeable with ``+``):
+
+- time-averaged NIS (Eqs. 10.182-10.185, 10.190): the sum of e^T S^-1 e over N samples is
+  chi2(N m) under H0 (m = 3 outputs); two-sided, bounds [zeta1, zeta2] on the average;
+- whiteness (Eqs. 10.186-10.187, 10.191-10.192): with the whitened innovations
+  w_k = L_k^-1 e_k (S_k = L_k L_k^T), rho_j = sum_k w_k^T w_{k-j} / (m n_j) has variance
+  1 / (m n_j) under H0; Q = sum_j m n_j rho_j^2 is chi2(J) over the chosen lags (a
+  portmanteau form of the chapter's per-lag bands +-1.96 / sqrt(N));
+- normalised mean error (Eqs. 10.188-10.189): N |mean(w)|^2 is chi2(m);
+- the MSE test of Table 10.5: the mean squared innovation against its reference value, with
+  the chapter's ad-hoc style threshold made explicit (ratio > 1 + z_{1-alpha} sqrt(2 / (N m))).
+
+NIS needs honest innovation covariances; on manoeuvres a filter that is over-confident fails
+it while the LSA estimates its S from data (DESIGN §3.10).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+from scipy import stats
+
+Array = npt.NDArray[np.float64]
+
+WHITENESS_LAGS: tuple[int, ...] = (1, 2, 5, 10)
+
+
+def whiten(innovation: Array, cov: Array) -> Array:
+    """w = L^-1 e with S = L L^T, shapes (n, m) and (n, m, m)."""
+    chol = np.linalg.cholesky(cov)
+    return np.linalg.solve(chol, innovation[..., None])[..., 0]
+
+
+@dataclass
+class ConsistencySums:
+    """Running sums of one filter's innovations over a window."""
+
+    m: int = 3
+    n: int = 0
+    nis: float = 0.0
+    w_sum: Array = field(default_factory=lambda: np.zeros(3))
+    sq: float = 0.0  # sum of |e|^2 [m^2]
+    lag_n: Array = field(default_factory=lambda: np.zeros(len(WHITENESS_LAGS)))
+    lag_sum: Array = field(default_factory=lambda: np.zeros(len(WHITENESS_LAGS)))
+
+    def add(
+        self, innovation: Array, w: Array, w_lagged: Array, lag_ok: npt.NDArray[np.bool_]
+    ) -> None:
+        """Add samples: raw innovations (n, m), whitened (n, m), whitened at k - j for each lag
+        (n, J, m) and which of those exist (n, J)."""
+        self.n += innovation.shape[0]
+        self.nis += float(np.sum(w * w))
+        self.w_sum = self.w_sum + w.sum(axis=0)
+        self.sq += float(np.sum(innovation * innovation))
+        prod = np.einsum("nm,njm->nj", w, w_lagged) * lag_ok
+        self.lag_n = self.lag_n + lag_ok.sum(axis=0)
+        self.lag_sum = self.lag_sum + prod.sum(axis=0)
+
+    def __add__(self, other: ConsistencySums) -> ConsistencySums:
+        return ConsistencySums(
+            self.m,
+            self.n + other.n,
+            self.nis + other.nis,
+            self.w_sum + other.w_sum,
+            self.sq + other.sq,
+            self.lag_n + other.lag_n,
+            self.lag_sum + other.lag_sum,
+        )
+
+    @property
+    def mse(self) -> float:
+        """Mean squared innovation per sample [m^2 and rad^2 summed]."""
+        return self.sq / max(self.n, 1)
+
+
+@dataclass(frozen=True)
+class ConsistencyResult:
+    nis_mean: float
+    nis_bounds: tuple[float, float]
+    nis_pvalue: float
+    whiteness: float
+    whiteness_dof: int
+    whiteness_threshold: float
+    whiteness_pvalue: float
+    nme: float
+    nme_threshold: float
+    nme_pvalue: float
+    mse: float
+    mse_reference: float
+    mse_ratio: float
+    mse_threshold: float
+
+    @property
+    def failed(self) -> list[str]:
+        out = []
+        if not self.nis_bounds[0] <= self.nis_mean <= self.nis_bounds[1]:
+            out.append("nis")
+        if self.whiteness > self.whiteness_threshold:
+            out.append("whiteness")
+        if self.nme > self.nme_threshold:
+            out.append("nme")
+        if self.mse_ratio > self.mse_threshold:
+            out.append("mse")
+        return out
+
+
+def consistency_tests(s: ConsistencySums, alpha: float, mse_reference: float) -> ConsistencyResult:
+    """The tests of the module docstring at significance ``alpha`` each."""
+    if s.n == 0:
+        raise ValueError("no samples")
+    dof = s.n * s.m
+    lo, hi = stats.chi2.ppf(alpha / 2, dof) / s.n, stats.chi2.isf(alpha / 2, dof) / s.n
+    cdf = stats.chi2.cdf(s.nis, dof)
+    ok = s.lag_n > 0
+    rho = np.where(ok, s.lag_sum / (s.m * np.maximum(s.lag_n, 1)), 0.0)
+    q = float(np.sum(s.m * s.lag_n * rho * rho))
+    jdof = int(ok.sum())
+    nme = float(s.w_sum @ s.w_sum / s.n)
+    z = stats.norm.isf(alpha)
+    return ConsistencyResult(
+        nis_mean=s.nis / s.n,
+        nis_bounds=(float(lo), float(hi)),
+        nis_pvalue=float(min(1.0, 2 * min(cdf, 1 - cdf))),
+        whiteness=q,
+        whiteness_dof=jdof,
+        whiteness_threshold=float(stats.chi2.isf(alpha, max(jdof, 1))),
+        whiteness_pvalue=float(stats.chi2.sf(q, max(jdof, 1))),
+        nme=nme,
+        nme_threshold=float(stats.chi2.isf(alpha, s.m)),
+        nme_pvalue=float(stats.chi2.sf(nme, s.m)),
+        mse=s.mse,
+        mse_reference=mse_reference,
+        mse_ratio=s.mse / mse_reference if mse_reference > 0 else float("nan"),
+        mse_threshold=float(1 + z * np.sqrt(2.0 / dof)),
+    )
