@@ -3,9 +3,9 @@
 For each seed, a fleet (8 ships, 2x2 grid, independent sensors, Ts = 1 s) runs in process
 through :class:`fdi_service.monitor.Monitor` with the service's defaults (reference 300-1799,
 N = 2000, alpha = 1 %): fault-free, and with one parameter of a random filter changed by
-delta from t = 2000 s. Printed: the per-window false-alarm rate of every detection test with
-a binomial 95 % interval, and per (parameter, delta) the detection rate and the isolation
-success (the faulty filter ranked first) of the bank over the windows after the onset.
+delta from 200 s after the reference ends. Printed: the per-window false-alarm rate of every
+detection test with a binomial 95 % interval, and per (parameter, delta) the detection rate
+and the isolation success (the faulty filter ranked first) over the windows after the onset.
 
     python -m benchmarks.detection --quick   # CI: d11 and d33 at 1 %, a few seeds
     python -m benchmarks.detection           # more seeds, parameters and deltas
@@ -25,8 +25,6 @@ from fdi_service.monitor import Monitor, MonitorConfig
 from fdi_service.schema import FaultCommand
 from vessel_sim.fleet import Fleet, FleetConfig
 
-ONSET = 2000.0
-
 
 @dataclass(frozen=True)
 class Case:
@@ -35,6 +33,8 @@ class Case:
     param: str | None
     delta: float
     steps: int
+    calibration_steps: int = 1500
+    onset: float = 2000.0  # [s]
 
 
 @dataclass(frozen=True)
@@ -43,7 +43,6 @@ class Outcome:
     faulty: int
     windows: int  # windows entirely after the onset (or all, fault-free)
     global_alarms: int
-    bank_alarms: int  # windows where any bank test fired
     any_alarms: int
     detected: int  # faulty runs: windows with an alarm
     isolated: int  # faulty runs: windows with the faulty filter ranked first
@@ -54,8 +53,10 @@ def run(case: Case) -> Outcome:
     rng = np.random.default_rng(10_000 + case.seed)
     faulty = int(rng.integers(0, 4))
     if case.param is not None:
-        fleet.inject(FaultCommand(filter_id=faulty, param=case.param, change=case.delta, at=ONSET))  # type: ignore[arg-type]
-    mon = Monitor(MonitorConfig())
+        fleet.inject(
+            FaultCommand(filter_id=faulty, param=case.param, change=case.delta, at=case.onset)
+        )  # type: ignore[arg-type]
+    mon = Monitor(MonitorConfig(calibration_steps=case.calibration_steps))
     for d in fleet.descriptors():
         mon.add_descriptor(d)
     diags = []
@@ -63,13 +64,12 @@ def run(case: Case) -> Outcome:
         for e in fleet.step().estimates:
             diags.extend(mon.ingest(e))
     if case.param is not None:
-        diags = [d for d in diags if d.window_start >= ONSET]
+        diags = [d for d in diags if d.window_start >= case.onset]
     return Outcome(
         case=case,
         faulty=faulty,
         windows=len(diags),
         global_alarms=sum(d.global_.exceeded for d in diags),
-        bank_alarms=sum(any(b.exceeded for b in d.bank) for d in diags),
         any_alarms=sum(d.alarm for d in diags),
         detected=sum(d.alarm for d in diags),
         isolated=sum(d.isolated[:1] == [faulty] for d in diags),
@@ -86,6 +86,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--quick", action="store_true", help="the short form CI runs")
     p.add_argument("--seeds", type=int, default=None)
     p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--calibration-steps", type=int, default=1500, help="reference length")
+    p.add_argument("--fault-free-only", action="store_true")
     a = p.parse_args(argv)
     seeds = a.seeds or (3 if a.quick else 12)
     params = (
@@ -93,9 +95,15 @@ def main(argv: list[str] | None = None) -> int:
         if a.quick
         else [(p_, d) for p_ in ("d11", "d33", "m11", "d22") for d in (0.005, 0.01)]
     )
-    steps = 3800
-    cases = [Case(s, "eight", None, 0.0, steps) for s in range(seeds)]
-    cases += [Case(100 + s, "eight", p_, d, steps) for p_, d in params for s in range(seeds)]
+    if a.fault_free_only:
+        params = []
+    cal = a.calibration_steps
+    steps = 2300 + cal  # warm-up 300, reference, then 8 windows of 250 steps
+    onset = 500.0 + cal
+    cases = [Case(s, "eight", None, 0.0, steps, cal, onset) for s in range(seeds)]
+    cases += [
+        Case(100 + s, "eight", p_, d, steps, cal, onset) for p_, d in params for s in range(seeds)
+    ]
     t0 = time.perf_counter()
     with ProcessPoolExecutor(a.workers) as ex:
         out = list(ex.map(run, cases))
@@ -107,9 +115,10 @@ def main(argv: list[str] | None = None) -> int:
         "2x2 grid, N = 2000, alpha = 1 % (family-wise over L + 1 detection tests)"
     )
     print("\nfault-free, per window (target: the family's rate <= alpha = 0.01):")
-    print(f"  fused global (alpha/5) : {_ci(sum(o.global_alarms for o in free), n)}")
-    print(f"  any bank test (4 x alpha/5): {_ci(sum(o.bank_alarms for o in free), n)}")
-    print(f"  any alarm (the family) : {_ci(sum(o.any_alarms for o in free), n)}")
+    print(
+        f"  fused global at alpha/4 (reported only): {_ci(sum(o.global_alarms for o in free), n)}"
+    )
+    print(f"  any bank test, 4 at alpha/4 (the alarm): {_ci(sum(o.any_alarms for o in free), n)}")
     print("\nfaulty, per window after the onset (faulty filter drawn at random):")
     print(f"  {'param':>5} {'delta':>6}  {'detected':>28}  {'isolated (ranked first)':>28}")
     for p_, d in params:

@@ -62,6 +62,11 @@ def parser() -> argparse.ArgumentParser:
         default="body",
         help="frame of the fused TS-ARMAX model",
     )
+    p.add_argument(
+        "--fused-alarm",
+        action="store_true",
+        help="let the fused global test raise alarms (off: it is reported only)",
+    )
     p.add_argument("--lag-depth", type=int, default=None, help="fixed I (default: from data)")
     p.add_argument("--log-level", default="INFO")
     return p

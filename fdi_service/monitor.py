@@ -13,14 +13,16 @@ For each fleet the monitor
 
 Tests per window (alpha = family-wise significance):
 
-- detection family, Bonferroni over L + 1 tests at alpha / (L + 1) each: the fused global
-  chi-square (Eq. 10.200) and, for each local filter, the bank test -- the filter's own
-  surrogate on its own outputs (or measurements), global chi-square on its 21 consequents;
-- isolation, at alpha / L each: sensitivity (Eq. 10.203) and min-max (Eq. 10.212) tests of each
-  rule's parameters in the fused model.
+- detection family, Bonferroni: for each local filter the bank test -- the filter's own
+  body-frame model of its next measured increment (core.surrogate.body_regressors), the
+  sensitivity test on its own-increment directions, chi2(6) -- at alpha / L each; with
+  ``fused_alarm`` also the fused global chi-square (Eq. 10.200), all at alpha / (L + 1);
+- the fused global test, and the sensitivity (Eq. 10.203) and min-max (Eq. 10.212) tests of
+  each rule's parameters in the fused model (at alpha / L), are computed and reported in
+  every window.
 
 Isolated filters: those whose bank test fired, by increasing p-value; if only the fused test
-fired, those whose min-max (else sensitivity) test fired.
+fired (``fused_alarm``), those whose min-max (else sensitivity) test fired.
 """
 
 from __future__ import annotations
@@ -93,6 +95,10 @@ class MonitorConfig:
     lag_depth : fixed I of Eq. 10.199, or None to choose it from the data.
     max_lag : largest data-chosen I.
     max_delay_steps : how far a step may lag behind the newest before it is processed.
+    fused_alarm : whether the fused global test joins the alarm family. Off by default: on
+        manoeuvring traffic its fault-free rate ran at 6.2 % [2.3, 13.1] (6/96 windows) for a
+        nominal 0.2 % (python -m benchmarks.detection, 12 seeds), while the bank's was 0/96;
+        the fused tests are still computed and reported in every window.
     """
 
     alpha: float = 0.01
@@ -109,6 +115,7 @@ class MonitorConfig:
     lag_depth: int | None = None
     max_lag: int = 200
     max_delay_steps: int = 3
+    fused_alarm: bool = False
 
 
 class Rejected(ValueError):
@@ -497,7 +504,7 @@ class FleetMonitor:
         assert self.fused_cal is not None and self.fused is not None
         assert win.fused_sum is not None and win.fused_gram is not None
         nl = self.n_filters
-        a_det = cfg.alpha / (nl + 1)
+        a_det = cfg.alpha / (nl + 1) if cfg.fused_alarm else cfg.alpha / nl
         a_iso = cfg.alpha / nl
         x, fused_tests = LocalTests.for_window(
             self.fused_cal, win.fused_sum, win.fused_gram, win.fused_n
@@ -523,7 +530,9 @@ class FleetMonitor:
             return [r.filter_id for r in sorted(fired, key=lambda r: _log_pvalue(r))]
 
         isolated = ranked(bank)
-        raised = (["global"] if g.exceeded else []) + [f"bank:{l}" for l in isolated]
+        raised = (["global"] if g.exceeded and cfg.fused_alarm else []) + [
+            f"bank:{l}" for l in isolated
+        ]
         alarm = bool(raised)
         if alarm and not isolated:
             for family, results in (("minmax", mm), ("sensitivity", sens)):

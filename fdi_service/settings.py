@@ -32,6 +32,7 @@ class Settings(BaseSettings):
     target: Literal["F", "Z"] = "Z"
     frame: Literal["body", "earth"] = "body"
     lag_depth: int | None = Field(None, ge=0)
+    fused_alarm: bool = False
     queue_size: int = Field(10_000, ge=10)
     log_level: str = "INFO"
 
