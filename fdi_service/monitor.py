@@ -283,13 +283,6 @@ class FleetMonitor:
             self.last_processed = s
         return out
 
-    def flush(self) -> list[Diagnosis]:
-        out: list[Diagnosis] = []
-        for s in sorted(self.pending):
-            out.extend(self._process(s, self.pending.pop(s)))
-            self.last_processed = s
-        return out
-
     # ---------------------------------------------------------------- one step
     def _process(self, k: int, batches: dict[int, EstimateArrays]) -> list[Diagnosis]:
         nl = self.n_filters
