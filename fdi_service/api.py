@@ -48,6 +48,7 @@ class FleetInfo(BaseModel):
     state: str = Field(description="calibrating | monitoring")
     samples_seen: int
     windows: int
+    restarts: int = Field(description="Times the source's step count restarted")
 
 
 class FilterHealth(BaseModel):
@@ -106,6 +107,7 @@ def create_app(bus: ServiceBus, store: ReportStore, *, lifespan: Any = None) -> 
                     state=fm.state,
                     samples_seen=fm.samples_seen,
                     windows=fm.window.index,
+                    restarts=fm.restarts,
                 )
                 for f, fm in sorted(bus.monitor.fleets.items())
             ]

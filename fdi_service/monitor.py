@@ -70,6 +70,8 @@ from .schema import (
 
 log = logging.getLogger(__name__)
 _WLAG = max(WHITENESS_LAGS)
+#: a batch this many steps behind the newest processed step means its source restarted
+RESTART_GAP = 50
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 
@@ -229,6 +231,7 @@ class FleetMonitor:
         self.status: dict[int, FilterStatus] = dict.fromkeys(range(nl), "calibrating")
         self.latest: Diagnosis | None = None
         self.samples_seen = 0
+        self.restarts = 0
 
     # ---------------------------------------------------------------- bookkeeping
     def add_descriptor(self, d: FilterDescriptor) -> None:
@@ -267,6 +270,8 @@ class FleetMonitor:
         """Take one batch; return the diagnoses of the windows it closed (see Monitor.ingest)."""
         if b.filter_id not in self.known:
             raise Rejected("unknown_filter", f"no descriptor of {self.fleet}/{b.filter_id} yet")
+        if b.step + RESTART_GAP < self.last_processed:
+            self._restart(b.step)
         if b.step <= self.last_processed:
             raise Rejected("late_step", f"{self.fleet}/{b.filter_id} step {b.step} came late")
         slot = self.pending.setdefault(b.step, {})
@@ -282,6 +287,24 @@ class FleetMonitor:
             out.extend(self._process(s, self.pending.pop(s)))
             self.last_processed = s
         return out
+
+    def _restart(self, step: int) -> None:
+        """The source restarted its step count (a simulator or fusion centre came back).
+
+        Tracks start anew (their warm-up applies again); the calibration, the window under
+        way and the history are kept.
+        """
+        log.info(
+            "fleet %s: steps restarted at %d after %d; tracks reset",
+            self.fleet,
+            step,
+            self.last_processed,
+        )
+        self.pending.clear()
+        self.last_processed = -1
+        self.last_step[:] = -2
+        self.run[:] = 0
+        self.restarts += 1
 
     # ---------------------------------------------------------------- one step
     def _process(self, k: int, batches: dict[int, EstimateArrays]) -> list[Diagnosis]:

@@ -77,3 +77,17 @@ def test_calibrates_and_tests_out_of_order_batches(small):
     assert after and all(d.isolated[:1] == [1] for d in after)
     assert "bank:1" in after[0].raised_by
     assert after[0].status["1"] == "faulty"
+
+
+def test_restarted_source_resumes(small):
+    fleet, mon = small
+    fm = mon.fleets["default"]
+    for _ in range(200):
+        for e in fleet.step().estimates:
+            mon.ingest(e)
+    restarted = Fleet(FleetConfig(ships=6, path="eight", seed=6))
+    for _ in range(20):
+        for e in restarted.step().estimates:
+            mon.ingest(e)
+    assert fm.restarts == 1
+    assert fm.last_processed >= 20 - 1 - fm.cfg.max_delay_steps
