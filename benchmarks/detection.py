@@ -112,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
     n = sum(o.windows for o in free)
     print(
         f"fleet-fdi detection benchmark: {len(cases)} runs, {wall:.0f} s wall, eight, 8 ships, "
-        "2x2 grid, N = 2000, alpha = 1 % (family-wise over L + 1 detection tests)"
+        f"2x2 grid, reference {cal} steps, N = 2000, alpha = 1 % family-wise"
     )
     print("\nfault-free, per window (target: the family's rate <= alpha = 0.01):")
     print(
