@@ -11,6 +11,7 @@ from fastapi import FastAPI
 
 from .api import create_app
 from .bus import ServiceBus
+from .core.surrogate import channel_indices
 from .monitor import Monitor
 from .settings import Settings
 from .store import ReportStore
@@ -22,6 +23,15 @@ def split_hostport(text: str) -> tuple[str, int]:
     if not host or not port.isdigit():
         raise argparse.ArgumentTypeError(f"--http wants HOST:PORT, got {text!r}")
     return host, int(port)
+
+
+def _channels(text: str) -> tuple[str, ...]:
+    names = tuple(c.strip() for c in text.split(",") if c.strip())
+    try:
+        channel_indices(names)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return names
 
 
 def parser() -> argparse.ArgumentParser:
@@ -63,6 +73,36 @@ def parser() -> argparse.ArgumentParser:
         help="frame of the fused TS-ARMAX model",
     )
     p.add_argument(
+        "--stride",
+        type=int,
+        default=None,
+        help="samples between window ends (a divisor of --window; default: tumbling)",
+    )
+    p.add_argument(
+        "--channels",
+        type=_channels,
+        default=("x", "y", "psi"),
+        help="output channels of the fused test, e.g. x,y (default x,y,psi)",
+    )
+    p.add_argument(
+        "--bank-channels",
+        type=_channels,
+        default=("x", "y", "psi"),
+        help="outputs (surge, sway, yaw as x, y, psi) of the bank tests",
+    )
+    p.add_argument(
+        "--bank-target",
+        choices=["measurement", "output"],
+        default="measurement",
+        help="bank residual target: own next measurement or own next output",
+    )
+    p.add_argument(
+        "--ar-basis",
+        choices=["increments", "levels"],
+        default="increments",
+        help="AR basis of the fused model (levels only with --frame earth)",
+    )
+    p.add_argument(
         "--fused-alarm",
         action="store_true",
         help="let the fused global test raise alarms (off: it is reported only)",
@@ -78,6 +118,10 @@ def settings_from_args(argv: Sequence[str] | None = None) -> Settings:
     if a["zenoh_listen"] is None:
         a["zenoh_listen"] = [DEFAULT_ENDPOINT]
     a["zenoh_connect"] = a["zenoh_connect"] or []
+    if a["ar_basis"] == "levels" and a["frame"] != "earth":
+        parser().error("--ar-basis levels needs --frame earth")
+    if a["stride"] is not None and a["window"] % a["stride"]:
+        parser().error(f"--stride {a['stride']} must divide --window {a['window']}")
     return Settings(http_host=host, http_port=port, **a)
 
 

@@ -106,7 +106,7 @@ def create_app(bus: ServiceBus, store: ReportStore, *, lifespan: Any = None) -> 
                     n_filters=fm.n_filters,
                     state=fm.state,
                     samples_seen=fm.samples_seen,
-                    windows=fm.window.index,
+                    windows=fm.windows_done,
                     restarts=fm.restarts,
                 )
                 for f, fm in sorted(bus.monitor.fleets.items())

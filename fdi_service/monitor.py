@@ -28,7 +28,7 @@ fired (``fused_alarm``), those whose min-max (else sensitivity) test fired.
 from __future__ import annotations
 
 import logging
-from collections import defaultdict
+from collections import defaultdict, deque
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -97,6 +97,9 @@ class MonitorConfig:
     lag_depth : fixed I of Eq. 10.199, or None to choose it from the data.
     max_lag : largest data-chosen I.
     max_delay_steps : how far a step may lag behind the newest before it is processed.
+    stride : samples between the ends of consecutive windows; None = N (tumbling windows),
+        a divisor of N for sliding windows (e.g. N = 2000, stride = 500: a report every 500
+        samples on the last 2000).
     fused_alarm : whether the fused global test joins the alarm family. Off by default: on
         manoeuvring traffic its fault-free rate ran at 6.2 % [2.3, 13.1] (6/96 windows) for a
         nominal 0.2 % (python -m benchmarks.detection, 12 seeds), while the bank's was 0/96;
@@ -118,6 +121,7 @@ class MonitorConfig:
     max_lag: int = 200
     max_delay_steps: int = 3
     fused_alarm: bool = False
+    stride: int | None = None
 
 
 class Rejected(ValueError):
@@ -170,6 +174,11 @@ class _Store:
         return int(sum(a.shape[0] for a in self.parts.get("track", [])))
 
 
+def _total(arrays: list[Array | None]) -> Array | None:
+    present = [a for a in arrays if a is not None]
+    return np.sum(present, axis=0) if present else None
+
+
 @dataclass
 class _Window:
     index: int = 0
@@ -183,6 +192,31 @@ class _Window:
     t_start: float | None = None
     t_end: float = 0.0
     step_end: int = 0
+
+    @classmethod
+    def merged(cls, blocks: list[_Window], index: int) -> _Window:
+        """The sums of consecutive blocks (a sliding window); all sums add."""
+
+        def add(dicts: list[dict[int, Any]]) -> dict[int, Any]:
+            out: dict[int, Any] = {}
+            for d in dicts:
+                for k, v in d.items():
+                    out[k] = v if k not in out else out[k] + v
+            return out
+
+        return cls(
+            index=index,
+            fused_sum=_total([b.fused_sum for b in blocks]),
+            fused_gram=_total([b.fused_gram for b in blocks]),
+            fused_n=sum(b.fused_n for b in blocks),
+            bank_sum=add([b.bank_sum for b in blocks]),
+            bank_gram=add([b.bank_gram for b in blocks]),
+            bank_n=add([b.bank_n for b in blocks]),
+            consistency=add([b.consistency for b in blocks]),
+            t_start=blocks[0].t_start,
+            t_end=blocks[-1].t_end,
+            step_end=blocks[-1].step_end,
+        )
 
 
 class FleetMonitor:
@@ -227,7 +261,12 @@ class FleetMonitor:
         self.bank: dict[int, LocalSurrogate] = {}
         self.bank_cal: dict[int, Calibration] = {}
         self.calibration: CalibrationInfo | None = None
-        self.window = _Window()
+        self.window = _Window()  # the block being filled
+        stride = cfg.stride or cfg.window
+        if stride <= 0 or cfg.window % stride:
+            raise ValueError(f"stride {stride} must divide the window N = {cfg.window}")
+        self.blocks: deque[_Window] = deque(maxlen=cfg.window // stride)
+        self.windows_done = 0
         self.status: dict[int, FilterStatus] = dict.fromkeys(range(nl), "calibrating")
         self.latest: Diagnosis | None = None
         self.samples_seen = 0
@@ -450,9 +489,15 @@ class FleetMonitor:
                 win.bank_sum[l] = hb + win.bank_sum[l] if l in win.bank_sum else hb
                 win.bank_gram[l] = gb + win.bank_gram[l] if l in win.bank_gram else gb
                 win.bank_n[l] = win.bank_n.get(l, 0) + ph.shape[0]
-        if win.fused_n >= cfg.window:
-            return [self._close_window()]
-        return []
+        if win.fused_n < (cfg.stride or cfg.window):
+            return []
+        self.blocks.append(win)
+        self.window = _Window()
+        if len(self.blocks) < (self.blocks.maxlen or 1):
+            return []
+        merged = _Window.merged(list(self.blocks), self.windows_done)
+        self.windows_done += 1
+        return [self._close_window(merged)]
 
     # ---------------------------------------------------------------- calibration
     def _calibrate(self) -> None:
@@ -515,8 +560,8 @@ class FleetMonitor:
         )
 
     # ---------------------------------------------------------------- a window's tests
-    def _close_window(self) -> Diagnosis:
-        cfg, win = self.cfg, self.window
+    def _close_window(self, win: _Window) -> Diagnosis:
+        cfg = self.cfg
         assert self.fused_cal is not None and self.fused is not None
         assert win.fused_sum is not None and win.fused_gram is not None
         nl = self.n_filters
@@ -585,7 +630,6 @@ class FleetMonitor:
             summary=summary,
         )
         self.latest = d
-        self.window = _Window(index=win.index + 1)
         return d
 
     def _consistency(self, win: _Window) -> list[ConsistencyReport]:

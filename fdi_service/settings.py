@@ -26,6 +26,11 @@ class Settings(BaseSettings):
     db: Path = Path("data/fdi.sqlite")
     alpha: float = Field(0.01, gt=0, lt=0.5)
     window: int = Field(2000, ge=50)
+    stride: int | None = Field(None, ge=1, description="None = tumbling windows")
+    channels: tuple[str, ...] = ("x", "y", "psi")
+    bank_channels: tuple[str, ...] = ("x", "y", "psi")
+    bank_target: Literal["output", "measurement"] = "measurement"
+    ar_basis: Literal["increments", "levels"] = "increments"
     calibration_steps: int = Field(1500, ge=50)
     calibration_start: int | None = Field(None, ge=0)
     warmup: int = Field(300, ge=0)

@@ -91,3 +91,25 @@ def test_restarted_source_resumes(small):
             mon.ingest(e)
     assert fm.restarts == 1
     assert fm.last_processed >= 20 - 1 - fm.cfg.max_delay_steps
+
+
+def test_sliding_windows_agree_with_tumbling_ones():
+    """A sliding window that coincides with a tumbling one gives the same statistics."""
+    out = {}
+    for stride in (None, 300):
+        fleet = Fleet(FleetConfig(ships=6, path="eight", seed=5))
+        mon = Monitor(MonitorConfig(window=1200, calibration_steps=800, warmup=300, stride=stride))
+        for d in fleet.descriptors():
+            mon.add_descriptor(d)
+        out[stride] = _run(fleet, mon, 1700)
+    tumbling, sliding = out[None], out[300]
+    assert len(tumbling) == 3 and len(sliding) == 9
+    assert [d.window_end for d in sliding] == list(range(1299, 1700, 50))
+    for t, s in zip(tumbling, sliding[::4], strict=True):
+        assert (s.window_start, s.window_end, s.n_samples) == (t.window_start, t.window_end, 1200)
+        assert s.global_.statistic == pytest.approx(t.global_.statistic, rel=1e-6)
+        assert [b.statistic for b in s.bank] == pytest.approx(
+            [b.statistic for b in t.bank], rel=1e-6
+        )
+    with pytest.raises(ValueError, match="divide"):
+        Monitor(MonitorConfig(window=1200, stride=500)).add_descriptor(fleet.descriptors()[0])
