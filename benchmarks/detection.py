@@ -53,9 +53,10 @@ def run(case: Case) -> Outcome:
     rng = np.random.default_rng(10_000 + case.seed)
     faulty = int(rng.integers(0, 4))
     if case.param is not None:
-        fleet.inject(
-            FaultCommand(filter_id=faulty, param=case.param, change=case.delta, at=case.onset)
-        )  # type: ignore[arg-type]
+        cmd = FaultCommand.model_validate(
+            {"filter_id": faulty, "param": case.param, "change": case.delta, "at": case.onset}
+        )
+        fleet.inject(cmd)
     mon = Monitor(MonitorConfig(calibration_steps=case.calibration_steps))
     for d in fleet.descriptors():
         mon.add_descriptor(d)

@@ -30,7 +30,7 @@ from __future__ import annotations
 import logging
 from collections import defaultdict, deque
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 
 import numpy as np
 import numpy.typing as npt
@@ -69,6 +69,7 @@ from .schema import (
 )
 
 log = logging.getLogger(__name__)
+_G = TypeVar("_G", bound=np.generic)
 _WLAG = max(WHITENESS_LAGS)
 #: a batch this many steps behind the newest processed step means its source restarted
 RESTART_GAP = 50
@@ -292,16 +293,16 @@ class FleetMonitor:
         ids = np.concatenate([self.ship_ids, new])
         order = np.argsort(ids, kind="stable")
 
-        def grow(a: npt.NDArray[np.generic], fill: float) -> npt.NDArray[np.generic]:
+        def grow(a: npt.NDArray[_G], fill: float) -> npt.NDArray[_G]:
             extra = np.full((a.shape[0], new.size, *a.shape[2:]), fill, a.dtype)
             return np.concatenate([a, extra], axis=1)[:, order]
 
-        self.hy = grow(self.hy, 0.0)  # type: ignore[assignment]
-        self.he = grow(self.he, 0.0)  # type: ignore[assignment]
-        self.hu = grow(self.hu, 0.0)  # type: ignore[assignment]
-        self.hw = grow(self.hw, 0.0)  # type: ignore[assignment]
-        self.last_step = grow(self.last_step, -2)  # type: ignore[assignment]
-        self.run = grow(self.run, 0)  # type: ignore[assignment]
+        self.hy = grow(self.hy, 0.0)
+        self.he = grow(self.he, 0.0)
+        self.hu = grow(self.hu, 0.0)
+        self.hw = grow(self.hw, 0.0)
+        self.last_step = grow(self.last_step, -2)
+        self.run = grow(self.run, 0)
         self.ship_ids = ids[order]
 
     # ---------------------------------------------------------------- ingest
