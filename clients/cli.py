@@ -63,6 +63,11 @@ def parser() -> argparse.ArgumentParser:
     d.add_argument("--fault-param", choices=PHYSICAL_PARAMETERS, default="d11")
     d.add_argument("--fault-change", default="1%")
     d.add_argument("--speed", type=float, default=0.0, help="simulator real-time factor")
+    d.add_argument(
+        "--no-physical",
+        action="store_true",
+        help="do not run the physical-parameter test in the service",
+    )
     d.add_argument("--deadline", type=float, default=170.0, help="give up after [s] wall time")
     d.add_argument(
         "--exit-after-diagnosis",
@@ -94,6 +99,11 @@ def print_diagnosis(d: Diagnosis) -> None:
         f"p={g.p_value:.3g})"
     )
     print(f"  {d.summary}")
+    for p in sorted((p for p in d.physical if p.exceeded), key=lambda p: -p.statistic)[:5]:
+        print(
+            f"  physical: filter {p.filter_id} {p.param} {100 * p.delta:+.2f} % "
+            f"(±{100 * p.delta_ci:.2f} %), t = {p.statistic:.1f} > {p.threshold:.1f}"
+        )
     print(f"  {'filter':>6} {'status':>11} {'bank':>16} {'sensitivity':>16} {'min-max':>16}")
     for l_str, status in d.status.items():
         l = int(l_str)
@@ -219,6 +229,8 @@ def cmd_demo(a: argparse.Namespace) -> int:
         "--zenoh-listen",
         endpoint,
     ]
+    if not a.no_physical:
+        svc_cmd.append("--physical")
     sim_cmd = [
         sys.executable,
         "-m",

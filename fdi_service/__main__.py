@@ -103,6 +103,11 @@ def parser() -> argparse.ArgumentParser:
         help="AR basis of the fused model (levels only with --frame earth)",
     )
     p.add_argument(
+        "--physical",
+        action="store_true",
+        help="run the physical-parameter test (twins of every filter; reported, not alarmed)",
+    )
+    p.add_argument(
         "--fused-alarm",
         action="store_true",
         help="let the fused global test raise alarms (off: it is reported only)",

@@ -65,8 +65,10 @@ from .schema import (
     FilterDescriptor,
     FilterStatus,
     FilterTestResult,
+    PhysicalTestResult,
     TestResult,
 )
+from .twins import TwinBank, score
 
 log = logging.getLogger(__name__)
 _G = TypeVar("_G", bound=np.generic)
@@ -101,6 +103,8 @@ class MonitorConfig:
     stride : samples between the ends of consecutive windows; None = N (tumbling windows),
         a divisor of N for sliding windows (e.g. N = 2000, stride = 500: a report every 500
         samples on the last 2000).
+    physical : run the physical-parameter test (fdi_service.twins): per filter and parameter a
+        1-dof test and the estimated relative change; reported, not in the alarm family.
     fused_alarm : whether the fused global test joins the alarm family. Off by default: on
         manoeuvring traffic its fault-free rate ran at 6.2 % [2.3, 13.1] (6/96 windows) for a
         nominal 0.2 % (python -m benchmarks.detection, 12 seeds), while the bank's was 0/96;
@@ -123,6 +127,7 @@ class MonitorConfig:
     max_delay_steps: int = 3
     fused_alarm: bool = False
     stride: int | None = None
+    physical: bool = False
 
 
 class Rejected(ValueError):
@@ -190,6 +195,9 @@ class _Window:
     bank_gram: dict[int, Array] = field(default_factory=dict)
     bank_n: dict[int, int] = field(default_factory=dict)
     consistency: dict[int, ConsistencySums] = field(default_factory=dict)
+    phys_sum: dict[int, Array] = field(default_factory=dict)
+    phys_gram: dict[int, Array] = field(default_factory=dict)
+    phys_n: dict[int, int] = field(default_factory=dict)
     t_start: float | None = None
     t_end: float = 0.0
     step_end: int = 0
@@ -214,6 +222,9 @@ class _Window:
             bank_gram=add([b.bank_gram for b in blocks]),
             bank_n=add([b.bank_n for b in blocks]),
             consistency=add([b.consistency for b in blocks]),
+            phys_sum=add([b.phys_sum for b in blocks]),
+            phys_gram=add([b.phys_gram for b in blocks]),
+            phys_n=add([b.phys_n for b in blocks]),
             t_start=blocks[0].t_start,
             t_end=blocks[-1].t_end,
             step_end=blocks[-1].step_end,
@@ -230,6 +241,7 @@ class FleetMonitor:
         self.centres = np.zeros((self.n_filters, 2))
         self.spread = float(descriptors[0].cell_spread)
         self.known: set[int] = set()
+        self.descriptors: dict[int, FilterDescriptor] = {}
         for d in descriptors:
             self.add_descriptor(d)
         self.ch = channel_indices(cfg.channels)
@@ -257,6 +269,9 @@ class FleetMonitor:
         self.ref_fused = _Store()
         self.ref_bank = {l: _Store() for l in range(nl)}
         self.ref_consistency: dict[int, ConsistencySums] = {}
+        self.twins: dict[int, TwinBank] = {}
+        self.ref_phys = {l: _Store() for l in range(nl)}
+        self.phys_cal: dict[int, Calibration] = {}
         self.fused: FusedSurrogate | None = None
         self.fused_cal: Calibration | None = None
         self.bank: dict[int, LocalSurrogate] = {}
@@ -279,6 +294,7 @@ class FleetMonitor:
             raise ValueError(f"descriptor of filter {d.filter_id} disagrees with the grid")
         self.centres[d.filter_id] = d.cell_centre
         self.known.add(d.filter_id)
+        self.descriptors[d.filter_id] = d
 
     def _slots(self, ids: IntArray) -> npt.NDArray[np.intp]:
         pos = np.searchsorted(self.ship_ids, ids)
@@ -355,12 +371,17 @@ class FleetMonitor:
         ns = self.ship_ids.size
         valid = np.zeros((nl, ns), bool)
         z_cur = np.zeros((nl, ns, 3))
+        phys: dict[int, tuple[Array, Array, IntArray]] = {}
         t = None
         for l, b in batches.items():
             t = b.time
             if b.ship_ids.size == 0:
                 continue
             idx = self._slots(b.ship_ids)
+            if self.cfg.physical:
+                phys_rows = self._twin_step(l, b, idx, ns)
+                if phys_rows is not None:
+                    phys[l] = phys_rows
             contig = self.last_step[l, idx] == k - 1
             self.run[l, idx] = np.where(contig, self.run[l, idx] + 1, 1)
             self.last_step[l, idx] = k
@@ -378,10 +399,31 @@ class FleetMonitor:
             z_cur[l, idx] = y + b.innovation
             valid[l, idx] = (self.run[l, idx] > HISTORY) & (b.track_age >= self.cfg.warmup)
         if valid.any() and t is not None:
-            return self._samples(k, float(t), valid, z_cur)
+            return self._samples(k, float(t), valid, z_cur, phys)
         return []
 
-    def _samples(self, k: int, t: float, valid: npt.NDArray[np.bool_], z: Array) -> list[Diagnosis]:
+    def _twin_step(
+        self, l: int, b: EstimateArrays, idx: npt.NDArray[np.intp], n_slots: int
+    ) -> tuple[Array, Array, IntArray] | None:
+        """Step filter l's twins; the score rows (H, sum G^T S^-1 G, ship slots) or None."""
+        twins = self.twins.get(l)
+        if twins is None:
+            twins = self.twins[l] = TwinBank(self.descriptors[l])
+        ok, g, age = twins.step(idx, b.z, b.u, n_slots)
+        ok &= (age >= self.cfg.warmup) & (b.track_age >= self.cfg.warmup)
+        if not ok.any():
+            return None
+        h, gram = score(g[ok], b.innovation[ok], b.innovation_cov[ok])
+        return h, gram, idx[ok].astype(np.int64)
+
+    def _samples(
+        self,
+        k: int,
+        t: float,
+        valid: npt.NDArray[np.bool_],
+        z: Array,
+        phys: dict[int, tuple[Array, Array, IntArray]],
+    ) -> list[Diagnosis]:
         cfg = self.cfg
         ships = np.nonzero(valid.any(axis=0))[0]
         v = valid[:, ships]  # (L, m)
@@ -465,6 +507,10 @@ class FleetMonitor:
                 self.ref_bank[l].add(
                     phi=ph, base=ba, target=tg, track=tr, step=np.full(tr.size, k, np.int64)
                 )
+            for l, (h, gram, slots) in phys.items():
+                self.ref_phys[l].add(
+                    h=h, gram=gram[None], track=slots, step=np.full(slots.size, k, np.int64)
+                )
             assert self.ref_first is not None
             if k - self.ref_first + 1 >= cfg.calibration_steps:
                 self.ref_steps = (self.ref_first, k)
@@ -490,6 +536,12 @@ class FleetMonitor:
                 win.bank_sum[l] = hb + win.bank_sum[l] if l in win.bank_sum else hb
                 win.bank_gram[l] = gb + win.bank_gram[l] if l in win.bank_gram else gb
                 win.bank_n[l] = win.bank_n.get(l, 0) + ph.shape[0]
+        for l, (h, gram, _slots) in phys.items():
+            if l in self.phys_cal:
+                hs = h.sum(axis=0)
+                win.phys_sum[l] = hs + win.phys_sum[l] if l in win.phys_sum else hs
+                win.phys_gram[l] = gram + win.phys_gram[l] if l in win.phys_gram else gram
+                win.phys_n[l] = win.phys_n.get(l, 0) + h.shape[0]
         if win.fused_n < (cfg.stride or cfg.window):
             return []
         self.blocks.append(win)
@@ -547,8 +599,25 @@ class FleetMonitor:
             channels=list(cfg.channels),
             ar_basis=cfg.ar_basis,
         )
+        for l, st in self.ref_phys.items():
+            if st.n == 0:
+                continue
+            try:
+                self.phys_cal[l] = calibrate(
+                    st.get("h"),
+                    st.get("gram").sum(axis=0),
+                    st.get("track"),
+                    st.get("step"),
+                    lag_depth=cfg.lag_depth,
+                    max_lag=cfg.max_lag,
+                )
+            except CalibrationError as exc:
+                log.warning(
+                    "fleet %s filter %d: physical test not calibrated: %s", self.fleet, l, exc
+                )
         self.ref_fused = _Store()
         self.ref_bank = {l: _Store() for l in range(self.n_filters)}
+        self.ref_phys = {l: _Store() for l in range(self.n_filters)}
         self.state = "monitoring"
         self.status = dict.fromkeys(range(self.n_filters), "healthy")
         log.info(
@@ -611,6 +680,15 @@ class FleetMonitor:
             )
         else:
             summary = "fault detected by the fused global test; no filter isolated"
+        physical = self._physical(win)
+        for l in isolated:
+            fired = [p for p in physical if p.filter_id == l and p.exceeded]
+            if fired:
+                best = max(fired, key=lambda p: p.statistic)
+                summary += (
+                    f"; filter {l}: {best.param} off by {100 * best.delta:+.2f} % "
+                    f"(±{100 * best.delta_ci:.2f} %)"
+                )
         d = Diagnosis(
             fleet=self.fleet,
             window_index=win.index,
@@ -627,11 +705,37 @@ class FleetMonitor:
             sensitivity=sens,
             minmax=mm,
             consistency=self._consistency(win),
+            physical=physical,
             status={str(k): v for k, v in self.status.items()},
             summary=summary,
         )
         self.latest = d
         return d
+
+    def _physical(self, win: _Window) -> list[PhysicalTestResult]:
+        out = []
+        for l in sorted(win.phys_n):
+            cal, n = self.phys_cal[l], win.phys_n[l]
+            x, tests = LocalTests.for_window(cal, win.phys_sum[l], win.phys_gram[l], n)
+            m_w = win.phys_gram[l] / n
+            delta = np.linalg.solve(m_w, x) / np.sqrt(n)
+            m_inv = np.linalg.inv(m_w)
+            ci = 1.96 * np.sqrt(np.diag(m_inv @ tests.v @ m_inv) / n)
+            alpha = self.cfg.alpha / (self.n_filters * cal.p)
+            for j, name in enumerate(self.twins[l].params):
+                r = tests.sensitivity_test(x, [j], alpha)
+                out.append(
+                    PhysicalTestResult.model_validate(
+                        {
+                            **_fields(r),
+                            "filter_id": l,
+                            "param": name,
+                            "delta": float(delta[j]),
+                            "delta_ci": float(ci[j]),
+                        }
+                    )
+                )
+        return out
 
     def _consistency(self, win: _Window) -> list[ConsistencyReport]:
         out = []

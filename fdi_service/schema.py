@@ -390,6 +390,14 @@ class FilterTestResult(TestResult):
     filter_id: int
 
 
+class PhysicalTestResult(FilterTestResult):
+    """1-dof local test of one physical parameter of one filter, with the estimated change."""
+
+    param: str
+    delta: float = Field(description="Estimated relative change of the parameter [-]")
+    delta_ci: float = Field(description="Half-width of its 95 % interval [-]")
+
+
 class ConsistencyReport(BaseModel):
     """Classical consistency tests of one local filter over a window (Section 10.5.4)."""
 
@@ -448,6 +456,9 @@ class Diagnosis(BaseModel):
     )
     sensitivity: list[FilterTestResult]
     minmax: list[FilterTestResult]
+    physical: list[PhysicalTestResult] = Field(
+        default_factory=list, description="Physical-parameter tests (with --physical)"
+    )
     consistency: list[ConsistencyReport] = Field(
         default_factory=list, description="NIS, whiteness, NME and MSE per filter (baselines)"
     )

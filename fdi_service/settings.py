@@ -38,6 +38,7 @@ class Settings(BaseSettings):
     frame: Literal["body", "earth"] = "body"
     lag_depth: int | None = Field(None, ge=0)
     fused_alarm: bool = False
+    physical: bool = False
     queue_size: int = Field(10_000, ge=10)
     log_level: str = "INFO"
 

@@ -113,3 +113,23 @@ def test_sliding_windows_agree_with_tumbling_ones():
         )
     with pytest.raises(ValueError, match="divide"):
         Monitor(MonitorConfig(window=1200, stride=500)).add_descriptor(fleet.descriptors()[0])
+
+
+def test_physical_parameter_test_names_the_parameter():
+    """Twins of each filter: the d11 test of the faulty filter fires and estimates ~ +2 %."""
+    fleet = Fleet(FleetConfig(ships=6, path="eight", seed=5))
+    fleet.inject(FaultCommand(filter_id=1, param="d11", change=0.02, at=1500))
+    mon = Monitor(MonitorConfig(window=1200, calibration_steps=800, warmup=300, physical=True))
+    for d in fleet.descriptors():
+        mon.add_descriptor(d)
+    diags = _run(fleet, mon, 2700)
+    after = [d for d in diags if d.window_start >= 1500]
+    assert len(after) == 6 and all(len(d.physical) == 4 * 9 for d in diags)
+    for d in after:
+        d11 = next(p for p in d.physical if p.filter_id == 1 and p.param == "d11")
+        assert d11.exceeded
+        assert abs(d11.delta - 0.02) < max(2 * d11.delta_ci, 0.005)
+        assert max((p for p in d.physical if p.filter_id == 1), key=lambda p: p.statistic) == d11
+        assert "filter 1: d11 off by +" in d.summary
+    others = [p for d in diags for p in d.physical if p.filter_id != 1]
+    assert sum(p.exceeded for p in others) <= 1  # 27 tests x 9 windows at alpha / 36 each

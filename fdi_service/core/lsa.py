@@ -285,6 +285,7 @@ class LocalTests:
 
     def __init__(self, v: Array, m: Array) -> None:
         self.p = int(v.shape[0])
+        self.v = v
         self._chol = np.linalg.cholesky(v)
         self._mt = self._whiten(m)
         self._q_all = self._basis(self._mt)

@@ -88,6 +88,18 @@ class GridKalmanFilters:
         self._p0[3:5, 3:5] = np.eye(2) * p0_velocity
         self._p0[5, 5] = p0_velocity * 1e-4
 
+    def resize(self, n_ships: int) -> None:
+        """Room for ``n_ships`` ships (existing tracks keep their slots)."""
+        extra = n_ships - self.n_ships
+        if extra <= 0:
+            return
+        nl = self.n_filters
+        self.x = np.concatenate([self.x, np.zeros((nl, extra, 6))], axis=1)
+        self.p = np.concatenate([self.p, np.zeros((nl, extra, 6, 6))], axis=1)
+        self.tracked = np.concatenate([self.tracked, np.zeros((nl, extra), bool)], axis=1)
+        self.age = np.concatenate([self.age, np.zeros((nl, extra), np.int64)], axis=1)
+        self.n_ships = n_ships
+
     def set_parameters(self, l: int, params: ShipParameters) -> None:
         """Replace filter ``l``'s model (fault injection or repair)."""
         self.m_inv[l] = np.linalg.inv(params.mass_matrix())
