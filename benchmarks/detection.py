@@ -22,7 +22,7 @@ import numpy as np
 from scipy import stats
 
 from fdi_service.monitor import Monitor, MonitorConfig
-from fdi_service.schema import FaultCommand
+from fdi_service.schema import Diagnosis, FaultCommand
 from vessel_sim.fleet import Fleet, FleetConfig
 
 
@@ -35,6 +35,7 @@ class Case:
     steps: int
     calibration_steps: int = 1500
     onset: float = 2000.0  # [s]
+    physical: bool = False
 
 
 @dataclass(frozen=True)
@@ -46,6 +47,8 @@ class Outcome:
     any_alarms: int
     detected: int  # faulty runs: windows with an alarm
     isolated: int  # faulty runs: windows with the faulty filter ranked first
+    phys_alarms: int = 0  # windows where any physical-parameter test fired
+    phys_named: int = 0  # faulty runs: windows where the top physical test is (filter, param)
 
 
 def run(case: Case) -> Outcome:
@@ -57,7 +60,7 @@ def run(case: Case) -> Outcome:
             {"filter_id": faulty, "param": case.param, "change": case.delta, "at": case.onset}
         )
         fleet.inject(cmd)
-    mon = Monitor(MonitorConfig(calibration_steps=case.calibration_steps))
+    mon = Monitor(MonitorConfig(calibration_steps=case.calibration_steps, physical=case.physical))
     for d in fleet.descriptors():
         mon.add_descriptor(d)
     diags = []
@@ -74,7 +77,17 @@ def run(case: Case) -> Outcome:
         any_alarms=sum(d.alarm for d in diags),
         detected=sum(d.alarm for d in diags),
         isolated=sum(d.isolated[:1] == [faulty] for d in diags),
+        phys_alarms=sum(any(p.exceeded for p in d.physical) for d in diags),
+        phys_named=sum(_named(d, faulty, case.param) for d in diags),
     )
+
+
+def _named(d: Diagnosis, faulty: int, param: str | None) -> bool:
+    fired = [p for p in d.physical if p.exceeded]
+    if not fired or param is None:
+        return False
+    top = max(fired, key=lambda p: p.statistic)
+    return (top.filter_id, top.param) == (faulty, param)
 
 
 def _ci(k: int, n: int) -> str:
@@ -89,6 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--calibration-steps", type=int, default=1500, help="reference length")
     p.add_argument("--fault-free-only", action="store_true")
+    p.add_argument("--physical", action="store_true", help="also the physical-parameter test")
     a = p.parse_args(argv)
     seeds = a.seeds or (3 if a.quick else 12)
     params = (
@@ -101,9 +115,12 @@ def main(argv: list[str] | None = None) -> int:
     cal = a.calibration_steps
     steps = 2300 + cal  # warm-up 300, reference, then 8 windows of 250 steps
     onset = 500.0 + cal
-    cases = [Case(s, "eight", None, 0.0, steps, cal, onset) for s in range(seeds)]
+    ph = a.physical
+    cases = [Case(s, "eight", None, 0.0, steps, cal, onset, ph) for s in range(seeds)]
     cases += [
-        Case(100 + s, "eight", p_, d, steps, cal, onset) for p_, d in params for s in range(seeds)
+        Case(100 + s, "eight", p_, d, steps, cal, onset, ph)
+        for p_, d in params
+        for s in range(seeds)
     ]
     t0 = time.perf_counter()
     with ProcessPoolExecutor(a.workers) as ex:
@@ -120,6 +137,9 @@ def main(argv: list[str] | None = None) -> int:
         f"  fused global at alpha/4 (reported only): {_ci(sum(o.global_alarms for o in free), n)}"
     )
     print(f"  any bank test, 4 at alpha/4 (the alarm): {_ci(sum(o.any_alarms for o in free), n)}")
+    if ph:
+        k = sum(o.phys_alarms for o in free)
+        print(f"  any physical-parameter test, 36 at alpha/36 (reported only): {_ci(k, n)}")
     print("\nfaulty, per window after the onset (faulty filter drawn at random):")
     print(f"  {'param':>5} {'delta':>6}  {'detected':>28}  {'isolated (ranked first)':>28}")
     for p_, d in params:
@@ -129,6 +149,9 @@ def main(argv: list[str] | None = None) -> int:
             f"  {p_:>5} {d * 100:5.2f}%  {_ci(sum(o.detected for o in rows), m):>28}  "
             f"{_ci(sum(o.isolated for o in rows), m):>28}"
         )
+        if ph:
+            k = sum(o.phys_named for o in rows)
+            print(f"  {'':>14}physical test names the (filter, parameter): {_ci(k, m)}")
     if a.quick:
         fa = sum(o.any_alarms for o in free) / max(n, 1)
         d11 = [o for o in out if o.case.param == "d11"]
