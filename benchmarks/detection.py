@@ -13,6 +13,12 @@ and the isolation success (the faulty filter ranked first) over the windows afte
 
 from __future__ import annotations
 
+import os
+
+# Small stacked matrices: BLAS threads only contend on a 2-core machine (STYLE: 3-30x slower).
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
 import argparse
 import time
 from concurrent.futures import ProcessPoolExecutor

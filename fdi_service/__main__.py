@@ -2,6 +2,12 @@
 
 from __future__ import annotations
 
+import os
+
+# Small stacked matrices: BLAS threads only contend on a 2-core machine (STYLE: 3-30x slower).
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
 import argparse
 import contextlib
 import logging
