@@ -428,12 +428,6 @@ class FleetMonitor:
         ships = np.nonzero(valid.any(axis=0))[0]
         v = valid[:, ships]  # (L, m)
         hy, he, hu = self.hy[:, ships], self.he[:, ships], self.hu[:, ships]  # (L, m, 5, 3)
-        phi_all, base_all = regressors(
-            hy[:, :, :HISTORY, :],
-            hu[:, :, HISTORY - 1, :],
-            he[:, :, HISTORY - 1, :],
-            cfg.ar_basis,
-        )
         y_now = hy[:, :, HISTORY, :]
         phi_b, tgt_b = body_regressors(
             hy, he, hu, None if cfg.bank_target == "output" else z[:, ships]
@@ -493,6 +487,13 @@ class FleetMonitor:
                 "increments",
             )
             tgt_src = rotate_to_body(psi_c[None, :], tgt_src - ref[:, :, 0])
+        else:
+            phi_all, base_all = regressors(
+                hy[:, :, :HISTORY, :],
+                hu[:, :, HISTORY - 1, :],
+                he[:, :, HISTORY - 1, :],
+                cfg.ar_basis,
+            )
         phi_f = np.transpose(phi_all, (1, 0, 2, 3))[:, :, ch] * mask[:, :, None, None]
         base_f = np.transpose(base_all, (1, 0, 2))[:, :, ch] * mask[:, :, None]
         target_f = np.einsum("ml,mlc->mc", w, np.transpose(tgt_src, (1, 0, 2))[:, :, ch])

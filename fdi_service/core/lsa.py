@@ -137,14 +137,8 @@ def choose_lag_depth(
     )
 
 
-def lagged_covariance(
-    h: Array, track: IntArray, step: IntArray, lag_depth: int, *, bartlett: bool = False
-) -> Array:
-    """S of Eq. 10.199 (corrected, module docstring) from centred H, lags within tracks.
-
-    With ``bartlett`` the lag-m term is weighted by 1 - m / (I + 1) (Newey-West), which keeps
-    S positive semi-definite.
-    """
+def lagged_covariance(h: Array, track: IntArray, step: IntArray, lag_depth: int) -> Array:
+    """S of Eq. 10.199 (corrected, module docstring) from centred H, lags within tracks."""
     h, track, step = _sort(h, track, step)
     s = h.T @ h / h.shape[0]
     for m in range(1, lag_depth + 1):
@@ -152,7 +146,7 @@ def lagged_covariance(
         if a.size == 0:
             continue
         g = h[a].T @ h[b] / a.size
-        s += (1.0 - m / (lag_depth + 1) if bartlett else 1.0) * (g + g.T)
+        s += g + g.T
     return s
 
 
