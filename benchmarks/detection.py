@@ -1,14 +1,29 @@
-"""Seeded Monte Carlo of the service's tests through the same core and monitor code.
+"""Seeded Monte Carlo of the method through the service's own monitor and core code.
 
-For each seed, a fleet (8 ships, 2x2 grid, independent sensors, Ts = 1 s) runs in process
-through :class:`fdi_service.monitor.Monitor` with the service's defaults (reference 300-1799,
-N = 2000, alpha = 1 %): fault-free, and with one parameter of a random filter changed by
-delta from 200 s after the reference ends. Printed: the per-window false-alarm rate of every
-detection test with a binomial 95 % interval, and per (parameter, delta) the detection rate
-and the isolation success (the faulty filter ranked first) over the windows after the onset.
+One *realisation* is a fleet (supply vessel, Ts = 1 s, 8 ships, 2x2 grid) on a circle or a
+figure-eight, with independent or shared sensors, monitored from its first step by two
+:class:`fdi_service.monitor.FleetMonitor` instances with the service's defaults (warm-up 300
+steps, a reference of 1500 steps, alpha = 1 %): one with residual target Z, the
+own-measurement bank and the physical-parameter test, one with target F and the own-output
+bank. When both are calibrated, a filter is drawn at random and *forked*
+(:meth:`vessel_sim.filters.kalman.GridKalmanFilters.fork`): one copy per fault variant
+(parameter m11, d11, d22 or d33 off by delta), run on that filter's own measurements.
+Every variant's primary residuals go through the monitor's calibrated models and its
+decision code (:meth:`FleetMonitor.diagnose`), with the other filters' sums shared.
+So each realisation gives, per window, one fault-free run and one faulty run per
+(parameter, delta) on common random numbers; windows are tumbling groups of four blocks of
+500 samples (N = 2000) and the first block of each group (N = 500).
 
-    python -m benchmarks.detection --quick   # CI: d11 and d33 at 1 %, a few seeds
-    python -m benchmarks.detection           # more seeds, parameters and deltas
+For every faulty window it also computes the detectability bound of DESIGN §3:
+lambda = sum_k de_k^T S_k^-1 de_k, de = the faulty variant's innovations minus the nominal
+filter's on the same data, and P1 = P(chi2_1(lambda) > chi2_1,1-alpha/L).
+
+    python -m benchmarks.detection --quick   # CI (< 2 min): calibration, d11 and d33 at 1 %
+    python -m benchmarks.detection           # the full study (about 25 min on 2 cores)
+
+Runs are windows: the windows of one realisation share its reference (their test
+statistics are correlated through it), so the binomial intervals printed are a little too
+narrow; the number of realisations is printed with them.
 """
 
 from __future__ import annotations
@@ -20,155 +35,647 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 import argparse
+import json
 import time
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
 
 import numpy as np
+import numpy.typing as npt
 from scipy import stats
 
-from fdi_service.monitor import Monitor, MonitorConfig
-from fdi_service.schema import Diagnosis, FaultCommand
+from fdi_service.core.consistency import WHITENESS_LAGS, ConsistencySums
+from fdi_service.core.surrogate import HISTORY, body_regressors, fused_rows
+from fdi_service.monitor import FleetMonitor, MonitorConfig, TrackRings, WindowSums
+from fdi_service.schema import PHYSICAL_PARAMETERS, Diagnosis
 from vessel_sim.fleet import Fleet, FleetConfig
 
+Array = npt.NDArray[np.float64]
+PARAMS = ("m11", "d11", "d22", "d33")
+DELTAS = (0.001, 0.002, 0.003, 0.005, 0.0075, 0.01)
+L = 4
+_WLAG = max(WHITENESS_LAGS)
+#: the chapter's Table 10.5: global chi2 statistic (p = 40, threshold 40) per delta [%]
+CHAPTER_TABLE_10_5 = {0.2: 44.45, 0.3: 101.21, 0.5: 187.87, 0.75: 365.88}
+
 
 @dataclass(frozen=True)
-class Case:
-    seed: int
+class Job:
     path: str
+    shared: bool
+    seed: int
+    variants: tuple[tuple[str, float], ...]
+    blocks: int  # tumbling blocks of 500 samples after the reference
+    faulty: int  # the filter whose variants run (balanced over realisations)
+    every_block: bool = False  # N = 500 on every block, not only the first of each group
+    physical: bool = True
+
+
+@dataclass
+class Record:
+    """Log p-values and statistics of one window of one run (fault-free or one variant)."""
+
+    path: str
+    shared: bool
+    seed: int
+    n_window: int
+    faulty: int
     param: str | None
     delta: float
-    steps: int
-    calibration_steps: int = 1500
-    onset: float = 2000.0  # [s]
-    physical: bool = False
+    lam: float  # detectability bound's lambda (0 for fault-free)
+    fused: dict[str, dict[str, list[float]]] = field(default_factory=dict)
+    bank: dict[str, list[float]] = field(default_factory=dict)
+    bank_stat: dict[str, list[float]] = field(default_factory=dict)
+    phys: list[list[float]] = field(default_factory=list)  # (L, P) log p
+    phys_stat: list[list[float]] = field(default_factory=list)
+    phys_delta: list[list[float]] = field(default_factory=list)
+    nis: list[float] = field(default_factory=list)  # log p
+    mse: list[float] = field(default_factory=list)  # log p of the one-sided MSE test
+    alarm: bool = False  # the product's decision at alpha = 1 %
+    isolated: int = -1
 
 
-@dataclass(frozen=True)
-class Outcome:
-    case: Case
-    faulty: int
-    windows: int  # windows entirely after the onset (or all, fault-free)
-    global_alarms: int
-    any_alarms: int
-    detected: int  # faulty runs: windows with an alarm
-    isolated: int  # faulty runs: windows with the faulty filter ranked first
-    phys_alarms: int = 0  # windows where any physical-parameter test fired
-    phys_named: int = 0  # faulty runs: windows where the top physical test is (filter, param)
+def _logp(stat: npt.ArrayLike, dof: npt.ArrayLike) -> list[float]:
+    return [float(v) for v in np.atleast_1d(stats.chi2.logsf(stat, dof))]
 
 
-def run(case: Case) -> Outcome:
-    fleet = Fleet(FleetConfig(ships=8, path=case.path, seed=case.seed))
-    rng = np.random.default_rng(10_000 + case.seed)
-    faulty = int(rng.integers(0, 4))
-    if case.param is not None:
-        cmd = FaultCommand.model_validate(
-            {"filter_id": faulty, "param": case.param, "change": case.delta, "at": case.onset}
-        )
-        fleet.inject(cmd)
-    mon = Monitor(MonitorConfig(calibration_steps=case.calibration_steps, physical=case.physical))
-    for d in fleet.descriptors():
-        mon.add_descriptor(d)
-    diags = []
-    for _ in range(case.steps):
-        for e in fleet.step().estimates:
-            diags.extend(mon.ingest(e))
-    if case.param is not None:
-        diags = [d for d in diags if d.window_start >= case.onset]
-    return Outcome(
-        case=case,
-        faulty=faulty,
-        windows=len(diags),
-        global_alarms=sum(d.global_.exceeded for d in diags),
-        any_alarms=sum(d.alarm for d in diags),
-        detected=sum(d.alarm for d in diags),
-        isolated=sum(d.isolated[:1] == [faulty] for d in diags),
-        phys_alarms=sum(any(p.exceeded for p in d.physical) for d in diags),
-        phys_named=sum(_named(d, faulty, case.param) for d in diags),
+def _record(d: Diagnosis, rec: Record, which: str) -> None:
+    """Fill ``rec`` with the tests of diagnosis ``d`` (``which`` = "Z" or "F" monitor)."""
+    nan = float("nan")
+    tests = [d.global_, *d.minmax, *d.sensitivity]
+    lp = _logp([t.statistic for t in tests], [t.dof for t in tests])
+    rec.fused[which] = {
+        "global": [lp[0], d.global_.statistic, d.global_.dof],
+        "minmax": lp[1 : 1 + L],
+        "sensitivity": lp[1 + L :],
+    }
+    bank = {r.filter_id: r for r in d.bank}
+    stat = [bank[l].statistic if l in bank else nan for l in range(L)]
+    rec.bank[which] = _logp(stat, 6)
+    rec.bank_stat[which] = stat
+    if which != "Z":
+        return
+    phys = {(p.filter_id, p.param): p for p in d.physical}
+    names = PHYSICAL_PARAMETERS
+    ps = np.array(
+        [[phys[l, q].statistic if (l, q) in phys else nan for q in names] for l in range(L)]
     )
+    rec.phys_stat = ps.tolist()
+    rec.phys = stats.chi2.logsf(ps, 1).tolist()
+    rec.phys_delta = [
+        [phys[l, q].delta if (l, q) in phys else nan for q in names] for l in range(L)
+    ]
+    cons = {c.filter_id: c for c in d.consistency}
+    rec.nis = [
+        float(np.log(max(cons[l].nis_p_value, 1e-300))) if l in cons else nan for l in range(L)
+    ]
+    z = [
+        (cons[l].mse_ratio - 1) / np.sqrt(2 / (3 * cons[l].n_samples)) if l in cons else nan
+        for l in range(L)
+    ]
+    rec.mse = stats.norm.logsf(z).tolist()
+    rec.alarm = d.alarm
+    rec.isolated = d.isolated[0] if d.isolated else -1
 
 
-def _named(d: Diagnosis, faulty: int, param: str | None) -> bool:
-    fired = [p for p in d.physical if p.exceeded]
-    if not fired or param is None:
-        return False
-    top = max(fired, key=lambda p: p.statistic)
-    return (top.filter_id, top.param) == (faulty, param)
+@dataclass
+class _VariantSums:
+    """Per-variant sums of one block of the faulty filter (and of the fused model)."""
+
+    v: int
+    fused_sum: Array | None = None
+    fused_gram: Array | None = None
+    fused_n: int = 0
+    bank_sum: Array | None = None
+    bank_gram: Array | None = None
+    bank_n: int = 0
+    cons: list[ConsistencySums] = field(default_factory=list)
+    phys_sum: Array | None = None
+    phys_gram: Array | None = None
+    phys_n: int = 0
+    lam: Array | None = None
+
+    def __post_init__(self) -> None:
+        self.cons = [ConsistencySums() for _ in range(self.v)]
+        self.lam = np.zeros(self.v)
 
 
-def _ci(k: int, n: int) -> str:
-    lo, hi = stats.binomtest(k, n).proportion_ci(0.95) if n else (np.nan, np.nan)
+def _add(a: Array | None, b: Array) -> Array:
+    return b if a is None else a + b
+
+
+def _variant_blocks(
+    mon: FleetMonitor, nominal: WindowSums, acc: _VariantSums, faulty: int, with_rest: bool
+) -> list[WindowSums]:
+    out = []
+    for v in range(acc.v):
+        blk = replace(
+            nominal,
+            fused_sum=None if acc.fused_sum is None else acc.fused_sum[v],
+            fused_gram=None if acc.fused_gram is None else acc.fused_gram[v],
+            fused_n=acc.fused_n,
+            bank_sum=dict(nominal.bank_sum),
+            bank_gram=dict(nominal.bank_gram),
+            bank_n=dict(nominal.bank_n),
+            consistency=dict(nominal.consistency),
+            phys_sum=dict(nominal.phys_sum),
+            phys_gram=dict(nominal.phys_gram),
+            phys_n=dict(nominal.phys_n),
+        )
+        if acc.bank_sum is not None and acc.bank_gram is not None:
+            blk.bank_sum[faulty], blk.bank_gram[faulty] = acc.bank_sum[v], acc.bank_gram[v]
+            blk.bank_n[faulty] = acc.bank_n
+        if with_rest:
+            if acc.cons[v].n:
+                blk.consistency[faulty] = acc.cons[v]
+            if acc.phys_sum is not None and acc.phys_gram is not None:
+                blk.phys_sum[faulty], blk.phys_gram[faulty] = acc.phys_sum[v], acc.phys_gram[v]
+                blk.phys_n[faulty] = acc.phys_n
+        out.append(blk)
+    return out
+
+
+def run(job: Job) -> list[Record]:
+    """One realisation: its fault-free and faulty windows (module docstring)."""
+    fleet = Fleet(FleetConfig(ships=8, path=job.path, seed=job.seed, shared_sensors=job.shared))
+    faulty = job.faulty
+    descs = fleet.descriptors()
+    base = MonitorConfig(window=500)
+    mz = FleetMonitor("z", replace(base, physical=job.physical), descs)
+    mf = FleetMonitor("f", replace(base, target="F", bank_target="output"), descs)
+    mons = {"Z": mz, "F": mf}
+    for _ in range(10_000):
+        res = fleet.step()
+        for m in mons.values():
+            for e in res.estimates:
+                m.ingest(e)
+        if all(m.state == "monitoring" for m in mons.values()):
+            break
+    else:
+        raise RuntimeError("the monitors never calibrated")
+    models = [fleet.cfg.vessel.changed(p, d) for p, d in job.variants]
+    nv = len(models)
+    vkf = fleet.filters.fork(faulty, models)
+    vr: TrackRings = mz.rings.replicate(faulty, nv)
+    ns = mz.ship_ids.size
+    acc = {w: _VariantSums(nv) for w in mons}
+    lags = np.array(WHITENESS_LAGS)
+    blocks: dict[str, list[tuple[WindowSums, list[WindowSums]]]] = {w: [] for w in mons}
+    lam_blocks: list[Array] = []
+    out: list[Record] = []
+    while len(lam_blocks) < job.blocks:
+        res = fleet.step()
+        k = res.step
+        before = {w: m.window for w, m in mons.items()}
+        for m in mons.values():
+            for e in res.estimates:
+                m.ingest(e)
+        if mz.ship_ids.size != ns:
+            raise RuntimeError("a ship appeared after the reference; the benchmark assumes not")
+        vout = vkf.step(
+            np.repeat(res.z[faulty][None], nv, axis=0),
+            res.u,
+            np.repeat(res.coverage[faulty][None], nv, axis=0),
+        )
+        sel = np.nonzero(vout.tracked[0])[0]
+        idx = np.searchsorted(mz.ship_ids, sel).astype(np.intp)
+        z_var = np.zeros((nv, ns, 3))
+        s_var = np.tile(np.eye(3), (nv, ns, 1, 1))
+        for v in range(nv):
+            z_var[v, idx] = vr.push(
+                v,
+                idx,
+                k,
+                vout.y_pred[v, sel],
+                vout.innovation[v, sel],
+                vout.innovation_cov[v, sel],
+                res.u[sel],
+            )
+        s_var[:, idx] = vout.innovation_cov[:, sel]
+        valid = mz.last_valid
+        ships = np.nonzero(valid.any(axis=0))[0]
+        if ships.size:
+            _accumulate(mons, acc, vr, z_var, s_var, valid, ships, faulty, lags)
+        if mz.window is not before["Z"]:
+            for w, m in mons.items():
+                if m.window is before[w]:
+                    raise RuntimeError("the two monitors closed blocks at different steps")
+                blocks[w].append(
+                    (m.blocks[-1], _variant_blocks(m, m.blocks[-1], acc[w], faulty, w == "Z"))
+                )
+            assert acc["Z"].lam is not None
+            lam_blocks.append(acc["Z"].lam)
+            acc = {w: _VariantSums(nv) for w in mons}
+    # N = 2000: tumbling groups of four blocks; N = 500: the first block of each group (as
+    # many runs as N = 2000, and a quarter of the diagnoses of every block)
+    for n_blocks in (1, 4):
+        step = 1 if n_blocks == 1 and job.every_block else 4
+        for start in range(0, job.blocks - 3 if step == 4 else job.blocks, step):
+            sl = slice(start, start + n_blocks)
+            lam = np.sum(lam_blocks[sl], axis=0)
+            recs = [Record(job.path, job.shared, job.seed, 500 * n_blocks, faulty, None, 0.0, 0.0)]
+            recs += [
+                Record(job.path, job.shared, job.seed, 500 * n_blocks, faulty, p, d, float(lam[v]))
+                for v, (p, d) in enumerate(job.variants)
+            ]
+            for w, m in mons.items():
+                part = blocks[w][sl]
+                nominal = WindowSums.merged([b[0] for b in part], start)
+                _record(m.diagnose(nominal), recs[0], w)
+                for v in range(nv):
+                    merged = WindowSums.merged([b[1][v] for b in part], start)
+                    _record(m.diagnose(merged), recs[1 + v], w)
+            out.extend(recs)
+    return out
+
+
+def _accumulate(
+    mons: dict[str, FleetMonitor],
+    acc: dict[str, _VariantSums],
+    vr: TrackRings,
+    z_var: Array,
+    s_var: Array,
+    valid: npt.NDArray[np.bool_],
+    ships: npt.NDArray[np.intp],
+    faulty: int,
+    lags: npt.NDArray[np.int64],
+) -> None:
+    """Add this step's samples of every variant to the block sums."""
+    nv, m = z_var.shape[0], ships.size
+    mz = mons["Z"]
+    r = mz.rings
+
+    def tiled(nom: Array, var: Array) -> Array:
+        t = np.repeat(nom[:, None, ships], nv, axis=1)
+        t[faulty] = var[:, ships]
+        return t.reshape(L, nv * m, *nom.shape[2:])
+
+    hy, he, hu = tiled(r.hy, vr.hy), tiled(r.he, vr.he), tiled(r.hu, vr.hu)
+    z = tiled(mz.last_z, z_var)
+    v_t = np.tile(valid[:, ships], (1, nv))
+    fsel = ships[valid[faulty, ships]]
+    for w, mon in mons.items():
+        a = acc[w]
+        assert mon.fused is not None
+        rows = fused_rows(
+            hy,
+            he,
+            hu,
+            z,
+            v_t,
+            mon.centres,
+            mon.spread,
+            target=mon.cfg.target,
+            frame=mon.cfg.frame,
+            basis=mon.cfg.ar_basis,
+            channels=mon.ch,
+        )
+        yts, g = mon.fused.gradient(rows.phi, rows.base, rows.w, rows.pos)
+        p = g.shape[-1]
+        h = np.einsum("nc,ncp->np", yts - rows.target, g).reshape(nv, m, p).sum(axis=1)
+        gg = g.reshape(nv, -1, p)
+        a.fused_sum = _add(a.fused_sum, h)
+        a.fused_gram = _add(a.fused_gram, np.swapaxes(gg, 1, 2) @ gg)
+        a.fused_n += m
+        if fsel.size and faulty in mon.bank:
+            sur = mon.bank[faulty]
+            zt = None if mon.cfg.bank_target == "output" else z_var[:, fsel]
+            phi_b, tgt_b = body_regressors(vr.hy[:, fsel], vr.he[:, fsel], vr.hu[:, fsel], zt)
+            phi_b, tgt_b = phi_b[:, :, mon.bch], tgt_b[:, :, mon.bch]
+            flat = phi_b.reshape(-1, *phi_b.shape[2:])
+            hb = sur.primary(flat, np.zeros(flat.shape[:2]), tgt_b.reshape(-1, tgt_b.shape[-1]))
+            a.bank_sum = _add(a.bank_sum, hb.reshape(nv, fsel.size, -1).sum(axis=1))
+            a.bank_gram = _add(a.bank_gram, np.stack([sur.gram(phi_b[v]) for v in range(nv)]))
+            a.bank_n += fsel.size
+    a = acc["Z"]
+    if not fsel.size:
+        return
+    eps = vr.he[:, fsel, HISTORY]  # (V, n, 3)
+    s = s_var[:, fsel]
+    hw = vr.hw[:, fsel]
+    lag_ok = vr.run[:, fsel, None] > lags
+    for v in range(nv):
+        hv = hw[v]
+        a.cons[v].add(eps[v], hv[:, _WLAG], hv[:, _WLAG - lags], lag_ok[v])
+    de = eps - r.he[faulty, fsel, HISTORY][None]
+    assert a.lam is not None
+    a.lam = a.lam + np.einsum("vni,vni->v", de, np.linalg.solve(s, de[..., None])[..., 0])
+    if faulty in mz.phys_cal and faulty in mz.last_twin:
+        slots, g_t = mz.last_twin[faulty]
+        if slots.size:
+            e_t, s_t = vr.he[:, slots, HISTORY], s_var[:, slots]
+            sie = np.linalg.solve(s_t, e_t[..., None])[..., 0]
+            sig = np.linalg.solve(s_t, np.broadcast_to(g_t, (nv, *g_t.shape)))
+            a.phys_sum = _add(a.phys_sum, np.einsum("nip,vni->vp", g_t, sie))
+            a.phys_gram = _add(a.phys_gram, np.einsum("nip,vniq->vpq", g_t, sig))
+            a.phys_n += slots.size
+
+
+# ---------------------------------------------------------------------------- analysis
+def _ci(k: int, n: int) -> tuple[float, float]:
+    if n == 0:
+        return (float("nan"), float("nan"))
+    lo, hi = stats.binomtest(k, n).proportion_ci(0.95)
+    return float(lo), float(hi)
+
+
+def _rate(k: int, n: int) -> str:
+    lo, hi = _ci(k, n)
     return f"{k / max(n, 1):.3f} [{lo:.3f}, {hi:.3f}] ({k}/{n})"
+
+
+Decision = tuple[bool, int]  # detected, isolated filter (-1 = none)
+
+
+def _argmin(x: list[float]) -> int:
+    a = np.asarray(x, float)
+    return int(np.nanargmin(a)) if np.isfinite(a).any() else -1
+
+
+def _family(logp: list[float], n_tests: int, alpha: float) -> Decision:
+    """Bonferroni over ``n_tests`` tests: detected if min p < alpha / n; isolated = argmin."""
+    a = np.asarray(logp, float)
+    if not np.isfinite(a).any():
+        return False, -1
+    j = int(np.nanargmin(a))
+    return bool(a[j] < np.log(alpha / n_tests)), j
+
+
+def decisions(r: Record, alpha: float) -> dict[str, Decision]:
+    """Every test's decision on one window at family-wise level ``alpha``."""
+    out: dict[str, Decision] = {}
+    for w in ("F", "Z"):
+        f = r.fused[w]
+        det = f["global"][0] < np.log(alpha)
+        out[f"fused {w}"] = (det, _argmin(f["minmax"]) if det else -1)
+    out["bank meas."] = _family(r.bank["Z"], L, alpha)
+    out["bank output"] = _family(r.bank["F"], L, alpha)
+    ph = np.asarray(r.phys, float)
+    if ph.size:
+        det, j = _family(list(ph.ravel()), ph.size, alpha)
+        out["physical"] = (det, j // ph.shape[1] if j >= 0 else -1)
+    out["NIS"] = _family(r.nis, L, alpha)
+    out["MSE"] = _family(r.mse, L, alpha)
+    # the product's decision (FleetMonitor.diagnose): the own-measurement bank and the
+    # physical-parameter test, Bonferroni across the two families
+    fam = [(r.bank["Z"], L)] + ([(list(ph.ravel()), ph.size)] if ph.size else [])
+    adj = [np.asarray(x, float) + np.log(n * len(fam)) for x, n in fam]
+    best = min((float(np.nanmin(x)), i) for i, x in enumerate(adj) if np.isfinite(x).any())
+    j = int(np.nanargmin(adj[best[1]]))
+    iso = j // ph.shape[1] if best[1] == 1 else j
+    out["combined"] = (best[0] < np.log(alpha), iso)
+    return out
+
+
+def _named(r: Record, alpha: float) -> bool:
+    ph = np.asarray(r.phys, float)
+    if not ph.size or r.param is None:
+        return False
+    det, j = _family(list(ph.ravel()), ph.size, alpha)
+    return det and divmod(j, ph.shape[1]) == (r.faulty, PHYSICAL_PARAMETERS.index(r.param))
+
+
+def p1(lam: float, alpha: float) -> float:
+    """Power of the clairvoyant 1-dof test with non-centrality lam at alpha / L."""
+    return float(stats.ncx2.sf(stats.chi2.isf(alpha / L, 1), 1, lam)) if lam > 0 else alpha / L
+
+
+FAMILIES = ("fused F", "fused Z", "bank meas.", "bank output", "physical", "NIS", "MSE", "combined")
+
+
+def report(records: list[Record], wall: float, n_real: int, quick: bool) -> tuple[str, dict]:
+    """The printed tables and a JSON-able summary."""
+    lines: list[str] = []
+    summary: dict = {"cells": []}
+    add = lines.append
+    add(
+        f"fleet-fdi detection benchmark: {n_real} realisations, {len(records)} window runs, "
+        f"{wall:.0f} s wall; supply vessel, Ts = 1 s, 8 ships, 2x2 grid, reference 1500 steps"
+    )
+    settings = sorted({(r.path, r.shared, r.n_window) for r in records})
+    for path, shared, nw in settings:
+        rs = [r for r in records if (r.path, r.shared, r.n_window) == (path, shared, nw)]
+        free = [r for r in rs if r.param is None]
+        reals = len({r.seed for r in free})
+        sens = "shared" if shared else "independent"
+        add(
+            f"\n=== {path}, {sens} sensors, N = {nw}: {len(free)} fault-free windows "
+            f"from {reals} realisations"
+        )
+        add("fault-free statistics (mean, sd against the dof):")
+        for w in ("F", "Z"):
+            st = np.array([r.fused[w]["global"][1] for r in free])
+            dof = free[0].fused[w]["global"][2]
+            add(f"  fused global {w}: {st.mean():7.1f} +- {st.std():6.1f}  (dof {dof})")
+        for w, name in (("Z", "bank meas."), ("F", "bank output")):
+            st = np.array([x for r in free for x in r.bank_stat[w] if np.isfinite(x)])
+            add(f"  {name} (per filter): {st.mean():6.2f} +- {st.std():5.2f}  (dof 6)")
+        st = np.array([x for r in free for row in r.phys_stat for x in row if np.isfinite(x)])
+        if st.size:
+            add(f"  physical (per filter, parameter): {st.mean():5.2f} +- {st.std():4.2f}  (dof 1)")
+        add("false-alarm rate (family-wise), at alpha = 1 % and 5 %:")
+        for fam in FAMILIES:
+            ks = [
+                sum(decisions(r, a)[fam][0] for r in free if fam in decisions(r, a))
+                for a in (0.01, 0.05)
+            ]
+            add(f"  {fam:>12}: {_rate(ks[0], len(free)):>28}   {_rate(ks[1], len(free)):>28}")
+            summary["cells"].append(
+                {
+                    "path": path,
+                    "shared": shared,
+                    "N": nw,
+                    "test": fam,
+                    "param": None,
+                    "fa_1": ks[0] / len(free),
+                    "fa_5": ks[1] / len(free),
+                    "runs": len(free),
+                }
+            )
+        add("detection / isolation (detected and the faulty filter ranked first), alpha = 1 %:")
+        add("  param delta%    P1  " + "  ".join(f"{f:>11}" for f in FAMILIES) + "  named")
+        for param in PARAMS:
+            for delta in DELTAS:
+                cell = [r for r in rs if r.param == param and r.delta == delta]
+                if not cell:
+                    continue
+                pp = float(np.mean([p1(r.lam, 0.01) for r in cell]))
+                dec = [decisions(r, 0.01) for r in cell]
+                row = []
+                entry = {
+                    "path": path,
+                    "shared": shared,
+                    "N": nw,
+                    "param": param,
+                    "delta": delta,
+                    "runs": len(cell),
+                    "P1": pp,
+                }
+                for fam in FAMILIES:
+                    det = np.mean([d[fam][0] for d in dec if fam in d]) if fam in dec[0] else np.nan
+                    iso = (
+                        np.mean(
+                            [
+                                d[fam][0] and d[fam][1] == r.faulty
+                                for d, r in zip(dec, cell, strict=True)
+                                if fam in d
+                            ]
+                        )
+                        if fam in dec[0]
+                        else np.nan
+                    )
+                    row.append(f"{det:4.2f}/{iso:4.2f}")
+                    entry[fam] = {"detected": float(det), "isolated": float(iso)}
+                named = float(np.mean([_named(r, 0.01) for r in cell]))
+                entry["named"] = named
+                entry["median_global_Z"] = float(
+                    np.median([r.fused["Z"]["global"][1] for r in cell])
+                )
+                entry["median_global_F"] = float(
+                    np.median([r.fused["F"]["global"][1] for r in cell])
+                )
+                summary["cells"].append(entry)
+                add(
+                    f"  {param:>5} {100 * delta:5.2f} {pp:5.2f}  "
+                    + "  ".join(f"{x:>11}" for x in row)
+                    + f"  {named:5.2f}"
+                )
+    add(
+        "\nTable 10.5 analogue (median fused global statistic per delta, d11, eight, independent,"
+        " N = 2000) beside the chapter's (p = 40):"
+    )
+    for delta in DELTAS:
+        cell = [
+            r
+            for r in records
+            if r.param == "d11"
+            and r.delta == delta
+            and r.n_window == 2000
+            and r.path == "eight"
+            and not r.shared
+        ]
+        if cell:
+            mz = np.median([r.fused["Z"]["global"][1] for r in cell])
+            mf = np.median([r.fused["F"]["global"][1] for r in cell])
+            ch = CHAPTER_TABLE_10_5.get(round(100 * delta, 2), float("nan"))
+            add(f"  {100 * delta:5.2f} %: Z {mz:8.1f}  F {mf:8.1f}  chapter {ch:7.2f}")
+    return "\n".join(lines), summary
+
+
+def _plots(summary: dict, out: Path) -> list[Path]:
+    """Fig. 10.55 / 10.56 analogues as PNG (needs matplotlib, the ``plots`` extra)."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return []
+    cells = [
+        c
+        for c in summary["cells"]
+        if c.get("param") == "d11" and c["N"] == 2000 and c["path"] == "eight" and not c["shared"]
+    ]
+    if not cells:
+        return []
+    paths = []
+    d = [100 * c["delta"] for c in cells]
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot(d, [c["median_global_Z"] for c in cells], "o-", label="fused global, target Z")
+    ax.plot(d, [c["median_global_F"] for c in cells], "s-", label="fused global, target F")
+    ax.axhline(stats.chi2.isf(0.01, 92), color="k", ls="--", label="threshold, alpha = 1 %")
+    ax.set_xlabel("change of d11 [%]")
+    ax.set_ylabel("median statistic")
+    ax.set_yscale("log")
+    ax.legend()
+    ax.set_title("Fig. 10.55 analogue (eight, independent sensors, N = 2000)")
+    fig.tight_layout()
+    paths.append(out / "fig_10_55.png")
+    fig.savefig(paths[-1], dpi=110)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for fam in ("fused Z", "bank meas.", "bank output", "physical", "combined"):
+        ax.plot(d, [c[fam]["isolated"] for c in cells], "o-", label=fam)
+    ax.plot(d, [c["P1"] for c in cells], "k--", label="bound P1")
+    ax.set_xlabel("change of d11 [%]")
+    ax.set_ylabel("isolation success")
+    ax.legend()
+    ax.set_title("Fig. 10.56 analogue (eight, independent sensors, N = 2000)")
+    fig.tight_layout()
+    paths.append(out / "fig_10_56.png")
+    fig.savefig(paths[-1], dpi=110)
+    plt.close("all")
+    return paths
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--quick", action="store_true", help="the short form CI runs")
-    p.add_argument("--seeds", type=int, default=None)
+    p.add_argument("--quick", action="store_true", help="the short form CI runs (< 2 min)")
+    p.add_argument("--realisations", type=int, default=None, help="per (path, sensors)")
+    p.add_argument("--blocks", type=int, default=None, help="blocks of 500 samples per realisation")
     p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--calibration-steps", type=int, default=1500, help="reference length")
-    p.add_argument("--fault-free-only", action="store_true")
-    p.add_argument("--physical", action="store_true", help="also the physical-parameter test")
+    p.add_argument("--paths", default=None, help="comma-separated, default circle,eight")
+    p.add_argument("--sensors", default=None, help="independent,shared (default both)")
+    p.add_argument("--out", type=Path, default=Path("benchmarks/results"), help="JSON and PNG")
     a = p.parse_args(argv)
-    seeds = a.seeds or (3 if a.quick else 12)
-    params = (
-        [("d11", 0.01), ("d33", 0.01)]
-        if a.quick
-        else [(p_, d) for p_ in ("d11", "d33", "m11", "d22") for d in (0.005, 0.01)]
-    )
-    if a.fault_free_only:
-        params = []
-    cal = a.calibration_steps
-    steps = 2300 + cal  # warm-up 300, reference, then 8 windows of 250 steps
-    onset = 500.0 + cal
-    ph = a.physical
-    cases = [Case(s, "eight", None, 0.0, steps, cal, onset, ph) for s in range(seeds)]
-    cases += [
-        Case(100 + s, "eight", p_, d, steps, cal, onset, ph)
-        for p_, d in params
-        for s in range(seeds)
+    if a.quick:
+        variants = (("d11", 0.01), ("d33", 0.01))
+        paths, sensors, reals, blocks = ["eight"], [False], a.realisations or 4, a.blocks or 16
+    else:
+        variants = tuple((q, d) for q in PARAMS for d in DELTAS)
+        paths = (a.paths or "circle,eight").split(",")
+        sensors = [s == "shared" for s in (a.sensors or "independent,shared").split(",")]
+        reals, blocks = a.realisations or 13, a.blocks or 32
+    jobs = [
+        Job(
+            path, shared, 1000 * i + 17 * j + (7 if shared else 0), variants, blocks, j % L, a.quick
+        )
+        for i, path in enumerate(paths)
+        for shared in sensors
+        for j in range(reals)
     ]
     t0 = time.perf_counter()
     with ProcessPoolExecutor(a.workers) as ex:
-        out = list(ex.map(run, cases))
+        records = [r for rs in ex.map(run, jobs) for r in rs]
     wall = time.perf_counter() - t0
-    free = [o for o in out if o.case.param is None]
-    n = sum(o.windows for o in free)
-    print(
-        f"fleet-fdi detection benchmark: {len(cases)} runs, {wall:.0f} s wall, eight, 8 ships, "
-        f"2x2 grid, reference {cal} steps, N = 2000, alpha = 1 % family-wise"
+    text, summary = report(records, wall, len(jobs), a.quick)
+    print(text)
+    a.out.mkdir(parents=True, exist_ok=True)
+    name = "detection_quick" if a.quick else "detection"
+    (a.out / f"{name}.json").write_text(
+        json.dumps({"summary": summary, "records": [asdict(r) for r in records]})
     )
-    print("\nfault-free, per window (target: the family's rate <= alpha = 0.01):")
-    print(
-        f"  fused global at alpha/4 (reported only): {_ci(sum(o.global_alarms for o in free), n)}"
-    )
-    print(f"  any bank test, 4 at alpha/4 (the alarm): {_ci(sum(o.any_alarms for o in free), n)}")
-    if ph:
-        k = sum(o.phys_alarms for o in free)
-        print(f"  any physical-parameter test, 36 at alpha/36 (reported only): {_ci(k, n)}")
-    print("\nfaulty, per window after the onset (faulty filter drawn at random):")
-    print(f"  {'param':>5} {'delta':>6}  {'detected':>28}  {'isolated (ranked first)':>28}")
-    for p_, d in params:
-        rows = [o for o in out if o.case.param == p_ and o.case.delta == d]
-        m = sum(o.windows for o in rows)
-        print(
-            f"  {p_:>5} {d * 100:5.2f}%  {_ci(sum(o.detected for o in rows), m):>28}  "
-            f"{_ci(sum(o.isolated for o in rows), m):>28}"
-        )
-        if ph:
-            k = sum(o.phys_named for o in rows)
-            print(f"  {'':>14}physical test names the (filter, parameter): {_ci(k, m)}")
+    for png in _plots(summary, a.out) if not a.quick else []:
+        print(f"wrote {png}")
     if a.quick:
-        fa = sum(o.any_alarms for o in free) / max(n, 1)
-        d11 = [o for o in out if o.case.param == "d11"]
-        iso = sum(o.isolated for o in d11) / max(sum(o.windows for o in d11), 1)
-        ok = fa <= 0.05 and iso >= 0.8
-        print(
-            f"\nquick check: family false-alarm rate {fa:.3f} <= 0.05 and d11 1 % isolation "
-            f"{iso:.2f} >= 0.8: {'ok' if ok else 'FAILED'}"
-        )
-        return 0 if ok else 1
+        return _quick_check(records)
     return 0
+
+
+def _quick_check(records: list[Record]) -> int:
+    """CI: calibration of the alarm family and power at 1 % for d11 and d33."""
+    free = [r for r in records if r.param is None and r.n_window == 500]
+    n = len(free)
+    k = sum(decisions(r, 0.05)["combined"][0] for r in free)
+    lo, hi = _ci(k, n)
+    cal_ok = lo <= 0.05 + 1e-9
+    ok = cal_ok
+    print(
+        f"\nquick check: combined false-alarm rate at alpha = 5 %, N = 500: {_rate(k, n)} "
+        f"(interval must reach 0.05): {'ok' if cal_ok else 'FAILED'}"
+    )
+    for param in ("d11", "d33"):
+        cell = [r for r in records if r.param == param and r.n_window == 2000]
+        iso = float(np.mean([decisions(r, 0.01)["combined"] == (True, r.faulty) for r in cell]))
+        bound = float(np.mean([p1(r.lam, 0.01) for r in cell]))
+        good = iso >= 0.9 * bound - 0.15
+        ok &= good
+        print(
+            f"quick check: {param} +1 %, N = 2000: combined isolation {iso:.2f} against "
+            f"0.9 P1 = {0.9 * bound:.2f} (tolerance 0.15 for {len(cell)} windows): "
+            f"{'ok' if good else 'FAILED'}"
+        )
+    return 0 if ok else 1
 
 
 if __name__ == "__main__":

@@ -34,7 +34,7 @@ from typing import Any, Literal, TypeVar
 
 import numpy as np
 import numpy.typing as npt
-from scipy import stats
+from scipy import special, stats
 
 from .core.consistency import (
     WHITENESS_LAGS,
@@ -43,8 +43,15 @@ from .core.consistency import (
     whiten,
 )
 from .core.errors import CalibrationError
-from .core.fusion import weights, wrap_angle
-from .core.lsa import Calibration, ChiSquareResult, LocalTests, calibrate, chi2_result
+from .core.fusion import wrap_angle
+from .core.lsa import (
+    Calibration,
+    ChiSquareResult,
+    LocalTests,
+    calibrate,
+    chi2_result,
+    window_statistics,
+)
 from .core.surrogate import (
     HISTORY,
     N_BODY,
@@ -54,8 +61,7 @@ from .core.surrogate import (
     channel_indices,
     fit_fused,
     fit_local,
-    regressors,
-    rotate_to_body,
+    fused_rows,
 )
 from .schema import (
     CalibrationInfo,
@@ -73,6 +79,9 @@ from .twins import TwinBank, score
 log = logging.getLogger(__name__)
 _G = TypeVar("_G", bound=np.generic)
 _WLAG = max(WHITENESS_LAGS)
+_Z90 = float(stats.norm.isf(0.1))
+#: a parameter whose smallest detectable change exceeds this is reported as not revealed
+BLIND_CHANGE = 0.05
 #: a batch this many steps behind the newest processed step means its source restarted
 RESTART_GAP = 50
 Array = npt.NDArray[np.float64]
@@ -186,7 +195,9 @@ def _total(arrays: list[Array | None]) -> Array | None:
 
 
 @dataclass
-class _Window:
+class WindowSums:
+    """Running sums of one block of samples (or of a window: merged blocks); all add."""
+
     index: int = 0
     fused_sum: Array | None = None
     fused_gram: Array | None = None
@@ -203,7 +214,7 @@ class _Window:
     step_end: int = 0
 
     @classmethod
-    def merged(cls, blocks: list[_Window], index: int) -> _Window:
+    def merged(cls, blocks: list[WindowSums], index: int) -> WindowSums:
         """The sums of consecutive blocks (a sliding window); all sums add."""
 
         def add(dicts: list[dict[int, Any]]) -> dict[int, Any]:
@@ -231,6 +242,80 @@ class _Window:
         )
 
 
+class TrackRings:
+    """The last steps of every (row, ship) track: outputs, innovations, inputs, whitened
+    innovations, and how many contiguous steps each track has.
+
+    A row is a local filter in :class:`FleetMonitor` (or a variant of one in the benchmark).
+    Index ``HISTORY`` of ``hy``/``he``/``hu`` (``_WLAG`` of ``hw``) is the current step.
+    """
+
+    def __init__(self, n_rows: int) -> None:
+        self.hy = np.zeros((n_rows, 0, HISTORY + 1, 3))  # heading unwrapped along the track
+        self.he = np.zeros((n_rows, 0, HISTORY + 1, 3))
+        self.hu = np.zeros((n_rows, 0, HISTORY + 1, 3))
+        self.hw = np.zeros((n_rows, 0, _WLAG + 1, 3))
+        self.last_step = np.zeros((n_rows, 0), np.int64)
+        self.run = np.zeros((n_rows, 0), np.int64)
+
+    def grow(self, n_new: int, order: npt.NDArray[np.intp]) -> None:
+        """Add ``n_new`` ship slots, then reorder the slots by ``order``."""
+
+        def grow(a: npt.NDArray[_G], fill: float) -> npt.NDArray[_G]:
+            extra = np.full((a.shape[0], n_new, *a.shape[2:]), fill, a.dtype)
+            return np.concatenate([a, extra], axis=1)[:, order]
+
+        self.hy = grow(self.hy, 0.0)
+        self.he = grow(self.he, 0.0)
+        self.hu = grow(self.hu, 0.0)
+        self.hw = grow(self.hw, 0.0)
+        self.last_step = grow(self.last_step, -2)
+        self.run = grow(self.run, 0)
+
+    def replicate(self, row: int, n: int) -> TrackRings:
+        """``n`` copies of row ``row`` (what-if variants of one filter start from its past)."""
+        out = TrackRings(n)
+        for name in ("hy", "he", "hu", "hw", "last_step", "run"):
+            setattr(out, name, np.repeat(getattr(self, name)[row : row + 1], n, axis=0))
+        return out
+
+    def reset(self) -> None:
+        """Every track starts anew at its next step."""
+        self.last_step[:] = -2
+        self.run[:] = 0
+
+    def push(
+        self,
+        row: int,
+        idx: npt.NDArray[np.intp],
+        k: int,
+        y_pred: Array,
+        innovation: Array,
+        innovation_cov: Array,
+        u: Array,
+    ) -> Array:
+        """Append step ``k`` of row ``row`` for the ships in slots ``idx`` (n,).
+
+        Returns the measurements z = y_pred + innovation (n, 3), heading unwrapped like the
+        outputs.
+        """
+        contig = self.last_step[row, idx] == k - 1
+        self.run[row, idx] = np.where(contig, self.run[row, idx] + 1, 1)
+        self.last_step[row, idx] = k
+        for ring in (self.hy, self.he, self.hu, self.hw):
+            r = ring[row, idx]
+            r[:, :-1] = r[:, 1:]
+            ring[row, idx] = r
+        y = y_pred.copy()
+        prev_psi = self.hy[row, idx, HISTORY - 1, 2]
+        y[:, 2] = np.where(contig, prev_psi + wrap_angle(y[:, 2] - prev_psi), y[:, 2])
+        self.hy[row, idx, HISTORY] = y
+        self.he[row, idx, HISTORY] = innovation
+        self.hu[row, idx, HISTORY] = u
+        self.hw[row, idx, _WLAG] = whiten(innovation, innovation_cov)
+        return y + innovation
+
+
 class FleetMonitor:
     """Monitoring state of one fleet."""
 
@@ -253,14 +338,10 @@ class FleetMonitor:
         )
         nl = self.n_filters
         self.ship_ids = np.zeros(0, np.int64)
-        # rings of the last HISTORY + 1 steps per (filter, ship): outputs (heading unwrapped),
-        # innovations, inputs; index HISTORY is the current step
-        self.hy = np.zeros((nl, 0, HISTORY + 1, 3))
-        self.he = np.zeros((nl, 0, HISTORY + 1, 3))
-        self.hu = np.zeros((nl, 0, HISTORY + 1, 3))
-        self.hw = np.zeros((nl, 0, _WLAG + 1, 3))  # whitened innovations, index _WLAG = now
-        self.last_step = np.zeros((nl, 0), np.int64)
-        self.run = np.zeros((nl, 0), np.int64)
+        self.rings = TrackRings(nl)
+        # the last processed step's sample mask (L, ships) and measurements (L, ships, 3)
+        self.last_valid = np.zeros((nl, 0), bool)
+        self.last_z = np.zeros((nl, 0, 3))
         self.pending: dict[int, dict[int, EstimateArrays]] = {}
         self.last_processed = -1
         self.state: Literal["calibrating", "monitoring"] = "calibrating"
@@ -270,6 +351,8 @@ class FleetMonitor:
         self.ref_bank = {l: _Store() for l in range(nl)}
         self.ref_consistency: dict[int, ConsistencySums] = {}
         self.twins: dict[int, TwinBank] = {}
+        # per filter, the last step's twin sensitivities: ship slots (n,) and G (n, 3, P)
+        self.last_twin: dict[int, tuple[npt.NDArray[np.intp], Array]] = {}
         self.ref_phys = {l: _Store() for l in range(nl)}
         self.phys_cal: dict[int, Calibration] = {}
         self.fused: FusedSurrogate | None = None
@@ -277,11 +360,11 @@ class FleetMonitor:
         self.bank: dict[int, LocalSurrogate] = {}
         self.bank_cal: dict[int, Calibration] = {}
         self.calibration: CalibrationInfo | None = None
-        self.window = _Window()  # the block being filled
+        self.window = WindowSums()  # the block being filled
         stride = cfg.stride or cfg.window
         if stride <= 0 or cfg.window % stride:
             raise ValueError(f"stride {stride} must divide the window N = {cfg.window}")
-        self.blocks: deque[_Window] = deque(maxlen=cfg.window // stride)
+        self.blocks: deque[WindowSums] = deque(maxlen=cfg.window // stride)
         self.windows_done = 0
         self.status: dict[int, FilterStatus] = dict.fromkeys(range(nl), "calibrating")
         self.latest: Diagnosis | None = None
@@ -307,18 +390,8 @@ class FleetMonitor:
 
     def _grow(self, new: IntArray) -> None:
         ids = np.concatenate([self.ship_ids, new])
-        order = np.argsort(ids, kind="stable")
-
-        def grow(a: npt.NDArray[_G], fill: float) -> npt.NDArray[_G]:
-            extra = np.full((a.shape[0], new.size, *a.shape[2:]), fill, a.dtype)
-            return np.concatenate([a, extra], axis=1)[:, order]
-
-        self.hy = grow(self.hy, 0.0)
-        self.he = grow(self.he, 0.0)
-        self.hu = grow(self.hu, 0.0)
-        self.hw = grow(self.hw, 0.0)
-        self.last_step = grow(self.last_step, -2)
-        self.run = grow(self.run, 0)
+        order = np.argsort(ids, kind="stable").astype(np.intp)
+        self.rings.grow(new.size, order)
         self.ship_ids = ids[order]
 
     # ---------------------------------------------------------------- ingest
@@ -358,8 +431,7 @@ class FleetMonitor:
         )
         self.pending.clear()
         self.last_processed = -1
-        self.last_step[:] = -2
-        self.run[:] = 0
+        self.rings.reset()
         self.restarts += 1
 
     # ---------------------------------------------------------------- one step
@@ -382,22 +454,11 @@ class FleetMonitor:
                 phys_rows = self._twin_step(l, b, idx, ns)
                 if phys_rows is not None:
                     phys[l] = phys_rows
-            contig = self.last_step[l, idx] == k - 1
-            self.run[l, idx] = np.where(contig, self.run[l, idx] + 1, 1)
-            self.last_step[l, idx] = k
-            for ring in (self.hy, self.he, self.hu, self.hw):
-                r = ring[l, idx]
-                r[:, :-1] = r[:, 1:]
-                ring[l, idx] = r
-            y = b.y_pred.copy()
-            prev_psi = self.hy[l, idx, HISTORY - 1, 2]
-            y[:, 2] = np.where(contig, prev_psi + wrap_angle(y[:, 2] - prev_psi), y[:, 2])
-            self.hy[l, idx, HISTORY] = y
-            self.he[l, idx, HISTORY] = b.innovation
-            self.hu[l, idx, HISTORY] = b.u
-            self.hw[l, idx, _WLAG] = whiten(b.innovation, b.innovation_cov)
-            z_cur[l, idx] = y + b.innovation
-            valid[l, idx] = (self.run[l, idx] > HISTORY) & (b.track_age >= self.cfg.warmup)
+            z_cur[l, idx] = self.rings.push(
+                l, idx, k, b.y_pred, b.innovation, b.innovation_cov, b.u
+            )
+            valid[l, idx] = (self.rings.run[l, idx] > HISTORY) & (b.track_age >= self.cfg.warmup)
+        self.last_valid, self.last_z = valid, z_cur
         if valid.any() and t is not None:
             return self._samples(k, float(t), valid, z_cur, phys)
         return []
@@ -411,6 +472,7 @@ class FleetMonitor:
             twins = self.twins[l] = TwinBank(self.descriptors[l])
         ok, g, age = twins.step(idx, b.z, b.u, n_slots)
         ok &= (age >= self.cfg.warmup) & (b.track_age >= self.cfg.warmup)
+        self.last_twin[l] = (idx[ok], g[ok])
         if not ok.any():
             return None
         h, gram = score(g[ok], b.innovation[ok], b.innovation_cov[ok])
@@ -427,8 +489,8 @@ class FleetMonitor:
         cfg = self.cfg
         ships = np.nonzero(valid.any(axis=0))[0]
         v = valid[:, ships]  # (L, m)
-        hy, he, hu = self.hy[:, ships], self.he[:, ships], self.hu[:, ships]  # (L, m, 5, 3)
-        y_now = hy[:, :, HISTORY, :]
+        r = self.rings
+        hy, he, hu = r.hy[:, ships], r.he[:, ships], r.hu[:, ships]  # (L, m, 5, 3)
         phi_b, tgt_b = body_regressors(
             hy, he, hu, None if cfg.bank_target == "output" else z[:, ships]
         )  # (L, m, 3, 20), (L, m, 3)
@@ -453,11 +515,11 @@ class FleetMonitor:
                 )
         # ---- consistency sums (reference: for the MSE baseline; windows: the tests)
         lags = np.array(WHITENESS_LAGS)
-        run = self.run[:, ships]
+        run = self.rings.run[:, ships]
         for l in range(self.n_filters):
             sel = np.nonzero(v[l])[0]
             if sel.size:
-                hw = self.hw[l, ships[sel]]
+                hw = self.rings.hw[l, ships[sel]]
                 sums = (
                     self.ref_consistency if self.state == "calibrating" else self.window.consistency
                 )
@@ -465,38 +527,20 @@ class FleetMonitor:
                     he[l, sel, HISTORY], hw[:, _WLAG], hw[:, _WLAG - lags], run[l, sel, None] > lags
                 )
         # ---- fused rows
-        ch = self.ch
-        mask = v.T  # (m, L)
-        pos_src = y_now if cfg.target == "F" else hy[:, :, HISTORY - 1, :]
-        cnt = np.maximum(mask.sum(axis=1, keepdims=True), 1)
-        pos = np.einsum("ml,lmd->md", mask, pos_src[:, :, :2]) / cnt
-        w = weights(pos, self.centres, self.spread, mask)
-        tgt_src = y_now if cfg.target == "F" else z[:, ships]
-        if cfg.frame == "body":
-            # one frame per ship: the fuzzy-weighted (circular) mean of the filters' headings
-            psi_c = np.angle(np.einsum("ml,lm->m", w, np.exp(1j * hy[:, :, HISTORY - 1, 2])))
-            ref = hy[:, :, HISTORY - 1 : HISTORY, :]
-
-            def rot(a: Array) -> Array:
-                return rotate_to_body(psi_c[None, :, None], a)
-
-            phi_all, base_all = regressors(
-                rot(hy[:, :, :HISTORY, :] - ref),
-                rot(hu[:, :, HISTORY - 1 : HISTORY, :])[:, :, 0],
-                rot(he[:, :, HISTORY - 1 : HISTORY, :])[:, :, 0],
-                "increments",
-            )
-            tgt_src = rotate_to_body(psi_c[None, :], tgt_src - ref[:, :, 0])
-        else:
-            phi_all, base_all = regressors(
-                hy[:, :, :HISTORY, :],
-                hu[:, :, HISTORY - 1, :],
-                he[:, :, HISTORY - 1, :],
-                cfg.ar_basis,
-            )
-        phi_f = np.transpose(phi_all, (1, 0, 2, 3))[:, :, ch] * mask[:, :, None, None]
-        base_f = np.transpose(base_all, (1, 0, 2))[:, :, ch] * mask[:, :, None]
-        target_f = np.einsum("ml,mlc->mc", w, np.transpose(tgt_src, (1, 0, 2))[:, :, ch])
+        rows = fused_rows(
+            hy,
+            he,
+            hu,
+            z[:, ships],
+            v,
+            self.centres,
+            self.spread,
+            target=cfg.target,
+            frame=cfg.frame,
+            basis=cfg.ar_basis,
+            channels=self.ch,
+        )
+        phi_f, base_f, w, pos, target_f = rows.phi, rows.base, rows.w, rows.pos, rows.target
         ftrack = ships.astype(np.int64)
 
         if self.state == "calibrating":
@@ -546,12 +590,12 @@ class FleetMonitor:
         if win.fused_n < (cfg.stride or cfg.window):
             return []
         self.blocks.append(win)
-        self.window = _Window()
+        self.window = WindowSums()
         if len(self.blocks) < (self.blocks.maxlen or 1):
             return []
-        merged = _Window.merged(list(self.blocks), self.windows_done)
+        merged = WindowSums.merged(list(self.blocks), self.windows_done)
         self.windows_done += 1
-        return [self._close_window(merged)]
+        return [self.diagnose(merged)]
 
     # ---------------------------------------------------------------- calibration
     def _calibrate(self) -> None:
@@ -563,9 +607,16 @@ class FleetMonitor:
         yts, g = self.fused.gradient(phi, base, w, pos)
         h = np.einsum("nc,ncp->np", yts - target, g)
         gram = np.einsum("ncp,ncq->pq", g, g)
-        cal_f = calibrate(h, gram, track, step, lag_depth=cfg.lag_depth, max_lag=cfg.max_lag)
+        # T: the steps a window of N fused samples spans, at the reference's ships per step
+        n_steps = self.ref_steps[1] - self.ref_steps[0] + 1
+        t_win = cfg.window / max(h.shape[0] / n_steps, 1e-9)
+        opts: dict[str, Any] = dict(
+            lag_depth=cfg.lag_depth, max_lag=cfg.max_lag, window_steps=t_win
+        )
+        cal_f = calibrate(h, gram, track, step, **opts)
         self.fused_cal = cal_f
-        lags = []
+        lags: list[int] = []
+        reasons: list[str] = []
         for l, st in self.ref_bank.items():
             if st.n == 0:
                 lags.append(-1)
@@ -578,8 +629,8 @@ class FleetMonitor:
                     sur.gram(ph),
                     st.get("track"),
                     st.get("step"),
-                    lag_depth=cfg.lag_depth,
-                    max_lag=cfg.max_lag,
+                    focus=self._bank_cols,
+                    **opts,
                 )
             except CalibrationError as exc:
                 log.warning("fleet %s filter %d: bank not calibrated: %s", self.fleet, l, exc)
@@ -588,18 +639,8 @@ class FleetMonitor:
             self.bank[l] = sur
             self.bank_cal[l] = cal
             lags.append(cal.lag_depth)
-        self.calibration = CalibrationInfo(
-            reference_steps=self.ref_steps,
-            n_samples=int(h.shape[0]),
-            p_fused=cal_f.p,
-            p_bank=N_BODY * len(self.bch),
-            lag_depth_fused=cal_f.lag_depth,
-            lag_depth_bank=lags,
-            lag_reason=cal_f.lag_reason,
-            target=cfg.target,
-            channels=list(cfg.channels),
-            ar_basis=cfg.ar_basis,
-        )
+            reasons.append(f"filter {l}: {cal.lag_reason}")
+        phys_lags = [-1] * self.n_filters
         for l, st in self.ref_phys.items():
             if st.n == 0:
                 continue
@@ -609,13 +650,28 @@ class FleetMonitor:
                     st.get("gram").sum(axis=0),
                     st.get("track"),
                     st.get("step"),
-                    lag_depth=cfg.lag_depth,
-                    max_lag=cfg.max_lag,
+                    **opts,
                 )
+                phys_lags[l] = self.phys_cal[l].lag_depth
             except CalibrationError as exc:
                 log.warning(
                     "fleet %s filter %d: physical test not calibrated: %s", self.fleet, l, exc
                 )
+        self.calibration = CalibrationInfo(
+            reference_steps=self.ref_steps,
+            n_samples=int(h.shape[0]),
+            p_fused=cal_f.p,
+            p_bank=N_BODY * len(self.bch),
+            lag_depth_fused=cal_f.lag_depth,
+            lag_depth_bank=lags,
+            lag_depth_physical=phys_lags,
+            lag_reason=cal_f.lag_reason,
+            lag_reason_bank=reasons,
+            window_steps=float(t_win),
+            target=cfg.target,
+            channels=list(cfg.channels),
+            ar_basis=cfg.ar_basis,
+        )
         self.ref_fused = _Store()
         self.ref_bank = {l: _Store() for l in range(self.n_filters)}
         self.ref_phys = {l: _Store() for l in range(self.n_filters)}
@@ -631,17 +687,22 @@ class FleetMonitor:
         )
 
     # ---------------------------------------------------------------- a window's tests
-    def _close_window(self, win: _Window) -> Diagnosis:
+    def diagnose(self, win: WindowSums) -> Diagnosis:
+        """The tests and the decision of one window's sums (also the latest diagnosis)."""
         cfg = self.cfg
         assert self.fused_cal is not None and self.fused is not None
         assert win.fused_sum is not None and win.fused_gram is not None
         nl = self.n_filters
-        a_det = cfg.alpha / (nl + 1) if cfg.fused_alarm else cfg.alpha / nl
+        # the alarm families share alpha (Bonferroni): the bank, the physical-parameter test
+        # when on, the fused global test when it joins (fused_alarm)
+        n_fam = 1 + int(cfg.physical) + int(cfg.fused_alarm)
+        a_fam = cfg.alpha / n_fam
+        a_det = a_fam / nl
         a_iso = cfg.alpha / nl
         x, fused_tests = LocalTests.for_window(
             self.fused_cal, win.fused_sum, win.fused_gram, win.fused_n
         )
-        g = fused_tests.global_test(x, a_det)
+        g = fused_tests.global_test(x, a_fam if cfg.fused_alarm else a_det)
         bank: list[FilterTestResult] = []
         bank_global: list[FilterTestResult] = []
         sens: list[FilterTestResult] = []
@@ -654,38 +715,52 @@ class FleetMonitor:
                 xb, bt = LocalTests.for_window(
                     self.bank_cal[l], win.bank_sum[l], win.bank_gram[l], win.bank_n[l]
                 )
-                bank.append(_filter_result(bt.sensitivity_test(xb, self._bank_cols, a_det), l))
+                bank.append(_filter_result(bt.marginal_test(xb, self._bank_cols, a_det), l))
                 bank_global.append(_filter_result(bt.global_test(xb, a_det), l))
+        physical = self._physical(win, a_fam)
 
-        def ranked(results: list[FilterTestResult]) -> list[int]:
-            fired = [r for r in results if r.exceeded]
-            return [r.filter_id for r in sorted(fired, key=lambda r: _log_pvalue(r))]
-
-        isolated = ranked(bank)
-        raised = (["global"] if g.exceeded and cfg.fused_alarm else []) + [
-            f"bank:{l}" for l in isolated
+        # evidence: every fired test of the alarm families, ranked by its Bonferroni-adjusted
+        # p-value (log, so that p-values that underflow still rank)
+        evidence: list[tuple[float, int, str]] = [
+            (_log_pvalue(r) + np.log(nl * n_fam), r.filter_id, f"bank:{r.filter_id}")
+            for r in bank
+            if r.exceeded
         ]
+        if cfg.physical:
+            n_phys = max(len(physical), 1)
+            evidence += [
+                (
+                    _log_pvalue(r) + np.log(n_phys * n_fam),
+                    r.filter_id,
+                    f"physical:{r.filter_id}:{r.param}",
+                )
+                for r in physical
+                if r.exceeded
+            ]
+        evidence.sort()
+        isolated = list(dict.fromkeys(l for _, l, _ in evidence))
+        raised = (["global"] if g.exceeded and cfg.fused_alarm else []) + [e for *_, e in evidence]
         alarm = bool(raised)
         if alarm and not isolated:
             for family, results in (("minmax", mm), ("sensitivity", sens)):
-                isolated = ranked(results)
+                fired = sorted((r for r in results if r.exceeded), key=_log_pvalue)
+                isolated = [r.filter_id for r in fired]
                 if isolated:
                     raised += [f"{family}:{l}" for l in isolated]
                     break
         self.status = {l: ("faulty" if l in isolated else "healthy") for l in range(nl)}
         if not alarm:
-            summary = "no fault detected"
+            summary = "no fault detected" + _detectability(physical)
         elif isolated:
             summary = f"fault detected by {', '.join(raised)}; isolated filter(s) " + ", ".join(
                 map(str, isolated)
             )
         else:
             summary = "fault detected by the fused global test; no filter isolated"
-        physical = self._physical(win)
         for l in isolated:
-            fired = [p for p in physical if p.filter_id == l and p.exceeded]
-            if fired:
-                best = max(fired, key=lambda p: p.statistic)
+            fired_p = [p for p in physical if p.filter_id == l and p.exceeded]
+            if fired_p:
+                best = max(fired_p, key=lambda p: p.statistic)
                 summary += (
                     f"; filter {l}: {best.param} off by {100 * best.delta:+.2f} % "
                     f"(±{100 * best.delta_ci:.2f} %)"
@@ -713,18 +788,24 @@ class FleetMonitor:
         self.latest = d
         return d
 
-    def _physical(self, win: _Window) -> list[PhysicalTestResult]:
+    def _physical(self, win: WindowSums, a_fam: float) -> list[PhysicalTestResult]:
+        """Per (filter, parameter) 1-dof tests at a_fam / (L P), estimates and detectability."""
         out = []
         for l in sorted(win.phys_n):
             cal, n = self.phys_cal[l], win.phys_n[l]
-            x, tests = LocalTests.for_window(cal, win.phys_sum[l], win.phys_gram[l], n)
-            m_w = win.phys_gram[l] / n
-            delta = np.linalg.solve(m_w, x) / np.sqrt(n)
-            m_inv = np.linalg.inv(m_w)
-            ci = 1.96 * np.sqrt(np.diag(m_inv @ tests.v @ m_inv) / n)
-            alpha = self.cfg.alpha / (self.n_filters * cal.p)
+            x, v, m_w = window_statistics(cal, win.phys_sum[l], win.phys_gram[l], n)
+            # marginal 1-dof score tests, one parameter changed at a time (the single-fault
+            # hypothesis): t_j = X_j^2 / V_jj; X_j ~ N(sqrt(N) M_jj delta_j, V_jj)
+            sd, m_jj = np.sqrt(np.diag(v)), np.diag(m_w)
+            t = x**2 / np.diag(v)
+            delta = x / (np.sqrt(n) * m_jj)
+            ci = 1.96 * sd / (np.sqrt(n) * np.abs(m_jj))
+            alpha = a_fam / (self.n_filters * cal.p)
+            # power 0.9: sqrt(lambda) = sqrt(threshold) + z_0.9, lambda = N delta^2 M_jj^2 / V_jj
+            thr = float(special.chdtri(1, alpha))
+            detectable = (np.sqrt(thr) + _Z90) * sd / (np.sqrt(n) * np.abs(m_jj))
             for j, name in enumerate(self.twins[l].params):
-                r = tests.sensitivity_test(x, [j], alpha)
+                r = chi2_result(float(t[j]), 1, alpha)
                 out.append(
                     PhysicalTestResult.model_validate(
                         {
@@ -733,12 +814,13 @@ class FleetMonitor:
                             "param": name,
                             "delta": float(delta[j]),
                             "delta_ci": float(ci[j]),
+                            "detectable": float(detectable[j]),
                         }
                     )
                 )
         return out
 
-    def _consistency(self, win: _Window) -> list[ConsistencyReport]:
+    def _consistency(self, win: WindowSums) -> list[ConsistencyReport]:
         out = []
         for l, sums in sorted(win.consistency.items()):
             ref = self.ref_consistency.get(l)
@@ -760,6 +842,21 @@ class FleetMonitor:
                 )
             )
         return out
+
+
+def _detectability(physical: list[PhysicalTestResult]) -> str:
+    """What this window could have revealed: per parameter the smallest change (best filter)."""
+    best: dict[str, float] = {}
+    for p in physical:
+        best[p.param] = min(best.get(p.param, np.inf), p.detectable)
+    if not best:
+        return ""
+    seen = ", ".join(f"{k} {100 * v:.2g} %" for k, v in sorted(best.items(), key=lambda kv: kv[1]))
+    blind = [k for k, v in best.items() if v > BLIND_CHANGE]
+    text = f"; this window detects (90 %) changes of at least {seen}"
+    if blind:
+        text += f"; this traffic cannot reveal changes of {', '.join(sorted(blind))} under 5 %"
+    return text
 
 
 class Monitor:

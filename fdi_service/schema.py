@@ -396,6 +396,9 @@ class PhysicalTestResult(FilterTestResult):
     param: str
     delta: float = Field(description="Estimated relative change of the parameter [-]")
     delta_ci: float = Field(description="Half-width of its 95 % interval [-]")
+    detectable: float = Field(
+        description="Smallest relative change this window detects with probability 0.9 [-]"
+    )
 
 
 class ConsistencyReport(BaseModel):
@@ -424,9 +427,16 @@ class CalibrationInfo(BaseModel):
     n_samples: int
     p_fused: int
     p_bank: int
-    lag_depth_fused: int
-    lag_depth_bank: list[int]
-    lag_reason: str
+    lag_depth_fused: int = Field(description="I of Eq. 10.199 for the fused test [steps]")
+    lag_depth_bank: list[int] = Field(description="I per bank filter (-1: not calibrated)")
+    lag_depth_physical: list[int] = Field(
+        default_factory=list, description="I per filter of the physical test (-1: none)"
+    )
+    lag_reason: str = Field(description="Why the fused test's I (Eq. 10.199)")
+    lag_reason_bank: list[str] = Field(default_factory=list)
+    window_steps: float = Field(
+        0.0, description="T: steps one window spans per track; lags weighted 1 - m/T [steps]"
+    )
     target: Literal["F", "Z"]
     channels: list[str]
     ar_basis: Literal["increments", "levels"]

@@ -64,6 +64,12 @@ def parser() -> argparse.ArgumentParser:
     r.add_argument("--path", choices=PATHS, default="eight", help="reference trajectory")
     r.add_argument("--seed", type=int, default=0)
     r.add_argument(
+        "--shared-sensors",
+        action="store_true",
+        help="one sensor feeds every local filter (the chapter's setting); default: each "
+        "cell has its own",
+    )
+    r.add_argument(
         "--speed", type=float, default=1.0, help="real-time factor; 0 = as fast as possible"
     )
     r.add_argument("--steps", type=int, default=None, help="steps to run (default: forever)")
@@ -102,7 +108,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"fleet-sim: bad --fault: {exc}", file=sys.stderr)
         return 2
     cfg = FleetConfig(
-        fleet=a.fleet, ships=a.ships, rows=a.grid[0], cols=a.grid[1], path=a.path, seed=a.seed
+        fleet=a.fleet,
+        ships=a.ships,
+        rows=a.grid[0],
+        cols=a.grid[1],
+        path=a.path,
+        seed=a.seed,
+        shared_sensors=a.shared_sensors,
     )
     fleet = Fleet(cfg)
     connect = a.zenoh_connect if a.zenoh_connect is not None else [DEFAULT_ENDPOINT]

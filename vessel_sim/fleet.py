@@ -6,7 +6,8 @@ each local filter publishes, as :class:`fdi_service.schema.EstimateArrays`.
 Per step k (t = k Ts):
 
 1. each cell's own sensor measures every ship: z_l = eta + v_l, v_l ~ N(0, R) independent per
-   filter and ship, heading wrapped;
+   filter and ship, heading wrapped; with ``shared_sensors`` one sensor feeds every filter
+   (z_l = z, the chapter's setting, DESIGN §3);
 2. the local filters update with z_l and predict with the earth-frame input u*(k) = tau*(k) +
    d_hat(k), the force the ship reports (control plus its own bias estimate);
 3. the real ship moves over [k, k+1) under tau*(k) + d(k) + w(k): bias d is a slowly varying
@@ -62,6 +63,7 @@ class FleetConfig:
     bias_tau: float = 600.0
     observer_tau: float = 20.0
     substeps: int = 4
+    shared_sensors: bool = False
     speed_range: tuple[float, float] = (1.0, 1.8)
     controller_omega: float = 0.05
 
@@ -102,6 +104,9 @@ class StepResult:
     eta: Array
     nu: Array
     eta_ref: Array
+    z: Array  # (L, n, 3) every filter's measurement [m, rad]
+    u: Array  # (n, 3) the published earth-frame input [N, N, N m]
+    coverage: npt.NDArray[np.bool_]  # (L, n) which filter covers which ship
 
 
 class Fleet:
@@ -193,6 +198,8 @@ class Fleet:
             self.filters.set_parameters(l, self.faults.parameters(l, k))
 
         noise = self.rng.standard_normal((nl, n, 3)) @ self._r_chol.T
+        if cfg.shared_sensors:
+            noise[:] = noise[0]
         z = self.x[None, :, 0:3] + noise
         z[..., 2] = wrap_angle(z[..., 2])
         eta_d, eta_d_dot, eta_d_ddot = self.paths.pose(t)
@@ -236,4 +243,4 @@ class Fleet:
         b = np.exp(-cfg.ts / cfg.observer_tau)
         self.bias_hat = b * self.bias_hat + (1 - b) * self.bias
         self.step_index += 1
-        return StepResult(k, t, estimates, eta_now, nu_now, eta_d)
+        return StepResult(k, t, estimates, eta_now, nu_now, eta_d, z, u_pub, coverage)

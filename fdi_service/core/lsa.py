@@ -24,6 +24,15 @@ each is the squared norm of a projection of X~:
 
 which equal the chapter's formulas with its slips corrected (10.206/10.208: an extra
 Sigma^{-1}, minimum vs argmin). Identity used in the tests: t = t_psi + tau*_phi.
+
+Beyond the chapter, the *marginal* test of a subset phi uses only the phi components of X:
+t_phi = X_phi^T V_phi,phi^-1 X_phi, chi2(dim phi), with V_phi,phi the phi block of Cov(X).
+It needs only that block, which the reference estimates well, while the sensitivity test
+whitens by the full S: its small-eigenvalue directions carry estimation error that S^-1
+amplifies. Measured on the own-measurement bank (p = 84, phi = the six own-increment
+coefficients, figure-eight, 8 realisations x 40 windows of N = 500): the sensitivity test's
+mean was 8.4 for dof 6 (8.0 % false alarms at 1 %), growing with I (12.4 at I = 10); the
+marginal test's 5.8, 1.3 % and 6.1, 1.8 % (benchmarks/RESULTS.md).
 """
 
 from __future__ import annotations
@@ -32,7 +41,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-from scipy import stats
+from scipy import special
 
 from .errors import CalibrationError, DimensionError
 
@@ -57,42 +66,64 @@ class ChiSquareResult:
 
 def chi2_result(statistic: float, dof: int, alpha: float) -> ChiSquareResult:
     """Threshold lambda with P(chi2(dof) > lambda) = alpha (Eq. 10.201) and the p-value."""
+    # scipy.special's ufuncs: the same values as stats.chi2.isf / sf at ~1/50 of the call cost
     return ChiSquareResult(
         statistic=float(statistic),
         dof=int(dof),
-        threshold=float(stats.chi2.isf(alpha, dof)),
-        pvalue=float(stats.chi2.sf(statistic, dof)),
+        threshold=float(special.chdtri(dof, alpha)),
+        pvalue=float(special.chdtrc(dof, statistic)),
         alpha=float(alpha),
     )
 
 
 # ------------------------------------------------------------------ lag structure
-def _lag_pairs(track: IntArray, step: IntArray, m: int) -> tuple[IntArray, IntArray]:
-    """Index pairs (a, b) of samples of the same track ``m`` steps apart (data sorted)."""
-    if m == 0:
-        idx = np.arange(track.size)
-        return idx, idx
-    same = (track[m:] == track[:-m]) & (step[m:] - step[:-m] == m)
-    a = np.nonzero(same)[0]
-    return a, a + m
-
-
-def _sort(h: Array, track: IntArray, step: IntArray) -> tuple[Array, IntArray, IntArray]:
+def _dense(h: Array, track: IntArray, step: IntArray, max_lag: int) -> tuple[Array, Array]:
+    """H on a dense time axis: each track's samples at their steps, tracks ``max_lag`` + 1
+    zeros apart, so that products of rows m <= max_lag apart pair samples of one track
+    exactly m steps apart. Returns the (T, p) array and the (T,) occupancy."""
     order = np.lexsort((step, track))
-    return h[order], track[order], step[order]
+    h, track, step = h[order], track[order], step[order]
+    first = np.r_[True, track[1:] != track[:-1]]
+    start = np.maximum.accumulate(np.where(first, np.arange(track.size), 0))
+    offset = step - step[start]  # steps since the track's first sample
+    track_len = np.zeros(track.size, np.int64)
+    ends = np.r_[np.nonzero(first)[0][1:], track.size] - 1
+    track_len[np.nonzero(first)[0]] = offset[ends] + 1 + max_lag + 1
+    base = np.cumsum(track_len) - track_len  # position of each track's first sample
+    pos = base[start] + offset
+    dense = np.zeros((int(track_len.sum()), h.shape[1]))
+    dense[pos] = h
+    occ = np.zeros(dense.shape[0])
+    occ[pos] = 1.0
+    return dense, occ
+
+
+def _lag_sums(a: Array, b: Array, max_lag: int) -> Array:
+    """sum_t a[t] * b[t + m] per column, m = 0..max_lag (FFT correlation): (max_lag + 1, p)."""
+    from scipy.fft import irfft, next_fast_len, rfft
+
+    n = next_fast_len(a.shape[0] + max_lag + 1, real=True)
+    fa, fb = rfft(a, n, axis=0), rfft(b, n, axis=0)
+    return np.asarray(irfft(np.conj(fa) * fb, n, axis=0)[: max_lag + 1])
+
+
+def _pair_counts(occ: Array, max_lag: int) -> Array:
+    """Number of same-track sample pairs m steps apart, m = 0..max_lag."""
+    return np.rint(_lag_sums(occ[:, None], occ[:, None], max_lag)[:, 0])
 
 
 def autocorrelation(h: Array, track: IntArray, step: IntArray, max_lag: int) -> Array:
-    """Per-component autocorrelation of centred H within tracks, lags 0..max_lag: (I+1, p)."""
-    h, track, step = _sort(h, track, step)
+    """Per-component autocorrelation of centred H within tracks, lags 0..max_lag: (I+1, p).
+
+    rho_m = mean over same-track pairs m steps apart of h_k h_{k+m}, over the lag-0 variance;
+    computed by FFT on a dense time axis (:func:`_dense`) in O(T p log T).
+    """
+    dense, occ = _dense(h, track, step, max_lag)
     var = np.mean(h * h, axis=0)
     var = np.where(var > 0, var, 1.0)
-    out = np.zeros((max_lag + 1, h.shape[1]))
-    for m in range(max_lag + 1):
-        a, b = _lag_pairs(track, step, m)
-        if a.size:
-            out[m] = np.mean(h[a] * h[b], axis=0) / var
-    return out
+    sums = _lag_sums(dense, dense, max_lag)
+    counts = _pair_counts(occ, max_lag)
+    return np.where(counts[:, None] > 0, sums / np.maximum(counts, 1)[:, None], 0.0) / var
 
 
 def choose_lag_depth(
@@ -137,17 +168,34 @@ def choose_lag_depth(
     )
 
 
-def lagged_covariance(h: Array, track: IntArray, step: IntArray, lag_depth: int) -> Array:
-    """S of Eq. 10.199 (corrected, module docstring) from centred H, lags within tracks."""
-    h, track, step = _sort(h, track, step)
-    s = h.T @ h / h.shape[0]
-    for m in range(1, lag_depth + 1):
-        a, b = _lag_pairs(track, step, m)
-        if a.size == 0:
-            continue
-        g = h[a].T @ h[b] / a.size
-        s += g + g.T
-    return s
+def lagged_covariance(
+    h: Array, track: IntArray, step: IntArray, lag_depth: int, window_steps: float | None = None
+) -> Array:
+    """S of Eq. 10.199 (corrected, module docstring) from centred H, lags within tracks.
+
+    S = Gamma_0 + sum_{m=1..I} (Gamma_m + Gamma_m^T), Gamma_m = the mean of h_k h_{k+m}^T over
+    the n_m same-track pairs m steps apart. Written as sum_k h_k c_k^T with
+    c_k = sum_m h_{k+m} / n_m, a correlation along the dense time axis done by FFT, it costs
+    one (p x T) (T x p) product instead of I of them. With ``window_steps`` T_w, lag m is
+    weighted by max(0, 1 - m / T_w) (the covariance of a window of T_w steps, see
+    :func:`calibrate`).
+    """
+    n, p = h.shape
+    s = h.T @ h / n
+    if lag_depth <= 0:
+        return s
+    dense, occ = _dense(h, track, step, lag_depth)
+    counts = _pair_counts(occ, lag_depth)[1:]
+    w = np.where(counts > 0, 1.0 / np.maximum(counts, 1), 0.0)  # weight of lag m = 1..I
+    if window_steps is not None:
+        w = w * np.maximum(0.0, 1.0 - np.arange(1, lag_depth + 1) / window_steps)
+    from scipy.signal import fftconvolve
+
+    full = fftconvolve(dense, w[::-1, None], mode="full", axes=0)  # (T + I - 1, p)
+    c = np.zeros_like(dense)  # c[t] = sum_m w_m dense[t + m]; the last row has no successor
+    c[:-1] = full[lag_depth:]
+    g = dense.T @ c
+    return np.asarray(s + g + g.T)
 
 
 def _make_pd(s: Array, floor: float | None = None) -> tuple[Array, bool]:
@@ -174,6 +222,7 @@ class Calibration:
     lag_reason: str
     n: int
     regularised: bool
+    s_long: Array | None = None  # long-run covariance (None: the same as s)
 
     @property
     def p(self) -> int:
@@ -188,6 +237,8 @@ def calibrate(
     *,
     lag_depth: int | None = None,
     max_lag: int = 200,
+    focus: npt.ArrayLike | None = None,
+    window_steps: float | None = None,
 ) -> Calibration:
     """Reference mean, S and M from fault-free reference data.
 
@@ -203,6 +254,17 @@ def calibrate(
         Fixed I; by default chosen from the data (:func:`choose_lag_depth`).
     max_lag : int
         Largest I the data-driven choice may return.
+    focus : array of int, optional
+        The components a marginal test will use: the data-driven I is chosen from their
+        autocorrelation only.
+    window_steps : float, optional
+        T, the steps a test window spans per track. X of a window sums T consecutive
+        samples per track, whose covariance is exactly
+        Gamma_0 + sum_{m<T} (1 - m/T) (Gamma_m + Gamma_m^T), not the long-run variance:
+        with T given, S carries these weights (``Calibration.s``), the long-run form is kept
+        for the reference-estimation term (``Calibration.s_long``). Measured on the
+        physical-parameter test (N = 500, T = 62): without the weights the mean 1-dof
+        statistic of some parameters ran to 1.3 at I = 50 and 1.8 at I = 100.
     """
     n, p = h.shape
     if n < 5 * p:
@@ -212,7 +274,10 @@ def calibrate(
     h_mean = h.mean(axis=0)
     hc = h - h_mean
     if lag_depth is None:
-        lag_depth, reason = choose_lag_depth(hc, track, step, max_lag=max_lag)
+        sub = hc if focus is None else hc[:, np.asarray(focus)]
+        lag_depth, reason = choose_lag_depth(sub, track, step, max_lag=max_lag)
+        if focus is not None:
+            reason = f"on the {sub.shape[1]} tested components: {reason}"
     else:
         reason = f"fixed by configuration (I = {lag_depth})"
     s0 = hc.T @ hc / n
@@ -222,13 +287,19 @@ def calibrate(
     floor = 0.1 * float(np.linalg.eigvalsh(s0).min())
     if floor <= 0:
         raise CalibrationError("the reference primary residuals are linearly dependent")
-    s, reg = _make_pd(lagged_covariance(hc, track, step, lag_depth), floor)
+    s_long, reg = _make_pd(lagged_covariance(hc, track, step, lag_depth), floor)
     if reg:
         reason += "; indefinite directions of S clipped"
+    s_win = s_long
+    if window_steps is not None and lag_depth > 0:
+        s_win, _ = _make_pd(
+            lagged_covariance(hc, track, step, lag_depth, window_steps=window_steps), floor
+        )
+        reason += f"; lags weighted 1 - m/T for windows of T = {window_steps:.0f} steps"
     m = gram / n
     if np.linalg.matrix_rank(m) < p:
         raise CalibrationError(f"sensitivity matrix M has rank < p = {p}")
-    return Calibration(h_mean, s, m, int(lag_depth), reason, int(n), reg)
+    return Calibration(h_mean, s_win, m, int(lag_depth), reason, int(n), reg, s_long)
 
 
 # ------------------------------------------------------------------ tests
@@ -269,7 +340,8 @@ def window_statistics(
     x = (h_sum - n * cal.h_mean) / np.sqrt(n)
     m_w = gram_sum / n
     a = np.linalg.solve(cal.m, m_w)  # M^-1 M_w
-    v = cal.s + (n / cal.n) * (a.T @ cal.s @ a)
+    s_long = cal.s if cal.s_long is None else cal.s_long
+    v = cal.s + (n / cal.n) * (a.T @ s_long @ a)
     v, _ = _make_pd(v)
     return x, v, m_w
 
@@ -314,6 +386,24 @@ class LocalTests:
         q = self._basis(self._mt[:, np.asarray(cols)])
         proj = q.T @ self._whiten(x)
         return chi2_result(float(proj @ proj), q.shape[1], alpha)
+
+    def marginal_test(self, x: Array, cols: npt.ArrayLike, alpha: float) -> ChiSquareResult:
+        """Chi-square test of the components ``cols`` of X alone (module docstring)."""
+        c = np.asarray(cols)
+        xc = x[c]
+        return chi2_result(float(xc @ np.linalg.solve(self.v[np.ix_(c, c)], xc)), c.size, alpha)
+
+    def one_dof(self, x: Array) -> tuple[Array, Array]:
+        """Every parameter's 1-dof sensitivity test at once.
+
+        Returns the statistics t_j = (m_j^T V^-1 X)^2 / (m_j^T V^-1 m_j) (Eq. 10.203 with
+        phi = {j}) and the information m_j^T V^-1 m_j per unit of theta_j and per sample: a
+        change dtheta_j shifts t_j to a noncentral chi2(1) of noncentrality
+        N dtheta_j^2 m_j^T V^-1 m_j.
+        """
+        xw = self._whiten(x)
+        info = np.sum(self._mt * self._mt, axis=0)
+        return (self._mt.T @ xw) ** 2 / info, info
 
     def minmax_test(self, x: Array, cols: npt.ArrayLike, alpha: float) -> ChiSquareResult:
         """Min-max test for the subset ``cols``, robust to the other parameters, Eq. 10.212."""

@@ -39,7 +39,7 @@ import numpy as np
 import numpy.typing as npt
 
 from .errors import CalibrationError, DimensionError
-from .fusion import output_centre_gradient
+from .fusion import output_centre_gradient, weights
 
 Array = npt.NDArray[np.float64]
 Basis = Literal["increments", "levels"]
@@ -358,3 +358,85 @@ def body_regressors(hy: Array, he: Array, hu: Array, z: Array | None = None) -> 
     reg = np.concatenate([b1, b2, u1, u2, e1, e2, turn], axis=-1)
     phi = np.broadcast_to(reg[..., None, :], (*reg.shape[:-1], 3, N_BODY)).copy()
     return phi, target
+
+
+# ------------------------------------------------------------------ rows of one step
+@dataclass(frozen=True)
+class FusedRows:
+    """The fused model's rows of one step's samples (one per ship), see :func:`fused_rows`."""
+
+    phi: Array  # (m, L, C, 7)
+    base: Array  # (m, L, C)
+    w: Array  # (m, L)
+    pos: Array  # (m, 2)
+    target: Array  # (m, C)
+
+
+def fused_rows(
+    hy: Array,
+    he: Array,
+    hu: Array,
+    z: Array,
+    valid: npt.NDArray[np.bool_],
+    centres: Array,
+    spread: float,
+    *,
+    target: Literal["F", "Z"] = "Z",
+    frame: Literal["body", "earth"] = "body",
+    basis: Basis = "increments",
+    channels: list[int] | None = None,
+) -> FusedRows:
+    """Regressors, weights and target of the fused model for the samples of one step.
+
+    Parameters
+    ----------
+    hy, he, hu : (L, m, 5, 3) arrays
+        Per local filter and ship: outputs y_pred (heading unwrapped), innovations and
+        earth-frame inputs at k-4 ... k [m, rad, N, N m].
+    z : (L, m, 3) array
+        Each filter's measurement at k (heading unwrapped like y_pred) [m, rad].
+    valid : (L, m) bool array
+        Which filters contribute a rule to each sample.
+    centres : (L, 2) array
+        Rule centres [m]; ``spread`` the membership width v [m].
+    target : {"F", "Z"}
+        Residual target (DESIGN §3.3): the fused output at k, or the measurement at k with
+        the weights at the previous position (causal).
+    frame : {"body", "earth"}
+        Frame of regressors and target (:func:`rotate_to_body`).
+    basis : {"increments", "levels"}
+        AR basis in the earth frame (the body frame always uses increments).
+    channels : list of int, optional
+        Output channels kept (default all three).
+    """
+    ch = list(range(3)) if channels is None else channels
+    mask = valid.T.astype(float)  # (m, L)
+    y_now = hy[:, :, HISTORY, :]
+    pos_src = y_now if target == "F" else hy[:, :, HISTORY - 1, :]
+    cnt = np.maximum(mask.sum(axis=1, keepdims=True), 1)
+    pos = np.einsum("ml,lmd->md", mask, pos_src[:, :, :2]) / cnt
+    w = weights(pos, centres, spread, mask.astype(bool))
+    tgt_src = y_now if target == "F" else z
+    if frame == "body":
+        # one frame per ship: the fuzzy-weighted (circular) mean of the filters' headings
+        psi_c = np.angle(np.einsum("ml,lm->m", w, np.exp(1j * hy[:, :, HISTORY - 1, 2])))
+        ref = hy[:, :, HISTORY - 1 : HISTORY, :]
+
+        def rot(a: Array) -> Array:
+            return rotate_to_body(psi_c[None, :, None], a)
+
+        phi_all, base_all = regressors(
+            rot(hy[:, :, :HISTORY, :] - ref),
+            rot(hu[:, :, HISTORY - 1 : HISTORY, :])[:, :, 0],
+            rot(he[:, :, HISTORY - 1 : HISTORY, :])[:, :, 0],
+            "increments",
+        )
+        tgt_src = rotate_to_body(psi_c[None, :], tgt_src - ref[:, :, 0])
+    else:
+        phi_all, base_all = regressors(
+            hy[:, :, :HISTORY, :], hu[:, :, HISTORY - 1, :], he[:, :, HISTORY - 1, :], basis
+        )
+    phi = np.transpose(phi_all, (1, 0, 2, 3))[:, :, ch] * mask[:, :, None, None]
+    base = np.transpose(base_all, (1, 0, 2))[:, :, ch] * mask[:, :, None]
+    tgt = np.einsum("ml,mlc->mc", w, np.transpose(tgt_src, (1, 0, 2))[:, :, ch])
+    return FusedRows(phi, base, w, pos, tgt)

@@ -12,9 +12,11 @@ from scipy import stats
 
 from fdi_service.core.lsa import (
     LocalTests,
+    autocorrelation,
     calibrate,
     chi2_result,
     choose_lag_depth,
+    lagged_covariance,
     window_statistics,
 )
 
@@ -108,3 +110,51 @@ def test_lag_depth_zero_for_white_noise(rng):
     h = rng.normal(size=(20_000, 4))
     lag, _ = choose_lag_depth(h, np.zeros(20_000, np.int64), np.arange(20_000))
     assert lag <= 3
+
+
+def _loop_lagged(h, track, step, lag_depth):
+    """Eq. 10.199 (corrected) by brute force over pairs: the reference for the FFT form."""
+    s = h.T @ h / h.shape[0]
+    auto = np.zeros((lag_depth + 1, h.shape[1]))
+    auto[0] = np.mean(h * h, axis=0)
+    for m in range(1, lag_depth + 1):
+        pairs = [
+            (i, j)
+            for i in range(h.shape[0])
+            for j in range(h.shape[0])
+            if track[i] == track[j] and step[j] - step[i] == m
+        ]
+        if not pairs:
+            continue
+        a, b = np.array(pairs).T
+        g = h[a].T @ h[b] / a.size
+        s += g + g.T
+        auto[m] = np.mean(h[a] * h[b], axis=0)
+    return s, auto / auto[0]
+
+
+def test_fft_lag_sums_equal_brute_force(rng):
+    # three tracks with gaps, shuffled order, lags beyond some tracks' length
+    track = np.repeat([5, 1, 9], [40, 25, 3])
+    step = np.concatenate([np.arange(40) * 1, np.r_[np.arange(10), np.arange(15, 30)], [7, 8, 10]])
+    h = rng.standard_normal((track.size, 3))
+    h[1:] += 0.6 * h[:-1]
+    order = rng.permutation(track.size)
+    h, track, step = h[order], track[order], step[order]
+    for lag in (0, 1, 4, 12):
+        s_ref, rho_ref = _loop_lagged(h, track, step, lag)
+        np.testing.assert_allclose(lagged_covariance(h, track, step, lag), s_ref, atol=1e-12)
+        np.testing.assert_allclose(autocorrelation(h, track, step, lag), rho_ref, atol=1e-12)
+
+
+def test_one_dof_equals_single_column_sensitivity(rng):
+    p = 5
+    a = rng.standard_normal((p, p))
+    v = a @ a.T + p * np.eye(p)
+    m = rng.standard_normal((p, p))
+    x = rng.standard_normal(p)
+    t = LocalTests(v, m)
+    stat, info = t.one_dof(x)
+    for j in range(p):
+        assert_allclose(stat[j], t.sensitivity_test(x, [j], 0.01).statistic, rtol=1e-10)
+        assert_allclose(info[j], m[:, j] @ np.linalg.solve(v, m[:, j]), rtol=1e-10)

@@ -100,6 +100,20 @@ class GridKalmanFilters:
         self.age = np.concatenate([self.age, np.zeros((nl, extra), np.int64)], axis=1)
         self.n_ships = n_ships
 
+    def fork(self, l: int, parameters: Sequence[ShipParameters]) -> GridKalmanFilters:
+        """New filters, one per model in ``parameters``, each starting from filter ``l``'s state.
+
+        What-if copies of one local filter (the detection benchmark runs every fault variant
+        of the faulty filter on the same measurements).
+        """
+        out = GridKalmanFilters(parameters, self.n_ships, self.q, self.r, self.ts)
+        out._p0 = self._p0.copy()
+        out.x[:] = self.x[l]
+        out.p[:] = self.p[l]
+        out.tracked[:] = self.tracked[l]
+        out.age[:] = self.age[l]
+        return out
+
     def set_parameters(self, l: int, params: ShipParameters) -> None:
         """Replace filter ``l``'s model (fault injection or repair)."""
         self.m_inv[l] = np.linalg.inv(params.mass_matrix())
