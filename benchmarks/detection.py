@@ -40,6 +40,7 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -69,6 +70,7 @@ class Job:
     blocks: int  # tumbling blocks of 500 samples after the reference
     faulty: int  # the filter whose variants run (balanced over realisations)
     every_block: bool = False  # N = 500 on every block, not only the first of each group
+    options: tuple[tuple[str, str], ...] = ()  # MonitorConfig overrides (--set)
     physical: bool = True
 
 
@@ -196,12 +198,36 @@ def _variant_blocks(
     return out
 
 
+def _configure(cfg: MonitorConfig, options: tuple[tuple[str, str], ...]) -> MonitorConfig:
+    """``--set key=value`` overrides of the monitor's options (both monitors)."""
+    out = cfg
+    for key, text in options:
+        if not hasattr(cfg, key) or key in ("window", "stride", "target", "bank_target"):
+            raise SystemExit(f"--set {key}: not an option the benchmark can change")
+        cur = getattr(cfg, key)
+        val: object
+        if isinstance(cur, tuple):
+            val = tuple(text.split(","))
+        elif isinstance(cur, bool):
+            val = text.lower() in ("1", "true", "yes", "on")
+        elif key in ("lag_depth", "calibration_start"):
+            val = None if text.lower() == "none" else int(text)
+        elif isinstance(cur, int):
+            val = int(text)
+        elif isinstance(cur, float):
+            val = float(text)
+        else:
+            val = text
+        out = replace(out, **{key: val})  # type: ignore[arg-type]
+    return out
+
+
 def run(job: Job) -> list[Record]:
     """One realisation: its fault-free and faulty windows (module docstring)."""
     fleet = Fleet(FleetConfig(ships=8, path=job.path, seed=job.seed, shared_sensors=job.shared))
     faulty = job.faulty
     descs = fleet.descriptors()
-    base = MonitorConfig(window=500)
+    base = _configure(MonitorConfig(window=500), job.options)
     mz = FleetMonitor("z", replace(base, physical=job.physical), descs)
     mf = FleetMonitor("f", replace(base, target="F", bank_target="output"), descs)
     mons = {"Z": mz, "F": mf}
@@ -444,10 +470,12 @@ def p1(lam: float, alpha: float) -> float:
 FAMILIES = ("fused F", "fused Z", "bank meas.", "bank output", "physical", "NIS", "MSE", "combined")
 
 
-def report(records: list[Record], wall: float, n_real: int, quick: bool) -> tuple[str, dict]:
+def report(
+    records: list[Record], wall: float, n_real: int, quick: bool
+) -> tuple[str, dict[str, Any]]:
     """The printed tables and a JSON-able summary."""
     lines: list[str] = []
-    summary: dict = {"cells": []}
+    summary: dict[str, Any] = {"cells": []}
     add = lines.append
     add(
         f"fleet-fdi detection benchmark: {n_real} realisations, {len(records)} window runs, "
@@ -541,6 +569,17 @@ def report(records: list[Record], wall: float, n_real: int, quick: bool) -> tupl
                     + "  ".join(f"{x:>11}" for x in row)
                     + f"  {named:5.2f}"
                 )
+    add("\ntargets (issue 3): where P1 >= 0.5, detected and isolated by the alarm family in")
+    add(">= 0.9 P1 of the runs (N = 2000, alpha = 1 %):")
+    for c in summary["cells"]:
+        if c.get("param") and c["N"] == 2000 and c["P1"] >= 0.5:
+            iso = c["combined"]["isolated"]
+            sens = "shared" if c["shared"] else "independent"
+            verdict = "met" if iso >= 0.9 * c["P1"] else "NOT met"
+            add(
+                f"  {c['path']:>6} {sens:>11} {c['param']} {100 * c['delta']:4.2f} %: "
+                f"P1 {c['P1']:.2f}, isolated {iso:.2f} ({verdict})"
+            )
     add(
         "\nTable 10.5 analogue (median fused global statistic per delta, d11, eight, independent,"
         " N = 2000) beside the chapter's (p = 40):"
@@ -563,7 +602,7 @@ def report(records: list[Record], wall: float, n_real: int, quick: bool) -> tupl
     return "\n".join(lines), summary
 
 
-def _plots(summary: dict, out: Path) -> list[Path]:
+def _plots(summary: dict[str, Any], out: Path) -> list[Path]:
     """Fig. 10.55 / 10.56 analogues as PNG (needs matplotlib, the ``plots`` extra)."""
     try:
         import matplotlib
@@ -617,18 +656,38 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--paths", default=None, help="comma-separated, default circle,eight")
     p.add_argument("--sensors", default=None, help="independent,shared (default both)")
     p.add_argument("--out", type=Path, default=Path("benchmarks/results"), help="JSON and PNG")
+    p.add_argument("--records", action="store_true", help="also every window's p-values")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="monitor option for both monitors, e.g. bank_channels=x,y or lag_depth=3",
+    )
+    p.add_argument("--params", default=None, help="comma-separated subset of m11,d11,d22,d33")
     a = p.parse_args(argv)
     if a.quick:
-        variants = (("d11", 0.01), ("d33", 0.01))
+        variants: tuple[tuple[str, float], ...] = (("d11", 0.01), ("d33", 0.01))
         paths, sensors, reals, blocks = ["eight"], [False], a.realisations or 4, a.blocks or 16
     else:
-        variants = tuple((q, d) for q in PARAMS for d in DELTAS)
+        chosen = (a.params or ",".join(PARAMS)).split(",")
+        variants = tuple((q, d) for q in PARAMS if q in chosen for d in DELTAS)
         paths = (a.paths or "circle,eight").split(",")
         sensors = [s == "shared" for s in (a.sensors or "independent,shared").split(",")]
         reals, blocks = a.realisations or 13, a.blocks or 32
+    if any("=" not in o for o in a.set):
+        raise SystemExit("--set wants KEY=VALUE")
+    options = tuple((k, v) for k, _, v in (o.partition("=") for o in a.set))
     jobs = [
         Job(
-            path, shared, 1000 * i + 17 * j + (7 if shared else 0), variants, blocks, j % L, a.quick
+            path,
+            shared,
+            1000 * i + 17 * j + (7 if shared else 0),
+            variants,
+            blocks,
+            j % L,
+            a.quick,
+            options,
         )
         for i, path in enumerate(paths)
         for shared in sensors
@@ -642,9 +701,10 @@ def main(argv: list[str] | None = None) -> int:
     print(text)
     a.out.mkdir(parents=True, exist_ok=True)
     name = "detection_quick" if a.quick else "detection"
-    (a.out / f"{name}.json").write_text(
-        json.dumps({"summary": summary, "records": [asdict(r) for r in records]})
-    )
+    doc: dict[str, Any] = {"summary": summary, "wall_s": wall, "realisations": len(jobs)}
+    if a.records:
+        doc["records"] = [asdict(r) for r in records]
+    (a.out / f"{name}.json").write_text(json.dumps(doc, indent=1))
     for png in _plots(summary, a.out) if not a.quick else []:
         print(f"wrote {png}")
     if a.quick:
@@ -653,16 +713,22 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _quick_check(records: list[Record]) -> int:
-    """CI: calibration of the alarm family and power at 1 % for d11 and d33."""
+    """CI: calibration of the alarm family at the service's alpha, power at 1 % for d11, d33."""
     free = [r for r in records if r.param is None and r.n_window == 500]
     n = len(free)
-    k = sum(decisions(r, 0.05)["combined"][0] for r in free)
-    lo, hi = _ci(k, n)
-    cal_ok = lo <= 0.05 + 1e-9
-    ok = cal_ok
+    k = sum(decisions(r, 0.01)["combined"][0] for r in free)
+    lo, _hi = _ci(k, n)
+    ok = lo <= 0.01
     print(
-        f"\nquick check: combined false-alarm rate at alpha = 5 %, N = 500: {_rate(k, n)} "
-        f"(interval must reach 0.05): {'ok' if cal_ok else 'FAILED'}"
+        f"\nquick check: alarm family's false-alarm rate at alpha = 1 %, N = 500: {_rate(k, n)} "
+        f"(its 95 % interval must reach 0.01): {'ok' if ok else 'FAILED'}"
+    )
+    agree = sum(decisions(r, 0.01)["combined"][0] == r.alarm for r in records)
+    same = agree == len(records)
+    ok &= same
+    print(
+        f"quick check: the benchmark's decision equals the monitor's in {agree}/{len(records)} "
+        f"windows: {'ok' if same else 'FAILED'}"
     )
     for param in ("d11", "d33"):
         cell = [r for r in records if r.param == param and r.n_window == 2000]
@@ -671,7 +737,7 @@ def _quick_check(records: list[Record]) -> int:
         good = iso >= 0.9 * bound - 0.15
         ok &= good
         print(
-            f"quick check: {param} +1 %, N = 2000: combined isolation {iso:.2f} against "
+            f"quick check: {param} +1 %, N = 2000: detected and isolated {iso:.2f} against "
             f"0.9 P1 = {0.9 * bound:.2f} (tolerance 0.15 for {len(cell)} windows): "
             f"{'ok' if good else 'FAILED'}"
         )

@@ -13,16 +13,29 @@ For each fleet the monitor
 
 Tests per window (alpha = family-wise significance):
 
-- detection family, Bonferroni: for each local filter the bank test -- the filter's own
-  body-frame model of its next measured increment (core.surrogate.body_regressors), the
-  sensitivity test on its own-increment directions, chi2(6) -- at alpha / L each; with
-  ``fused_alarm`` also the fused global chi-square (Eq. 10.200), all at alpha / (L + 1);
+- the alarm families, which share alpha (Bonferroni across and within them):
+
+  * the bank -- for each local filter its own body-frame model of its next measured
+    increment (core.surrogate.body_regressors) and the *marginal* chi-square test of the
+    primary residual's six own-increment components, chi2(6) (core.lsa, module docstring:
+    the sensitivity test on the full 84-dim S over-rejects);
+  * with ``physical``, the physical-parameter test (fdi_service.twins): per filter and
+    parameter the marginal 1-dof score test, with the estimated change and the smallest
+    change the window detects with probability 0.9;
+  * with ``fused_alarm``, the fused global chi-square (Eq. 10.200);
+
 - the fused global test, and the sensitivity (Eq. 10.203) and min-max (Eq. 10.212) tests of
   each rule's parameters in the fused model (at alpha / L), are computed and reported in
-  every window.
+  every window, as are the bank's 84-dof global tests and the consistency tests.
 
-Isolated filters: those whose bank test fired, by increasing p-value; if only the fused test
-fired (``fused_alarm``), those whose min-max (else sensitivity) test fired.
+Isolated filters: those with a fired test of the alarm families, ranked by their most
+significant test's Bonferroni-adjusted p-value; ``raised_by`` lists the fired tests
+(``bank:2``, ``physical:2:d11``, ``global``). If only the fused test fired (``fused_alarm``),
+the rules whose min-max (else sensitivity) test fired are isolated. Without an alarm the
+summary says which parameter changes the window could have revealed.
+
+At the end of the reference each filter's exact ARMAX form is derived from its descriptor
+(core.armax) and compared with the fitted own-output model (CalibrationInfo.armax).
 """
 
 from __future__ import annotations
@@ -36,6 +49,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy import special, stats
 
+from .core.armax import exact_armax, steady_state_gain
 from .core.consistency import (
     WHITENESS_LAGS,
     ConsistencySums,
@@ -62,8 +76,10 @@ from .core.surrogate import (
     fit_fused,
     fit_local,
     fused_rows,
+    rotate_to_body,
 )
 from .schema import (
+    ArmaxCheck,
     CalibrationInfo,
     ConsistencyReport,
     Diagnosis,
@@ -74,12 +90,15 @@ from .schema import (
     PhysicalTestResult,
     TestResult,
 )
-from .twins import TwinBank, score
+from .twins import TwinBank, linearised_model, score
 
 log = logging.getLogger(__name__)
 _G = TypeVar("_G", bound=np.generic)
 _WLAG = max(WHITENESS_LAGS)
 _Z90 = float(stats.norm.isf(0.1))
+#: largest relative difference of the innovation gains for "descriptor agrees": fault-free
+#: 0.5 % (figure-eight, 4 filters); a descriptor whose m11 is 30 % off shows 7.4 %, d11 9 %
+ARMAX_TOLERANCE = 0.03
 #: a parameter whose smallest detectable change exceeds this is reported as not revealed
 BLIND_CHANGE = 0.05
 #: a batch this many steps behind the newest processed step means its source restarted
@@ -113,11 +132,11 @@ class MonitorConfig:
         a divisor of N for sliding windows (e.g. N = 2000, stride = 500: a report every 500
         samples on the last 2000).
     physical : run the physical-parameter test (fdi_service.twins): per filter and parameter a
-        1-dof test and the estimated relative change; reported, not in the alarm family.
+        1-dof test, the estimated relative change and the smallest detectable change; it joins
+        the alarm family (then the bank and it get alpha / 2 each). It doubles the cost.
     fused_alarm : whether the fused global test joins the alarm family. Off by default: on
-        manoeuvring traffic its fault-free rate ran at 6.2 % [2.3, 13.1] (6/96 windows) for a
-        nominal 0.2 % (python -m benchmarks.detection, 12 seeds), while the bank's was 0/96;
-        the fused tests are still computed and reported in every window.
+        manoeuvring traffic it is not calibrated (benchmarks/RESULTS.md); the fused tests are
+        still computed and reported in every window.
     """
 
     alpha: float = 0.01
@@ -548,9 +567,19 @@ class FleetMonitor:
             self.ref_fused.add(
                 phi=phi_f, base=base_f, w=w, pos=pos, target=target_f, track=ftrack, step=steps
             )
+            # the filter's own next output increment (body frame), for the ARMAX cross-check
+            own = rotate_to_body(
+                hy[:, :, HISTORY - 1, 2], hy[:, :, HISTORY] - hy[:, :, HISTORY - 1]
+            )
             for l, (ph, ba, tg, tr) in bank_rows.items():
+                sel = np.nonzero(v[l])[0]
                 self.ref_bank[l].add(
-                    phi=ph, base=ba, target=tg, track=tr, step=np.full(tr.size, k, np.int64)
+                    phi=ph,
+                    base=ba,
+                    target=tg,
+                    own=own[l, sel][:, self.bch],
+                    track=tr,
+                    step=np.full(tr.size, k, np.int64),
                 )
             for l, (h, gram, slots) in phys.items():
                 self.ref_phys[l].add(
@@ -640,6 +669,7 @@ class FleetMonitor:
             self.bank_cal[l] = cal
             lags.append(cal.lag_depth)
             reasons.append(f"filter {l}: {cal.lag_reason}")
+        armax = [a for l in sorted(self.bank) if (a := self._armax_check(l)) is not None]
         phys_lags = [-1] * self.n_filters
         for l, st in self.ref_phys.items():
             if st.n == 0:
@@ -668,6 +698,7 @@ class FleetMonitor:
             lag_reason=cal_f.lag_reason,
             lag_reason_bank=reasons,
             window_steps=float(t_win),
+            armax=armax,
             target=cfg.target,
             channels=list(cfg.channels),
             ar_basis=cfg.ar_basis,
@@ -684,6 +715,40 @@ class FleetMonitor:
             cal_f.p,
             cal_f.lag_depth,
             cal_f.lag_reason,
+        )
+
+    def _armax_check(self, l: int) -> ArmaxCheck | None:
+        """Filter l's exact ARMAX form (descriptor) beside its fitted bank model."""
+        d = self.descriptors.get(l)
+        if d is None or d.model_kind != "ship3dof" or self.bch != [0, 1, 2]:
+            return None
+        st = self.ref_bank[l]
+        phi = st.get("phi")
+        u0 = float(np.median(phi[:, 0, 0])) / d.ts
+        try:
+            a, b, c, q, r = linearised_model(d, u0)
+            form = exact_armax(a, b, c, steady_state_gain(a, c, q, r))
+            # the own-output model: noise-free targets identify the Markov parameters
+            theta = fit_local(phi, st.get("base"), st.get("own")).theta
+        except (ValueError, np.linalg.LinAlgError, CalibrationError) as exc:
+            log.warning("fleet %s filter %d: no ARMAX cross-check: %s", self.fleet, l, exc)
+            return None
+        # theta (3, 28): rows the outputs; columns 6:9 multiply u(k-1), 12:15 eps(k-1)
+        exact_u, fit_u = np.diag(form.input_gain), np.diag(theta[:, 6:9])
+        exact_e, fit_e = np.diag(form.innovation_gain), np.diag(theta[:, 12:15])
+        # the flag uses the innovation gains: the input gains are poorly identified (inputs
+        # vary slowly, u(k-1) and u(k-2) are nearly collinear) and are only reported
+        dis = float(np.max(np.abs(fit_e - exact_e) / np.abs(exact_e)))
+        return ArmaxCheck(
+            filter_id=l,
+            surge_speed=u0,
+            denominator=form.den.tolist(),
+            exact_input_gain=exact_u.tolist(),
+            fitted_input_gain=fit_u.tolist(),
+            exact_innovation_gain=exact_e.tolist(),
+            fitted_innovation_gain=fit_e.tolist(),
+            disagreement=dis,
+            agrees=dis <= ARMAX_TOLERANCE,
         )
 
     # ---------------------------------------------------------------- a window's tests

@@ -420,6 +420,31 @@ class ConsistencyReport(BaseModel):
     failed: list[str] = Field(description="Which of nis, whiteness, nme, mse failed")
 
 
+class ArmaxCheck(BaseModel):
+    """A filter's exact ARMAX form from its descriptor beside the fitted model (theta0).
+
+    Exact: the descriptor's model linearised at a straight cruise at the reference's median
+    surge speed, its steady-state Kalman gain, ``scipy.signal.ss2tf`` (core.armax). Fitted:
+    the own-output body-frame model on the reference. Compared: the first Markov parameters,
+    which a fitted ARMAX must reproduce whatever its AR order -- the innovation gain C A K
+    (flag) and the input gain C B (reported; poorly identified from slowly varying inputs).
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    filter_id: int
+    surge_speed: float = Field(description="Operating point of the linearisation [m/s]")
+    denominator: list[float] = Field(description="D(z) of the exact form, powers of z^-1")
+    exact_input_gain: list[float] = Field(description="diag C B [m/N, m/N, rad/(N m)]")
+    fitted_input_gain: list[float]
+    exact_innovation_gain: list[float] = Field(description="diag C A K [-]")
+    fitted_innovation_gain: list[float]
+    disagreement: float = Field(
+        description="Largest relative difference of the innovation gains [-]"
+    )
+    agrees: bool = Field(description="disagreement <= the tolerance: descriptor matches")
+
+
 class CalibrationInfo(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
@@ -437,6 +462,7 @@ class CalibrationInfo(BaseModel):
     window_steps: float = Field(
         0.0, description="T: steps one window spans per track; lags weighted 1 - m/T [steps]"
     )
+    armax: list[ArmaxCheck] = Field(default_factory=list)
     target: Literal["F", "Z"]
     channels: list[str]
     ar_basis: Literal["increments", "levels"]

@@ -11,10 +11,14 @@ filter's *own* innovations,
 .. math::  H_k = G_k^T S_k^{-1} \\varepsilon_k, \\qquad J_k^T J_k = G_k^T S_k^{-1} G_k,
 
 zero-mean while the filter runs its nominal model; a relative change delta of parameter j
-shifts its mean by (M delta)_j. Calibration, the window covariance and the tests are those of
-:mod:`fdi_service.core.lsa`; per (filter, parameter) a 1-dof sensitivity test, and the
-estimate delta_hat = M_w^{-1} X / sqrt(N) with a 95 % interval from
-Cov(delta_hat) = M_w^{-1} V M_w^{-1} / N.
+shifts its mean by (M delta)_j. Calibration and the window covariance V are those of
+:mod:`fdi_service.core.lsa`. Per (filter, parameter) the monitor runs the *marginal* 1-dof
+score test t_j = X_j^2 / V_jj -- the single-fault hypothesis, the other parameters nominal;
+the sensitivity test through the full V^-1 over-rejected (mean 1.1-1.7 for dof 1 against
+0.8-1.4 for the marginal, figure-eight, N = 500) -- the estimate
+delta_hat_j = X_j / (sqrt(N) M_jj) with a 95 % interval 1.96 sqrt(V_jj) / (sqrt(N) |M_jj|),
+and the smallest change detected with probability 0.9,
+(sqrt(chi2_1,1-a) + z_0.9) sqrt(V_jj) / (sqrt(N) |M_jj|).
 
 The twins implement the descriptor's model kind ``ship3dof`` with the simulator's filter code
 (:mod:`vessel_sim.filters.kalman`, pure numpy): a user's own filter of the same model kind
@@ -81,3 +85,32 @@ def score(g: Array, innovation: Array, cov: Array) -> tuple[Array, Array]:
     s_inv_eps = np.linalg.solve(cov, innovation[..., None])[..., 0]
     s_inv_g = np.linalg.solve(cov, g)
     return np.einsum("nip,ni->np", g, s_inv_eps), np.einsum("nip,niq->pq", g, s_inv_g)
+
+
+def linearised_model(
+    d: FilterDescriptor, surge_speed: float
+) -> tuple[Array, Array, Array, Array, Array]:
+    """The descriptor's discrete model linearised at a straight cruise, heading 0.
+
+    Operating point: surge ``surge_speed`` [m/s], no sway or yaw rate, the input that holds
+    it (u = D nu). Returns A (6, 6), the exact Jacobian of the filter's RK4 step, B (6, 3) by
+    central differences, C = [I 0] (3, 6), and the descriptor's Q (6, 6) and R (3, 3).
+    """
+    from vessel_sim.models.ship import rk4_step
+
+    p = ShipParameters(**{q: d.parameters[q] for q in PHYSICAL_PARAMETERS})
+    m_inv = np.asarray(np.linalg.inv(p.mass_matrix()), float)
+    dmp = p.damping_matrix()
+    x0 = np.array([0.0, 0.0, 0.0, surge_speed, 0.0, 0.0])
+    u0 = dmp @ x0[3:]
+    _, a = rk4_step(x0, u0, m_inv, dmp, d.ts, with_jacobian=True)
+    assert a is not None
+    b = np.zeros((6, 3))
+    for j, du in enumerate(1e-3 * np.maximum(np.abs(np.diag(p.mass_matrix())), 1.0)):
+        e = np.zeros(3)
+        e[j] = du
+        hi, _ = rk4_step(x0, u0 + e, m_inv, dmp, d.ts)
+        lo, _ = rk4_step(x0, u0 - e, m_inv, dmp, d.ts)
+        b[:, j] = (hi - lo) / (2 * du)
+    c = np.hstack([np.eye(3), np.zeros((3, 3))])
+    return a, b, c, np.asarray(d.process_noise), np.asarray(d.measurement_noise)

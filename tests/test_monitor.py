@@ -132,4 +132,34 @@ def test_physical_parameter_test_names_the_parameter():
         assert max((p for p in d.physical if p.filter_id == 1), key=lambda p: p.statistic) == d11
         assert "filter 1: d11 off by +" in d.summary
     others = [p for d in diags for p in d.physical if p.filter_id != 1]
-    assert sum(p.exceeded for p in others) <= 1  # 27 tests x 9 windows at alpha / 36 each
+    assert sum(p.exceeded for p in others) <= 1  # 27 tests x 9 windows at alpha / 72 each
+    assert any(r.startswith("physical:1:d11") for d in after for r in d.raised_by)
+    # detectability: a d11 change of 2 % is well above what these windows resolve; the
+    # windows before the onset say what they could have seen
+    assert all(
+        0 < d11.detectable < 0.02
+        for d11 in (
+            next(p for p in d.physical if p.filter_id == 1 and p.param == "d11") for d in after
+        )
+    )
+    before = [d for d in diags if d.window_end < 1500]
+    assert before and all("detects (90 %) changes of at least" in d.summary for d in before)
+
+
+def test_armax_cross_check_flags_a_wrong_descriptor():
+    """The descriptor's exact ARMAX form agrees with the fitted one unless it is wrong."""
+    fleet = Fleet(FleetConfig(ships=6, path="eight", seed=5))
+    descs = fleet.descriptors()
+    params = dict(descs[2].parameters)
+    params["d11"] *= 1.3  # filter 2 claims a model it does not run
+    descs[2] = descs[2].model_copy(update={"parameters": params})
+    mon = Monitor(MonitorConfig(window=1200, calibration_steps=800, warmup=300))
+    for d in descs:
+        mon.add_descriptor(d)
+    _run(fleet, mon, 1110)
+    cal = mon.fleets["default"].calibration
+    assert cal is not None and [a.filter_id for a in cal.armax] == [0, 1, 2, 3]
+    assert [a.agrees for a in cal.armax] == [True, True, False, True]
+    for a in cal.armax:
+        assert len(a.denominator) == 7 and a.denominator[0] == pytest.approx(1.0)
+        assert 0.5 < a.surge_speed < 2.0

@@ -69,3 +69,30 @@ def test_fault_changes_only_the_filter_model():
     assert f.filters.d[2, 0, 0] == pytest.approx(f.cfg.vessel.d11)  # repaired
     bad = f.inject(FaultCommand(filter_id=9, param="d11", change=0.01))
     assert not bad.accepted
+
+
+def test_shared_sensors_feed_every_filter_the_same_measurement():
+    shared = Fleet(FleetConfig(ships=3, seed=4, shared_sensors=True))
+    own = Fleet(FleetConfig(ships=3, seed=4))
+    for _ in range(5):
+        a, b = shared.step(), own.step()
+    assert_allclose(a.z, np.broadcast_to(a.z[0], a.z.shape))
+    assert not np.allclose(b.z, np.broadcast_to(b.z[0], b.z.shape))
+    assert_allclose(a.eta, b.eta)  # same seed, same ships: only the sensors differ
+
+
+def test_forked_filters_start_from_the_source_and_diverge_only_by_model():
+    f = Fleet(FleetConfig(ships=3, seed=2))
+    for _ in range(30):
+        res = f.step()
+    nominal = f.cfg.vessel
+    fork = f.filters.fork(1, [nominal, nominal.changed("d11", 0.01)])
+    assert_allclose(fork.x[0], f.filters.x[1])
+    for _ in range(20):
+        res = f.step()
+        out = fork.step(
+            np.repeat(res.z[1][None], 2, axis=0), res.u, np.repeat(res.coverage[1][None], 2, axis=0)
+        )
+    est = res.estimates[1]
+    assert_allclose(out.y_pred[0, est.ship_ids], est.y_pred, atol=1e-9)  # the nominal copy
+    assert not np.allclose(out.y_pred[1, est.ship_ids], est.y_pred, atol=1e-6)
