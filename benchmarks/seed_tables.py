@@ -1,0 +1,118 @@
+"""The chapter's tables of Section 10.2.8, reproduced beside its numbers.
+
+- Table 10.1: variance of the state estimates (x, y, psi) with the EKF and the PF
+  (N = 1000 particles), dynamic positioning on a circle with the coastal radar
+  (:mod:`vessel_sim.positioning`); here the variance of the estimation error after a
+  300-step transient, over seeds.
+- Table 10.2: PF cycle time (one measurement and one time update) for 800 ... 2200
+  particles, 12-state model, and the variance of the heading estimate's error. The chapter's
+  Matlab on a 2 GHz Core Duo took 0.355-1.097 s per cycle; the times here are medians of
+  repeated cycles, with the 6-state model beside them.
+- Disturbance estimation error of the EKF and the PF (mean and sd after the transient).
+
+    python -m benchmarks.seed_tables --quick   # CI: 2 seeds, short runs
+    python -m benchmarks.seed_tables           # 6 seeds, 1500 steps
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse
+import time
+from dataclasses import replace
+
+import numpy as np
+
+from vessel_sim.filters.joint import ParticleFilter
+from vessel_sim.positioning import PositioningConfig, simulate
+
+CHAPTER_10_1 = {"EKF": (5.24e-2, 8.52e-2, 1.94e-1), "PF": (17.03e-2, 6.80e-2, 7.47e-3)}
+CHAPTER_10_2 = {
+    800: (0.355, 2.733e-1),
+    1000: (0.463, 7.473e-3),
+    1300: (0.577, 1.153e-2),
+    1600: (0.775, 1.647e-3),
+    1900: (0.975, 8.905e-2),
+    2200: (1.097, 7.817e-3),
+}
+
+
+def _cycle_time(n: int, states: int, repeats: int) -> float:
+    """Median wall time of one PF cycle with ``n`` particles [s]."""
+    cfg = PositioningConfig()
+    r = cfg.measurement_noise()
+    q = cfg.process_noise()
+    idx = np.r_[0:3, 6:9] if states == 6 else np.arange(12)
+    x0 = np.zeros(12)
+    x0[6] = 1.0
+    pf = ParticleFilter(
+        cfg.vessel, q[np.ix_(idx, idx)], r, cfg.ts, cfg.radar, x0[idx], np.eye(states) * 1e-2, n
+    )
+    z = cfg.radar.measure(x0)
+    u = np.array([8e4, 0.0, 0.0])
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        pf.update(z)
+        pf.predict(u)
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--quick", action="store_true", help="the short form CI runs")
+    a = p.parse_args(argv)
+    seeds = range(2 if a.quick else 6)
+    steps = 600 if a.quick else 1500
+    base = PositioningConfig(path="circle", steps=steps)
+    print(
+        f"Section 10.2.8 tables: supply vessel, circle, Ts = 1 s, {steps} steps, seeds {len(seeds)}"
+    )
+    var: dict[str, list[np.ndarray]] = {"EKF": [], "PF": []}
+    derr: dict[str, list[np.ndarray]] = {"EKF": [], "PF": []}
+    runs: dict[int, list[float]] = {}
+    ns = (800, 1000) if a.quick else tuple(CHAPTER_10_2)
+    for s in seeds:
+        for name, kind in (("EKF", "ekf"), ("PF", "pf")):
+            res = simulate(replace(base, filter=kind, seed=s))  # type: ignore[arg-type]
+            e = res.estimation_error()[300:]
+            var[name].append(e.var(axis=0))
+            derr[name].append((res.d_hat - res.d)[300:])
+        for n in ns:
+            res = simulate(replace(base, filter="pf", seed=s, n_particles=n))
+            runs.setdefault(n, []).append(float(res.estimation_error()[300:, 2].var()))
+    print("\nTable 10.1: variance of the estimation error, x [m^2], y [m^2], psi [rad^2]")
+    for name in ("EKF", "PF"):
+        v = np.mean(var[name], axis=0)
+        ch = CHAPTER_10_1[name]
+        print(
+            f"  {name:>3}: {v[0]:9.3e} {v[1]:9.3e} {v[2]:9.3e}   chapter "
+            f"{ch[0]:9.3e} {ch[1]:9.3e} {ch[2]:9.3e} (units not stated)"
+        )
+    print("\nTable 10.2: PF cycle time [ms] (12-state / 6-state) and var(psi error) [rad^2]")
+    for n in ns:
+        t12 = _cycle_time(n, 12, 30 if a.quick else 200)
+        t6 = _cycle_time(n, 6, 30 if a.quick else 200)
+        ch_t, ch_v = CHAPTER_10_2[n]
+        print(
+            f"  N = {n:4d}: {1e3 * t12:6.3f} / {1e3 * t6:6.3f} ms, var {np.mean(runs[n]):9.3e}"
+            f"   chapter {1e3 * ch_t:6.0f} ms, var {ch_v:9.3e}"
+        )
+    print("\ndisturbance estimation error after 300 steps, mean +- sd [N, N, N m]")
+    for name in ("EKF", "PF"):
+        d = np.concatenate(derr[name])
+        m, sd = d.mean(axis=0), d.std(axis=0)
+        print(
+            f"  {name:>3}: "
+            + "  ".join(f"{mi:9.3g} +- {si:8.3g}" for mi, si in zip(m, sd, strict=True))
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
