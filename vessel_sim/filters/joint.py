@@ -29,7 +29,7 @@ import numpy as np
 import numpy.typing as npt
 
 from ..models.augmented import N_AUG, CoastalRadar, augmented_rk4
-from ..models.ship import ShipParameters, wrap_angle
+from ..models.ship import ShipParameters, rk4_step, wrap_angle
 
 Array = npt.NDArray[np.float64]
 
@@ -140,21 +140,24 @@ class ParticleFilter:
     def _step(self, xp: Array, u: Array) -> Array:
         if self.n_states == N_AUG:
             return augmented_rk4(xp, u, self.m_inv, self.d, self.ts)[0]
-        from ..models.ship import rk4_step
-
         return rk4_step(xp, u, self.m_inv, self.d, self.ts)[0]
 
     def update(self, z: Array) -> None:
         """Measurement update (Eqs. 10.33-10.37) with z (4,)."""
         e = _innovation(np.broadcast_to(z, (self.n, 4)), self.radar.measure(self.particles))
-        self.logw = self.logw - 0.5 * np.einsum("ni,ij,nj->n", e, self.r_inv, e)
-        self.logw -= np.logaddexp.reduce(self.logw)
-        if self.effective_size() < self.threshold * self.n:
+        logw = self.logw - 0.5 * np.sum((e @ self.r_inv) * e, axis=1)
+        top = logw.max()
+        w = np.exp(logw - top)
+        total = w.sum()
+        self.logw = logw - (top + np.log(total))
+        w /= total
+        if 1.0 / float(w @ w) < self.threshold * self.n:
             self.resample()
 
     def effective_size(self) -> float:
         """1 / sum w^2 [particles]."""
-        return float(1.0 / np.exp(np.logaddexp.reduce(2 * self.logw)))
+        w = np.exp(self.logw)
+        return float(1.0 / (w @ w))
 
     def resample(self) -> None:
         """Systematic resampling: one uniform offset, N evenly spaced points; then jitter."""
@@ -180,7 +183,7 @@ class ParticleFilter:
 
     def predict(self, u: Array) -> None:
         """Time update (Eq. 10.38): the model's step plus process noise."""
-        xp = self._step(self.particles, np.broadcast_to(u, (self.n, 3)))
+        xp = self._step(self.particles, np.asarray(u, float))
         self.particles = xp + self.rng.standard_normal(xp.shape) @ self.q_chol.T
 
     def estimate(self) -> Array:

@@ -117,6 +117,8 @@ def _tmv(a: Array, v: Array) -> Array:
 
 def dynamics(x: Array, u: Array, m_inv: Array, d: Array) -> Array:
     """Continuous-time state derivative dx/dt, shape (..., 6)."""
+    if m_inv.ndim == 2 and d.ndim == 2:
+        return _dynamics_shared(x, u, m_inv, d)
     eta_dot = x[..., 3:6]
     r = rotation(x[..., 2])
     body = _mv(m_inv, _tmv(r, u) - _mv(d, _tmv(r, eta_dot)))
@@ -124,6 +126,24 @@ def dynamics(x: Array, u: Array, m_inv: Array, d: Array) -> Array:
     acc[..., 0] -= x[..., 5] * x[..., 4]
     acc[..., 1] += x[..., 5] * x[..., 3]
     return np.concatenate([eta_dot, acc], axis=-1)
+
+
+def _dynamics_shared(x: Array, u: Array, m_inv: Array, d: Array) -> Array:
+    """:func:`dynamics` for one model shared by all states (particles): elementwise rotations
+    and one matrix product instead of stacked 3x3 products -- the same arithmetic."""
+    c, s = np.cos(x[..., 2]), np.sin(x[..., 2])
+    xd, yd, r = x[..., 3], x[..., 4], x[..., 5]
+    u = np.broadcast_to(u, (*x.shape[:-1], 3))
+    ub, vb = c * u[..., 0] + s * u[..., 1], -s * u[..., 0] + c * u[..., 1]
+    nub, nvb = c * xd + s * yd, -s * xd + c * yd
+    f = np.stack([ub, vb, u[..., 2]], axis=-1) - np.stack([nub, nvb, r], axis=-1) @ d.T
+    a = f @ m_inv.T
+    out = np.empty(x.shape)
+    out[..., 0:3] = x[..., 3:6]
+    out[..., 3] = c * a[..., 0] - s * a[..., 1] - r * yd
+    out[..., 4] = s * a[..., 0] + c * a[..., 1] + r * xd
+    out[..., 5] = a[..., 2]
+    return out
 
 
 def jacobian(x: Array, u: Array, m_inv: Array, d: Array) -> Array:
