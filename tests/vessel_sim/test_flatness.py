@@ -1,0 +1,102 @@
+"""Flatness-based control of the hovercraft with dynamic extension."""
+
+import numpy as np
+import pytest
+
+from vessel_sim.control.flatness import FlatnessController, SingularControl, fourth_derivative_map
+from vessel_sim.models.usv import BETA_CYBERSHIP, flat_reference, usv_dynamics, usv_rk4
+
+
+def _harmonic(amp, om, shift):
+    amp, om, shift = (np.asarray(a, float) for a in (amp, om, shift))
+
+    def ref(t):
+        return tuple(amp * om**k * np.sin(om * t + shift + k * np.pi / 2) for k in range(5))
+
+    return ref
+
+
+CIRCLE = _harmonic([5.0, 5.0], [0.1, 0.1], [np.pi / 2, 0.0])
+EIGHT = _harmonic([5.0, 2.5], [0.05, 0.1], [0.0, 0.0])
+
+
+def test_fourth_derivative_map_against_finite_differences(rng):
+    """x^(4) = f~ + M~ [tau_u''; tau_r] along the extended dynamics, by differencing p'''."""
+    from vessel_sim.control.flatness import output_derivatives
+
+    beta = 2.0
+    z = np.r_[rng.normal(size=6), 3.0, 0.4]
+    a, tau_r = 0.3, -0.2
+    f, m = fourth_derivative_map(z, beta)
+
+    def zdot(zz):
+        x6 = usv_dynamics(zz[:6], np.array([zz[6], tau_r]), beta)
+        return np.r_[x6, zz[7], a]
+
+    h = 1e-6
+    d3p = output_derivatives(z + h * zdot(z), beta)[2]
+    d3m = output_derivatives(z - h * zdot(z), beta)[2]
+    np.testing.assert_allclose((d3p - d3m) / (2 * h), f + m @ [a, tau_r], rtol=1e-6, atol=1e-8)
+    assert np.linalg.det(m) == pytest.approx(z[6] + beta * z[3], rel=1e-12)
+
+
+@pytest.mark.parametrize(
+    ("ref", "beta", "bound"),
+    [(CIRCLE, 15.0, 1e-6), (EIGHT, 15.0, 1e-3), (CIRCLE, BETA_CYBERSHIP, 1e-6)],
+)
+def test_flatness_control_tracks(ref, beta, bound):
+    dt = 0.01
+    ctrl = FlatnessController(beta=beta, lam=0.5)
+    p, dp, ddp, dddp, _ = ref(0.0)
+    x = flat_reference(p, dp, ddp, dddp, beta) + np.array([0.3, -0.3, 0.05, 0, 0, 0])
+    ctrl.start(x, dp, ddp)
+    errs = []
+    for k in range(20000):
+        u = ctrl.control(x, ref(k * dt), dt)
+        x = usv_rk4(x, u, beta, dt)
+        errs.append(x[:2] - ref((k + 1) * dt)[0])
+    errs = np.array(errs)
+    assert np.sqrt(np.mean(errs[10000:] ** 2)) < bound
+    assert np.abs(errs[-1]).max() < 2 * bound
+
+
+def test_singularity_guard():
+    ctrl = FlatnessController(beta=15.0)
+    x = np.array([0, 0, 0, 1.0, 0, 0])
+    ctrl.z = np.array([-15.0, 0.0])  # S = tau_u + beta u = 0
+    with pytest.raises(SingularControl, match="S = tau_u"):
+        ctrl.control(x, CIRCLE(0.0), 0.01)
+
+
+def test_dfnkf_estimates_and_compensates_a_yaw_disturbance(rng):
+    """A yaw-moment disturbance: the DFNKF sees it in the flat coordinates, and compensating
+    with its estimate cuts the tracking error."""
+    from vessel_sim.control.flatness import output_derivatives
+    from vessel_sim.filters.dfnkf import N_DF, DerivativeFreeKF
+
+    beta, dt = 15.0, 0.01
+    sigma = 0.002  # [m] position noise
+    rmse = {}
+    for compensate in (False, True):
+        ctrl = FlatnessController(beta=beta, lam=0.5)
+        p, dp, ddp, dddp, _ = CIRCLE(0.0)
+        x = flat_reference(p, dp, ddp, dddp, beta)
+        ctrl.start(x, dp, ddp)
+        d1, d2, d3 = output_derivatives(np.r_[x, ctrl.z], beta)
+        z0 = np.zeros(N_DF)
+        z0[[0, 1, 2, 3]] = [x[0], d1[0], d2[0], d3[0]]
+        z0[[4, 5, 6, 7]] = [x[1], d1[1], d2[1], d3[1]]
+        q = np.diag([1e-10] * 8 + [1e-3, 1e-1, 1e-3, 1e-1])
+        obs = DerivativeFreeKF(dt, q, np.eye(2) * sigma**2, z0, np.eye(N_DF) * 1e-6)
+        errs = []
+        for k in range(15000):
+            t = k * dt
+            obs.update(x[:2] + sigma * rng.normal(size=2))
+            u = ctrl.control(x, CIRCLE(t), dt, obs.disturbance if compensate else None)
+            obs.predict(ctrl.nu_applied)
+            d_yaw = 0.05 * np.sin(0.2 * t)  # [rad/s^2]
+            x = usv_rk4(x, u + np.array([0.0, d_yaw]), beta, dt)
+            errs.append(x[:2] - CIRCLE(t + dt)[0])
+        rmse[compensate] = float(np.sqrt(np.mean(np.array(errs[5000:]) ** 2)))
+    assert rmse[True] < 0.1 * rmse[False]  # measured: 2.5 m without, 0.03 m with
+    assert rmse[True] < 0.05  # [m]
