@@ -64,6 +64,12 @@ def parser() -> argparse.ArgumentParser:
     r.add_argument("--path", choices=PATHS, default="eight", help="reference trajectory")
     r.add_argument("--seed", type=int, default=0)
     r.add_argument(
+        "--actuators",
+        action="store_true",
+        help="drive the ships through the actuator model of Eq. 10.11 (two propellers, a bow "
+        "thruster, two rudders; allocation and saturation)",
+    )
+    r.add_argument(
         "--shared-sensors",
         action="store_true",
         help="one sensor feeds every local filter (the chapter's setting); default: each "
@@ -115,6 +121,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         path=a.path,
         seed=a.seed,
         shared_sensors=a.shared_sensors,
+        actuators=a.actuators,
     )
     fleet = Fleet(cfg)
     connect = a.zenoh_connect if a.zenoh_connect is not None else [DEFAULT_ENDPOINT]

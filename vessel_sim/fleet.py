@@ -36,6 +36,7 @@ from .control.feedback_linearization import FeedbackLinearizingController
 from .faults import Fault, FaultSchedule
 from .filters.kalman import GridKalmanFilters
 from .grid import Grid
+from .models.actuators import ActuatorModel
 from .models.ship import SUPPLY_VESSEL, ShipParameters, rk4_step, rotation, wrap_angle
 from .references import make_paths
 
@@ -64,6 +65,8 @@ class FleetConfig:
     observer_tau: float = 20.0
     substeps: int = 4
     shared_sensors: bool = False
+    #: route the commanded force through the actuator model (10.11): allocation, saturation
+    actuators: bool = False
     speed_range: tuple[float, float] = (1.0, 1.8)
     controller_omega: float = 0.05
 
@@ -141,6 +144,8 @@ class Fleet:
         self.filters = GridKalmanFilters(
             [cfg.vessel] * nl, n, cfg.process_noise(), cfg.measurement_noise(), cfg.ts
         )
+        self.actuators = ActuatorModel()
+        self.actuator_settings = np.zeros((n, 5))
         self.step_index = 0
         self._r_chol = np.linalg.cholesky(cfg.measurement_noise())
 
@@ -204,7 +209,15 @@ class Fleet:
         z[..., 2] = wrap_angle(z[..., 2])
         eta_d, eta_d_dot, eta_d_ddot = self.paths.pose(t)
         tau_star = self.controller.earth_force(self.x, eta_d, eta_d_dot, eta_d_ddot, self.bias_hat)
-        u_pub = tau_star + self.bias_hat
+        force = tau_star
+        if cfg.actuators:
+            # the actuators produce what they can; the ship reports the force produced
+            rot0 = rotation(self.x[:, 2])
+            body = np.einsum("nji,nj->ni", rot0, tau_star)
+            speed = np.hypot(*np.einsum("nji,nj->ni", rot0, self.x[:, 3:6])[:, :2].T)
+            self.actuator_settings, produced = self.actuators.allocate(body, speed)
+            force = np.einsum("nij,nj->ni", rot0, produced)
+        u_pub = force + self.bias_hat
         coverage = self.grid.covers(self.x[:, 0:2])
         out = self.filters.step(z, u_pub, coverage)
 
@@ -230,7 +243,8 @@ class Fleet:
         nu_now = np.einsum("nji,nj->ni", rotation(self.x[:, 2]), self.x[:, 3:6])
 
         w_body = self.rng.standard_normal((n, 3)) * np.asarray(cfg.force_noise)
-        u_true = tau_star + self.bias + np.einsum("nij,nj->ni", rotation(self.x[:, 2]), w_body)
+        rot = rotation(self.x[:, 2])
+        u_true = force + self.bias + np.einsum("nij,nj->ni", rot, w_body)
         h = cfg.ts / cfg.substeps
         for _ in range(cfg.substeps):
             self.x, _j = rk4_step(self.x, u_true, self.m_inv, self.d_mat, h)
