@@ -9,6 +9,9 @@
   Matlab on a 2 GHz Core Duo took 0.355-1.097 s per cycle; the times here are medians of
   repeated cycles, with the 6-state model beside them.
 - Disturbance estimation error of the EKF and the PF (mean and sd after the transient).
+- Table 10.3: RMSE of the USV's six states under estimation-based nonlinear H-infinity
+  control (only x, y measured, sigma = 1 cm; H-infinity KF, theta = 0.1), five paths
+  (:mod:`vessel_sim.usv_tracking`), with the range of rho the controller used.
 
     python -m benchmarks.seed_tables --quick   # CI: 2 seeds, short runs
     python -m benchmarks.seed_tables           # 6 seeds, 1500 steps
@@ -29,8 +32,17 @@ import numpy as np
 
 from vessel_sim.filters.joint import ParticleFilter
 from vessel_sim.positioning import PositioningConfig, simulate
+from vessel_sim.references import HOVERCRAFT_PATHS
+from vessel_sim.usv_tracking import simulate_usv
 
 CHAPTER_10_1 = {"EKF": (5.24e-2, 8.52e-2, 1.94e-1), "PF": (17.03e-2, 6.80e-2, 7.47e-3)}
+CHAPTER_10_3 = (
+    (0.677e-4, 0.499e-4, 0.355e-4, 0.001e-4, 0.001e-4, 0.002e-4),
+    (2.412e-4, 4.845e-4, 0.418e-4, 0.856e-4, 0.001e-4, 0.001e-4),
+    (4.556e-4, 5.851e-4, 5.945e-4, 2.493e-4, 0.038e-4, 9.418e-4),
+    (3.993e-4, 8.129e-4, 3.710e-4, 3.450e-4, 0.047e-4, 4.528e-4),
+    (2.554e-4, 1.549e-4, 0.679e-4, 1.280e-4, 0.003e-4, 0.020e-4),
+)
 CHAPTER_10_2 = {
     800: (0.355, 2.733e-1),
     1000: (0.463, 7.473e-3),
@@ -111,6 +123,16 @@ def main(argv: list[str] | None = None) -> int:
             f"  {name:>3}: "
             + "  ".join(f"{mi:9.3g} +- {si:8.3g}" for mi, si in zip(m, sd, strict=True))
         )
+    print("\nTable 10.3: RMSE of the USV's states x, y, psi, u, v, r [m, m, rad, m/s, m/s, rad/s]")
+    for i, path in enumerate(HOVERCRAFT_PATHS):
+        run = simulate_usv(path, steps=600 if a.quick else 1500)
+        rm = run.rmse(200 if a.quick else 500)
+        print(
+            f"  path {i + 1} ({path.name:>9}): "
+            + " ".join(f"{v:8.2e}" for v in rm)
+            + f"  rho {run.rho.min():.3g}-{run.rho.max():.3g}"
+        )
+        print(f"  {'chapter':>19}: " + " ".join(f"{v:8.2e}" for v in CHAPTER_10_3[i]))
     return 0
 
 

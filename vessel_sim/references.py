@@ -132,3 +132,44 @@ def make_paths(
             np.stack([ph, 3 * ph + 1.0], 1),
         )
     raise ValueError(f"unknown path {kind!r}; choose from {PATHS}")
+
+
+# ------------------------------------------------------------------ hovercraft / USV paths
+@dataclass(frozen=True)
+class FlatPath:
+    """A flat-output path p(t) = p0 + v t + sum_k A_k sin(w_k t + phi_k) per axis [m].
+
+    ``harmonics`` holds (axis, A [m], w [rad/s], phi [rad]) terms; every derivative is
+    analytic, as flatness-based and H-infinity tracking need p, p', ..., p^(4).
+    """
+
+    name: str
+    p0: tuple[float, float]
+    v: tuple[float, float]
+    harmonics: tuple[tuple[int, float, float, float], ...]
+
+    def derivatives(self, t: float, order: int = 4) -> tuple[Array, ...]:
+        """(p, p', ..., p^(order)) at t, each (2,)."""
+        out = [np.array(self.p0, float) + np.array(self.v, float) * t]
+        out += [np.array(self.v, float) if k == 1 else np.zeros(2) for k in range(1, order + 1)]
+        for axis, amp, w, phi in self.harmonics:
+            for k in range(order + 1):
+                out[k][axis] += amp * w**k * np.sin(w * t + phi + k * np.pi / 2)
+        return tuple(out)
+
+
+#: the five reference paths of the hovercraft / USV tests (Figs. 10.36-10.40, 10.42-10.51;
+#: the chapter does not give them analytically): circle, figure-eight, a sinusoidal transit,
+#: a Lissajous 3:2 curve and a meander with two frequencies, model-ship scale [m]
+HOVERCRAFT_PATHS: tuple[FlatPath, ...] = (
+    FlatPath("circle", (0.0, 0.0), (0.0, 0.0), ((0, 5.0, 0.1, np.pi / 2), (1, 5.0, 0.1, 0.0))),
+    FlatPath("eight", (0.0, 0.0), (0.0, 0.0), ((0, 5.0, 0.05, 0.0), (1, 2.5, 0.1, 0.0))),
+    FlatPath("transit", (0.0, 0.0), (0.4, 0.0), ((1, 2.0, 0.1, 0.0),)),
+    FlatPath("lissajous", (0.0, 0.0), (0.0, 0.0), ((0, 4.0, 0.06, 0.0), (1, 3.0, 0.09, 0.5))),
+    FlatPath(
+        "meander",
+        (0.0, 0.0),
+        (0.3, 0.1),
+        ((1, 1.5, 0.08, 0.0), (1, 0.5, 0.2, 1.0), (0, 0.5, 0.12, 0.3)),
+    ),
+)

@@ -160,3 +160,23 @@ def test_estimation_based_hinf_control_measuring_position_only(rng):
         errs.append(x[:2] - _circle((k + 1) * dt)[:2])
     rmse = np.sqrt(np.mean(np.array(errs[500:]) ** 2))
     assert rmse < 0.02  # [m], twice the sensor noise
+
+
+@pytest.mark.parametrize("index", range(5))
+def test_estimation_based_hinf_tracks_the_five_paths(index):
+    from vessel_sim.references import HOVERCRAFT_PATHS
+    from vessel_sim.usv_tracking import simulate_usv
+
+    run = simulate_usv(HOVERCRAFT_PATHS[index], steps=1000, seed=index)
+    rmse = run.rmse(400)
+    assert rmse[0] < 0.03 and rmse[1] < 0.03  # [m]; the sensors are good to 1 cm
+    final = run.x[-1, :2] - run.x_ref[-1, :2]
+    assert np.abs(final).max() < 0.1
+    # the first derivatives of the reference match the path (flatness consistency)
+    p, dp, *_ = HOVERCRAFT_PATHS[index].derivatives(3.0, 1)
+    h = 1e-5
+    num = (
+        HOVERCRAFT_PATHS[index].derivatives(3.0 + h, 0)[0]
+        - HOVERCRAFT_PATHS[index].derivatives(3.0 - h, 0)[0]
+    ) / (2 * h)
+    np.testing.assert_allclose(dp, num, atol=1e-6)
