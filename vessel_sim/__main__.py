@@ -97,11 +97,32 @@ def parser() -> argparse.ArgumentParser:
         help="wait this long for the monitor to subscribe before starting",
     )
     r.add_argument("--log-level", default="INFO")
+    from .plots import SYSTEMS
+
+    pl = sub.add_parser("plot", help="write PNG figures like Figs. 10.4-10.51 (needs matplotlib)")
+    pl.add_argument("--system", choices=SYSTEMS, default="ship-ekf")
+    pl.add_argument(
+        "--path",
+        default="circle",
+        help="ship: circle|eight|complex; usv-hinf / hovercraft-flat: circle|eight|transit|"
+        "lissajous|meander",
+    )
+    pl.add_argument("--steps", type=int, default=None, help="samples (default per system)")
+    pl.add_argument("--seed", type=int, default=0)
+    pl.add_argument("--out", default="plots", help="output folder")
     return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     a = parser().parse_args(argv)
+    if a.command == "plot":
+        from pathlib import Path
+
+        from .plots import plot
+
+        for f in plot(a.system, a.path, a.steps, Path(a.out), a.seed):
+            print(f)
+        return 0
     logging.basicConfig(level=a.log_level.upper(), format="%(asctime)s %(name)s: %(message)s")
     from .bus import SimulatorBus
 

@@ -68,35 +68,53 @@ def test_singularity_guard():
         ctrl.control(x, CIRCLE(0.0), 0.01)
 
 
-def test_dfnkf_estimates_and_compensates_a_yaw_disturbance(rng):
+def test_dfnkf_estimates_and_compensates_a_yaw_disturbance():
     """A yaw-moment disturbance: the DFNKF sees it in the flat coordinates, and compensating
     with its estimate cuts the tracking error."""
-    from vessel_sim.control.flatness import output_derivatives
-    from vessel_sim.filters.dfnkf import N_DF, DerivativeFreeKF
+    from vessel_sim.references import HOVERCRAFT_PATHS
+    from vessel_sim.usv_tracking import simulate_flat
 
-    beta, dt = 15.0, 0.01
-    sigma = 0.002  # [m] position noise
-    rmse = {}
-    for compensate in (False, True):
-        ctrl = FlatnessController(beta=beta, lam=0.5)
-        p, dp, ddp, dddp, _ = CIRCLE(0.0)
-        x = flat_reference(p, dp, ddp, dddp, beta)
-        ctrl.start(x, dp, ddp)
-        d1, d2, d3 = output_derivatives(np.r_[x, ctrl.z], beta)
-        z0 = np.zeros(N_DF)
-        z0[[0, 1, 2, 3]] = [x[0], d1[0], d2[0], d3[0]]
-        z0[[4, 5, 6, 7]] = [x[1], d1[1], d2[1], d3[1]]
-        q = np.diag([1e-10] * 8 + [1e-3, 1e-1, 1e-3, 1e-1])
-        obs = DerivativeFreeKF(dt, q, np.eye(2) * sigma**2, z0, np.eye(N_DF) * 1e-6)
-        errs = []
-        for k in range(15000):
-            t = k * dt
-            obs.update(x[:2] + sigma * rng.normal(size=2))
-            u = ctrl.control(x, CIRCLE(t), dt, obs.disturbance if compensate else None)
-            obs.predict(ctrl.nu_applied)
-            d_yaw = 0.05 * np.sin(0.2 * t)  # [rad/s^2]
-            x = usv_rk4(x, u + np.array([0.0, d_yaw]), beta, dt)
-            errs.append(x[:2] - CIRCLE(t + dt)[0])
-        rmse[compensate] = float(np.sqrt(np.mean(np.array(errs[5000:]) ** 2)))
+    circle = HOVERCRAFT_PATHS[0]
+    rmse = {
+        c: float(np.sqrt(np.mean(simulate_flat(circle, compensate=c).rmse(5000)[:2] ** 2)))
+        for c in (False, True)
+    }
     assert rmse[True] < 0.1 * rmse[False]  # measured: 2.5 m without, 0.03 m with
     assert rmse[True] < 0.05  # [m]
+    smooth = simulate_flat(circle, steps=6000, disturbance_noise=(1e-6, 1e-4))
+    err = smooth.d_hat[3000:] - smooth.d_flat[3000:]
+    signal = np.sqrt(np.mean(smooth.d_flat[3000:] ** 2))
+    assert np.sqrt(np.mean(err**2)) < 0.5 * signal  # the estimate follows the disturbance
+
+
+@pytest.mark.parametrize("system", ["ship-pf", "usv-hinf", "hovercraft-flat"])
+def test_fleet_sim_plot_writes_pngs(tmp_path, system):
+    import subprocess
+    import sys
+
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "vessel_sim",
+            "plot",
+            "--system",
+            system,
+            "--path",
+            "eight",
+            "--steps",
+            "300",
+            "--out",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
+    assert r.returncode == 0, r.stderr
+    files = r.stdout.split()
+    assert len(files) >= 3
+    for f in files:
+        with open(f, "rb") as fh:
+            assert fh.read(8) == b"\x89PNG\r\n\x1a\n"
