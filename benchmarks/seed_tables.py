@@ -9,6 +9,8 @@
   Matlab on a 2 GHz Core Duo took 0.355-1.097 s per cycle; the times here are medians of
   repeated cycles, with the 6-state model beside them.
 - Disturbance estimation error of the EKF and the PF (mean and sd after the transient).
+- DFNKF (Section 10.3): disturbance-estimation error and tracking error of the hovercraft
+  under flatness control with compensation, for two disturbance-noise settings.
 - Table 10.3: RMSE of the USV's six states under estimation-based nonlinear H-infinity
   control (only x, y measured, sigma = 1 cm; H-infinity KF, theta = 0.1), five paths
   (:mod:`vessel_sim.usv_tracking`), with the range of rho the controller used.
@@ -33,7 +35,7 @@ import numpy as np
 from vessel_sim.filters.joint import ParticleFilter
 from vessel_sim.positioning import PositioningConfig, simulate
 from vessel_sim.references import HOVERCRAFT_PATHS
-from vessel_sim.usv_tracking import simulate_usv
+from vessel_sim.usv_tracking import simulate_flat, simulate_usv
 
 CHAPTER_10_1 = {"EKF": (5.24e-2, 8.52e-2, 1.94e-1), "PF": (17.03e-2, 6.80e-2, 7.47e-3)}
 CHAPTER_10_3 = (
@@ -122,6 +124,16 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"  {name:>3}: "
             + "  ".join(f"{mi:9.3g} +- {si:8.3g}" for mi, si in zip(m, sd, strict=True))
+        )
+    print("\nDFNKF (hovercraft, flatness control, yaw-moment disturbance 0.05 sin(0.2 t)):")
+    for noise in ((1e-3, 1e-1), (1e-6, 1e-4)):
+        fr = simulate_flat(HOVERCRAFT_PATHS[0], steps=6000, disturbance_noise=noise)
+        err = fr.d_hat[3000:] - fr.d_flat[3000:]
+        sig = np.sqrt(np.mean(fr.d_flat[3000:] ** 2))
+        pos = np.sqrt(np.mean(fr.rmse(3000)[:2] ** 2))
+        print(
+            f"  disturbance noise {noise}: estimate RMSE {np.sqrt(np.mean(err**2)):.3f} "
+            f"(signal {sig:.3f}) [m/s^4], tracking RMSE {pos:.4f} m"
         )
     print("\nTable 10.3: RMSE of the USV's states x, y, psi, u, v, r [m, m, rad, m/s, m/s, rad/s]")
     for i, path in enumerate(HOVERCRAFT_PATHS):
