@@ -50,6 +50,7 @@ from fdi_service.core.consistency import WHITENESS_LAGS, ConsistencySums
 from fdi_service.core.surrogate import HISTORY, body_regressors, fused_rows
 from fdi_service.monitor import FleetMonitor, MonitorConfig, TrackRings, WindowSums
 from fdi_service.schema import PHYSICAL_PARAMETERS, Diagnosis
+from vessel_sim.filters.kalman import GridKalmanFilters
 from vessel_sim.fleet import Fleet, FleetConfig
 
 Array = npt.NDArray[np.float64]
@@ -242,6 +243,8 @@ def run(job: Job) -> list[Record]:
         raise RuntimeError("the monitors never calibrated")
     models = [fleet.cfg.vessel.changed(p, d) for p, d in job.variants]
     nv = len(models)
+    if not isinstance(fleet.filters, GridKalmanFilters):
+        raise SystemExit("the benchmark forks Kalman filters; run it with local_filter='kf'")
     vkf = fleet.filters.fork(faulty, models)
     vr: TrackRings = mz.rings.replicate(faulty, nv)
     ns = mz.ship_ids.size

@@ -70,6 +70,13 @@ def parser() -> argparse.ArgumentParser:
         "thruster, two rudders; allocation and saturation)",
     )
     r.add_argument(
+        "--local-filter",
+        choices=("kf", "pf"),
+        default="kf",
+        help="the grid's local filters: Kalman (10.161-10.162) or particle filters "
+        "(10.29-10.38, 1000 particles per filter and ship)",
+    )
+    r.add_argument(
         "--shared-sensors",
         action="store_true",
         help="one sensor feeds every local filter (the chapter's setting); default: each "
@@ -143,6 +150,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         seed=a.seed,
         shared_sensors=a.shared_sensors,
         actuators=a.actuators,
+        local_filter=a.local_filter,
     )
     fleet = Fleet(cfg)
     connect = a.zenoh_connect if a.zenoh_connect is not None else [DEFAULT_ENDPOINT]

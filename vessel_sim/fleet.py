@@ -19,6 +19,7 @@ Per step k (t = k Ts):
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -34,6 +35,7 @@ from fdi_service.schema import Grid as GridModel
 
 from .control.feedback_linearization import FeedbackLinearizingController
 from .faults import Fault, FaultSchedule
+from .filters.grid_pf import GridParticleFilters
 from .filters.kalman import GridKalmanFilters
 from .grid import Grid
 from .models.actuators import ActuatorModel
@@ -67,6 +69,9 @@ class FleetConfig:
     shared_sensors: bool = False
     #: route the commanded force through the actuator model (10.11): allocation, saturation
     actuators: bool = False
+    #: the local filters: Kalman filters (10.161-10.162) or particle filters (10.29-10.38)
+    local_filter: Literal["kf", "pf"] = "kf"
+    n_particles: int = 1000
     speed_range: tuple[float, float] = (1.0, 1.8)
     controller_omega: float = 0.05
 
@@ -141,9 +146,21 @@ class Fleet:
         self.bias = self.bias_mean.copy()
         self.bias_hat = self.bias.copy()
         self.faults = FaultSchedule(cfg.vessel, nl)
-        self.filters = GridKalmanFilters(
-            [cfg.vessel] * nl, n, cfg.process_noise(), cfg.measurement_noise(), cfg.ts
-        )
+        self.filters: GridKalmanFilters | GridParticleFilters
+        if cfg.local_filter == "pf":
+            self.filters = GridParticleFilters(
+                [cfg.vessel] * nl,
+                n,
+                cfg.process_noise(),
+                cfg.measurement_noise(),
+                cfg.ts,
+                n_particles=cfg.n_particles,
+                seed=cfg.seed + 1,
+            )
+        else:
+            self.filters = GridKalmanFilters(
+                [cfg.vessel] * nl, n, cfg.process_noise(), cfg.measurement_noise(), cfg.ts
+            )
         self.actuators = ActuatorModel()
         self.actuator_settings = np.zeros((n, 5))
         self.step_index = 0

@@ -89,3 +89,25 @@ def test_positioning_tracks_and_estimates_the_disturbance(kind):
     assert np.sqrt(np.mean(est[:, :2] ** 2)) < 0.5  # [m], sensors 1 m
     assert np.sqrt(np.mean(track[:, :2] ** 2)) < 1.0  # [m]
     assert np.all(np.abs(d_err) < 0.2 * np.abs(cfg.disturbance))
+
+
+def test_grid_particle_filters_publish_consistent_estimates():
+    """Healthy PF local filters: NIS near 3 and prediction error near the KF's."""
+    from vessel_sim.fleet import Fleet, FleetConfig
+
+    out = {}
+    for kind in ("kf", "pf"):
+        f = Fleet(FleetConfig(ships=4, seed=3, local_filter=kind))
+        nis, err = [], []
+        for k in range(500):
+            r = f.step()
+            if k <= 250:
+                continue
+            for e in r.estimates:
+                if e.ship_ids.size:
+                    w = np.linalg.solve(e.innovation_cov, e.innovation[..., None])[..., 0]
+                    nis.append(np.mean(np.sum(e.innovation * w, axis=1)))
+                    err.append(np.mean(np.abs(e.y_pred[:, :2] - r.eta[e.ship_ids, :2])))
+        out[kind] = (float(np.mean(nis)), float(np.mean(err)))
+    assert 2.5 < out["pf"][0] < 3.6
+    assert out["pf"][1] < 2 * out["kf"][1] + 0.05

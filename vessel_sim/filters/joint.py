@@ -30,6 +30,7 @@ import numpy.typing as npt
 
 from ..models.augmented import N_AUG, CoastalRadar, augmented_rk4
 from ..models.ship import ShipParameters, rk4_step, wrap_angle
+from .grid_pf import resample
 
 Array = npt.NDArray[np.float64]
 
@@ -160,26 +161,12 @@ class ParticleFilter:
         return float(1.0 / (w @ w))
 
     def resample(self) -> None:
-        """Systematic resampling: one uniform offset, N evenly spaced points; then jitter."""
-        w = np.exp(self.logw)
-        dev = self.particles - w @ self.particles
-        cov = (dev * w[:, None]).T @ dev
-        cdf = np.cumsum(w)
-        cdf[-1] = 1.0
-        pos = (self.rng.random() + np.arange(self.n)) / self.n
-        self.particles = self.particles[np.searchsorted(cdf, pos)]
+        """Systematic resampling, then the regularisation jitter (grid_pf.resample)."""
+        self.particles = resample(self.logw[None], self.particles[None], self.rng, self.roughening)[
+            0
+        ]
         self.logw = np.full(self.n, -np.log(self.n))
         self.resamples += 1
-        if self.roughening > 0:
-            # regularisation (Musso, Oudjane & Le Gland 2001): a Gaussian kernel shaped by the
-            # weighted covariance, bandwidth ``roughening`` x Silverman's, so that copies of
-            # one particle do not stay identical under a process noise far smaller than the
-            # estimation error (sample impoverishment)
-            d = self.n_states
-            h = self.roughening * (4.0 / (self.n * (d + 2))) ** (1.0 / (d + 4))
-            chol = np.linalg.cholesky(cov + np.diag(1e-12 * np.diag(cov) + 1e-30))
-            noise = self.rng.standard_normal(self.particles.shape)
-            self.particles = self.particles + h * noise @ chol.T
 
     def predict(self, u: Array) -> None:
         """Time update (Eq. 10.38): the model's step plus process noise."""

@@ -1,0 +1,185 @@
+"""Particle filters as the grid's local filters: the same contract as GridKalmanFilters.
+
+One particle filter per (cell, ship), all stepped together: particles (L, n, N, 6) of the
+6-state ship model [x, y, psi, x', y', psi'] with each filter's own parameters, log-weights
+(L, n, N). Per step, for the ships a filter tracked before:
+
+- ``y_pred`` = the weighted particle mean of the pose (heading as a circular mean), the
+  innovation eps = z - y_pred (heading wrapped) and its covariance S = the weighted particle
+  covariance of the pose + R -- what a Kalman filter would publish, so the monitor treats
+  both alike;
+- weights w proportional to w p(z | particle) (Section 10.2.7, DESIGN §4), systematic
+  resampling of the tracks whose effective size fell below half the particles (one
+  ``searchsorted`` over all of them), then a regularisation jitter shaped by each track's
+  covariance (see :mod:`vessel_sim.filters.joint`);
+- propagation through the filter's RK4 step plus process noise drawn from Q.
+
+New tracks start at the measurement (position and heading spread by R, velocities by
+``p0_velocity``), as in GridKalmanFilters.
+
+Tuning, measured on healthy tracks (4 ships, eight, steps 250-500): with 1000 particles and
+the jitter at 1.0 x Silverman's bandwidth the mean NIS was 2.95 (3 expected) and the position
+error of the prediction 0.15 m (the Kalman filter's 0.12 m); with 300 particles 4.4 and
+0.30 m; with the jitter at 0.7 x, NIS 30 (the cloud collapses under the tiny process noise).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import numpy.typing as npt
+
+from ..models.ship import ShipParameters, rk4_step, wrap_angle
+from .kalman import FilterOutput
+
+Array = npt.NDArray[np.float64]
+
+
+def resample(logw: Array, x: Array, rng: np.random.Generator, roughening: float) -> Array:
+    """Systematically resample m particle sets at once, then regularise.
+
+    logw (m, N) normalised log-weights, x (m, N, d) particles. One uniform offset per set and
+    one ``searchsorted`` over all sets (each set's cumulative weights shifted by its index).
+    Then a Gaussian jitter shaped by each set's weighted covariance, bandwidth ``roughening``
+    x Silverman's (Musso, Oudjane & Le Gland 2001), so that copies of one particle do not stay
+    identical under a process noise far smaller than the estimation error.
+    """
+    m, n, dim = x.shape
+    w = np.exp(logw)
+    dev = x - np.einsum("mn,mni->mi", w, x)[:, None, :]
+    cov = np.einsum("mn,mni,mnj->mij", w, dev, dev)
+    cdf = np.cumsum(w, axis=1)
+    cdf[:, -1] = 1.0
+    offsets = np.arange(m)[:, None]
+    pos = (rng.random((m, 1)) + np.arange(n)) / n
+    flat = np.searchsorted((cdf + offsets).ravel(), (pos + offsets).ravel())
+    pick = np.minimum(flat.reshape(m, n) - offsets * n, n - 1)
+    out = np.take_along_axis(x, pick[..., None], axis=1)
+    if roughening > 0:
+        h = roughening * (4.0 / (n * (dim + 2))) ** (1.0 / (dim + 4))
+        diag = np.diagonal(cov, 0, 1, 2)
+        chol = np.linalg.cholesky(cov + (diag * 1e-9 + 1e-30)[:, :, None] * np.eye(dim))
+        out = out + h * np.einsum("mij,mnj->mni", chol, rng.standard_normal(out.shape))
+    return np.asarray(out)
+
+
+class GridParticleFilters:
+    """L x n particle filters (module docstring); parameters as GridKalmanFilters, plus
+    ``n_particles`` per filter and ship and a ``seed``."""
+
+    def __init__(
+        self,
+        parameters: Sequence[ShipParameters],
+        n_ships: int,
+        q: Array,
+        r: Array,
+        ts: float,
+        *,
+        n_particles: int = 1000,
+        p0_velocity: float = 4.0,
+        seed: int = 0,
+        roughening: float = 1.0,
+    ) -> None:
+        self.n_filters, self.n_ships, self.n_particles = len(parameters), n_ships, n_particles
+        self.q_chol = np.linalg.cholesky(np.asarray(q, float) + 1e-18 * np.eye(6))
+        self.r = np.asarray(r, float)
+        self.r_inv = np.linalg.inv(self.r)
+        self.r_chol = np.linalg.cholesky(self.r)
+        self.ts = float(ts)
+        self.rng = np.random.default_rng(seed)
+        self.roughening = roughening
+        self.p0_velocity = p0_velocity
+        self.m_inv = np.zeros((self.n_filters, 3, 3))
+        self.d = np.zeros((self.n_filters, 3, 3))
+        for l, p in enumerate(parameters):
+            self.set_parameters(l, p)
+        shape = (self.n_filters, n_ships)
+        self.particles = np.zeros((*shape, n_particles, 6))
+        self.logw = np.full((*shape, n_particles), -np.log(n_particles))
+        self.tracked = np.zeros(shape, bool)
+        self.age = np.zeros(shape, np.int64)
+        self.resamples = 0
+
+    def set_parameters(self, l: int, params: ShipParameters) -> None:
+        """Replace filter ``l``'s model (fault injection or repair)."""
+        self.m_inv[l] = np.linalg.inv(params.mass_matrix())
+        self.d[l] = params.damping_matrix()
+
+    # ---------------------------------------------------------------- pieces
+    def _moments(self, idx: tuple[npt.NDArray[np.intp], ...]) -> tuple[Array, Array]:
+        """Weighted pose mean (m, 3) and covariance (m, 3, 3) of the tracks ``idx``."""
+        w = np.exp(self.logw[idx])  # (m, N)
+        pose = self.particles[idx][..., :3]  # (m, N, 3)
+        mean = np.einsum("mn,mni->mi", w, pose)
+        mean[:, 2] = np.angle(np.einsum("mn,mn->m", w, np.exp(1j * pose[..., 2])))
+        dev = pose - mean[:, None, :]
+        dev[..., 2] = wrap_angle(dev[..., 2])
+        cov = np.einsum("mn,mni,mnj->mij", w, dev, dev)
+        return mean, cov
+
+    def _resample(self, idx: tuple[npt.NDArray[np.intp], ...]) -> None:
+        """Systematic resampling and regularisation of the tracks ``idx`` (all at once)."""
+        self.particles[idx] = resample(
+            self.logw[idx], self.particles[idx], self.rng, self.roughening
+        )
+        self.logw[idx] = -np.log(self.n_particles)
+        self.resamples += idx[0].size
+
+    # ---------------------------------------------------------------- the step
+    def step(self, z: Array, u: Array, coverage: npt.NDArray[np.bool_]) -> FilterOutput:
+        """Measurement update with z (L, n, 3), then time update with u (n, 3)."""
+        stop = self.tracked & ~coverage
+        self.tracked &= ~stop
+        start = coverage & ~self.tracked
+        old = self.tracked.copy()
+        shape = (self.n_filters, self.n_ships)
+        y_pred = np.zeros((*shape, 3))
+        eps = np.zeros((*shape, 3))
+        s = np.broadcast_to(self.r, (*shape, 3, 3)).copy()
+        idx = np.nonzero(old)
+        if idx[0].size:
+            mean, cov = self._moments(idx)
+            y_pred[idx] = mean
+            e = z[idx] - mean
+            e[:, 2] = wrap_angle(e[:, 2])
+            eps[idx] = e
+            s[idx] = cov + self.r
+            d = z[idx][:, None, :] - self.particles[idx][..., :3]
+            d[..., 2] = wrap_angle(d[..., 2])
+            logw = self.logw[idx] - 0.5 * np.einsum("mni,ij,mnj->mn", d, self.r_inv, d)
+            top = logw.max(axis=1, keepdims=True)
+            w = np.exp(logw - top)
+            tot = w.sum(axis=1, keepdims=True)
+            self.logw[idx] = logw - top - np.log(tot)
+            w /= tot
+            low = 1.0 / np.sum(w * w, axis=1) < 0.5 * self.n_particles
+            if low.any():
+                self._resample((idx[0][low], idx[1][low]))
+        out = FilterOutput(
+            tracked=old, track_age=self.age.copy(), y_pred=y_pred, innovation=eps, innovation_cov=s
+        )
+        if start.any():
+            si = np.nonzero(start)
+            k = si[0].size
+            init = np.zeros((k, self.n_particles, 6))
+            init[..., :3] = (
+                z[si][:, None, :]
+                + self.rng.standard_normal((k, self.n_particles, 3)) @ self.r_chol.T
+            )
+            sd_v = np.sqrt([self.p0_velocity, self.p0_velocity, self.p0_velocity * 1e-4])
+            init[..., 3:] = self.rng.standard_normal((k, self.n_particles, 3)) * sd_v
+            self.particles[si] = init
+            self.logw[si] = -np.log(self.n_particles)
+            self.age[si] = 0
+            self.tracked |= start
+        for l in range(self.n_filters):  # one model per filter: L calls, not one per sample
+            ships = np.nonzero(self.tracked[l])[0]
+            if ships.size == 0:
+                continue
+            x = self.particles[l, ships]  # (m, N, 6)
+            xn, _ = rk4_step(x, u[ships][:, None, :], self.m_inv[l], self.d[l], self.ts)
+            noise = self.rng.standard_normal(xn.shape) @ self.q_chol.T
+            self.particles[l, ships] = xn + noise
+        self.age[self.tracked] += 1
+        return out
