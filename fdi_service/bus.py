@@ -55,9 +55,9 @@ class IngestCounters:
         with self._lock:
             self.received += 1
 
-    def process(self) -> None:
+    def process(self, n: int = 1) -> None:
         with self._lock:
-            self.processed += 1
+            self.processed += n
 
     def drop(self, reason: str, detail: str) -> None:
         with self._lock:
@@ -202,8 +202,27 @@ class ServiceBus:
         self.counters.process()
         waiting = self._orphans.pop(d.fleet, None)
         if waiting:
-            for b in sorted(waiting, key=lambda b: (b.step, b.filter_id)):
-                self._ingest(b, replay=True)
+            self._replay(sorted(waiting, key=lambda b: (b.step, b.filter_id)))
+
+    def _replay(self, batches: list[EstimateArrays]) -> None:
+        """Batches that overtook their descriptors, all at once (Monitor.ingest_many).
+
+        Those whose descriptor is still missing (descriptors come one by one) wait again;
+        dropping them here lost batches whenever they overtook their own descriptor (seen in
+        CI as unknown_filter drops).
+        """
+        with self.lock:
+            diagnoses, rejected = self.monitor.ingest_many(batches)
+        self.counters.process(len(batches) - len(rejected))
+        for b, r in rejected:
+            if r.reason in ("unknown_fleet", "unknown_filter"):
+                orphans = self._orphans[b.fleet]
+                if len(orphans) == orphans.maxlen:
+                    self.counters.drop(r.reason, f"{r} (more than {orphans.maxlen} waiting)")
+                orphans.append(b)
+            else:
+                self.counters.drop(r.reason, str(r))
+        self._handle(diagnoses)
 
     def _estimates(self, key: str, payload: bytes) -> None:
         try:
@@ -217,12 +236,12 @@ class ServiceBus:
             return
         self._ingest(b)
 
-    def _ingest(self, b: EstimateArrays, *, replay: bool = False) -> None:
+    def _ingest(self, b: EstimateArrays) -> None:
         try:
             with self.lock:
                 diagnoses = self.monitor.ingest(b)
         except Rejected as r:
-            if r.reason in ("unknown_fleet", "unknown_filter") and not replay:
+            if r.reason in ("unknown_fleet", "unknown_filter"):
                 self._ask_descriptor(b.fleet, b.filter_id)
                 orphans = self._orphans[b.fleet]
                 if len(orphans) == orphans.maxlen:
@@ -232,6 +251,9 @@ class ServiceBus:
             self.counters.drop(r.reason, str(r))
             return
         self.counters.process()
+        self._handle(diagnoses)
+
+    def _handle(self, diagnoses: list[Diagnosis]) -> None:
         for d in diagnoses:
             self.store.add(d)
             self._publish_alarms(d)

@@ -101,6 +101,8 @@ _Z90 = float(stats.norm.isf(0.1))
 ARMAX_TOLERANCE = 0.03
 #: a parameter whose smallest detectable change exceeds this is reported as not revealed
 BLIND_CHANGE = 0.05
+#: how long steps wait for filters whose descriptor has not come yet [steps]
+DESCRIPTOR_WAIT_STEPS = 100
 #: a batch this many steps behind the newest processed step means its source restarted
 RESTART_GAP = 50
 Array = npt.NDArray[np.float64]
@@ -416,6 +418,27 @@ class FleetMonitor:
     # ---------------------------------------------------------------- ingest
     def ingest(self, b: EstimateArrays) -> list[Diagnosis]:
         """Take one batch; return the diagnoses of the windows it closed (see Monitor.ingest)."""
+        self._accept(b)
+        return self._flush()
+
+    def ingest_many(
+        self, batches: list[EstimateArrays]
+    ) -> tuple[list[Diagnosis], list[tuple[EstimateArrays, Rejected]]]:
+        """Take several batches (a replay) before processing any step.
+
+        Returns the diagnoses and the rejected batches with their reasons: a replay of
+        batches that overtook their descriptors fills its steps first, so that none of them
+        is late because another filter's batches of the same step were processed already.
+        """
+        rejected = []
+        for b in batches:
+            try:
+                self._accept(b)
+            except Rejected as r:
+                rejected.append((b, r))
+        return self._flush(), rejected
+
+    def _accept(self, b: EstimateArrays) -> None:
         if b.filter_id not in self.known:
             raise Rejected("unknown_filter", f"no descriptor of {self.fleet}/{b.filter_id} yet")
         if b.step + RESTART_GAP < self.last_processed:
@@ -426,11 +449,23 @@ class FleetMonitor:
         if b.filter_id in slot:
             raise Rejected("duplicate", f"{self.fleet}/{b.filter_id} step {b.step} twice")
         slot[b.filter_id] = b
+
+    def _flush(self) -> list[Diagnosis]:
         out: list[Diagnosis] = []
+        if not self.pending:
+            return out
         newest = max(self.pending)
+        # while some filter's descriptor is still missing, its batches wait in the bus and
+        # come as a replay: hold the steps back (up to DESCRIPTOR_WAIT_STEPS) so that they
+        # are not late when they come
+        wait = (
+            self.cfg.max_delay_steps
+            if len(self.known) == self.n_filters
+            else max(self.cfg.max_delay_steps, DESCRIPTOR_WAIT_STEPS)
+        )
         while self.pending:
             s = min(self.pending)
-            if len(self.pending[s]) < self.n_filters and newest - s < self.cfg.max_delay_steps:
+            if len(self.pending[s]) < self.n_filters and newest - s < wait:
                 break
             out.extend(self._process(s, self.pending.pop(s)))
             self.last_processed = s
@@ -949,3 +984,22 @@ class Monitor:
         if fm is None:
             raise Rejected("unknown_fleet", f"no descriptor of fleet {b.fleet!r} yet")
         return fm.ingest(b)
+
+    def ingest_many(
+        self, batches: list[EstimateArrays]
+    ) -> tuple[list[Diagnosis], list[tuple[EstimateArrays, Rejected]]]:
+        """Several batches (a replay), per fleet all accepted before any step is processed;
+        returns the diagnoses and the rejected batches with their reasons."""
+        out: list[Diagnosis] = []
+        rejected: list[tuple[EstimateArrays, Rejected]] = []
+        by_fleet: dict[str, list[EstimateArrays]] = defaultdict(list)
+        for b in batches:
+            if b.fleet in self.fleets:
+                by_fleet[b.fleet].append(b)
+            else:
+                rejected.append((b, Rejected("unknown_fleet", f"no descriptor of {b.fleet!r}")))
+        for fleet, bs in by_fleet.items():
+            d, r = self.fleets[fleet].ingest_many(bs)
+            out += d
+            rejected += r
+        return out, rejected

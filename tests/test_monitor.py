@@ -163,3 +163,26 @@ def test_armax_cross_check_flags_a_wrong_descriptor():
     for a in cal.armax:
         assert len(a.denominator) == 7 and a.denominator[0] == pytest.approx(1.0)
         assert 0.5 < a.surge_speed < 2.0
+
+
+def test_steps_wait_for_a_filter_whose_descriptor_is_late():
+    """Batches that overtook their descriptor are replayed later without being late."""
+    fleet = Fleet(FleetConfig(ships=4, path="eight", seed=5))
+    descs = fleet.descriptors()
+    mon = Monitor(MonitorConfig(window=1200, calibration_steps=800, warmup=300))
+    for d in descs[:3]:
+        mon.add_descriptor(d)
+    held = []
+    for _ in range(20):
+        for e in fleet.step().estimates:
+            if e.filter_id == 3:
+                with pytest.raises(Rejected, match="no descriptor"):
+                    mon.ingest(e)
+                held.append(e)  # what the bus keeps as an orphan
+            else:
+                mon.ingest(e)
+    fm = mon.fleets["default"]
+    assert fm.last_processed == -1  # nothing processed without filter 3
+    mon.add_descriptor(descs[3])
+    _, rejected = mon.ingest_many(held)  # the bus's replay: no batch is late
+    assert rejected == [] and fm.last_processed == 19
