@@ -951,9 +951,10 @@ def _detectability(physical: list[PhysicalTestResult]) -> str:
         best[p.param] = min(best.get(p.param, np.inf), p.detectable)
     if not best:
         return ""
-    seen = ", ".join(f"{k} {100 * v:.2g} %" for k, v in sorted(best.items(), key=lambda kv: kv[1]))
+    ranked = sorted(best.items(), key=lambda kv: kv[1])
+    seen = ", ".join(f"{k} {100 * v:.2g} %" for k, v in ranked if v <= BLIND_CHANGE)
     blind = [k for k, v in best.items() if v > BLIND_CHANGE]
-    text = f"; this window detects (90 %) changes of at least {seen}"
+    text = f"; this window detects (90 %) changes of at least {seen}" if seen else ""
     if blind:
         text += f"; this traffic cannot reveal changes of {', '.join(sorted(blind))} under 5 %"
     return text
