@@ -35,6 +35,7 @@ from fdi_service.schema import Grid as GridModel
 
 from .control.feedback_linearization import FeedbackLinearizingController
 from .faults import Fault, FaultSchedule
+from .filters import LocalFilterBank
 from .filters.grid_pf import GridParticleFilters
 from .filters.kalman import GridKalmanFilters
 from .grid import Grid
@@ -146,7 +147,7 @@ class Fleet:
         self.bias = self.bias_mean.copy()
         self.bias_hat = self.bias.copy()
         self.faults = FaultSchedule(cfg.vessel, nl)
-        self.filters: GridKalmanFilters | GridParticleFilters
+        self.filters: LocalFilterBank
         if cfg.local_filter == "pf":
             self.filters = GridParticleFilters(
                 [cfg.vessel] * nl,
