@@ -90,6 +90,7 @@ class Record:
     fused: dict[str, dict[str, list[float]]] = field(default_factory=dict)
     bank: dict[str, list[float]] = field(default_factory=dict)
     bank_stat: dict[str, list[float]] = field(default_factory=dict)
+    bank_dof: dict[str, int] = field(default_factory=dict)
     phys: list[list[float]] = field(default_factory=list)  # (L, P) log p
     phys_stat: list[list[float]] = field(default_factory=list)
     phys_delta: list[list[float]] = field(default_factory=list)
@@ -115,8 +116,10 @@ def _record(d: Diagnosis, rec: Record, which: str) -> None:
     }
     bank = {r.filter_id: r for r in d.bank}
     stat = [bank[l].statistic if l in bank else nan for l in range(L)]
-    rec.bank[which] = _logp(stat, 6)
+    dof = next((r.dof for r in d.bank), 6)
+    rec.bank[which] = _logp(stat, dof)
     rec.bank_stat[which] = stat
+    rec.bank_dof[which] = dof
     if which != "Z":
         return
     phys = {(p.filter_id, p.param): p for p in d.physical}
@@ -501,7 +504,8 @@ def report(
             add(f"  fused global {w}: {st.mean():7.1f} +- {st.std():6.1f}  (dof {dof})")
         for w, name in (("Z", "bank meas."), ("F", "bank output")):
             st = np.array([x for r in free for x in r.bank_stat[w] if np.isfinite(x)])
-            add(f"  {name} (per filter): {st.mean():6.2f} +- {st.std():5.2f}  (dof 6)")
+            dof = free[0].bank_dof.get(w, 6)
+            add(f"  {name} (per filter): {st.mean():6.2f} +- {st.std():5.2f}  (dof {dof})")
         st = np.array([x for r in free for row in r.phys_stat for x in row if np.isfinite(x)])
         if st.size:
             add(f"  physical (per filter, parameter): {st.mean():5.2f} +- {st.std():4.2f}  (dof 1)")
