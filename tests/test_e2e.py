@@ -192,6 +192,8 @@ def test_fault_free_run_raises_no_alarm(service: Service) -> None:
     assert _fdi(service, "filters", "--check").returncode == 0
     cal = service.get("/fleets/default/calibration").json()
     assert cal["reference_steps"] == [300, 1799] and cal["p_fused"] == 92
+    assert [a["agrees"] for a in cal["armax"]] == [True] * 4  # descriptors match behaviour
+    assert len(cal["lag_depth_bank"]) == 4 and cal["window_steps"] > 0
     h = service.get("/health").json()
     assert h["ingest"]["dropped_total"] == 0, h["ingest"]["dropped"]
     assert h["ingest"]["processed"] == h["ingest"]["received"] >= 4 * STEPS
