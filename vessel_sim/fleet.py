@@ -227,14 +227,16 @@ class Fleet:
         z[..., 2] = wrap_angle(z[..., 2])
         eta_d, eta_d_dot, eta_d_ddot = self.paths.pose(t)
         tau_star = self.controller.earth_force(self.x, eta_d, eta_d_dot, eta_d_ddot, self.bias_hat)
+        rot = rotation(self.x[:, 2])  # the heading does not change before the ship moves
+        eta_now = self.x[:, 0:3].copy()
+        nu_now = np.einsum("nji,nj->ni", rot, self.x[:, 3:6])
         force = tau_star
         if cfg.actuators:
             # the actuators produce what they can; the ship reports the force produced
-            rot0 = rotation(self.x[:, 2])
-            body = np.einsum("nji,nj->ni", rot0, tau_star)
-            speed = np.hypot(*np.einsum("nji,nj->ni", rot0, self.x[:, 3:6])[:, :2].T)
+            body = np.einsum("nji,nj->ni", rot, tau_star)
+            speed = np.hypot(nu_now[:, 0], nu_now[:, 1])
             self.actuator_settings, produced = self.actuators.allocate(body, speed)
-            force = np.einsum("nij,nj->ni", rot0, produced)
+            force = np.einsum("nij,nj->ni", rot, produced)
         u_pub = force + self.bias_hat
         coverage = self.grid.covers(self.x[:, 0:2])
         out = self.filters.step(z, u_pub, coverage)
@@ -257,11 +259,7 @@ class Fleet:
                     z=z[l, sel],
                 )
             )
-        eta_now = self.x[:, 0:3].copy()
-        nu_now = np.einsum("nji,nj->ni", rotation(self.x[:, 2]), self.x[:, 3:6])
-
         w_body = self.rng.standard_normal((n, 3)) * np.asarray(cfg.force_noise)
-        rot = rotation(self.x[:, 2])
         u_true = force + self.bias + np.einsum("nij,nj->ni", rot, w_body)
         h = cfg.ts / cfg.substeps
         for _ in range(cfg.substeps):
