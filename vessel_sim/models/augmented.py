@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from .ship import dynamics, jacobian, rotation
+from .ship import dynamics, jacobian, rk4, rotation
 
 Array = npt.NDArray[np.float64]
 N_AUG = 12
@@ -69,24 +69,14 @@ def augmented_jacobian(x: Array, u: Array, m_inv: Array, d_mat: Array) -> Array:
 def augmented_rk4(
     x: Array, u: Array, m_inv: Array, d_mat: Array, dt: float, *, with_jacobian: bool = False
 ) -> tuple[Array, Array | None]:
-    """One RK4 step of the 12-state model; the exact Jacobian of the step if asked."""
-    h = dt
-    k1 = augmented_dynamics(x, u, m_inv, d_mat)
-    x2 = x + 0.5 * h * k1
-    k2 = augmented_dynamics(x2, u, m_inv, d_mat)
-    x3 = x + 0.5 * h * k2
-    k3 = augmented_dynamics(x3, u, m_inv, d_mat)
-    x4 = x + h * k3
-    k4 = augmented_dynamics(x4, u, m_inv, d_mat)
-    xn = x + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
-    if not with_jacobian:
-        return xn, None
-    eye = np.eye(N_AUG)
-    j1 = augmented_jacobian(x, u, m_inv, d_mat)
-    j2 = augmented_jacobian(x2, u, m_inv, d_mat) @ (eye + 0.5 * h * j1)
-    j3 = augmented_jacobian(x3, u, m_inv, d_mat) @ (eye + 0.5 * h * j2)
-    j4 = augmented_jacobian(x4, u, m_inv, d_mat) @ (eye + h * j3)
-    return xn, eye + (h / 6.0) * (j1 + 2 * j2 + 2 * j3 + j4)
+    """One RK4 step of the 12-state model (:func:`vessel_sim.models.ship.rk4`); the exact
+    Jacobian of the step if asked."""
+    return rk4(
+        lambda y: augmented_dynamics(y, u, m_inv, d_mat),
+        x,
+        dt,
+        (lambda y: augmented_jacobian(y, u, m_inv, d_mat)) if with_jacobian else None,
+    )
 
 
 @dataclass(frozen=True)

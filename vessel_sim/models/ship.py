@@ -18,6 +18,7 @@ Batched shapes: x (..., 6), u (..., 3), m_inv and d (..., 3, 3) broadcast agains
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -167,31 +168,47 @@ def jacobian(x: Array, u: Array, m_inv: Array, d: Array) -> Array:
     return a
 
 
+def rk4(
+    f: Callable[[Array], Array],
+    x: Array,
+    dt: float,
+    jac: Callable[[Array], Array] | None = None,
+) -> tuple[Array, Array | None]:
+    """One classical Runge-Kutta step of dx/dt = f(x) (input held by the caller's f).
+
+    With ``jac`` (df/dx) also returns the exact Jacobian of this discrete map with respect
+    to x, by the chain rule through the four stages (the EKF transition matrix).
+    """
+    h = dt
+    k1 = f(x)
+    x2 = x + 0.5 * h * k1
+    k2 = f(x2)
+    x3 = x + 0.5 * h * k2
+    k3 = f(x3)
+    x4 = x + h * k3
+    k4 = f(x4)
+    xn = x + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+    if jac is None:
+        return xn, None
+    eye = np.eye(x.shape[-1])
+    j1 = jac(x)
+    j2 = jac(x2) @ (eye + 0.5 * h * j1)
+    j3 = jac(x3) @ (eye + 0.5 * h * j2)
+    j4 = jac(x4) @ (eye + h * j3)
+    return xn, eye + (h / 6.0) * (j1 + 2 * j2 + 2 * j3 + j4)
+
+
 def rk4_step(
     x: Array, u: Array, m_inv: Array, d: Array, dt: float, *, with_jacobian: bool = False
 ) -> tuple[Array, Array | None]:
-    """One classical Runge-Kutta step with zero-order-held input.
-
-    Returns the new state and, if asked, the exact Jacobian of this discrete map with
-    respect to x (chain rule through the four stages), used as the EKF transition matrix.
-    """
-    h = dt
-    k1 = dynamics(x, u, m_inv, d)
-    x2 = x + 0.5 * h * k1
-    k2 = dynamics(x2, u, m_inv, d)
-    x3 = x + 0.5 * h * k2
-    k3 = dynamics(x3, u, m_inv, d)
-    x4 = x + h * k3
-    k4 = dynamics(x4, u, m_inv, d)
-    xn = x + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
-    if not with_jacobian:
-        return xn, None
-    eye = np.eye(6)
-    j1 = jacobian(x, u, m_inv, d)
-    j2 = jacobian(x2, u, m_inv, d) @ (eye + 0.5 * h * j1)
-    j3 = jacobian(x3, u, m_inv, d) @ (eye + 0.5 * h * j2)
-    j4 = jacobian(x4, u, m_inv, d) @ (eye + h * j3)
-    return xn, eye + (h / 6.0) * (j1 + 2 * j2 + 2 * j3 + j4)
+    """One RK4 step of the ship with zero-order-held input (:func:`rk4`); the exact Jacobian
+    of the step if asked."""
+    return rk4(
+        lambda y: dynamics(y, u, m_inv, d),
+        x,
+        dt,
+        (lambda y: jacobian(y, u, m_inv, d)) if with_jacobian else None,
+    )
 
 
 def wrap_angle(a: Array) -> Array:

@@ -21,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 import numpy.typing as npt
 
-from .ship import CYBERSHIP_II
+from .ship import CYBERSHIP_II, rk4
 
 Array = npt.NDArray[np.float64]
 #: beta of CyberShip II, d22 / m22 [1/s]
@@ -61,12 +61,8 @@ def usv_jacobians(x: Array, beta: float) -> tuple[Array, Array]:
 
 
 def usv_rk4(x: Array, tau: Array, beta: float, dt: float) -> Array:
-    """One RK4 step with zero-order-held input."""
-    k1 = usv_dynamics(x, tau, beta)
-    k2 = usv_dynamics(x + 0.5 * dt * k1, tau, beta)
-    k3 = usv_dynamics(x + 0.5 * dt * k2, tau, beta)
-    k4 = usv_dynamics(x + dt * k3, tau, beta)
-    return np.asarray(x + (dt / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4))
+    """One RK4 step with zero-order-held input (:func:`vessel_sim.models.ship.rk4`)."""
+    return rk4(lambda y: usv_dynamics(y, tau, beta), x, dt)[0]
 
 
 def flat_reference(p: Array, dp: Array, ddp: Array, dddp: Array, beta: float) -> Array:
