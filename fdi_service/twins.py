@@ -99,8 +99,7 @@ def linearised_model(
     from vessel_sim.models.ship import rk4_step
 
     p = ShipParameters(**{q: d.parameters[q] for q in PHYSICAL_PARAMETERS})
-    m_inv = np.asarray(np.linalg.inv(p.mass_matrix()), float)
-    dmp = p.damping_matrix()
+    m_inv, dmp = p.model_matrices()
     x0 = np.array([0.0, 0.0, 0.0, surge_speed, 0.0, 0.0])
     u0 = dmp @ x0[3:]
     _, a = rk4_step(x0, u0, m_inv, dmp, d.ts, with_jacobian=True)

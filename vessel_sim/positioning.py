@@ -94,9 +94,10 @@ def simulate(cfg: PositioningConfig) -> PositioningResult:
     """Run one ship through ``cfg.steps`` samples (module docstring)."""
     rng = np.random.default_rng(cfg.seed)
     p = cfg.vessel
-    m, d_mat = p.mass_matrix(), p.damping_matrix()
-    m_inv = np.asarray(np.linalg.inv(m), float)
-    ctrl = FeedbackLinearizingController.critically_damped(m, d_mat, cfg.controller_omega)
+    m_inv, d_mat = p.model_matrices()
+    ctrl = FeedbackLinearizingController.critically_damped(
+        p.mass_matrix(), d_mat, cfg.controller_omega
+    )
     paths = make_paths(cfg.path, 1, centre=(0.0, 0.0), size=cfg.size, speed=(1.2, 1.2), rng=rng)
     eta0, eta0_dot, _ = paths.pose(0.0)
     x = np.concatenate([eta0[0], eta0_dot[0]])

@@ -103,8 +103,7 @@ class GridParticleFilters:
 
     def set_parameters(self, l: int, params: ShipParameters) -> None:
         """Replace filter ``l``'s model (fault injection or repair)."""
-        self.m_inv[l] = np.linalg.inv(params.mass_matrix())
-        self.d[l] = params.damping_matrix()
+        self.m_inv[l], self.d[l] = params.model_matrices()
 
     # ---------------------------------------------------------------- pieces
     def _moments(self, idx: tuple[npt.NDArray[np.intp], ...]) -> tuple[Array, Array]:

@@ -69,8 +69,7 @@ class JointEKF:
         x0: Array,
         p0: Array,
     ) -> None:
-        self.m_inv = np.asarray(np.linalg.inv(params.mass_matrix()), float)
-        self.d = params.damping_matrix()
+        self.m_inv, self.d = params.model_matrices()
         self.q, self.r, self.ts, self.radar = np.asarray(q), np.asarray(r), float(ts), radar
         self.x = np.array(x0, float)
         self.p = np.broadcast_to(np.asarray(p0, float), (*self.x.shape[:-1], N_AUG, N_AUG)).copy()
@@ -116,8 +115,7 @@ class ParticleFilter:
         resample_threshold: float = 0.5,
         roughening: float = 0.7,
     ) -> None:
-        self.m_inv = np.asarray(np.linalg.inv(params.mass_matrix()), float)
-        self.d = params.damping_matrix()
+        self.m_inv, self.d = params.model_matrices()
         self.ts, self.radar = float(ts), radar
         self.n_states = int(np.shape(x0)[-1])
         if self.n_states not in (6, N_AUG):

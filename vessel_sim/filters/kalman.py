@@ -116,8 +116,7 @@ class GridKalmanFilters:
 
     def set_parameters(self, l: int, params: ShipParameters) -> None:
         """Replace filter ``l``'s model (fault injection or repair)."""
-        self.m_inv[l] = np.linalg.inv(params.mass_matrix())
-        self.d[l] = params.damping_matrix()
+        self.m_inv[l], self.d[l] = params.model_matrices()
 
     def step(self, z: Array, u: Array, coverage: BoolArray) -> FilterOutput:
         """Measurement update with z (L, n, 3), then time update with u (n, 3).

@@ -49,6 +49,10 @@ class ShipParameters:
     def damping_matrix(self) -> Array:
         return np.array([[self.d11, 0, 0], [0, self.d22, self.d23], [0, self.d32, self.d33]])
 
+    def model_matrices(self) -> tuple[Array, Array]:
+        """M^-1 and D, what the dynamics functions take."""
+        return np.asarray(np.linalg.inv(self.mass_matrix()), float), self.damping_matrix()
+
     def as_dict(self) -> dict[str, float]:
         return {p: float(getattr(self, p)) for p in PHYSICAL_PARAMETERS}
 
