@@ -510,11 +510,9 @@ def report(
         if st.size:
             add(f"  physical (per filter, parameter): {st.mean():5.2f} +- {st.std():4.2f}  (dof 1)")
         add("false-alarm rate (family-wise), at alpha = 1 % and 5 %:")
+        free_dec = {a: [decisions(r, a) for r in free] for a in (0.01, 0.05)}
         for fam in FAMILIES:
-            ks = [
-                sum(decisions(r, a)[fam][0] for r in free if fam in decisions(r, a))
-                for a in (0.01, 0.05)
-            ]
+            ks = [sum(d[fam][0] for d in free_dec[a] if fam in d) for a in (0.01, 0.05)]
             add(f"  {fam:>12}: {_rate(ks[0], len(free)):>28}   {_rate(ks[1], len(free)):>28}")
             summary["cells"].append(
                 {
