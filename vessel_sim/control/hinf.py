@@ -33,6 +33,8 @@ class RiccatiInfeasible(ValueError):
 def hinf_riccati(a: Array, b: Array, l: Array, q: Array, r: float, rho: float) -> Array:
     """P of the H-infinity ARE (module docstring); raises RiccatiInfeasible."""
     n, m, k = a.shape[0], b.shape[1], l.shape[1]
+    if q.shape != (n, n):
+        raise ValueError(f"Q {q.shape} does not match A {a.shape}")
     b_eff = np.hstack([b, l])
     r_eff = np.diag(np.r_[np.full(m, r), np.full(k, -(rho**2))])
     try:
@@ -45,8 +47,6 @@ def hinf_riccati(a: Array, b: Array, l: Array, q: Array, r: float, rho: float) -
     closed = a - b_eff @ np.linalg.solve(r_eff, b_eff.T) @ p
     if np.linalg.eigvals(closed).real.max() >= 0:
         raise RiccatiInfeasible(f"the solution for rho = {rho:.4g} is not stabilising")
-    if n != q.shape[0]:
-        raise ValueError("Q does not match A")
     return np.asarray(p)
 
 
@@ -85,8 +85,6 @@ class HInfinityController:
     q: Array | None = None
     rho_max: float = 1e3
     rho_used: float = 0.0
-    last_u: Array | None = None
-    last_p: Array | None = None
 
     def control(self, x: Array, x_ref: Array) -> Array:
         """[tau_u, tau_r] for state x (6,) and reference x_ref (6,)."""
@@ -106,6 +104,4 @@ class HInfinityController:
         self.rho_used = rho
         e = x - x_ref
         e[2] = np.angle(np.exp(1j * e[2]))
-        u = -(1.0 / self.r) * b.T @ p @ e
-        self.last_u, self.last_p = u, p
-        return np.asarray(u)
+        return np.asarray(-(1.0 / self.r) * b.T @ p @ e)
