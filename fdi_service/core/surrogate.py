@@ -415,7 +415,7 @@ def fused_rows(
     pos_src = y_now if target == "F" else hy[:, :, HISTORY - 1, :]
     cnt = np.maximum(mask.sum(axis=1, keepdims=True), 1)
     pos = np.einsum("ml,lmd->md", mask, pos_src[:, :, :2]) / cnt
-    w = weights(pos, centres, spread, mask.astype(bool))
+    w = weights(pos, centres, spread, valid.T)
     tgt_src = y_now if target == "F" else z
     if frame == "body":
         # one frame per ship: the fuzzy-weighted (circular) mean of the filters' headings
