@@ -156,11 +156,11 @@ class _VariantSums:
     bank_sum: Array | None = None
     bank_gram: Array | None = None
     bank_n: int = 0
-    cons: list[ConsistencySums] = field(default_factory=list)
+    cons: list[ConsistencySums] = field(init=False)
     phys_sum: Array | None = None
     phys_gram: Array | None = None
     phys_n: int = 0
-    lam: Array | None = None
+    lam: Array = field(init=False)  # the bound's lambda per variant
 
     def __post_init__(self) -> None:
         self.cons = [ConsistencySums() for _ in range(self.v)]
@@ -172,8 +172,10 @@ def _add(a: Array | None, b: Array) -> Array:
 
 
 def _variant_blocks(
-    mon: FleetMonitor, nominal: WindowSums, acc: _VariantSums, faulty: int, with_rest: bool
+    nominal: WindowSums, acc: _VariantSums, faulty: int, with_rest: bool
 ) -> list[WindowSums]:
+    """Per variant, the nominal block with the faulty filter's (and the fused) sums swapped
+    for the variant's; ``with_rest`` also swaps its consistency and physical sums."""
     out = []
     for v in range(acc.v):
         blk = replace(
@@ -294,9 +296,8 @@ def run(job: Job) -> list[Record]:
                 if m.window is before[w]:
                     raise RuntimeError("the two monitors closed blocks at different steps")
                 blocks[w].append(
-                    (m.blocks[-1], _variant_blocks(m, m.blocks[-1], acc[w], faulty, w == "Z"))
+                    (m.blocks[-1], _variant_blocks(m.blocks[-1], acc[w], faulty, w == "Z"))
                 )
-            assert acc["Z"].lam is not None
             lam_blocks.append(acc["Z"].lam)
             acc = {w: _VariantSums(nv) for w in mons}
     # N = 2000: tumbling groups of four blocks; N = 500: the first block of each group (as
@@ -391,7 +392,6 @@ def _accumulate(
         hv = hw[v]
         a.cons[v].add(eps[v], hv[:, _WLAG], hv[:, _WLAG - lags], lag_ok[v])
     de = eps - r.he[faulty, fsel, HISTORY][None]
-    assert a.lam is not None
     a.lam = a.lam + np.einsum("vni,vni->v", de, np.linalg.solve(s, de[..., None])[..., 0])
     if faulty in mz.phys_cal and faulty in mz.last_twin:
         slots, g_t = mz.last_twin[faulty]
