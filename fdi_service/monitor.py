@@ -897,7 +897,7 @@ class FleetMonitor:
             # marginal 1-dof score tests, one parameter changed at a time (the single-fault
             # hypothesis): t_j = X_j^2 / V_jj; X_j ~ N(sqrt(N) M_jj delta_j, V_jj)
             sd, m_jj = np.sqrt(np.diag(v)), np.diag(m_w)
-            t = x**2 / np.diag(v)
+            t = (x / sd) ** 2
             delta = x / (np.sqrt(n) * m_jj)
             ci = 1.96 * sd / (np.sqrt(n) * np.abs(m_jj))
             alpha = a_fam / (self.n_filters * cal.p)

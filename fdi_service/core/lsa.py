@@ -393,18 +393,6 @@ class LocalTests:
         xc = x[c]
         return chi2_result(float(xc @ np.linalg.solve(self.v[np.ix_(c, c)], xc)), c.size, alpha)
 
-    def one_dof(self, x: Array) -> tuple[Array, Array]:
-        """Every parameter's 1-dof sensitivity test at once.
-
-        Returns the statistics t_j = (m_j^T V^-1 X)^2 / (m_j^T V^-1 m_j) (Eq. 10.203 with
-        phi = {j}) and the information m_j^T V^-1 m_j per unit of theta_j and per sample: a
-        change dtheta_j shifts t_j to a noncentral chi2(1) of noncentrality
-        N dtheta_j^2 m_j^T V^-1 m_j.
-        """
-        xw = self._whiten(x)
-        info = np.sum(self._mt * self._mt, axis=0)
-        return (self._mt.T @ xw) ** 2 / info, info
-
     def minmax_test(self, x: Array, cols: npt.ArrayLike, alpha: float) -> ChiSquareResult:
         """Min-max test for the subset ``cols``, robust to the other parameters, Eq. 10.212."""
         cols = np.asarray(cols)

@@ -147,14 +147,18 @@ def test_fft_lag_sums_equal_brute_force(rng):
         np.testing.assert_allclose(autocorrelation(h, track, step, lag), rho_ref, atol=1e-12)
 
 
-def test_one_dof_equals_single_column_sensitivity(rng):
+def test_marginal_test_uses_only_its_block_of_v(rng):
     p = 5
     a = rng.standard_normal((p, p))
     v = a @ a.T + p * np.eye(p)
     m = rng.standard_normal((p, p))
     x = rng.standard_normal(p)
     t = LocalTests(v, m)
-    stat, info = t.one_dof(x)
+    full = t.marginal_test(x, np.arange(p), 0.01)
+    assert_allclose(full.statistic, x @ np.linalg.solve(v, x), rtol=1e-10)
+    assert full.dof == p
     for j in range(p):
-        assert_allclose(stat[j], t.sensitivity_test(x, [j], 0.01).statistic, rtol=1e-10)
-        assert_allclose(info[j], m[:, j] @ np.linalg.solve(v, m[:, j]), rtol=1e-10)
+        assert_allclose(t.marginal_test(x, [j], 0.01).statistic, x[j] ** 2 / v[j, j], rtol=1e-10)
+    sub = [1, 3]
+    want = x[sub] @ np.linalg.solve(v[np.ix_(sub, sub)], x[sub])
+    assert_allclose(t.marginal_test(x, sub, 0.01).statistic, want, rtol=1e-10)
