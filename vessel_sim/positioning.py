@@ -115,11 +115,22 @@ def simulate(cfg: PositioningConfig) -> PositioningResult:
         ]
     )
     q = cfg.process_noise()
-    filt: JointEKF | ParticleFilter
+    # one ship: the EKF is stacked over ships (n = 1), the PF is a single filter
     if cfg.filter == "ekf":
-        filt = JointEKF(p, q, r, cfg.ts, cfg.radar, x0[None], p0)
+        ekf = JointEKF(p, q, r, cfg.ts, cfg.radar, x0[None], p0)
+
+        def estimate() -> Array:
+            return np.asarray(ekf.x[0])
+
+        def update(z: Array) -> None:
+            ekf.update(z[None])
+
+        def predict(u: Array) -> None:
+            ekf.predict(u[None])
+
     else:
-        filt = ParticleFilter(p, q, r, cfg.ts, cfg.radar, x0, p0, cfg.n_particles, seed=cfg.seed)
+        pf = ParticleFilter(p, q, r, cfg.ts, cfg.radar, x0, p0, cfg.n_particles, seed=cfg.seed)
+        estimate, update, predict = pf.estimate, pf.update, pf.predict
     k_n = cfg.steps
     out = {k: np.zeros((k_n, 3)) for k in ("eta", "ref", "hat", "nu", "d", "dh", "tau")}
     cycle = 0.0
@@ -128,10 +139,10 @@ def simulate(cfg: PositioningConfig) -> PositioningResult:
         z = cfg.radar.measure(x) + r_chol @ rng.standard_normal(4)
         z[2] = wrap_angle(z[2])
         c0 = time.perf_counter()
-        est = filt.x[0] if isinstance(filt, JointEKF) else filt.estimate()
+        est = estimate()
         out["hat"][k], out["nu"][k] = est[0:3], est[6:9] - x[3:6]
-        filt.update(z[None] if isinstance(filt, JointEKF) else z)
-        est = filt.x[0] if isinstance(filt, JointEKF) else filt.estimate()
+        update(z)
+        est = estimate()
         cycle += time.perf_counter() - c0
         eta_d, eta_d_dot, eta_d_ddot = paths.pose(t)
         x_hat = np.concatenate([est[0:3], est[6:9]])[None]
@@ -144,7 +155,7 @@ def simulate(cfg: PositioningConfig) -> PositioningResult:
             tau,
         )
         c0 = time.perf_counter()
-        filt.predict(tau[None] if isinstance(filt, JointEKF) else tau)
+        predict(tau)
         cycle += time.perf_counter() - c0
         w = rotation(x[2]) @ (np.array(cfg.force_noise) * rng.standard_normal(3))
         for _ in range(4):
