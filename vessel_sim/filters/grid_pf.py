@@ -17,10 +17,11 @@ One particle filter per (cell, ship), all stepped together: particles (L, n, N, 
 New tracks start at the measurement (position and heading spread by R, velocities by
 ``p0_velocity``), as in GridKalmanFilters.
 
-Tuning, measured on healthy tracks (4 ships, eight, steps 250-500): with 1000 particles and
-the jitter at 1.0 x Silverman's bandwidth the mean NIS was 2.95 (3 expected) and the position
-error of the prediction 0.15 m (the Kalman filter's 0.12 m); with 300 particles 4.4 and
-0.30 m; with the jitter at 0.7 x, NIS 30 (the cloud collapses under the tiny process noise).
+Tuning, measured on healthy tracks (4 ships, eight, steps 250-500, seed 3): with 1000
+particles and the jitter at 1.0 x Silverman's bandwidth the mean NIS was 2.95 (3 expected)
+and the position error of the prediction 0.16 m (the Kalman filter's 0.12 m); with 300
+particles 6.8 and 0.46 m; with the jitter at 0.7 x, 4.9 and 0.32 m (the cloud collapses
+under the tiny process noise).
 """
 
 from __future__ import annotations
