@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-dev
 
-.PHONY: demo test lint clean
+.PHONY: demo test lint clean browser
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -17,7 +17,14 @@ $(STAMP): $(BIN)/python pyproject.toml
 demo: $(STAMP)
 	$(BIN)/fdi demo --exit-after-diagnosis
 
-test: $(STAMP)
+# the dashboard test drives Debian's Chromium (headless) through Playwright
+browser:
+	@command -v chromium >/dev/null || { \
+	  S=$$( [ "$$(id -u)" -eq 0 ] || echo sudo ); \
+	  $$S apt-get update -q && \
+	  DEBIAN_FRONTEND=noninteractive $$S apt-get install -y -q --no-install-recommends chromium; }
+
+test: $(STAMP) browser
 	$(BIN)/python -m pytest
 
 lint: $(STAMP)

@@ -10,7 +10,10 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import argparse
 import contextlib
+import json
 import logging
+import secrets
+import sys
 from collections.abc import AsyncIterator, Sequence
 
 from fastapi import FastAPI
@@ -111,7 +114,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--physical",
         action="store_true",
-        help="run the physical-parameter test (twins of every filter; reported, not alarmed)",
+        help="run the physical-parameter test (twins of every filter; joins the alarm family)",
     )
     p.add_argument(
         "--fused-alarm",
@@ -120,6 +123,28 @@ def parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--lag-depth", type=int, default=None, help="fixed I (default: from data)")
     p.add_argument("--log-level", default="INFO")
+    p.add_argument(
+        "--log-format",
+        choices=["text", "json"],
+        default="text",
+        help="json: one JSON object per log record (structured logs)",
+    )
+    p.add_argument(
+        "--protect-reads",
+        action="store_true",
+        help="require the bearer token for reads too (mutations always need it)",
+    )
+    p.add_argument(
+        "--token-file",
+        default=None,
+        help="file of the API token (default: api-token beside --db; generated if missing; "
+        "FDI_API_TOKEN overrides)",
+    )
+    p.add_argument(
+        "--durable",
+        action="store_true",
+        help="SQLite synchronous=FULL: reports survive power loss, not only kill -9",
+    )
     return p
 
 
@@ -136,9 +161,47 @@ def settings_from_args(argv: Sequence[str] | None = None) -> Settings:
     return Settings(http_host=host, http_port=port, **a)
 
 
+def api_token(settings: Settings) -> str:
+    """The bearer token: FDI_API_TOKEN, else the token file, else a new one saved there.
+
+    A generated token is printed once (to stderr) and kept in the file (mode 600), so that
+    a restart and the ``fdi`` CLI on this machine use the same one.
+    """
+    if settings.api_token is not None:
+        return settings.api_token.get_secret_value()
+    path = settings.token_file or settings.db.parent / "api-token"
+    if path.exists():
+        token = path.read_text().strip()
+        if token:
+            return token
+    token = secrets.token_urlsafe(32)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(token + "\n")
+    print(f"fdi-service: generated API token (kept in {path}): {token}", file=sys.stderr)
+    return token
+
+
+class JsonFormatter(logging.Formatter):
+    """One JSON object per record: time, level, logger, message (and the exception)."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        out = {
+            "time": self.formatTime(record, "%Y-%m-%dT%H:%M:%S"),
+            "level": record.levelname,
+            "logger": record.name,
+            "message": record.getMessage(),
+        }
+        if record.exc_info:
+            out["exception"] = self.formatException(record.exc_info)
+        return json.dumps(out)
+
+
 def build(settings: Settings) -> FastAPI:
     """Wire monitor, store, Zenoh bus and HTTP app; the bus runs in the app's lifespan."""
-    store = ReportStore(settings.db)
+    token = api_token(settings)
+    store = ReportStore(settings.db, durable=settings.durable)
     monitor = Monitor(settings.monitor_config())
     conf = zenoh_config(listen=settings.zenoh_listen, connect=settings.zenoh_connect)
     bus = ServiceBus(conf, settings.fleet, monitor, store, queue_size=settings.queue_size)
@@ -152,17 +215,22 @@ def build(settings: Settings) -> FastAPI:
             bus.stop()
             store.close()
 
-    return create_app(bus, store, lifespan=lifespan)
+    return create_app(
+        bus, store, token=token, protect_reads=settings.protect_reads, lifespan=lifespan
+    )
 
 
 def main(argv: Sequence[str] | None = None) -> None:
     import uvicorn
 
     settings = settings_from_args(argv)
-    logging.basicConfig(
-        level=settings.log_level.upper(),
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    handler = logging.StreamHandler()
+    handler.setFormatter(
+        JsonFormatter()
+        if settings.log_format == "json"
+        else logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s")
     )
+    logging.basicConfig(level=settings.log_level.upper(), handlers=[handler])
     app = build(settings)
     logging.getLogger(__name__).info(
         "fdi-service: fleet %s, zenoh listen %s connect %s, http %s:%d, db %s",
@@ -173,7 +241,13 @@ def main(argv: Sequence[str] | None = None) -> None:
         settings.http_port,
         settings.db,
     )
-    uvicorn.run(app, host=settings.http_host, port=settings.http_port, log_level="warning")
+    uvicorn.run(
+        app,
+        host=settings.http_host,
+        port=settings.http_port,
+        log_level="warning",
+        timeout_graceful_shutdown=3,  # open event streams never end by themselves
+    )
 
 
 if __name__ == "__main__":

@@ -1,29 +1,55 @@
 """HTTP API (FastAPI). ``create_app`` is a factory: no app is built at import time.
 
-Endpoints (all under ``/api/v1``):
+Endpoints (all under ``/api/v1``; README "HTTP API" has examples):
 
 - ``GET /health`` -- service status, ingest counters (received, processed, dropped by reason),
-  queue depth, uptime.
-- ``GET /fleets`` -- fleets known to the service and their state.
-- ``GET /fleets/{fleet}/filters`` and ``/filters/{filter_id}`` -- status and latest statistics.
+  queue depth, ingest rate, uptime.
+- ``GET /fleets`` -- fleets known to the service, their grid and state.
+- ``GET /fleets/{fleet}/filters[?status=]`` and ``/filters/{filter_id}`` -- health and the
+  latest statistics; ``/filters/{filter_id}/history`` -- its statistics per window (time
+  range, pages).
+- ``GET /fleets/{fleet}/tracks`` -- recent fused track of every ship.
 - ``GET /fleets/{fleet}/diagnosis`` -- the latest window's report.
-- ``GET /fleets/{fleet}/calibration`` -- reference period, p, chosen lag depth.
-- ``GET /fleets/{fleet}/reports?limit=&since=`` -- window history from SQLite.
+- ``GET /fleets/{fleet}/calibration``, ``POST /fleets/{fleet}/calibrate`` -- calibration info;
+  recalibrate on a coming reference period.
+- ``GET`` / ``PUT /fleets/{fleet}/config`` -- the method options in force (alpha, N, target,
+  lag policy, ...).
+- ``GET /fleets/{fleet}/reports`` and ``/alarms`` -- window history, status transitions.
+- ``GET /fleets/{fleet}/events`` -- server-sent events: ``window``, ``status``, ``alarm``.
+
+Outside ``/api/v1``: ``GET /metrics`` (Prometheus text format) and the dashboard at ``/``.
+
+Security: mutating endpoints need ``Authorization: Bearer <token>``; with
+``protect_reads`` every endpoint but the dashboard's static files does.
 """
 
 from __future__ import annotations
 
+import asyncio
+import dataclasses
+import secrets
 import time
-from typing import Annotated, Any
+from collections.abc import AsyncIterator
+from pathlib import Path as FilePath
+from typing import Annotated, Any, Literal
 
-from fastapi import FastAPI, HTTPException, Path, Query
-from pydantic import BaseModel, Field
+from fastapi import Depends, FastAPI, Header, HTTPException, Path, Query, Request
+from fastapi.responses import PlainTextResponse, StreamingResponse
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from fastapi.staticfiles import StaticFiles
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from . import __version__
 from .bus import ServiceBus
-from .monitor import FleetMonitor
-from .schema import CalibrationInfo, Diagnosis, FilterStatus, FilterTestResult
+from .core.surrogate import channel_indices
+from .metrics import family, label
+from .monitor import FleetMonitor, MonitorConfig
+from .schema import CalibrationInfo, Diagnosis, FilterHealth, FilterStatus, Grid
 from .store import ReportStore
+
+STATIC = FilePath(__file__).parent / "static"
+#: seconds between keep-alive comments on an idle event stream
+SSE_KEEPALIVE = 15.0
 
 
 class IngestInfo(BaseModel):
@@ -32,11 +58,14 @@ class IngestInfo(BaseModel):
     dropped: dict[str, int] = Field(description="Dropped messages by reason")
     dropped_total: int
     queue_depth: int
+    queue_capacity: int
+    samples_per_s: float = Field(description="(filter, ship) samples ingested, last 10 s [1/s]")
 
 
 class Health(BaseModel):
     status: str = "ok"
     version: str
+    instance: str = Field(description="This instance's id (its Zenoh liveliness token)")
     uptime_s: float = Field(description="Seconds since the service started [s]")
     ingest: IngestInfo
     fleets: list[str]
@@ -45,42 +74,177 @@ class Health(BaseModel):
 class FleetInfo(BaseModel):
     fleet: str
     n_filters: int
+    grid: Grid
+    cell_spread: float = Field(description="Membership spread v [m]")
     state: str = Field(description="calibrating | monitoring")
     samples_seen: int
     windows: int
     restarts: int = Field(description="Times the source's step count restarted")
+    last_step: int = Field(description="Newest step processed (-1: none since start) [steps]")
 
 
-class FilterHealth(BaseModel):
-    filter_id: int
+class FilterWindow(BaseModel):
+    """One filter's statistics in one window (an item of its history)."""
+
+    window_index: int
+    window_start: float = Field(description="[s]")
+    window_end: float = Field(description="[s]")
     status: FilterStatus
-    cell_centre: tuple[float, float]
-    window_index: int | None = Field(None, description="Window of the latest statistics")
-    window_end: float | None = None
-    bank: FilterTestResult | None = None
-    bank_global: FilterTestResult | None = None
-    sensitivity: FilterTestResult | None = None
-    minmax: FilterTestResult | None = None
+    bank: dict[str, Any] | None
+    bank_global: dict[str, Any] | None
+    sensitivity: dict[str, Any] | None
+    minmax: dict[str, Any] | None
+    physical: list[dict[str, Any]]
+    consistency: dict[str, Any] | None
 
 
+class FilterHistory(BaseModel):
+    fleet: str
+    filter_id: int
+    items: list[FilterWindow] = Field(description="Newest first")
+    next_before: int | None = Field(
+        description="Pass as ?before= for the next (older) page; null on the last page"
+    )
+
+
+class ShipTrack(BaseModel):
+    ship_id: int
+    points: list[tuple[float, float, float, float]] = Field(
+        description="Fused estimate: time [s], x [m], y [m], heading [rad], oldest first"
+    )
+
+
+class Tracks(BaseModel):
+    fleet: str
+    every_steps: int = Field(description="Steps between kept points [steps]")
+    ships: list[ShipTrack]
+
+
+class CalibrateRequest(BaseModel):
+    """Recalibrate on a reference period that starts at or after the next step."""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={"examples": [{"start_step": 5000, "steps": 1500}, {}]},
+    )
+
+    start_step: int | None = Field(
+        None, ge=0, description="First step of the period (default: the next step) [steps]"
+    )
+    steps: int | None = Field(None, ge=50, description="Its length (default: as configured)")
+
+
+class CalibrateAccepted(BaseModel):
+    fleet: str
+    state: str
+    start_step: int = Field(description="[steps]")
+    steps: int = Field(description="[steps]")
+
+
+class ConfigUpdate(BaseModel):
+    """Options to change; those left out keep their values."""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [
+                {"alpha": 0.005},
+                {"window": 1000, "stride": 250, "target": "Z", "lag_policy": "data"},
+                {"lag_policy": "fixed", "lag_depth": 30},
+            ]
+        },
+    )
+
+    alpha: float | None = Field(None, gt=0, lt=0.5, description="Family-wise significance")
+    window: int | None = Field(None, ge=50, le=1_000_000, description="N [samples]")
+    stride: int | None = Field(
+        None, ge=1, description="Samples between window ends; a divisor of N (0: tumbling)"
+    )
+    target: Literal["F", "Z"] | None = None
+    channels: list[Literal["x", "y", "psi"]] | None = Field(None, min_length=1)
+    bank_channels: list[Literal["x", "y", "psi"]] | None = Field(None, min_length=1)
+    lag_policy: Literal["data", "fixed"] | None = Field(
+        None, description="data: choose I from the reference; fixed: use lag_depth"
+    )
+    lag_depth: int | None = Field(None, ge=0, le=1000, description="I of Eq. 10.199")
+    fused_alarm: bool | None = None
+
+    @model_validator(mode="after")
+    def _consistent(self) -> ConfigUpdate:
+        if self.lag_policy == "fixed" and self.lag_depth is None:
+            raise ValueError("lag_depth: lag_policy 'fixed' needs a lag_depth")
+        if self.lag_policy == "data" and self.lag_depth is not None:
+            raise ValueError("lag_depth: lag_policy 'data' chooses it; leave lag_depth out")
+        return self
+
+
+class ConfigView(BaseModel):
+    fleet: str
+    config: dict[str, Any] = Field(description="All method options in force")
+    lag_policy: Literal["data", "fixed"]
+    recalibrating: bool = Field(False, description="Whether this change started one")
+
+
+Creds = Annotated[HTTPAuthorizationCredentials | None, Depends(HTTPBearer(auto_error=False))]
 FleetPath = Annotated[str, Path(description="Fleet id", pattern=r"^[A-Za-z0-9_\-]{1,64}$")]
 FilterPath = Annotated[int, Path(ge=0, description="Filter id (row-major, cell (0,0) = 0)")]
 
 
-def _pick(results: list[FilterTestResult], l: int) -> FilterTestResult | None:
-    return next((r for r in results if r.filter_id == l), None)
+def _unprocessable(field: str, message: str) -> HTTPException:
+    """A 422 in FastAPI's own validation-error shape, naming the field."""
+    return HTTPException(
+        422, [{"type": "value_error", "loc": ["body", field], "msg": message, "input": None}]
+    )
 
 
-def create_app(bus: ServiceBus, store: ReportStore, *, lifespan: Any = None) -> FastAPI:
-    """The service's FastAPI app over a running (or about to run) bus and a report store."""
+def create_app(
+    bus: ServiceBus,
+    store: ReportStore,
+    *,
+    token: str | None = None,
+    protect_reads: bool = False,
+    lifespan: Any = None,
+) -> FastAPI:
+    """The service's FastAPI app over a running (or about to run) bus and a report store.
+
+    Parameters
+    ----------
+    token : str, optional
+        Bearer token of the mutating endpoints; None leaves them open (tests of the core only).
+    protect_reads : bool
+        Also require the token for reads (the dashboard's page itself stays readable; it asks
+        for the token).
+    """
     app = FastAPI(
         title="fleet-fdi",
         version=__version__,
         description="Fault detection and isolation for the distributed Kalman filters "
-        "that track ships.",
+        "that track ships. Mutating endpoints need `Authorization: Bearer <token>`.",
         lifespan=lifespan,
     )
     started = time.monotonic()
+
+    def check(creds: HTTPAuthorizationCredentials | None) -> None:
+        if token is None:
+            return
+        if creds is None or not secrets.compare_digest(creds.credentials, token):
+            raise HTTPException(
+                401, "a valid bearer token is needed", headers={"WWW-Authenticate": "Bearer"}
+            )
+
+    def need_token(creds: Creds) -> None:
+        check(creds)
+
+    def need_read(creds: Creds, request: Request) -> None:
+        if protect_reads:
+            # EventSource cannot set headers: the token may come as ?token= on reads
+            q = request.query_params.get("token")
+            if q is not None:
+                creds = HTTPAuthorizationCredentials(scheme="Bearer", credentials=q)
+            check(creds)
+
+    Write = Depends(need_token)
+    Read = Depends(need_read)
 
     def fleet_monitor(fleet: str) -> FleetMonitor:
         fm = bus.monitor.fleets.get(fleet)
@@ -88,64 +252,129 @@ def create_app(bus: ServiceBus, store: ReportStore, *, lifespan: Any = None) -> 
             raise HTTPException(404, f"unknown fleet {fleet!r}")
         return fm
 
-    @app.get("/api/v1/health", response_model=Health)
+    @app.get("/api/v1/health", response_model=Health, dependencies=[Read])
     def health() -> Health:
         return Health(
             version=__version__,
+            instance=bus.instance,
             uptime_s=time.monotonic() - started,
-            ingest=IngestInfo(**bus.counters.snapshot(), queue_depth=bus.queue_depth),
+            ingest=IngestInfo(
+                **bus.counters.snapshot(),
+                queue_depth=bus.queue_depth,
+                queue_capacity=bus.queue_size,
+                samples_per_s=bus.sample_rate.rate(),
+            ),
             fleets=sorted(bus.monitor.fleets),
         )
 
-    @app.get("/api/v1/fleets", response_model=list[FleetInfo])
+    @app.get("/api/v1/fleets", response_model=list[FleetInfo], dependencies=[Read])
     def fleets() -> list[FleetInfo]:
         with bus.lock:
             return [
                 FleetInfo(
                     fleet=f,
                     n_filters=fm.n_filters,
+                    grid=next(iter(fm.descriptors.values())).grid,
+                    cell_spread=fm.spread,
                     state=fm.state,
                     samples_seen=fm.samples_seen,
                     windows=fm.windows_done,
                     restarts=fm.restarts,
+                    last_step=fm.last_processed,
                 )
                 for f, fm in sorted(bus.monitor.fleets.items())
             ]
 
-    def filter_health(fm: FleetMonitor, l: int) -> FilterHealth:
-        d = fm.latest
-        return FilterHealth(
-            filter_id=l,
-            status=fm.status[l],
-            cell_centre=(float(fm.centres[l, 0]), float(fm.centres[l, 1])),
-            window_index=None if d is None else d.window_index,
-            window_end=None if d is None else d.window_end,
-            bank=None if d is None else _pick(d.bank, l),
-            bank_global=None if d is None else _pick(d.bank_global, l),
-            sensitivity=None if d is None else _pick(d.sensitivity, l),
-            minmax=None if d is None else _pick(d.minmax, l),
+    @app.get(
+        "/api/v1/fleets/{fleet}/filters", response_model=list[FilterHealth], dependencies=[Read]
+    )
+    def filters(
+        fleet: FleetPath,
+        status: Annotated[
+            FilterStatus | None, Query(description="Only filters with this status")
+        ] = None,
+    ) -> list[FilterHealth]:
+        out = bus.health(fleet)  # as last published: never waits for a window's tests
+        if out is None:
+            with bus.lock:
+                fm = fleet_monitor(fleet)
+                out = [fm.health(l) for l in range(fm.n_filters)]
+        return [h for h in out if status is None or h.status == status]
+
+    def known_filter(fm: FleetMonitor, fleet: str, filter_id: int) -> None:
+        if filter_id >= fm.n_filters:
+            raise HTTPException(
+                404, f"fleet {fleet!r} has filters 0..{fm.n_filters - 1}, not {filter_id}"
+            )
+
+    @app.get(
+        "/api/v1/fleets/{fleet}/filters/{filter_id}",
+        response_model=FilterHealth,
+        dependencies=[Read],
+    )
+    def one_filter(fleet: FleetPath, filter_id: FilterPath) -> FilterHealth:
+        out = bus.health(fleet)
+        if out is not None and filter_id < len(out):
+            return out[filter_id]
+        with bus.lock:
+            fm = fleet_monitor(fleet)
+            known_filter(fm, fleet, filter_id)
+            return fm.health(filter_id)
+
+    @app.get(
+        "/api/v1/fleets/{fleet}/filters/{filter_id}/history",
+        response_model=FilterHistory,
+        dependencies=[Read],
+    )
+    def filter_history(
+        fleet: FleetPath,
+        filter_id: FilterPath,
+        since: Annotated[float | None, Query(description="Windows ending after [s]")] = None,
+        until: Annotated[float | None, Query(description="Windows ending at or before [s]")] = None,
+        before: Annotated[
+            int | None, Query(ge=0, description="Windows with a smaller index (paging)")
+        ] = None,
+        limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+    ) -> FilterHistory:
+        with bus.lock:
+            fm = bus.monitor.fleets.get(fleet)
+            if fm is not None:
+                known_filter(fm, fleet, filter_id)
+        if fm is None and fleet not in store.fleets():
+            raise HTTPException(404, f"unknown fleet {fleet!r}")
+        rows = store.reports(fleet, limit=limit + 1, since=since, until=until, before_index=before)
+        items = [_filter_window(r, filter_id) for r in rows[:limit]]
+        more = len(rows) > limit
+        return FilterHistory(
+            fleet=fleet,
+            filter_id=filter_id,
+            items=items,
+            next_before=items[-1].window_index if more and items else None,
         )
 
-    @app.get("/api/v1/fleets/{fleet}/filters", response_model=list[FilterHealth])
-    def filters(fleet: FleetPath) -> list[FilterHealth]:
-        with bus.lock:
-            fm = fleet_monitor(fleet)
-            return [filter_health(fm, l) for l in range(fm.n_filters)]
+    @app.get("/api/v1/fleets/{fleet}/tracks", response_model=Tracks, dependencies=[Read])
+    def tracks(
+        fleet: FleetPath,
+        ship: Annotated[int | None, Query(ge=0, description="Only this ship")] = None,
+        since: Annotated[float | None, Query(description="Points after this time [s]")] = None,
+    ) -> Tracks:
+        from .monitor import TRACK_EVERY
 
-    @app.get("/api/v1/fleets/{fleet}/filters/{filter_id}", response_model=FilterHealth)
-    def one_filter(fleet: FleetPath, filter_id: FilterPath) -> FilterHealth:
         with bus.lock:
-            fm = fleet_monitor(fleet)
-            if filter_id >= fm.n_filters:
-                raise HTTPException(
-                    404, f"fleet {fleet!r} has filters 0..{fm.n_filters - 1}, not {filter_id}"
-                )
-            return filter_health(fm, filter_id)
+            per = fleet_monitor(fleet).fused_tracks(ship)
+        ships = []
+        for sid, pts in per.items():
+            rows = pts if since is None else pts[pts[:, 0] > since]
+            ships.append(
+                ShipTrack(ship_id=sid, points=[(r[0], r[1], r[2], r[3]) for r in rows.tolist()])
+            )
+        return Tracks(fleet=fleet, every_steps=TRACK_EVERY, ships=ships)
 
     @app.get(
         "/api/v1/fleets/{fleet}/diagnosis",
         response_model=Diagnosis,
         response_model_by_alias=True,
+        dependencies=[Read],
     )
     def diagnosis(fleet: FleetPath) -> Diagnosis:
         with bus.lock:
@@ -158,7 +387,11 @@ def create_app(bus: ServiceBus, store: ReportStore, *, lifespan: Any = None) -> 
                 )
             return fm.latest
 
-    @app.get("/api/v1/fleets/{fleet}/calibration", response_model=CalibrationInfo)
+    @app.get(
+        "/api/v1/fleets/{fleet}/calibration",
+        response_model=CalibrationInfo,
+        dependencies=[Read],
+    )
     def calibration(fleet: FleetPath) -> CalibrationInfo:
         with bus.lock:
             fm = fleet_monitor(fleet)
@@ -166,16 +399,253 @@ def create_app(bus: ServiceBus, store: ReportStore, *, lifespan: Any = None) -> 
                 raise HTTPException(404, f"fleet {fleet!r} is still calibrating")
             return fm.calibration
 
-    @app.get("/api/v1/fleets/{fleet}/reports")
+    @app.post(
+        "/api/v1/fleets/{fleet}/calibrate",
+        response_model=CalibrateAccepted,
+        status_code=202,
+        dependencies=[Write],
+    )
+    def calibrate(fleet: FleetPath, body: CalibrateRequest | None = None) -> CalibrateAccepted:
+        req = body or CalibrateRequest()
+        fm = fleet_monitor(fleet)
+
+        def apply() -> tuple[int, int]:
+            try:
+                period = fm.recalibrate(start_step=req.start_step, steps=req.steps)
+            except ValueError as exc:
+                raise _unprocessable("start_step", str(exc)) from None
+            store.set_config(fleet, fm.cfg.as_dict())
+            return period
+
+        start, steps = bus.mutate(apply)
+        return CalibrateAccepted(fleet=fleet, state=fm.state, start_step=start, steps=steps)
+
+    def config_view(fm: FleetMonitor, recalibrating: bool = False) -> ConfigView:
+        return ConfigView(
+            fleet=fm.fleet,
+            config=fm.cfg.as_dict(),
+            lag_policy="data" if fm.cfg.lag_depth is None else "fixed",
+            recalibrating=recalibrating,
+        )
+
+    @app.get("/api/v1/fleets/{fleet}/config", response_model=ConfigView, dependencies=[Read])
+    def get_config(fleet: FleetPath) -> ConfigView:
+        with bus.lock:
+            return config_view(fleet_monitor(fleet))
+
+    @app.put("/api/v1/fleets/{fleet}/config", response_model=ConfigView, dependencies=[Write])
+    def put_config(fleet: FleetPath, body: ConfigUpdate) -> ConfigView:
+        fm = fleet_monitor(fleet)
+
+        def apply() -> ConfigView:
+            new = _updated(fm.cfg, body)
+            recal = fm.reconfigure(new)
+            store.set_config(fleet, new.as_dict())
+            return config_view(fm, recal)
+
+        return bus.mutate(apply)
+
+    @app.get("/api/v1/fleets/{fleet}/reports", dependencies=[Read])
     def reports(
         fleet: FleetPath,
         limit: Annotated[int, Query(ge=1, le=10_000, description="Most reports returned")] = 100,
         since: Annotated[
             float | None, Query(description="Only windows ending after this time [s]")
         ] = None,
+        until: Annotated[float | None, Query(description="Windows ending at or before [s]")] = None,
+        before: Annotated[
+            int | None, Query(ge=0, description="Windows with a smaller index (paging)")
+        ] = None,
+        alarm: Annotated[bool, Query(description="Only windows with an alarm")] = False,
     ) -> list[dict[str, Any]]:
         if fleet not in bus.monitor.fleets and fleet not in store.fleets():
             raise HTTPException(404, f"unknown fleet {fleet!r}")
-        return store.reports(fleet, limit=limit, since=since)
+        return store.reports(
+            fleet, limit=limit, since=since, until=until, before_index=before, alarm_only=alarm
+        )
 
+    @app.get("/api/v1/fleets/{fleet}/alarms", dependencies=[Read])
+    def alarms(
+        fleet: FleetPath,
+        limit: Annotated[int, Query(ge=1, le=10_000)] = 100,
+        filter_id: Annotated[int | None, Query(ge=0, description="Only this filter")] = None,
+    ) -> list[dict[str, Any]]:
+        """Status transitions (healthy -> faulty and back, calibration), newest first."""
+        if fleet not in bus.monitor.fleets and fleet not in store.fleets():
+            raise HTTPException(404, f"unknown fleet {fleet!r}")
+        return store.transitions(fleet, limit=limit, filter_id=filter_id)
+
+    @app.get(
+        "/api/v1/fleets/{fleet}/events",
+        dependencies=[Read],
+        response_class=StreamingResponse,
+        responses={200: {"content": {"text/event-stream": {}}}},
+    )
+    async def events(
+        fleet: FleetPath,
+        request: Request,
+        last_event_id: Annotated[int | None, Header(ge=0)] = None,
+    ) -> StreamingResponse:
+        """Server-sent events of the fleet: ``window`` (each report, compact), ``status``
+        (StatusChange) and ``alarm`` (AlarmEvent); ``Last-Event-ID`` resumes a stream."""
+        fleet_monitor(fleet)
+        sub, backlog = bus.hub.subscribe(fleet, last_event_id)
+
+        async def stream() -> AsyncIterator[bytes]:
+            try:
+                yield b"retry: 2000\n\n"
+                for ev in backlog:
+                    yield ev.encode()
+                while not await request.is_disconnected():
+                    try:
+                        ev = await asyncio.wait_for(sub.queue.get(), SSE_KEEPALIVE)
+                    except TimeoutError:
+                        yield b": keep-alive\n\n"
+                        continue
+                    yield ev.encode()
+            finally:
+                bus.hub.unsubscribe(sub)
+
+        return StreamingResponse(
+            stream(),
+            media_type="text/event-stream",
+            headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"},
+        )
+
+    @app.get("/metrics", response_class=PlainTextResponse, dependencies=[Read])
+    def metrics() -> PlainTextResponse:
+        return PlainTextResponse(
+            _metrics_text(bus, time.monotonic() - started),
+            media_type="text/plain; version=0.0.4",
+        )
+
+    if STATIC.is_dir():
+        app.mount("/", StaticFiles(directory=STATIC, html=True), name="dashboard")
     return app
+
+
+def _updated(cfg: MonitorConfig, body: ConfigUpdate) -> MonitorConfig:
+    """``cfg`` with the options of ``body``; 422 naming the field when they do not fit."""
+    ch: dict[str, Any] = {}
+    for name in ("alpha", "window", "target", "fused_alarm"):
+        v = getattr(body, name)
+        if v is not None:
+            ch[name] = v
+    for name in ("channels", "bank_channels"):
+        v = getattr(body, name)
+        if v is not None:
+            ch[name] = tuple(dict.fromkeys(v))
+            channel_indices(ch[name])
+    if body.stride is not None:
+        ch["stride"] = body.stride or None
+    if body.lag_policy == "data":
+        ch["lag_depth"] = None
+    elif body.lag_depth is not None:
+        ch["lag_depth"] = body.lag_depth
+    new = dataclasses.replace(cfg, **ch)
+    if new.stride is not None and new.window % new.stride:
+        raise _unprocessable("stride", f"stride {new.stride} must divide window {new.window}")
+    if new.stride is not None and new.stride > new.window:
+        raise _unprocessable("stride", "stride must not exceed window")
+    return new
+
+
+def _filter_window(report: dict[str, Any], l: int) -> FilterWindow:
+    def pick(key: str) -> dict[str, Any] | None:
+        return next((r for r in report.get(key, []) if r.get("filter_id") == l), None)
+
+    return FilterWindow(
+        window_index=report["window_index"],
+        window_start=report["window_start"],
+        window_end=report["window_end"],
+        status=report["status"].get(str(l), "healthy"),
+        bank=pick("bank"),
+        bank_global=pick("bank_global"),
+        sensitivity=pick("sensitivity"),
+        minmax=pick("minmax"),
+        physical=[p for p in report.get("physical", []) if p.get("filter_id") == l],
+        consistency=pick("consistency"),
+    )
+
+
+def _metrics_text(bus: ServiceBus, uptime: float) -> str:
+    snap = bus.counters.snapshot()
+    lines: list[str] = []
+    lines += family(
+        "fdi_uptime_seconds", "gauge", "Seconds since start.", [f"fdi_uptime_seconds {uptime:.3f}"]
+    )
+    lines += family(
+        "fdi_ingest_messages_total",
+        "counter",
+        "Zenoh messages received and processed.",
+        [
+            f"fdi_ingest_messages_total{{{label(stage='received')}}} {snap['received']}",
+            f"fdi_ingest_messages_total{{{label(stage='processed')}}} {snap['processed']}",
+        ],
+    )
+    lines += family(
+        "fdi_ingest_dropped_total",
+        "counter",
+        "Messages dropped, by reason.",
+        [
+            f"fdi_ingest_dropped_total{{{label(reason=r)}}} {n}"
+            for r, n in sorted(snap["dropped"].items())
+        ],
+    )
+    lines += family(
+        "fdi_ingest_samples_per_second",
+        "gauge",
+        "(filter, ship) samples ingested per second over the last 10 s.",
+        [f"fdi_ingest_samples_per_second {bus.sample_rate.rate():.3f}"],
+    )
+    lines += family(
+        "fdi_ingest_queue_depth",
+        "gauge",
+        "Messages waiting.",
+        [f"fdi_ingest_queue_depth {bus.queue_depth}"],
+    )
+    lines += family(
+        "fdi_ingest_queue_capacity",
+        "gauge",
+        "Capacity of the ingest queue.",
+        [f"fdi_ingest_queue_capacity {bus.queue_size}"],
+    )
+    lines += family(
+        "fdi_batch_seconds",
+        "histogram",
+        "Handling time of one estimate batch; phase=window when it closed a test window.",
+        bus.step_seconds.lines("fdi_batch_seconds", label(phase="step"))
+        + bus.window_seconds.lines("fdi_batch_seconds", label(phase="window")),
+    )
+    with bus.lock:
+        fleets = sorted(bus.monitor.fleets.items())
+        status = [(f, l, s) for f, fm in fleets for l, s in sorted(fm.status.items())]
+    lines += family(
+        "fdi_windows_total",
+        "counter",
+        "Test windows run since start.",
+        [f"fdi_windows_total{{{label(fleet=f)}}} {bus.windows_total.get(f, 0)}" for f, _ in fleets],
+    )
+    lines += family(
+        "fdi_alarms_total",
+        "counter",
+        "Filters turned faulty since start.",
+        [f"fdi_alarms_total{{{label(fleet=f)}}} {bus.alarms_total.get(f, 0)}" for f, _ in fleets],
+    )
+    lines += family(
+        "fdi_filter_status",
+        "gauge",
+        "1 for the status each filter is in.",
+        [
+            f"fdi_filter_status{{{label(fleet=f, filter=l, status=st)}}} {int(s == st)}"
+            for f, l, s in status
+            for st in ("calibrating", "healthy", "faulty")
+        ],
+    )
+    lines += family(
+        "fdi_sse_clients",
+        "gauge",
+        "Open event streams.",
+        [f"fdi_sse_clients {bus.hub.n_subscribers}"],
+    )
+    return "\n".join(lines) + "\n"

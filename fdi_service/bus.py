@@ -9,36 +9,60 @@ Malformed messages are counted under ``dropped`` by reason, logged once per reas
 dropped; they never stop the worker. Estimates that arrive before their filter's descriptor
 (Zenoh orders messages per key, not across keys) wait in a bounded buffer per fleet and are
 replayed, in step order, when the descriptor comes; the service asks for it by a query.
+
+Out (README "Zenoh key space"):
+
+- ``fdi/{fleet}/alarms/{filter}`` -- an AlarmEvent for every window that isolates the filter
+  (``fdi/{fleet}/alarms/unisolated`` when no filter is isolated);
+- ``fdi/{fleet}/health/{filter}`` -- the filter's FilterHealth (status and latest statistics)
+  after every window and every status change, also answered by a queryable on
+  ``fdi/{fleet}/health/**``;
+- a liveliness token ``fdi/services/{instance}`` while the service runs.
+
+Persistence: a window's report and its status changes are written to SQLite before the
+monitor's lock is released, so the HTTP API never shows a report the file does not have.
+A new calibration is saved with its options; when a fleet reappears after a restart, its
+saved options, calibration, window count and statuses are restored.
 """
 
 from __future__ import annotations
 
 import logging
+import os
 import queue
+import socket
 import threading
 import time
+import uuid
 from collections import defaultdict, deque
 from collections.abc import Callable
-from typing import Any
+from typing import Any, TypeVar
 
 from pydantic import ValidationError
 
-from .monitor import Monitor, Rejected
+from .events import EventHub
+from .metrics import Histogram, RateWindow
+from .monitor import FleetMonitor, Monitor, MonitorConfig, Rejected
 from .schema import (
     AlarmEvent,
     DecodeError,
     Diagnosis,
     EstimateArrays,
     FilterDescriptor,
+    FilterHealth,
+    StatusChange,
     alarms_key,
     decode_estimates,
     descriptor_key,
+    health_key,
+    liveliness_key,
 )
 from .store import ReportStore
 
 log = logging.getLogger(__name__)
 
 _STOP = object()
+_T = TypeVar("_T")
 
 
 class IngestCounters:
@@ -102,12 +126,27 @@ class ServiceBus:
         put_timeout: float = 5.0,
         orphan_limit: int = 1_000,
         on_diagnosis: Callable[[Diagnosis], None] | None = None,
+        hub: EventHub | None = None,
     ) -> None:
         self.conf = conf
         self.fleet = fleet
         self.monitor = monitor
         self.store = store
+        self.hub = hub or EventHub()
+        self.instance = f"{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
         self.counters = IngestCounters()
+        self.queue_size = queue_size
+        self.step_seconds = Histogram()  # handling of a batch that closed no window
+        self.window_seconds = Histogram()  # handling of a batch that closed a window
+        self.sample_rate = RateWindow()  # (filter, ship) samples ingested per second
+        self.alarms_total: dict[str, int] = defaultdict(int)
+        self.windows_total: dict[str, int] = defaultdict(int)
+        self._saved_cal: dict[str, object] = {}
+        # health of every filter as published (the queryable answers from it, never waiting
+        # for the worker's lock)
+        self._health: dict[str, bytes] = {}
+        self._health_models: dict[str, list[FilterHealth]] = {}
+        self._health_lock = threading.Lock()
         self.lock = threading.RLock()  # guards the monitor (worker writes, API reads)
         self._q: queue.Queue[Any] = queue.Queue(maxsize=queue_size)
         self._put_timeout = put_timeout
@@ -134,6 +173,8 @@ class ServiceBus:
             self._session.declare_subscriber(
                 f"fleet/{f}/filters/*/descriptor", lambda s: self._enqueue("descriptor", s)
             ),
+            self._session.declare_queryable(f"fdi/{f}/health/**", self._on_health_query),
+            self._session.liveliness().declare_token(liveliness_key(self.instance)),
         ]
         self._worker = threading.Thread(target=self._run, name="fdi-ingest", daemon=True)
         self._worker.start()
@@ -194,11 +235,16 @@ class ServiceBus:
             self.counters.drop("bad_descriptor", str(exc).splitlines()[0])
             return
         with self.lock:
+            new = d.fleet not in self.monitor.fleets
             try:
                 self.monitor.add_descriptor(d)
             except ValueError as exc:
                 self.counters.drop("bad_descriptor", str(exc))
                 return
+            if new:
+                self._restore(self.monitor.fleets[d.fleet])
+            changes = self._commit([])
+        self._announce([], changes)
         self.counters.process()
         waiting = self._orphans.pop(d.fleet, None)
         if waiting:
@@ -211,8 +257,11 @@ class ServiceBus:
         dropping them here lost batches whenever they overtook their own descriptor (seen in
         CI as unknown_filter drops).
         """
+        t0 = time.perf_counter()
         with self.lock:
             diagnoses, rejected = self.monitor.ingest_many(batches)
+            changes = self._commit(diagnoses)
+        self._timed(t0, diagnoses, sum(b.ship_ids.size for b in batches))
         self.counters.process(len(batches) - len(rejected))
         for b, r in rejected:
             if r.reason in ("unknown_fleet", "unknown_filter"):
@@ -222,7 +271,7 @@ class ServiceBus:
                 orphans.append(b)
             else:
                 self.counters.drop(r.reason, str(r))
-        self._handle(diagnoses)
+        self._announce(diagnoses, changes)
 
     def _estimates(self, key: str, payload: bytes) -> None:
         try:
@@ -237,9 +286,11 @@ class ServiceBus:
         self._ingest(b)
 
     def _ingest(self, b: EstimateArrays) -> None:
+        t0 = time.perf_counter()
         try:
             with self.lock:
                 diagnoses = self.monitor.ingest(b)
+                changes = self._commit(diagnoses)
         except Rejected as r:
             if r.reason in ("unknown_fleet", "unknown_filter"):
                 self._ask_descriptor(b.fleet, b.filter_id)
@@ -250,15 +301,119 @@ class ServiceBus:
                 return
             self.counters.drop(r.reason, str(r))
             return
+        self._timed(t0, diagnoses, b.ship_ids.size)
         self.counters.process()
-        self._handle(diagnoses)
+        self._announce(diagnoses, changes)
 
-    def _handle(self, diagnoses: list[Diagnosis]) -> None:
+    def _timed(self, t0: float, diagnoses: list[Diagnosis], n_samples: int) -> None:
+        dt = time.perf_counter() - t0
+        (self.window_seconds if diagnoses else self.step_seconds).observe(dt)
+        self.sample_rate.add(n_samples)
+
+    # ---------------------------------------------------------------- persistence
+    def _restore(self, fm: FleetMonitor) -> None:
+        """A fleet seen for the first time since start: its saved options and calibration."""
+        saved = self.store.config(fm.fleet)
+        if saved is not None:
+            try:
+                fm.reconfigure(MonitorConfig.from_dict(saved))
+            except (TypeError, ValueError) as exc:
+                log.warning("fleet %s: saved configuration ignored: %s", fm.fleet, exc)
+        cal = self.store.latest_calibration(fm.fleet)
+        latest = self.store.latest(fm.fleet)
+        if cal is not None:
+            try:
+                ok = fm.restore_state(cal[1], None if latest is None else latest.status)
+            except Exception as exc:  # a state of an older build: calibrate anew
+                log.warning("fleet %s: saved calibration unreadable: %s", fm.fleet, exc)
+                ok = False
+            if ok:
+                self._saved_cal[fm.fleet] = fm.calibration
+                log.info("fleet %s: calibration of steps %s restored", fm.fleet, fm.ref_steps)
+            else:
+                log.info("fleet %s: saved calibration does not fit; calibrating", fm.fleet)
+        if latest is not None:
+            fm.resume(latest)
+
+    def _commit(self, diagnoses: list[Diagnosis]) -> list[StatusChange]:
+        """Store reports, status changes and new calibrations (caller holds the lock)."""
         for d in diagnoses:
             self.store.add(d)
+            self.windows_total[d.fleet] += 1
+        changes: list[StatusChange] = []
+        for fleet, fm in self.monitor.fleets.items():
+            ev = fm.take_events()
+            for c in ev:
+                self.store.add_transition(
+                    c.fleet,
+                    c.filter_id,
+                    c.window_index,
+                    c.window_end,
+                    c.previous,
+                    c.status,
+                    c.raised_by,
+                    c.summary,
+                )
+                if c.status == "faulty":
+                    self.alarms_total[fleet] += 1
+            changes += ev
+            if fm.calibration is not None and self._saved_cal.get(fleet) is not fm.calibration:
+                self.store.add_calibration(
+                    fleet, fm.cfg.calibration_key(), fm.calibration, fm.export_state()
+                )
+                self._saved_cal[fleet] = fm.calibration
+        touched = {d.fleet for d in diagnoses} | {c.fleet for c in changes}
+        touched |= set(self.monitor.fleets) - set(self._health_models)
+        for fleet in touched:
+            fm = self.monitor.fleets[fleet]
+            models = [fm.health(l) for l in range(fm.n_filters)]
+            with self._health_lock:
+                self._health_models[fleet] = models
+                for h in models:
+                    self._health[health_key(fleet, h.filter_id)] = h.model_dump_json().encode()
+        return changes
+
+    def health(self, fleet: str) -> list[FilterHealth] | None:
+        """The filters' health as last published (no wait for the monitor's lock)."""
+        with self._health_lock:
+            return self._health_models.get(fleet)
+
+    def _announce(self, diagnoses: list[Diagnosis], changes: list[StatusChange]) -> None:
+        """Publish (Zenoh, SSE) what _commit stored; outside the monitor's lock."""
+        for d in diagnoses:
             self._publish_alarms(d)
+            self.hub.publish("window", d.fleet, window_event(d))
             if self._on_diagnosis is not None:
                 self._on_diagnosis(d)
+        for c in changes:
+            self.hub.publish("status", c.fleet, c)
+        session = self._session
+        if session is None:
+            return
+        fleets = {d.fleet for d in diagnoses} | {c.fleet for c in changes}
+        with self._health_lock:
+            items = [(k, v) for k, v in self._health.items() if k.split("/")[1] in fleets]
+        for key, body in items:
+            session.put(key, body)
+
+    def mutate(self, fn: Callable[[], _T]) -> _T:
+        """Run ``fn`` under the monitor's lock, then store and publish what it changed
+        (the API's recalibration and configuration changes)."""
+        with self.lock:
+            out = fn()
+            changes = self._commit([])
+        self._announce([], changes)
+        return out
+
+    def _on_health_query(self, query: Any) -> None:
+        """Answer ``fdi/{fleet}/health/**`` from the published health (Zenoh thread)."""
+        import zenoh
+
+        with self._health_lock:
+            items = list(self._health.items())
+        for key, body in items:
+            if zenoh.KeyExpr(key).intersects(query.key_expr):
+                query.reply(key, body)
 
     def _ask_descriptor(self, fleet: str, filter_id: int) -> None:
         now = time.monotonic()
@@ -302,6 +457,7 @@ class ServiceBus:
                 summary=d.summary,
             )
             session.put(alarms_key(d.fleet, l), ev.model_dump_json())
+            self.hub.publish("alarm", d.fleet, ev)
         if not d.isolated:
             ev = AlarmEvent(
                 fleet=d.fleet,
@@ -313,3 +469,22 @@ class ServiceBus:
                 summary=d.summary,
             )
             session.put(alarms_key(d.fleet, "unisolated"), ev.model_dump_json())
+            self.hub.publish("alarm", d.fleet, ev)
+
+
+def window_event(d: Diagnosis) -> dict[str, Any]:
+    """The compact form of a window's report on the event stream (the dashboard's feed)."""
+    return {
+        "fleet": d.fleet,
+        "window_index": d.window_index,
+        "window_end": d.window_end,
+        "alarm": d.alarm,
+        "isolated": d.isolated,
+        "raised_by": d.raised_by,
+        "status": d.status,
+        "summary": d.summary,
+        "bank": [
+            {"filter_id": r.filter_id, "statistic": r.statistic, "threshold": r.threshold}
+            for r in d.bank
+        ],
+    }

@@ -40,7 +40,9 @@ At the end of the reference each filter's exact ARMAX form is derived from its d
 
 from __future__ import annotations
 
+import dataclasses
 import logging
+import pickle
 from collections import defaultdict, deque
 from dataclasses import dataclass, field
 from typing import Any, Literal, TypeVar
@@ -57,7 +59,7 @@ from .core.consistency import (
     whiten,
 )
 from .core.errors import CalibrationError
-from .core.fusion import wrap_angle
+from .core.fusion import weights, wrap_angle
 from .core.lsa import (
     Calibration,
     ChiSquareResult,
@@ -85,9 +87,11 @@ from .schema import (
     Diagnosis,
     EstimateArrays,
     FilterDescriptor,
+    FilterHealth,
     FilterStatus,
     FilterTestResult,
     PhysicalTestResult,
+    StatusChange,
     TestResult,
 )
 from .twins import TwinBank, linearised_model, score
@@ -105,6 +109,24 @@ BLIND_CHANGE = 0.05
 DESCRIPTOR_WAIT_STEPS = 100
 #: a batch this many steps behind the newest processed step means its source restarted
 RESTART_GAP = 50
+#: the fused track of every ship is kept every TRACK_EVERY steps, TRACK_STEPS records
+TRACK_EVERY = 5
+TRACK_STEPS = 240
+#: options that shape the calibrated models: changing one needs a new calibration
+CALIBRATION_FIELDS = (
+    "window",
+    "target",
+    "channels",
+    "bank_target",
+    "bank_channels",
+    "ar_basis",
+    "frame",
+    "lag_depth",
+    "max_lag",
+    "physical",
+)
+#: version of FleetMonitor.export_state's format; a saved state of another is not restored
+STATE_FORMAT = 1
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 
@@ -158,6 +180,25 @@ class MonitorConfig:
     fused_alarm: bool = False
     stride: int | None = None
     physical: bool = False
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready options (tuples as lists)."""
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in vars(self).items()}
+
+    @classmethod
+    def from_dict(cls, body: dict[str, Any]) -> MonitorConfig:
+        """Inverse of :meth:`as_dict`; unknown keys are an error (ValueError)."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        extra = set(body) - names
+        if extra:
+            raise ValueError(f"unknown monitor options: {sorted(extra)}")
+        args: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in body.items()}
+        return cls(**args)
+
+    def calibration_key(self) -> dict[str, Any]:
+        """The options a calibration depends on (CALIBRATION_FIELDS)."""
+        d = self.as_dict()
+        return {k: d[k] for k in CALIBRATION_FIELDS}
 
 
 class Rejected(ValueError):
@@ -348,15 +389,11 @@ class FleetMonitor:
         self.spread = float(descriptors[0].cell_spread)
         self.known: set[int] = set()
         self.descriptors: dict[int, FilterDescriptor] = {}
-        for d in descriptors:
-            self.add_descriptor(d)
         self.ch = channel_indices(cfg.channels)
         self.bch = channel_indices(cfg.bank_channels)
         # the bank's detection directions: each output's coefficients on its own two past
         # increments (body-frame velocity and its change), see the module docstring
-        self._bank_cols = np.array(
-            [i * N_BODY + j for i, c in enumerate(self.bch) for j in (c, 3 + c)], np.intp
-        )
+        self._bank_cols = self._bank_columns()
         nl = self.n_filters
         self.ship_ids = np.zeros(0, np.int64)
         self.rings = TrackRings(nl)
@@ -391,6 +428,14 @@ class FleetMonitor:
         self.latest: Diagnosis | None = None
         self.samples_seen = 0
         self.restarts = 0
+        #: status changes not yet taken by the caller (see take_events)
+        self.events: list[StatusChange] = []
+        #: fused position of each ship every TRACK_EVERY steps: (step, time, ship ids, (n, 3))
+        self.tracks: deque[tuple[int, float, IntArray, Array]] = deque(maxlen=TRACK_STEPS)
+        #: descriptors a restored calibration was made for (a different one voids it)
+        self._calibrated_for: dict[int, dict[str, Any]] = {}
+        for d in descriptors:
+            self.add_descriptor(d)
 
     # ---------------------------------------------------------------- bookkeeping
     def add_descriptor(self, d: FilterDescriptor) -> None:
@@ -399,6 +444,237 @@ class FleetMonitor:
         self.centres[d.filter_id] = d.cell_centre
         self.known.add(d.filter_id)
         self.descriptors[d.filter_id] = d
+        saved = self._calibrated_for.get(d.filter_id)
+        if saved is not None and saved != _descriptor_key(d):
+            log.warning(
+                "fleet %s filter %d: descriptor differs from the one of the saved "
+                "calibration; calibrating anew",
+                self.fleet,
+                d.filter_id,
+            )
+            self.recalibrate()
+
+    def _bank_columns(self) -> npt.NDArray[np.intp]:
+        """The own-increment columns of the bank model for the bank channels."""
+        return np.array(
+            [i * N_BODY + j for i, c in enumerate(self.bch) for j in (c, 3 + c)], np.intp
+        )
+
+    # ---------------------------------------------------------------- life cycle
+    def take_events(self) -> list[StatusChange]:
+        """The status changes since the last call (the caller publishes and stores them)."""
+        out, self.events = self.events, []
+        return out
+
+    def _set_status(
+        self, new: dict[int, FilterStatus], d: Diagnosis | None = None, summary: str = ""
+    ) -> None:
+        for l, st in new.items():
+            old = self.status.get(l, "calibrating")
+            if st != old:
+                self.events.append(
+                    StatusChange(
+                        fleet=self.fleet,
+                        filter_id=l,
+                        previous=old,
+                        status=st,
+                        window_index=None if d is None else d.window_index,
+                        window_end=None if d is None else d.window_end,
+                        raised_by=[]
+                        if d is None
+                        else [r for r in d.raised_by if r.split(":")[1:2] == [str(l)]],
+                        summary=summary if d is None else d.summary,
+                    )
+                )
+        self.status = dict(new)
+
+    def recalibrate(
+        self, *, start_step: int | None = None, steps: int | None = None
+    ) -> tuple[int, int]:
+        """Drop the calibration and calibrate anew on a coming reference period.
+
+        The monitor keeps no raw samples (memory does not grow with N), so the period starts
+        at ``start_step`` if given (it must not be in the past) or at the next usable step.
+
+        Parameters
+        ----------
+        start_step : int, optional
+            First step of the reference period [steps].
+        steps : int, optional
+            Its length [steps]; default: the configured calibration_steps.
+
+        Returns
+        -------
+        (int, int)
+            The first step and the length of the reference period [steps].
+
+        Raises
+        ------
+        ValueError
+            If ``start_step`` lies before the next step to be processed.
+        """
+        nxt = self.last_processed + 1
+        if start_step is not None and start_step < nxt:
+            raise ValueError(
+                f"start_step {start_step} is in the past: the service keeps no raw samples; "
+                f"the next step to be processed is {nxt}"
+            )
+        self.cfg = dataclasses.replace(
+            self.cfg,
+            calibration_start=start_step,
+            calibration_steps=steps or self.cfg.calibration_steps,
+        )
+        self.state = "calibrating"
+        self.ref_first = None
+        self.ref_fused = _Store()
+        self.ref_bank = {l: _Store() for l in range(self.n_filters)}
+        self.ref_phys = {l: _Store() for l in range(self.n_filters)}
+        self.ref_consistency = {}
+        self.phys_cal, self.bank, self.bank_cal = {}, {}, {}
+        self.fused, self.fused_cal, self.calibration = None, None, None
+        self.window = WindowSums()
+        self.blocks = deque(maxlen=self.cfg.window // (self.cfg.stride or self.cfg.window))
+        self._calibrated_for = {}
+        self._set_status(
+            dict.fromkeys(range(self.n_filters), "calibrating"), summary="recalibration started"
+        )
+        return (start_step if start_step is not None else nxt, self.cfg.calibration_steps)
+
+    def reconfigure(self, cfg: MonitorConfig) -> bool:
+        """Use new options; returns whether they need (and so started) a new calibration.
+
+        alpha and fused_alarm act from the next window; a change of stride restarts the
+        window under way; any option of CALIBRATION_FIELDS starts a recalibration.
+        """
+        old, self.cfg = self.cfg, cfg
+        self.ch = channel_indices(cfg.channels)
+        self.bch = channel_indices(cfg.bank_channels)
+        self._bank_cols = self._bank_columns()
+        if old.calibration_key() != cfg.calibration_key():
+            self.recalibrate(start_step=None, steps=cfg.calibration_steps)
+            return True
+        if old.stride != cfg.stride:
+            self.window = WindowSums()
+            self.blocks = deque(maxlen=cfg.window // (cfg.stride or cfg.window))
+        return False
+
+    def export_state(self) -> bytes:
+        """The calibrated models and reference figures, for :meth:`restore_state`.
+
+        A pickle of the monitor's own numpy-array dataclasses; it is written and read only
+        by the service itself (the SQLite file is as trusted as the code).
+        """
+        if self.state != "monitoring":
+            raise RuntimeError(f"fleet {self.fleet} is not calibrated")
+        return pickle.dumps(
+            {
+                "format": STATE_FORMAT,
+                "config": self.cfg.calibration_key(),
+                "descriptors": {l: _descriptor_key(d) for l, d in self.descriptors.items()},
+                "fused": self.fused,
+                "fused_cal": self.fused_cal,
+                "bank": self.bank,
+                "bank_cal": self.bank_cal,
+                "phys_cal": self.phys_cal,
+                "ref_consistency": self.ref_consistency,
+                "ref_steps": self.ref_steps,
+                "calibration": self.calibration,
+            },
+            protocol=pickle.HIGHEST_PROTOCOL,
+        )
+
+    def restore_state(self, blob: bytes, status: dict[str, FilterStatus] | None = None) -> bool:
+        """Monitor with a calibration saved by :meth:`export_state`.
+
+        ``status`` (a saved report's) gives the filters' statuses; default healthy. Returns
+        False (and changes nothing) if the state was made with other options or in another
+        format; a descriptor that later differs from the saved one starts a recalibration.
+        """
+        st = pickle.loads(blob)
+        if st.get("format") != STATE_FORMAT or st["config"] != self.cfg.calibration_key():
+            return False
+        for name in (
+            "fused",
+            "fused_cal",
+            "bank",
+            "bank_cal",
+            "phys_cal",
+            "ref_consistency",
+            "ref_steps",
+            "calibration",
+        ):
+            setattr(self, name, st[name])
+        self._calibrated_for = dict(st["descriptors"])
+        self.state = "monitoring"
+        self.ref_fused = _Store()
+        self.ref_bank = {l: _Store() for l in range(self.n_filters)}
+        self.ref_phys = {l: _Store() for l in range(self.n_filters)}
+        restored: dict[int, FilterStatus] = dict.fromkeys(range(self.n_filters), "healthy")
+        restored.update({int(k): v for k, v in (status or {}).items() if int(k) in restored})
+        self._set_status(restored, summary="calibration restored after a restart")
+        for l, d in self.descriptors.items():
+            if self._calibrated_for.get(l, _descriptor_key(d)) != _descriptor_key(d):
+                self.recalibrate()
+                return False
+        return True
+
+    def resume(self, latest: Diagnosis) -> None:
+        """Continue the window count of a report saved before a restart; it is the latest."""
+        self.windows_done = latest.window_index + 1
+        self.latest = latest
+
+    def health(self, l: int) -> FilterHealth:
+        """Filter l's status and its statistics in the latest window."""
+        d = self.latest
+
+        def pick(results: list[FilterTestResult]) -> FilterTestResult | None:
+            return next((r for r in results if r.filter_id == l), None)
+
+        return FilterHealth(
+            fleet=self.fleet,
+            filter_id=l,
+            status=self.status[l],
+            cell_centre=(float(self.centres[l, 0]), float(self.centres[l, 1])),
+            window_index=None if d is None else d.window_index,
+            window_end=None if d is None else d.window_end,
+            bank=None if d is None else pick(d.bank),
+            bank_global=None if d is None else pick(d.bank_global),
+            sensitivity=None if d is None else pick(d.sensitivity),
+            minmax=None if d is None else pick(d.minmax),
+            physical=[] if d is None else [p for p in d.physical if p.filter_id == l],
+        )
+
+    def fused_tracks(self, ship: int | None = None) -> dict[int, Array]:
+        """Recent fused positions per ship: (n, 4) rows of time [s], x [m], y [m], psi [rad]."""
+        per: dict[int, list[Array]] = defaultdict(list)
+        for _k, t, ids, xyp in self.tracks:
+            sel = np.arange(ids.size) if ship is None else np.nonzero(ids == ship)[0]
+            for i in sel:
+                per[int(ids[i])].append(np.concatenate([[t], xyp[i]]))
+        return {s: np.array(rows) for s, rows in sorted(per.items())}
+
+    def _log_track(self, t: float, k: int, batches: dict[int, EstimateArrays]) -> None:
+        ns, nl = self.ship_ids.size, self.n_filters
+        have = np.zeros((ns, nl), bool)
+        y = np.zeros((nl, ns, 3))
+        for l, b in batches.items():
+            if b.ship_ids.size:
+                idx = self._slots(b.ship_ids)
+                have[idx, l] = True
+                y[l, idx] = b.y_pred
+        ships = np.nonzero(have.any(axis=1))[0]
+        if not ships.size:
+            return
+        h = have[ships]
+        pos = np.einsum("ml,lmc->mc", h, y[:, ships, :2]) / h.sum(axis=1, keepdims=True)
+        w = weights(pos, self.centres, self.spread, h)  # (m, L)
+        xy = np.einsum("ml,lmc->mc", w, y[:, ships, :2])
+        # heading: the weighted mean direction (headings wrap)
+        psi = np.arctan2(
+            np.einsum("ml,lm->m", w, np.sin(y[:, ships, 2])),
+            np.einsum("ml,lm->m", w, np.cos(y[:, ships, 2])),
+        )
+        self.tracks.append((k, t, self.ship_ids[ships].copy(), np.column_stack([xy, psi])))
 
     def _slots(self, ids: IntArray) -> npt.NDArray[np.intp]:
         pos = np.searchsorted(self.ship_ids, ids)
@@ -513,6 +789,8 @@ class FleetMonitor:
             )
             valid[l, idx] = (self.rings.run[l, idx] > HISTORY) & (b.track_age >= self.cfg.warmup)
         self.last_valid, self.last_z = valid, z_cur
+        if k % TRACK_EVERY == 0 and t is not None:
+            self._log_track(float(t), k, batches)
         if valid.any() and t is not None:
             return self._samples(k, float(t), valid, z_cur, phys)
         return []
@@ -742,7 +1020,11 @@ class FleetMonitor:
         self.ref_bank = {l: _Store() for l in range(self.n_filters)}
         self.ref_phys = {l: _Store() for l in range(self.n_filters)}
         self.state = "monitoring"
-        self.status = dict.fromkeys(range(self.n_filters), "healthy")
+        self._calibrated_for = {l: _descriptor_key(d) for l, d in self.descriptors.items()}
+        self._set_status(
+            dict.fromkeys(range(self.n_filters), "healthy"),
+            summary=f"calibrated on steps {self.ref_steps[0]}-{self.ref_steps[1]}",
+        )
         log.info(
             "fleet %s calibrated on steps %s: p=%d, I=%d (%s)",
             self.fleet,
@@ -848,7 +1130,9 @@ class FleetMonitor:
                 if isolated:
                     raised += [f"{family}:{l}" for l in isolated]
                     break
-        self.status = {l: ("faulty" if l in isolated else "healthy") for l in range(nl)}
+        new_status: dict[int, FilterStatus] = {
+            l: ("faulty" if l in isolated else "healthy") for l in range(nl)
+        }
         if not alarm:
             summary = "no fault detected" + _detectability(physical)
         elif isolated:
@@ -882,9 +1166,10 @@ class FleetMonitor:
             minmax=mm,
             consistency=self._consistency(win),
             physical=physical,
-            status={str(k): v for k, v in self.status.items()},
+            status={str(k): v for k, v in new_status.items()},
             summary=summary,
         )
+        self._set_status(new_status, d)
         self.latest = d
         return d
 
@@ -942,6 +1227,11 @@ class FleetMonitor:
                 )
             )
         return out
+
+
+def _descriptor_key(d: FilterDescriptor) -> dict[str, Any]:
+    """A descriptor as the plain data a saved calibration is compared with."""
+    return d.model_dump()
 
 
 def _detectability(physical: list[PhysicalTestResult]) -> str:

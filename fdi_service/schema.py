@@ -75,6 +75,15 @@ def alarms_key(fleet: str, filter_id: int | str) -> str:
     return f"fdi/{fleet}/alarms/{filter_id}"
 
 
+def health_key(fleet: str, filter_id: int | str) -> str:
+    return f"fdi/{fleet}/health/{filter_id}"
+
+
+def liveliness_key(instance: str) -> str:
+    """Liveliness token of one running service instance."""
+    return f"fdi/services/{instance}"
+
+
 class _Message(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -510,3 +519,39 @@ class AlarmEvent(_Message):
     status: FilterStatus
     raised_by: list[str]
     summary: str
+
+
+class StatusChange(_Message):
+    """A filter's status changed: stored (REST ``.../alarms``), sent on the event stream
+    (SSE ``status``) and reflected in ``fdi/{fleet}/health/{filter}`` on Zenoh.
+
+    ``previous`` -> ``status``: calibrating -> healthy when the reference period ends,
+    healthy -> faulty when a window isolates the filter, faulty -> healthy when a window no
+    longer does, anything -> calibrating when a recalibration starts.
+    """
+
+    fleet: str
+    filter_id: int
+    previous: FilterStatus
+    status: FilterStatus
+    window_index: int | None = Field(None, description="Window that decided it (None: none)")
+    window_end: float | None = Field(None, description="End of that window [s]")
+    raised_by: list[str] = Field(default_factory=list)
+    summary: str = ""
+
+
+class FilterHealth(BaseModel):
+    """One local filter's health and latest statistics (REST ``.../filters`` and Zenoh
+    ``fdi/{fleet}/health/{filter}``)."""
+
+    fleet: str
+    filter_id: int
+    status: FilterStatus
+    cell_centre: tuple[float, float] = Field(description="Centre of the filter's cell [m]")
+    window_index: int | None = Field(None, description="Window of the latest statistics")
+    window_end: float | None = Field(None, description="End of that window [s]")
+    bank: FilterTestResult | None = None
+    bank_global: FilterTestResult | None = None
+    sensitivity: FilterTestResult | None = None
+    minmax: FilterTestResult | None = None
+    physical: list[PhysicalTestResult] = Field(default_factory=list)

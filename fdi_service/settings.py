@@ -6,7 +6,7 @@ import dataclasses
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, SecretStr
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from .monitor import MonitorConfig
@@ -41,6 +41,17 @@ class Settings(BaseSettings):
     physical: bool = False
     queue_size: int = Field(10_000, ge=10)
     log_level: str = "INFO"
+    log_format: Literal["text", "json"] = "text"
+    api_token: SecretStr | None = Field(
+        None,
+        description="Bearer token of the mutating endpoints; unset: read from token_file, "
+        "or generated there (and printed once)",
+    )
+    token_file: Path | None = Field(
+        None, description="Where a generated token is kept (default: beside the database)"
+    )
+    protect_reads: bool = Field(False, description="Reads need the token too")
+    durable: bool = Field(False, description="SQLite synchronous=FULL (survives power loss)")
 
     def monitor_config(self) -> MonitorConfig:
         """The method's options among these settings (same names as MonitorConfig's)."""

@@ -4,17 +4,13 @@ tcp/127.0.0.1 (multicast scouting off), real uvicorn, real SQLite. Bounded in ti
 from __future__ import annotations
 
 import json
-import os
 import sqlite3
 import subprocess
 import sys
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
-from typing import IO
 
-import httpx
 import numpy as np
 import pytest
 
@@ -22,96 +18,17 @@ from fdi_service.schema import AlarmEvent, EstimateArrays, encode_estimates, est
 from fdi_service.zenoh_config import zenoh_config
 
 from .conftest import free_port
+from .procs import ENV, STEPS, Service, _sim, start_service
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.e2e]
-ENV = dict(os.environ, PYTHONUNBUFFERED="1")
-STEPS = 3600  # reference 300-1799, then seven windows of 250 steps (8 ships, N = 2000)
 ONSET = 2100
-
-
-@dataclass
-class Service:
-    api: str
-    endpoint: str
-    db: Path
-    proc: subprocess.Popen[bytes]
-    log: IO[str]
-
-    def get(self, path: str, **params: object) -> httpx.Response:
-        return httpx.get(f"{self.api}/api/v1{path}", params=params, timeout=5)
-
-    def wait_window_end(self, t_end: float, timeout: float = 90) -> list[dict]:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            r = self.get("/fleets/default/reports", limit=100)
-            if r.status_code == 200 and r.json() and r.json()[0]["window_end"] >= t_end:
-                return list(reversed(r.json()))
-            time.sleep(0.3)
-        raise AssertionError(f"no report up to {t_end} s within {timeout} s")
-
-
-def _start_service(tmp: Path) -> Service:
-    hp, zp = free_port(), free_port()
-    endpoint = f"tcp/127.0.0.1:{zp}"
-    db = tmp / "fdi.sqlite"
-    log = open(tmp / "service.log", "w")  # closed in the fixture's teardown
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "fdi_service",
-            "--db",
-            str(db),
-            "--http",
-            f"127.0.0.1:{hp}",
-            "--zenoh-listen",
-            endpoint,
-        ],
-        stdout=log,
-        stderr=subprocess.STDOUT,
-        env=ENV,
-    )
-    svc = Service(f"http://127.0.0.1:{hp}", endpoint, db, proc, log)
-    deadline = time.monotonic() + 30
-    while time.monotonic() < deadline:
-        try:
-            if svc.get("/health").status_code == 200:
-                return svc
-        except httpx.HTTPError:
-            time.sleep(0.2)
-    proc.kill()
-    proc.wait()
-    log.close()
-    raise AssertionError("service did not start: " + (tmp / "service.log").read_text())
 
 
 @pytest.fixture
 def service(tmp_path: Path) -> Iterator[Service]:
-    svc = _start_service(tmp_path)
+    svc = start_service(tmp_path)
     yield svc
-    svc.proc.terminate()
-    svc.proc.wait(timeout=15)
-    svc.log.close()
-
-
-def _sim(svc: Service, *args: str, steps: int = STEPS, speed: float = 0.0) -> list[str]:
-    return [
-        sys.executable,
-        "-m",
-        "vessel_sim",
-        "run",
-        "--speed",
-        str(speed),
-        "--steps",
-        str(steps),
-        "--path",
-        "eight",
-        "--ships",
-        "8",
-        "--zenoh-connect",
-        svc.endpoint,
-        *args,
-    ]
+    svc.stop()
 
 
 def _fdi(svc: Service, *args: str) -> subprocess.CompletedProcess[str]:

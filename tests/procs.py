@@ -1,0 +1,165 @@
+"""Simulator and service as real processes for the end-to-end tests (loopback only)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any
+
+import httpx
+
+from .conftest import free_port
+
+ENV = dict(os.environ, PYTHONUNBUFFERED="1")
+STEPS = 3600  # reference 300-1799, then seven windows of 250 steps (8 ships, N = 2000)
+
+
+class SseReader(threading.Thread):
+    """Reads a server-sent event stream in the background until ``until(events)`` holds,
+    the stream ends, or ``timeout`` passes (bounded: it stops by itself)."""
+
+    def __init__(
+        self,
+        url: str,
+        until: Callable[[list[dict[str, Any]]], bool],
+        *,
+        headers: dict[str, str] | None = None,
+        timeout: float = 120.0,
+    ) -> None:
+        super().__init__(daemon=True)
+        self.url, self.until, self.headers, self.timeout = url, until, headers or {}, timeout
+        self.events: list[dict[str, Any]] = []
+        self.status: int | None = None
+        self.error: BaseException | None = None
+
+    def run(self) -> None:
+        deadline = time.monotonic() + self.timeout
+        try:
+            t = httpx.Timeout(5.0, read=20.0)
+            with httpx.stream("GET", self.url, headers=self.headers, timeout=t) as r:
+                self.status = r.status_code
+                ev: dict[str, Any] = {}
+                for line in r.iter_lines():
+                    if line.startswith(("id:", "event:", "data:")):
+                        k, _, v = line.partition(":")
+                        ev[k] = v.strip()
+                    elif line == "" and "data" in ev:
+                        ev["data"] = json.loads(ev["data"])
+                        self.events.append(ev)
+                        ev = {}
+                        if self.until(self.events):
+                            return
+                    if time.monotonic() > deadline:
+                        return
+        except BaseException as exc:  # reported by the test that reads .error
+            self.error = exc
+
+
+@dataclass
+class Service:
+    api: str
+    endpoint: str
+    db: Path
+    proc: subprocess.Popen[bytes]
+    log: IO[str]
+    log_path: Path
+
+    @property
+    def token(self) -> str:
+        return (self.db.parent / "api-token").read_text().strip()
+
+    def get(self, path: str, **params: object) -> httpx.Response:
+        return httpx.get(f"{self.api}/api/v1{path}", params=params, timeout=5)
+
+    def send(self, method: str, path: str, *, token: str | None = "", **kw: Any) -> httpx.Response:
+        """A request with the service's token ('' = the right one, None = none)."""
+        headers = {} if token is None else {"Authorization": f"Bearer {token or self.token}"}
+        return httpx.request(method, f"{self.api}/api/v1{path}", headers=headers, timeout=5, **kw)
+
+    def wait_window_end(self, t_end: float, timeout: float = 90) -> list[dict[str, Any]]:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            r = self.get("/fleets/default/reports", limit=100)
+            if r.status_code == 200 and r.json() and r.json()[0]["window_end"] >= t_end:
+                return list(reversed(r.json()))
+            time.sleep(0.3)
+        raise AssertionError(f"no report up to {t_end} s within {timeout} s")
+
+    def wait_fleet(self, timeout: float = 30) -> None:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.get("/fleets").json():
+                return
+            time.sleep(0.2)
+        raise AssertionError("no fleet appeared")
+
+    def stop(self, sig: int = signal.SIGTERM) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+            self.proc.wait(timeout=15)
+        self.log.close()
+
+
+def start_service(
+    tmp: Path,
+    *args: str,
+    db: Path | None = None,
+    http_port: int | None = None,
+    zenoh_port: int | None = None,
+    env: dict[str, str] | None = None,
+) -> Service:
+    """``fdi-service`` on free loopback ports (or the given ones), waiting until it answers."""
+    hp, zp = http_port or free_port(), zenoh_port or free_port()
+    endpoint = f"tcp/127.0.0.1:{zp}"
+    db = db or tmp / "fdi.sqlite"
+    tmp.mkdir(parents=True, exist_ok=True)
+    n = len(list(tmp.glob("service*.log")))
+    log_path = tmp / f"service{n}.log"
+    log = open(log_path, "w")  # closed by Service.stop
+    cmd = [sys.executable, "-m", "fdi_service", "--db", str(db), "--http", f"127.0.0.1:{hp}"]
+    proc = subprocess.Popen(
+        [*cmd, "--zenoh-listen", endpoint, *args],
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        env=ENV if env is None else {**ENV, **env},
+    )
+    svc = Service(f"http://127.0.0.1:{hp}", endpoint, db, proc, log, log_path)
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        try:
+            if svc.get("/health").status_code in (200, 401):
+                return svc
+        except httpx.HTTPError:
+            time.sleep(0.2)
+    proc.kill()
+    proc.wait()
+    log.close()
+    raise AssertionError("service did not start: " + log_path.read_text())
+
+
+def _sim(svc: Service, *args: str, steps: int = STEPS, speed: float = 0.0) -> list[str]:
+    return [
+        sys.executable,
+        "-m",
+        "vessel_sim",
+        "run",
+        "--speed",
+        str(speed),
+        "--steps",
+        str(steps),
+        "--path",
+        "eight",
+        "--ships",
+        "8",
+        "--zenoh-connect",
+        svc.endpoint,
+        *args,
+    ]

@@ -1,0 +1,82 @@
+"""The dashboard in real headless Chromium (Debian's chromium, driven by Playwright): during a
+faulty run the page turns the faulty cell red and lists the alarm, live through SSE. A
+screenshot is saved to ``test-artifacts/dashboard.png``."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from .procs import ENV, _sim, start_service
+
+pytestmark = [pytest.mark.zenoh, pytest.mark.e2e]
+ONSET = 2100
+ARTIFACTS = Path(__file__).resolve().parents[1] / "test-artifacts"
+#: flags for a closed network (the machine refuses Chromium's background connections)
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
+
+
+def chromium() -> str:
+    path = shutil.which("chromium") or shutil.which("chromium-browser")
+    if path is None:
+        raise AssertionError("no chromium on PATH: .ci/run installs Debian's chromium package")
+    return path
+
+
+def test_faulty_cell_turns_red_and_the_alarm_appears(tmp_path: Path) -> None:
+    from playwright.sync_api import sync_playwright
+
+    svc = start_service(tmp_path)
+    sim = subprocess.Popen(
+        _sim(svc, "--fault", f"filter=2,param=d11,change=1%,at={ONSET}", speed=250.0),
+        env=ENV,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        svc.wait_fleet()
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=chromium(), args=CHROMIUM_ARGS)
+            try:
+                page = browser.new_page(viewport={"width": 1280, "height": 900})
+                page.goto(f"{svc.api}/", wait_until="domcontentloaded")
+                # calibrated: every cell healthy, before the fault
+                page.wait_for_selector(
+                    '#map rect[data-filter="2"][data-status="healthy"]', timeout=60_000
+                )
+                assert page.locator("#map rect.cell").count() == 4
+                page.wait_for_selector(
+                    '#map rect[data-filter="2"][data-status="faulty"]', timeout=90_000
+                )
+                page.wait_for_selector("#alarms li.faulty", timeout=10_000)
+                alarms = page.locator("#alarms li").all_inner_texts()
+                assert any("filter 2" in a and "faulty" in a for a in alarms), alarms
+                for l in (0, 1, 3):
+                    cell = page.locator(f'#map rect[data-filter="{l}"]')
+                    assert cell.get_attribute("data-status") == "healthy"
+                fill = page.eval_on_selector(
+                    '#map rect[data-filter="2"]', "e => getComputedStyle(e).fill"
+                )
+                assert fill == "rgb(214, 47, 47)", fill  # the stylesheet's --faulty red
+                assert page.locator("#map polyline").count() >= 1  # fused tracks drawn
+                assert page.locator("#live").get_attribute("class") == "pill"  # stream open
+                ARTIFACTS.mkdir(exist_ok=True)
+                shot = page.screenshot(path=str(ARTIFACTS / "dashboard.png"), full_page=True)
+                assert shot[:8] == b"\x89PNG\r\n\x1a\n"
+            finally:
+                browser.close()
+    finally:
+        sim.kill()
+        sim.wait()
+        svc.stop()
