@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-dev
 
-.PHONY: demo test lint clean browser
+.PHONY: demo test lint clean test-deps
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -17,14 +17,15 @@ $(STAMP): $(BIN)/python pyproject.toml
 demo: $(STAMP)
 	$(BIN)/fdi demo --exit-after-diagnosis
 
-# the dashboard test drives Debian's Chromium (headless) through Playwright
-browser:
-	@command -v chromium >/dev/null || { \
+# Debian packages the tests need: Chromium (the dashboard test drives it headless through
+# Playwright) and openssl (the Zenoh TLS test makes its certificates with it)
+test-deps:
+	@command -v chromium >/dev/null && command -v openssl >/dev/null || { \
 	  S=$$( [ "$$(id -u)" -eq 0 ] || echo sudo ); \
-	  $$S apt-get update -q && \
-	  DEBIAN_FRONTEND=noninteractive $$S apt-get install -y -q --no-install-recommends chromium; }
+	  $$S apt-get update -q && DEBIAN_FRONTEND=noninteractive \
+	  $$S apt-get install -y -q --no-install-recommends chromium openssl; }
 
-test: $(STAMP) browser
+test: $(STAMP) test-deps
 	$(BIN)/python -m pytest
 
 lint: $(STAMP)

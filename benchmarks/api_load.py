@@ -1,11 +1,13 @@
 """HTTP load on ``GET /api/v1/fleets/{fleet}/filters`` while the service ingests a fleet.
 
-Starts ``fdi-service`` and ``fleet-sim run`` (100 ships, 2x2 grid, 25 steps per second:
-10,000 samples/s, with a test window every 5 steps once calibrated) as processes on loopback,
+Starts ``fdi-service`` and ``fleet-sim run`` (100 ships, 2x2 grid, 10 steps per second, i.e.
+ten times real time at Ts = 1 s: 4,000 samples/s, with a test window every 5 steps once
+calibrated) as processes on loopback,
 waits for the calibration, then loads the endpoint with wrk (Debian's ``wrk``: C, so the load
 generator costs the server little) for a bounded time and prints requests/s and latency
 percentiles. The baseline in the same run: a bare FastAPI app answering a JSON body of the
-same size, same wrk settings, nothing else running.
+same size from an ``async def`` route (FastAPI's fastest form), same wrk settings, nothing
+else running.
 
     python -m benchmarks.api_load           # 100 ships, 20 s per measurement
     python -m benchmarks.api_load --quick   # 20 ships, 5 s (CI)
@@ -40,7 +42,7 @@ import uvicorn
 body = open(sys.argv[2], "rb").read()
 app = FastAPI()
 @app.get("/filters")
-def filters() -> Response:
+async def filters() -> Response:
     return Response(body, media_type="application/json")
 uvicorn.run(app, host="127.0.0.1", port=int(sys.argv[1]), log_level="warning")
 """
@@ -100,7 +102,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--ships", type=int, default=None)
     p.add_argument("--seconds", type=int, default=None, help="per wrk run (default 20)")
     p.add_argument("--connections", type=int, default=32)
-    p.add_argument("--steps-per-s", type=float, default=25.0, help="simulator speed")
+    p.add_argument("--steps-per-s", type=float, default=10.0, help="simulator speed")
     a = p.parse_args(argv)
     ships = a.ships or (20 if a.quick else 100)
     seconds = a.seconds or (5 if a.quick else 20)

@@ -20,7 +20,12 @@ from typing import Any
 import httpx
 
 from fdi_service.schema import PHYSICAL_PARAMETERS, Diagnosis, FaultCommand
-from fdi_service.zenoh_config import DEFAULT_ENDPOINT, add_zenoh_arguments, zenoh_config
+from fdi_service.zenoh_config import (
+    DEFAULT_ENDPOINT,
+    add_zenoh_arguments,
+    default_endpoints,
+    zenoh_config,
+)
 
 from .api_client import DEFAULT_API, ApiError, FdiClient
 from .faults import NoSimulator, inject
@@ -180,8 +185,12 @@ def _fault(a: argparse.Namespace, filter_id: int, param: str, change: str) -> Fa
 def _session(a: argparse.Namespace) -> Any:
     import zenoh
 
-    connect = a.zenoh_connect if a.zenoh_connect else [DEFAULT_ENDPOINT]
-    return zenoh.open(zenoh_config(listen=a.zenoh_listen or [], connect=connect))
+    listen, connect, file = default_endpoints(a, role="client")
+    return zenoh.open(
+        zenoh_config(
+            listen=listen, connect=connect, file=file, mode=None if file is not None else "peer"
+        )
+    )
 
 
 def cmd_inject(a: argparse.Namespace) -> int:

@@ -24,7 +24,10 @@ from .core.surrogate import channel_indices
 from .monitor import Monitor
 from .settings import Settings
 from .store import ReportStore
-from .zenoh_config import DEFAULT_ENDPOINT, add_zenoh_arguments, zenoh_config
+from .zenoh_config import add_zenoh_arguments, default_endpoints, zenoh_config
+
+#: GIL switch interval of the service process [s]
+SWITCH_INTERVAL = float(os.environ.get("FDI_SWITCH_INTERVAL", "0.001"))
 
 
 def split_hostport(text: str) -> tuple[str, int]:
@@ -151,9 +154,8 @@ def parser() -> argparse.ArgumentParser:
 def settings_from_args(argv: Sequence[str] | None = None) -> Settings:
     a = vars(parser().parse_args(argv))
     host, port = a.pop("http")
-    if a["zenoh_listen"] is None:
-        a["zenoh_listen"] = [DEFAULT_ENDPOINT]
-    a["zenoh_connect"] = a["zenoh_connect"] or []
+    ns = argparse.Namespace(**a)
+    a["zenoh_listen"], a["zenoh_connect"], _ = default_endpoints(ns, role="service")
     if a["ar_basis"] == "levels" and a["frame"] != "earth":
         parser().error("--ar-basis levels needs --frame earth")
     if a["stride"] is not None and a["window"] % a["stride"]:
@@ -203,7 +205,12 @@ def build(settings: Settings) -> FastAPI:
     token = api_token(settings)
     store = ReportStore(settings.db, durable=settings.durable)
     monitor = Monitor(settings.monitor_config())
-    conf = zenoh_config(listen=settings.zenoh_listen, connect=settings.zenoh_connect)
+    conf = zenoh_config(
+        listen=settings.zenoh_listen,
+        connect=settings.zenoh_connect,
+        file=settings.zenoh_config,
+        mode=None if settings.zenoh_config is not None else "peer",
+    )
     bus = ServiceBus(conf, settings.fleet, monitor, store, queue_size=settings.queue_size)
 
     @contextlib.asynccontextmanager
@@ -224,6 +231,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     import uvicorn
 
     settings = settings_from_args(argv)
+    # the ingest worker and the HTTP server share the GIL: hand it over every 1 ms instead
+    # of 5 ms. Measured with benchmarks/api_load.py (100 ships, wrk -c32): the same request
+    # latency, but with 5 ms the worker fell behind (queue 208 deep, 2,680 samples/s against
+    # 3,610 with 1 ms)
+    sys.setswitchinterval(SWITCH_INTERVAL)
     handler = logging.StreamHandler()
     handler.setFormatter(
         JsonFormatter()

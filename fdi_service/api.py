@@ -34,7 +34,7 @@ from pathlib import Path as FilePath
 from typing import Annotated, Any, Literal
 
 from fastapi import Depends, FastAPI, Header, HTTPException, Path, Query, Request
-from fastapi.responses import PlainTextResponse, StreamingResponse
+from fastapi.responses import PlainTextResponse, Response, StreamingResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -232,10 +232,11 @@ def create_app(
                 401, "a valid bearer token is needed", headers={"WWW-Authenticate": "Bearer"}
             )
 
-    def need_token(creds: Creds) -> None:
+    # async: a sync dependency would cost every request a hop to the thread pool
+    async def need_token(creds: Creds) -> None:
         check(creds)
 
-    def need_read(creds: Creds, request: Request) -> None:
+    async def need_read(creds: Creds, request: Request) -> None:
         if protect_reads:
             # EventSource cannot set headers: the token may come as ?token= on reads
             q = request.query_params.get("token")
@@ -288,18 +289,18 @@ def create_app(
     @app.get(
         "/api/v1/fleets/{fleet}/filters", response_model=list[FilterHealth], dependencies=[Read]
     )
-    def filters(
+    async def filters(
         fleet: FleetPath,
         status: Annotated[
             FilterStatus | None, Query(description="Only filters with this status")
         ] = None,
-    ) -> list[FilterHealth]:
-        out = bus.health(fleet)  # as last published: never waits for a window's tests
-        if out is None:
-            with bus.lock:
-                fm = fleet_monitor(fleet)
-                out = [fm.health(l) for l in range(fm.n_filters)]
-        return [h for h in out if status is None or h.status == status]
+    ) -> Response:
+        # the JSON as last published (after every window and status change): the hot read
+        # neither waits for a window's tests nor serialises anything
+        body = bus.health_json(fleet, status)
+        if body is None:
+            raise HTTPException(404, f"unknown fleet {fleet!r}")
+        return Response(body, media_type="application/json")
 
     def known_filter(fm: FleetMonitor, fleet: str, filter_id: int) -> None:
         if filter_id >= fm.n_filters:

@@ -146,6 +146,7 @@ class ServiceBus:
         # for the worker's lock)
         self._health: dict[str, bytes] = {}
         self._health_models: dict[str, list[FilterHealth]] = {}
+        self._health_lists: dict[tuple[str, str | None], bytes] = {}
         self._health_lock = threading.Lock()
         self.lock = threading.RLock()  # guards the monitor (worker writes, API reads)
         self._q: queue.Queue[Any] = queue.Queue(maxsize=queue_size)
@@ -367,11 +368,24 @@ class ServiceBus:
         for fleet in touched:
             fm = self.monitor.fleets[fleet]
             models = [fm.health(l) for l in range(fm.n_filters)]
+            bodies = [h.model_dump_json().encode() for h in models]
+            lists: dict[tuple[str, str | None], bytes] = {
+                (fleet, st): b"[" + b",".join(b for h, b in zip(models, bodies, strict=True)
+                                              if st is None or h.status == st) + b"]"
+                for st in (None, "calibrating", "healthy", "faulty")
+            }  # fmt: skip
             with self._health_lock:
                 self._health_models[fleet] = models
-                for h in models:
-                    self._health[health_key(fleet, h.filter_id)] = h.model_dump_json().encode()
+                self._health_lists.update(lists)
+                for h, body in zip(models, bodies, strict=True):
+                    self._health[health_key(fleet, h.filter_id)] = body
         return changes
+
+    def health_json(self, fleet: str, status: str | None = None) -> bytes | None:
+        """The JSON list of the fleet's filters' health (those with ``status``), as last
+        published: what ``GET .../filters`` answers without serialising anything."""
+        with self._health_lock:
+            return self._health_lists.get((fleet, status))
 
     def health(self, fleet: str) -> list[FilterHealth] | None:
         """The filters' health as last published (no wait for the monitor's lock)."""

@@ -21,6 +21,7 @@ class Settings(BaseSettings):
     fleet: str = Field("default", description="Fleet to monitor; '*' for every fleet")
     zenoh_listen: list[str] = Field(default_factory=lambda: [DEFAULT_ENDPOINT])
     zenoh_connect: list[str] = Field(default_factory=list)
+    zenoh_config: Path | None = Field(None, description="Zenoh JSON5 configuration file")
     http_host: str = "127.0.0.1"
     http_port: int = Field(8000, ge=0, le=65535)
     db: Path = Path("data/fdi.sqlite")

@@ -16,7 +16,7 @@ import threading
 from collections.abc import Sequence
 
 from fdi_service.schema import FaultCommand
-from fdi_service.zenoh_config import DEFAULT_ENDPOINT, add_zenoh_arguments, zenoh_config
+from fdi_service.zenoh_config import add_zenoh_arguments, default_endpoints, zenoh_config
 
 from .faults import parse_change, parse_fault_spec
 from .fleet import Fleet, FleetConfig
@@ -153,8 +153,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         local_filter=a.local_filter,
     )
     fleet = Fleet(cfg)
-    connect = a.zenoh_connect if a.zenoh_connect is not None else [DEFAULT_ENDPOINT]
-    conf = zenoh_config(listen=a.zenoh_listen or [], connect=connect)
+    listen, connect, file = default_endpoints(a, role="client")
+    conf = zenoh_config(
+        listen=listen, connect=connect, file=file, mode=None if file is not None else "peer"
+    )
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     with SimulatorBus(conf, fleet, publish_truth=not a.no_truth) as bus:
