@@ -1,8 +1,12 @@
 """``fdi``: command-line client of fleet-fdi, and ``fdi demo``, the main job in one command.
 
-Commands: ``health``, ``filters``, ``diagnosis``, ``reports``, ``inject``, ``demo``.
-Common flags: ``--fleet``, ``--api``, ``--zenoh-connect``, ``--zenoh-listen``, ``--json``.
-Exit codes: 0 success, 1 an error or (``filters --check``) a faulty filter, 2 bad usage.
+Commands (README "Clients"): ``health``, ``filters``, ``history``, ``diagnosis``, ``reports``,
+``alarms``, ``calibrate``, ``config``, ``inject``, ``watch`` (live table from the event
+stream), ``listen`` (Zenoh only), ``scenario run``, ``demo``.
+Common flags: ``--fleet``, ``--api``, ``--token``, ``--token-file``, ``--zenoh-connect``,
+``--zenoh-listen``, ``--zenoh-config``, ``--json``.
+Exit codes: 0 success; 1 an error, a rejected request, a failed scenario or (``filters
+--check``) a faulty filter; 2 bad usage; 130 interrupted.
 """
 
 from __future__ import annotations
@@ -17,9 +21,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import httpx
-
-from fdi_service.schema import PHYSICAL_PARAMETERS, Diagnosis, FaultCommand
+from fdi_service.schema import PHYSICAL_PARAMETERS, Diagnosis, FaultCommand, FilterHealth
 from fdi_service.zenoh_config import (
     DEFAULT_ENDPOINT,
     add_zenoh_arguments,
@@ -27,7 +29,14 @@ from fdi_service.zenoh_config import (
     zenoh_config,
 )
 
-from .api_client import DEFAULT_API, ApiError, FdiClient
+from .api_client import (
+    DEFAULT_API,
+    FdiClient,
+    FdiError,
+    Invalid,
+    ServiceEvent,
+    read_token,
+)
 from .faults import NoSimulator, inject
 
 
@@ -35,6 +44,12 @@ def _common() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(add_help=False)
     p.add_argument("--fleet", default="default", help="fleet id (default: default)")
     p.add_argument("--api", default=DEFAULT_API, help=f"service URL (default {DEFAULT_API})")
+    p.add_argument(
+        "--token", default=None, help="API token (default: FDI_API_TOKEN, then the file)"
+    )
+    p.add_argument(
+        "--token-file", default=None, help="file of the API token (default data/api-token)"
+    )
     add_zenoh_arguments(p, role="client")
     p.add_argument("--json", action="store_true", help="print JSON")
     return p
@@ -47,10 +62,50 @@ def parser() -> argparse.ArgumentParser:
     sub.add_parser("health", parents=[common], help="service status and ingest counters")
     f = sub.add_parser("filters", parents=[common], help="filter health")
     f.add_argument("--check", action="store_true", help="exit 1 if any filter is faulty")
+    f.add_argument("--status", choices=["calibrating", "healthy", "faulty"], default=None)
+    h = sub.add_parser("history", parents=[common], help="one filter's statistics per window")
+    h.add_argument("filter_id", type=int)
+    h.add_argument("--limit", type=int, default=20)
+    h.add_argument("--since", type=float, default=None, help="windows ending after [s]")
+    h.add_argument("--until", type=float, default=None, help="windows ending at or before [s]")
     sub.add_parser("diagnosis", parents=[common], help="the latest window's diagnosis")
     r = sub.add_parser("reports", parents=[common], help="window history")
     r.add_argument("--limit", type=int, default=20)
     r.add_argument("--since", type=float, default=None, help="windows ending after [s]")
+    r.add_argument("--alarm", action="store_true", help="only windows with an alarm")
+    al = sub.add_parser("alarms", parents=[common], help="status transitions")
+    al.add_argument("--filter-id", type=int, default=None)
+    al.add_argument("--limit", type=int, default=20)
+    ca = sub.add_parser("calibrate", parents=[common], help="recalibrate on a coming period")
+    ca.add_argument("--start-step", type=int, default=None, help="first step (default: next)")
+    ca.add_argument("--steps", type=int, default=None, help="length (default: as configured)")
+    co = sub.add_parser("config", parents=[common], help="show or change the method options")
+    co.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="e.g. alpha=0.005, window=1000, lag_policy=fixed, lag_depth=30, "
+        "channels=x,y (repeatable)",
+    )
+    w = sub.add_parser("watch", parents=[common], help="live filter table from the events")
+    w.add_argument("--count", type=int, default=None, help="stop after N windows")
+    w.add_argument("--duration", type=float, default=None, help="stop after [s] wall time")
+    li = sub.add_parser("listen", parents=[common], help="alarms and health over Zenoh only")
+    li.add_argument("--count", type=int, default=None, help="stop after N messages")
+    li.add_argument("--duration", type=float, default=None, help="stop after [s] wall time")
+    sc = sub.add_parser("scenario", help="scripted fault-injection scenarios")
+    sc_sub = sc.add_subparsers(dest="scenario_command", required=True)
+    scr = sc_sub.add_parser("run", parents=[common], help="run scenario files and check them")
+    scr.add_argument("files", nargs="+", metavar="FILE")
+    scr.add_argument(
+        "--attach",
+        action="store_true",
+        help="use the running service (--api) and simulator (--zenoh-connect)",
+    )
+    scr.add_argument(
+        "--report", default="scenario-report.json", help="JSON report (default %(default)s)"
+    )
     i = sub.add_parser("inject", parents=[common], help="inject a fault into a local filter")
     i.add_argument("--filter", type=int, required=True, help="filter id")
     i.add_argument("--param", choices=PHYSICAL_PARAMETERS, required=True)
@@ -123,27 +178,208 @@ def print_diagnosis(d: Diagnosis) -> None:
 def cmd_health(a: argparse.Namespace, c: FdiClient) -> int:
     h = c.health()
     if a.json:
-        _print_json(h)
+        _print_json(h.model_dump())
     else:
-        ing = h["ingest"]
-        print(f"status {h['status']}  uptime {h['uptime_s']:.0f} s  fleets {h['fleets']}")
+        ing = h.ingest
+        print(f"status {h.status}  uptime {h.uptime_s:.0f} s  fleets {h.fleets}")
         print(
-            f"received {ing['received']}  processed {ing['processed']}  "
-            f"dropped {ing['dropped_total']} {ing['dropped']}  queue {ing['queue_depth']}"
+            f"received {ing.received}  processed {ing.processed}  "
+            f"dropped {ing.dropped_total} {ing.dropped}  queue {ing.queue_depth}"
         )
     return 0
 
 
+def _filter_table(rows: list[FilterHealth]) -> list[str]:
+    out = [f"{'filter':>6} {'status':>11} {'centre [m]':>20} {'bank':>16} {'window':>7}"]
+    for r in rows:
+        centre = f"({r.cell_centre[0]:.0f}, {r.cell_centre[1]:.0f})"
+        bank = _fmt_test(None if r.bank is None else r.bank.model_dump())
+        win = "-" if r.window_index is None else str(r.window_index)
+        out.append(f"{r.filter_id:>6} {r.status:>11} {centre:>20} {bank:>16} {win:>7}")
+    return out
+
+
 def cmd_filters(a: argparse.Namespace, c: FdiClient) -> int:
-    rows = c.filters(a.fleet)
+    rows = c.filters(a.fleet, status=a.status)
     if a.json:
-        _print_json(rows)
+        _print_json([r.model_dump() for r in rows])
     else:
-        print(f"{'filter':>6} {'status':>11} {'centre [m]':>20} {'bank':>16}")
-        for r in rows:
-            centre = f"({r['cell_centre'][0]:.0f}, {r['cell_centre'][1]:.0f})"
-            print(f"{r['filter_id']:>6} {r['status']:>11} {centre:>20} {_fmt_test(r['bank']):>16}")
-    return 1 if a.check and any(r["status"] == "faulty" for r in rows) else 0
+        print("\n".join(_filter_table(rows)))
+    return 1 if a.check and any(r.status == "faulty" for r in rows) else 0
+
+
+def cmd_history(a: argparse.Namespace, c: FdiClient) -> int:
+    h = c.history(a.fleet, a.filter_id, since=a.since, until=a.until, limit=a.limit)
+    if a.json:
+        _print_json(h.model_dump())
+        return 0
+    for w in reversed(h.items):
+        print(
+            f"window {w.window_index:>4} [{w.window_start:>7.0f}, {w.window_end:>7.0f}] s  "
+            f"{w.status:>11}  bank {_fmt_test(w.bank)}  min-max {_fmt_test(w.minmax)}"
+        )
+    return 0
+
+
+def cmd_alarms(a: argparse.Namespace, c: FdiClient) -> int:
+    rows = c.alarms(a.fleet, filter_id=a.filter_id, limit=a.limit)
+    if a.json:
+        _print_json([r.model_dump() for r in rows])
+        return 0
+    for t in reversed(rows):
+        w = "" if t.window_index is None else f" window {t.window_index}"
+        by = f" by {', '.join(t.raised_by)}" if t.raised_by else ""
+        print(f"{t.created_at}  filter {t.filter_id}: {t.previous} -> {t.status}{w}{by}")
+    return 0
+
+
+def cmd_calibrate(a: argparse.Namespace, c: FdiClient) -> int:
+    r = c.calibrate(a.fleet, start_step=a.start_step, steps=a.steps)
+    if a.json:
+        _print_json(r.model_dump())
+    else:
+        print(
+            f"fleet {r.fleet} {r.state}: reference steps "
+            f"{r.start_step}-{r.start_step + r.steps - 1}"
+        )
+    return 0
+
+
+def _config_value(key: str, text: str) -> Any:
+    if key in ("channels", "bank_channels"):
+        return [t.strip() for t in text.split(",") if t.strip()]
+    if text.lower() in ("true", "false"):
+        return text.lower() == "true"
+    for conv in (int, float):
+        try:
+            return conv(text)
+        except ValueError:
+            pass
+    return text
+
+
+def cmd_config(a: argparse.Namespace, c: FdiClient) -> int:
+    changes: dict[str, Any] = {}
+    for item in a.set:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            print(f"fdi config: --set wants KEY=VALUE, got {item!r}", file=sys.stderr)
+            return 2
+        changes[key.strip()] = _config_value(key.strip(), value.strip())
+    view = c.set_config(a.fleet, **changes) if changes else c.config(a.fleet)
+    if a.json:
+        _print_json(view.model_dump())
+    else:
+        for k, v in view.config.items():
+            print(f"{k:>18} = {v}")
+        print(f"{'lag_policy':>18} = {view.lag_policy}")
+        if view.recalibrating:
+            print("(this change started a recalibration)")
+    return 0
+
+
+def cmd_watch(a: argparse.Namespace, c: FdiClient) -> int:
+    """A live table: redrawn on every window (plain lines when not on a terminal)."""
+    tty = sys.stdout.isatty() and not a.json
+    t_end = None if a.duration is None else time.monotonic() + a.duration
+    windows = 0
+    stream = c.events(a.fleet)
+    rows = c.filters(a.fleet)
+    if tty:
+        _redraw(a.fleet, rows, "waiting for the next window ...")
+    for ev in stream:
+        if a.json:
+            print(json.dumps({"id": ev.id, "event": ev.kind, "data": ev.data}), flush=True)
+        elif ev.kind == "window":
+            rows = c.filters(a.fleet)
+            line = f"window {ev.data['window_index']}: {ev.data['summary']}"
+            if tty:
+                _redraw(a.fleet, rows, line)
+            else:
+                print(line, flush=True)
+        elif not tty:
+            print(_event_line(ev), flush=True)
+        if ev.kind == "window":
+            windows += 1
+        if (a.count is not None and windows >= a.count) or (
+            t_end is not None and time.monotonic() > t_end
+        ):
+            break
+    return 0
+
+
+def _event_line(ev: ServiceEvent) -> str:
+    d = ev.data
+    if ev.kind == "status":
+        return f"filter {d['filter_id']}: {d['previous']} -> {d['status']} ({d['summary']})"
+    who = "no filter isolated" if d["filter_id"] < 0 else f"filter {d['filter_id']} faulty"
+    return f"ALARM window {d['window_index']}: {who} ({', '.join(d['raised_by'])})"
+
+
+def _redraw(fleet: str, rows: list[FilterHealth], line: str) -> None:
+    print("\x1b[H\x1b[2J", end="")
+    print(f"fleet {fleet}  {time.strftime('%H:%M:%S')}  (Ctrl-C stops)")
+    print("\n".join(_filter_table(rows)))
+    print(line, flush=True)
+
+
+def cmd_listen(a: argparse.Namespace) -> int:
+    """Alarms and health over Zenoh only: the current health first, then what comes."""
+    import queue
+
+    from .listener import Listener
+
+    q: queue.Queue[tuple[str, Any]] = queue.Queue()
+    t_end = None if a.duration is None else time.monotonic() + a.duration
+    n = 0
+    with (
+        _session(a) as s,
+        Listener(
+            s,
+            a.fleet,
+            on_alarm=lambda e: q.put(("alarm", e)),
+            on_health=lambda h: q.put(("health", h)),
+        ) as lis,
+    ):
+        for h in lis.current():
+            q.put(("health", h))
+        while a.count is None or n < a.count:
+            left = None if t_end is None else t_end - time.monotonic()
+            if left is not None and left <= 0:
+                break
+            try:
+                kind, msg = q.get(timeout=0.5 if left is None else min(0.5, left))
+            except queue.Empty:
+                continue
+            n += 1
+            if a.json:
+                print(json.dumps({"kind": kind, **msg.model_dump()}), flush=True)
+            elif kind == "alarm":
+                who = "unisolated" if msg.filter_id < 0 else f"filter {msg.filter_id}"
+                print(
+                    f"alarm  {msg.fleet} window {msg.window_index}: {who}: {msg.summary}",
+                    flush=True,
+                )
+            else:
+                bank = (
+                    ""
+                    if msg.bank is None
+                    else f" bank {msg.bank.statistic:.1f}/{msg.bank.threshold:.1f}"
+                )
+                print(f"health {msg.fleet} filter {msg.filter_id}: {msg.status}{bank}", flush=True)
+    return 0
+
+
+def cmd_scenario(a: argparse.Namespace) -> int:
+    from .scenario import run
+
+    connect = list(a.zenoh_connect or []) or [DEFAULT_ENDPOINT]
+    return run(
+        a.files,
+        api=a.api if a.attach else None,
+        connect=connect,
+        report=Path(a.report),
+    )
 
 
 def cmd_diagnosis(a: argparse.Namespace, c: FdiClient) -> int:
@@ -156,7 +392,7 @@ def cmd_diagnosis(a: argparse.Namespace, c: FdiClient) -> int:
 
 
 def cmd_reports(a: argparse.Namespace, c: FdiClient) -> int:
-    rows = c.reports(a.fleet, limit=a.limit, since=a.since)
+    rows = c.reports(a.fleet, limit=a.limit, since=a.since, alarm=a.alarm)
     if a.json:
         _print_json([r.model_dump(by_alias=True) for r in rows])
     else:
@@ -271,7 +507,7 @@ def cmd_demo(a: argparse.Namespace) -> int:
                 try:
                     c.health()
                     break
-                except (ApiError, httpx.HTTPError):
+                except FdiError:
                     if svc.poll() is not None or time.monotonic() - t_start > 30:
                         print("the service did not start; see its log", file=sys.stderr)
                         return 1
@@ -300,21 +536,21 @@ def _demo_loop(a: argparse.Namespace, c: FdiClient, api: str, t_start: float, en
         while time.monotonic() - t_start < a.deadline:
             time.sleep(0.25)
             try:
-                info = next((f for f in c.fleets() if f["fleet"] == a.fleet), None)
-            except (ApiError, httpx.HTTPError):
+                info = next((f for f in c.fleets() if f.fleet == a.fleet), None)
+            except FdiError:
                 continue
             if info is None:
                 continue
-            if info["state"] != last_state:
-                last_state = info["state"]
+            if info.state != last_state:
+                last_state = info.state
                 print(f"[{time.monotonic() - t_start:5.1f} s] fleet {a.fleet}: {last_state}")
             if last_state != "monitoring":
                 continue
             if injected_at is None:
                 cal = c.calibration(a.fleet)
                 print(
-                    f"  calibrated on steps {cal['reference_steps']}: fused p={cal['p_fused']}, "
-                    f"lag depth {cal['lag_depth_fused']}; bank p={cal['p_bank']}"
+                    f"  calibrated on steps {list(cal.reference_steps)}: fused p={cal.p_fused}, "
+                    f"lag depth {cal.lag_depth_fused}; bank p={cal.p_bank}"
                 )
                 try:
                     ack = inject(session, _fault(a, a.fault_filter, a.fault_param, a.fault_change))
@@ -327,7 +563,7 @@ def _demo_loop(a: argparse.Namespace, c: FdiClient, api: str, t_start: float, en
                 injected_at = float(ack.start_step or 0)
             try:
                 d = c.diagnosis(a.fleet)
-            except (ApiError, httpx.HTTPError):
+            except FdiError:
                 continue
             if d.window_index == last_window:
                 continue
@@ -364,18 +600,28 @@ def main(argv: Sequence[str] | None = None) -> int:
             return cmd_inject(a)
         if a.command == "demo":
             return cmd_demo(a)
-        with FdiClient(a.api) as c:
+        if a.command == "listen":
+            return cmd_listen(a)
+        if a.command == "scenario":
+            return cmd_scenario(a)
+        token = a.token or read_token(a.token_file)
+        with FdiClient(a.api, token=token) as c:
             return {
                 "health": cmd_health,
                 "filters": cmd_filters,
+                "history": cmd_history,
                 "diagnosis": cmd_diagnosis,
                 "reports": cmd_reports,
+                "alarms": cmd_alarms,
+                "calibrate": cmd_calibrate,
+                "config": cmd_config,
+                "watch": cmd_watch,
             }[a.command](a, c)
-    except ApiError as exc:
-        print(f"fdi {a.command}: {exc}", file=sys.stderr)
+    except Invalid as exc:
+        print(f"fdi {a.command}: invalid {', '.join(exc.fields)}: {exc.detail}", file=sys.stderr)
         return 1
-    except httpx.HTTPError as exc:
-        print(f"fdi {a.command}: cannot reach {a.api}: {exc}", file=sys.stderr)
+    except FdiError as exc:
+        print(f"fdi {a.command}: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         return 130

@@ -31,158 +31,41 @@ import secrets
 import time
 from collections.abc import AsyncIterator
 from pathlib import Path as FilePath
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any
 
 from fastapi import Depends, FastAPI, Header, HTTPException, Path, Query, Request
 from fastapi.responses import PlainTextResponse, Response, StreamingResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from fastapi.staticfiles import StaticFiles
-from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from . import __version__
 from .bus import ServiceBus
 from .core.surrogate import channel_indices
 from .metrics import family, label
 from .monitor import FleetMonitor, MonitorConfig
-from .schema import CalibrationInfo, Diagnosis, FilterHealth, FilterStatus, Grid
+from .schema import (
+    CalibrateAccepted,
+    CalibrateRequest,
+    CalibrationInfo,
+    ConfigUpdate,
+    ConfigView,
+    Diagnosis,
+    FilterHealth,
+    FilterHistory,
+    FilterStatus,
+    FilterWindow,
+    FleetInfo,
+    Health,
+    IngestInfo,
+    ShipTrack,
+    Tracks,
+    Transition,
+)
 from .store import ReportStore
 
 STATIC = FilePath(__file__).parent / "static"
 #: seconds between keep-alive comments on an idle event stream
 SSE_KEEPALIVE = 15.0
-
-
-class IngestInfo(BaseModel):
-    received: int
-    processed: int
-    dropped: dict[str, int] = Field(description="Dropped messages by reason")
-    dropped_total: int
-    queue_depth: int
-    queue_capacity: int
-    samples_per_s: float = Field(description="(filter, ship) samples ingested, last 10 s [1/s]")
-
-
-class Health(BaseModel):
-    status: str = "ok"
-    version: str
-    instance: str = Field(description="This instance's id (its Zenoh liveliness token)")
-    uptime_s: float = Field(description="Seconds since the service started [s]")
-    ingest: IngestInfo
-    fleets: list[str]
-
-
-class FleetInfo(BaseModel):
-    fleet: str
-    n_filters: int
-    grid: Grid
-    cell_spread: float = Field(description="Membership spread v [m]")
-    state: str = Field(description="calibrating | monitoring")
-    samples_seen: int
-    windows: int
-    restarts: int = Field(description="Times the source's step count restarted")
-    last_step: int = Field(description="Newest step processed (-1: none since start) [steps]")
-
-
-class FilterWindow(BaseModel):
-    """One filter's statistics in one window (an item of its history)."""
-
-    window_index: int
-    window_start: float = Field(description="[s]")
-    window_end: float = Field(description="[s]")
-    status: FilterStatus
-    bank: dict[str, Any] | None
-    bank_global: dict[str, Any] | None
-    sensitivity: dict[str, Any] | None
-    minmax: dict[str, Any] | None
-    physical: list[dict[str, Any]]
-    consistency: dict[str, Any] | None
-
-
-class FilterHistory(BaseModel):
-    fleet: str
-    filter_id: int
-    items: list[FilterWindow] = Field(description="Newest first")
-    next_before: int | None = Field(
-        description="Pass as ?before= for the next (older) page; null on the last page"
-    )
-
-
-class ShipTrack(BaseModel):
-    ship_id: int
-    points: list[tuple[float, float, float, float]] = Field(
-        description="Fused estimate: time [s], x [m], y [m], heading [rad], oldest first"
-    )
-
-
-class Tracks(BaseModel):
-    fleet: str
-    every_steps: int = Field(description="Steps between kept points [steps]")
-    ships: list[ShipTrack]
-
-
-class CalibrateRequest(BaseModel):
-    """Recalibrate on a reference period that starts at or after the next step."""
-
-    model_config = ConfigDict(
-        extra="forbid",
-        json_schema_extra={"examples": [{"start_step": 5000, "steps": 1500}, {}]},
-    )
-
-    start_step: int | None = Field(
-        None, ge=0, description="First step of the period (default: the next step) [steps]"
-    )
-    steps: int | None = Field(None, ge=50, description="Its length (default: as configured)")
-
-
-class CalibrateAccepted(BaseModel):
-    fleet: str
-    state: str
-    start_step: int = Field(description="[steps]")
-    steps: int = Field(description="[steps]")
-
-
-class ConfigUpdate(BaseModel):
-    """Options to change; those left out keep their values."""
-
-    model_config = ConfigDict(
-        extra="forbid",
-        json_schema_extra={
-            "examples": [
-                {"alpha": 0.005},
-                {"window": 1000, "stride": 250, "target": "Z", "lag_policy": "data"},
-                {"lag_policy": "fixed", "lag_depth": 30},
-            ]
-        },
-    )
-
-    alpha: float | None = Field(None, gt=0, lt=0.5, description="Family-wise significance")
-    window: int | None = Field(None, ge=50, le=1_000_000, description="N [samples]")
-    stride: int | None = Field(
-        None, ge=1, description="Samples between window ends; a divisor of N (0: tumbling)"
-    )
-    target: Literal["F", "Z"] | None = None
-    channels: list[Literal["x", "y", "psi"]] | None = Field(None, min_length=1)
-    bank_channels: list[Literal["x", "y", "psi"]] | None = Field(None, min_length=1)
-    lag_policy: Literal["data", "fixed"] | None = Field(
-        None, description="data: choose I from the reference; fixed: use lag_depth"
-    )
-    lag_depth: int | None = Field(None, ge=0, le=1000, description="I of Eq. 10.199")
-    fused_alarm: bool | None = None
-
-    @model_validator(mode="after")
-    def _consistent(self) -> ConfigUpdate:
-        if self.lag_policy == "fixed" and self.lag_depth is None:
-            raise ValueError("lag_depth: lag_policy 'fixed' needs a lag_depth")
-        if self.lag_policy == "data" and self.lag_depth is not None:
-            raise ValueError("lag_depth: lag_policy 'data' chooses it; leave lag_depth out")
-        return self
-
-
-class ConfigView(BaseModel):
-    fleet: str
-    config: dict[str, Any] = Field(description="All method options in force")
-    lag_policy: Literal["data", "fixed"]
-    recalibrating: bool = Field(False, description="Whether this change started one")
 
 
 Creds = Annotated[HTTPAuthorizationCredentials | None, Depends(HTTPBearer(auto_error=False))]
@@ -465,16 +348,17 @@ def create_app(
             fleet, limit=limit, since=since, until=until, before_index=before, alarm_only=alarm
         )
 
-    @app.get("/api/v1/fleets/{fleet}/alarms", dependencies=[Read])
+    @app.get("/api/v1/fleets/{fleet}/alarms", response_model=list[Transition], dependencies=[Read])
     def alarms(
         fleet: FleetPath,
         limit: Annotated[int, Query(ge=1, le=10_000)] = 100,
         filter_id: Annotated[int | None, Query(ge=0, description="Only this filter")] = None,
-    ) -> list[dict[str, Any]]:
+    ) -> list[Transition]:
         """Status transitions (healthy -> faulty and back, calibration), newest first."""
         if fleet not in bus.monitor.fleets and fleet not in store.fleets():
             raise HTTPException(404, f"unknown fleet {fleet!r}")
-        return store.transitions(fleet, limit=limit, filter_id=filter_id)
+        rows = store.transitions(fleet, limit=limit, filter_id=filter_id)
+        return [Transition.model_validate(r) for r in rows]
 
     @app.get(
         "/api/v1/fleets/{fleet}/events",

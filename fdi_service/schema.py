@@ -22,11 +22,11 @@ from __future__ import annotations
 import re
 import struct
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 SCHEMA_VERSION = 1
 
@@ -555,3 +555,150 @@ class FilterHealth(BaseModel):
     sensitivity: FilterTestResult | None = None
     minmax: FilterTestResult | None = None
     physical: list[PhysicalTestResult] = Field(default_factory=list)
+
+
+# ---------------------------------------------------------------- REST API bodies
+class IngestInfo(BaseModel):
+    received: int
+    processed: int
+    dropped: dict[str, int] = Field(description="Dropped messages by reason")
+    dropped_total: int
+    queue_depth: int
+    queue_capacity: int
+    samples_per_s: float = Field(description="(filter, ship) samples ingested, last 10 s [1/s]")
+
+
+class Health(BaseModel):
+    status: str = "ok"
+    version: str
+    instance: str = Field(description="This instance's id (its Zenoh liveliness token)")
+    uptime_s: float = Field(description="Seconds since the service started [s]")
+    ingest: IngestInfo
+    fleets: list[str]
+
+
+class FleetInfo(BaseModel):
+    fleet: str
+    n_filters: int
+    grid: Grid
+    cell_spread: float = Field(description="Membership spread v [m]")
+    state: str = Field(description="calibrating | monitoring")
+    samples_seen: int
+    windows: int
+    restarts: int = Field(description="Times the source's step count restarted")
+    last_step: int = Field(description="Newest step processed (-1: none since start) [steps]")
+
+
+class FilterWindow(BaseModel):
+    """One filter's statistics in one window (an item of its history)."""
+
+    window_index: int
+    window_start: float = Field(description="[s]")
+    window_end: float = Field(description="[s]")
+    status: FilterStatus
+    bank: dict[str, Any] | None
+    bank_global: dict[str, Any] | None
+    sensitivity: dict[str, Any] | None
+    minmax: dict[str, Any] | None
+    physical: list[dict[str, Any]]
+    consistency: dict[str, Any] | None
+
+
+class FilterHistory(BaseModel):
+    fleet: str
+    filter_id: int
+    items: list[FilterWindow] = Field(description="Newest first")
+    next_before: int | None = Field(
+        description="Pass as ?before= for the next (older) page; null on the last page"
+    )
+
+
+class ShipTrack(BaseModel):
+    ship_id: int
+    points: list[tuple[float, float, float, float]] = Field(
+        description="Fused estimate: time [s], x [m], y [m], heading [rad], oldest first"
+    )
+
+
+class Tracks(BaseModel):
+    fleet: str
+    every_steps: int = Field(description="Steps between kept points [steps]")
+    ships: list[ShipTrack]
+
+
+class CalibrateRequest(BaseModel):
+    """Recalibrate on a reference period that starts at or after the next step."""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={"examples": [{"start_step": 5000, "steps": 1500}, {}]},
+    )
+
+    start_step: int | None = Field(
+        None, ge=0, description="First step of the period (default: the next step) [steps]"
+    )
+    steps: int | None = Field(None, ge=50, description="Its length (default: as configured)")
+
+
+class CalibrateAccepted(BaseModel):
+    fleet: str
+    state: str
+    start_step: int = Field(description="[steps]")
+    steps: int = Field(description="[steps]")
+
+
+class ConfigUpdate(BaseModel):
+    """Options to change; those left out keep their values."""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [
+                {"alpha": 0.005},
+                {"window": 1000, "stride": 250, "target": "Z", "lag_policy": "data"},
+                {"lag_policy": "fixed", "lag_depth": 30},
+            ]
+        },
+    )
+
+    alpha: float | None = Field(None, gt=0, lt=0.5, description="Family-wise significance")
+    window: int | None = Field(None, ge=50, le=1_000_000, description="N [samples]")
+    stride: int | None = Field(
+        None, ge=1, description="Samples between window ends; a divisor of N (0: tumbling)"
+    )
+    target: Literal["F", "Z"] | None = None
+    channels: list[Literal["x", "y", "psi"]] | None = Field(None, min_length=1)
+    bank_channels: list[Literal["x", "y", "psi"]] | None = Field(None, min_length=1)
+    lag_policy: Literal["data", "fixed"] | None = Field(
+        None, description="data: choose I from the reference; fixed: use lag_depth"
+    )
+    lag_depth: int | None = Field(None, ge=0, le=1000, description="I of Eq. 10.199")
+    fused_alarm: bool | None = None
+
+    @model_validator(mode="after")
+    def _consistent(self) -> ConfigUpdate:
+        if self.lag_policy == "fixed" and self.lag_depth is None:
+            raise ValueError("lag_depth: lag_policy 'fixed' needs a lag_depth")
+        if self.lag_policy == "data" and self.lag_depth is not None:
+            raise ValueError("lag_depth: lag_policy 'data' chooses it; leave lag_depth out")
+        return self
+
+
+class ConfigView(BaseModel):
+    fleet: str
+    config: dict[str, Any] = Field(description="All method options in force")
+    lag_policy: Literal["data", "fixed"]
+    recalibrating: bool = Field(False, description="Whether this change started one")
+
+
+class Transition(BaseModel):
+    """A stored status transition (REST ``.../alarms``)."""
+
+    filter_id: int
+    window_index: int | None
+    window_end: float | None = Field(description="[s]")
+    previous: FilterStatus
+    status: FilterStatus
+    raised_by: list[str]
+    summary: str
+    created_at: str = Field(description="Wall-clock time it was stored (ISO 8601, UTC)")

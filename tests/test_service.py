@@ -303,3 +303,34 @@ def test_kill_9_loses_no_report_and_monitoring_resumes(tmp_path: Path) -> None:
         assert "restored" in svc.log_path.read_text()
     finally:
         svc.stop()
+
+
+def test_kill_9_mid_run_while_the_simulator_keeps_publishing(tmp_path: Path) -> None:
+    svc = start_service(tmp_path)
+    sim = subprocess.Popen(_sim(svc, steps=6000, speed=300.0), env=ENV, stdout=subprocess.DEVNULL)
+    try:
+        svc.wait_window_end(2049, timeout=60)  # calibrated, the first windows tested
+        returned = {r["window_index"]: r for r in svc.get("/fleets/default/reports").json()}
+        svc.stop(signal.SIGKILL)  # mid-run: a window is being filled
+        port = int(svc.api.rsplit(":", 1)[1])
+        zport = int(svc.endpoint.rsplit(":", 1)[1])
+        svc = start_service(tmp_path, db=svc.db, http_port=port, zenoh_port=zport)
+        stored = {r["window_index"]: r for r in svc.get("/fleets/default/reports").json()}
+        assert {k: stored[k] for k in returned} == returned
+        # the simulator reconnects by itself; the fleet resumes on its saved calibration
+        svc.wait_fleet(timeout=30)
+        assert svc.get("/fleets").json()[0]["state"] == "monitoring"
+        deadline = time.monotonic() + 60
+        new: list[dict[str, Any]] = []
+        while time.monotonic() < deadline and len(new) < 3:
+            now = svc.get("/fleets/default/reports", limit=1000).json()
+            new = [r for r in now if r["window_index"] > max(returned)]
+            time.sleep(0.3)
+        assert len(new) >= 3, svc.log_path.read_text()[-2000:]
+        assert not any(r["alarm"] for r in new)
+        h = svc.get("/health").json()["ingest"]
+        assert h["processed"] > 0 and h["dropped"].get("internal_error", 0) == 0
+    finally:
+        sim.kill()
+        sim.wait()
+        svc.stop()

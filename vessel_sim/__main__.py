@@ -103,6 +103,14 @@ def parser() -> argparse.ArgumentParser:
         metavar="SECONDS",
         help="wait this long for the monitor to subscribe before starting",
     )
+    r.add_argument(
+        "--linger",
+        type=float,
+        default=3.0,
+        metavar="SECONDS",
+        help="keep the session open this long after the last step: Zenoh has no flush, and a "
+        "closing session drops what a slower subscriber has not taken yet (default 3)",
+    )
     r.add_argument("--log-level", default="INFO")
     from .plots import SYSTEMS
 
@@ -184,6 +192,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         except KeyboardInterrupt:
             n = fleet.step_index
         log.info("simulated %d steps", n)
+        if not stop.is_set():
+            stop.wait(a.linger)
     return 0
 
 

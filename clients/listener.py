@@ -1,0 +1,113 @@
+"""A Zenoh-only listener of fleet-fdi: alarms and filter health, no HTTP.
+
+Embed it in another program::
+
+    from clients.listener import Listener
+    from fdi_service.zenoh_config import zenoh_config
+    import zenoh
+
+    with zenoh.open(zenoh_config(connect=["tcp/127.0.0.1:7447"])) as s:
+        with Listener(s, "default", on_alarm=print, on_health=print) as lis:
+            print(lis.current())        # the health now, from the service's queryable
+            ...                         # callbacks run on Zenoh's threads; keep them short
+
+``fdi listen`` prints what it receives, one line (or one JSON object) per message.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from typing import Any
+
+from pydantic import ValidationError
+
+from fdi_service.schema import AlarmEvent, FilterHealth
+
+log = logging.getLogger(__name__)
+
+
+class Listener:
+    """Subscribes to ``fdi/{fleet}/alarms/**`` and ``fdi/{fleet}/health/*``.
+
+    Parameters
+    ----------
+    session : zenoh.Session
+        An open session (the caller owns it).
+    fleet : str
+        Fleet id, or ``*`` for every fleet.
+    on_alarm, on_health : callables, optional
+        Called with each AlarmEvent / FilterHealth (on a Zenoh thread).
+
+    Attributes
+    ----------
+    invalid : int
+        Messages on those keys that did not parse (logged, skipped).
+    """
+
+    def __init__(
+        self,
+        session: Any,
+        fleet: str = "default",
+        *,
+        on_alarm: Callable[[AlarmEvent], None] | None = None,
+        on_health: Callable[[FilterHealth], None] | None = None,
+    ) -> None:
+        self.session = session
+        self.fleet = fleet
+        self.on_alarm = on_alarm
+        self.on_health = on_health
+        self.invalid = 0
+        self._subs: list[Any] = []
+
+    def __enter__(self) -> Listener:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def start(self) -> None:
+        f = self.fleet
+        self._subs = [
+            self.session.declare_subscriber(f"fdi/{f}/alarms/**", self._alarm),
+            self.session.declare_subscriber(f"fdi/{f}/health/*", self._health),
+        ]
+
+    def stop(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+        self._subs = []
+
+    def current(self, timeout: float = 5.0) -> list[FilterHealth]:
+        """Every filter's health now, from the service's queryable (fleet, filter order)."""
+        out = []
+        for r in self.session.get(f"fdi/{self.fleet}/health/**", timeout=timeout):
+            if r.ok is not None:
+                try:
+                    out.append(FilterHealth.model_validate_json(r.ok.payload.to_bytes()))
+                except ValidationError as exc:
+                    self._bad(exc)
+        return sorted(out, key=lambda h: (h.fleet, h.filter_id))
+
+    def _bad(self, exc: ValidationError) -> None:
+        self.invalid += 1
+        log.warning("skipping a message that does not parse: %s", str(exc).splitlines()[0])
+
+    def _alarm(self, sample: Any) -> None:
+        try:
+            ev = AlarmEvent.model_validate_json(sample.payload.to_bytes())
+        except ValidationError as exc:
+            self._bad(exc)
+            return
+        if self.on_alarm is not None:
+            self.on_alarm(ev)
+
+    def _health(self, sample: Any) -> None:
+        try:
+            h = FilterHealth.model_validate_json(sample.payload.to_bytes())
+        except ValidationError as exc:
+            self._bad(exc)
+            return
+        if self.on_health is not None:
+            self.on_health(h)
