@@ -8,6 +8,7 @@ A scenario (see ``clients/scenarios/`` for the shipped set)::
     ships = 8
     grid = "2x2"
     path = "eight"                # circle | eight | complex
+    vessel = "supply"             # supply | cybership2
     seed = 0
     local_filter = "kf"           # kf | pf
     shared_sensors = false
@@ -81,6 +82,7 @@ class FleetSpec(_Strict):
     ships: int = Field(8, ge=1, le=10_000)
     grid: str = Field("2x2", pattern=r"^\d+x\d+$")
     path: Literal["circle", "eight", "complex"] = "eight"
+    vessel: Literal["supply", "cybership2"] = "supply"
     seed: int = 0
     local_filter: Literal["kf", "pf"] = "kf"
     shared_sensors: bool = False
@@ -321,6 +323,7 @@ def _service_args(opts: dict[str, Any]) -> list[str]:
 def _sim_args(sc: Scenario, endpoint: str) -> list[str]:
     f = sc.fleet
     args = ["--fleet", f.fleet, "--ships", str(f.ships), "--grid", f.grid, "--path", f.path,
+            "--vessel", f.vessel,
             "--seed", str(f.seed), "--local-filter", f.local_filter, "--speed", str(f.speed),
             "--steps", str(f.steps), "--zenoh-connect", endpoint]  # fmt: skip
     if f.shared_sensors:

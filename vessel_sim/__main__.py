@@ -62,6 +62,13 @@ def parser() -> argparse.ArgumentParser:
         help="grid of local filters (default 2x2)",
     )
     r.add_argument("--path", choices=PATHS, default="eight", help="reference trajectory")
+    r.add_argument(
+        "--vessel",
+        choices=("supply", "cybership2"),
+        default="supply",
+        help="ship model: the 76 m supply vessel or the CyberShip II model ship (Froude-scaled "
+        "setting: 15 m cells)",
+    )
     r.add_argument("--seed", type=int, default=0)
     r.add_argument(
         "--actuators",
@@ -149,7 +156,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ValueError as exc:
         print(f"fleet-sim: bad --fault: {exc}", file=sys.stderr)
         return 2
-    cfg = FleetConfig(
+    cfg = FleetConfig.for_vessel(
+        a.vessel,
         fleet=a.fleet,
         ships=a.ships,
         rows=a.grid[0],

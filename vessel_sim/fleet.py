@@ -40,7 +40,14 @@ from .filters.grid_pf import GridParticleFilters
 from .filters.kalman import GridKalmanFilters
 from .grid import Grid
 from .models.actuators import ActuatorModel
-from .models.ship import SUPPLY_VESSEL, ShipParameters, rk4_step, rotation, wrap_angle
+from .models.ship import (
+    CYBERSHIP_II,
+    SUPPLY_VESSEL,
+    ShipParameters,
+    rk4_step,
+    rotation,
+    wrap_angle,
+)
 from .references import make_paths
 
 Array = npt.NDArray[np.float64]
@@ -75,6 +82,35 @@ class FleetConfig:
     n_particles: int = 1000
     speed_range: tuple[float, float] = (1.0, 1.8)
     controller_omega: float = 0.05
+
+    @classmethod
+    def for_vessel(cls, vessel: str, **kw: object) -> FleetConfig:
+        """A fleet of ``supply`` vessels (the defaults) or of ``cybership2`` model ships.
+
+        CyberShip II (1:70) gets the supply vessel's setting Froude-scaled (lengths 1/70,
+        speeds and times 1/sqrt(70), forces in proportion to the masses): 15 m cells, 1.5 cm
+        position noise, 0.12-0.22 m/s cruise. The sampling period stays 1 s.
+        """
+        if vessel == "supply":
+            return cls(**kw)  # type: ignore[arg-type]
+        if vessel != "cybership2":
+            raise ValueError(f"unknown vessel {vessel!r}; choose supply or cybership2")
+        base, p = SUPPLY_VESSEL, CYBERSHIP_II
+        f_xy, f_psi = p.m11 / base.m11, p.m33 / base.m33
+        k = float(np.sqrt(70.0))
+        scaled: dict[str, object] = dict(
+            vessel=p,
+            cell_size=15.0,
+            sigma_pos=0.015,
+            force_noise=(4.0e3 * f_xy, 4.0e3 * f_xy, 2.0e5 * f_psi),
+            bias_mean_sd=(1.0e4 * f_xy, 1.0e4 * f_xy, 1.0e6 * f_psi),
+            bias_sd=(1.0e3 * f_xy, 1.0e3 * f_xy, 1.0e5 * f_psi),
+            bias_tau=600.0 / k,
+            observer_tau=20.0 / k,
+            speed_range=(1.0 / k, 1.8 / k),
+            controller_omega=0.05 * k,
+        )
+        return cls(**{**scaled, **kw})  # type: ignore[arg-type]
 
     @property
     def grid(self) -> Grid:

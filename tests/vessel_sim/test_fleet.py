@@ -96,3 +96,25 @@ def test_forked_filters_start_from_the_source_and_diverge_only_by_model():
     est = res.estimates[1]
     assert_allclose(out.y_pred[0, est.ship_ids], est.y_pred, atol=1e-9)  # the nominal copy
     assert not np.allclose(out.y_pred[1, est.ship_ids], est.y_pred, atol=1e-6)
+
+
+def test_cybership_fleet_is_tracked_and_its_filters_consistent():
+    """The Froude-scaled CyberShip II setting: ships stay in their 30 m x 30 m area, track
+    the eight to millimetres, and the local filters' NIS is near its dof of 3."""
+    f = Fleet(FleetConfig.for_vessel("cybership2", ships=6, path="eight", seed=3))
+    nis, err = [], []
+    for k in range(1000):
+        r = f.step()
+        if k < 300:
+            continue
+        err.append(np.sqrt(np.mean(np.sum((r.eta[:, :2] - r.eta_ref[:, :2]) ** 2, axis=1))))
+        for e in r.estimates:
+            if e.ship_ids.size:
+                w = np.linalg.solve(e.innovation_cov, e.innovation[..., None])[..., 0]
+                nis.extend(np.sum(e.innovation * w, axis=1))
+    assert np.abs(r.eta[:, :2]).max() < 15.0
+    assert np.mean(err) < 0.01
+    # 95 % band of a mean of ~10^4 chi2(3) draws is +-0.05; the discretised Q adds a little
+    assert 2.9 < np.mean(nis) < 3.3
+    with pytest.raises(ValueError, match="unknown vessel"):
+        FleetConfig.for_vessel("tanker")
