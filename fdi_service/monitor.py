@@ -109,6 +109,9 @@ BLIND_CHANGE = 0.05
 DESCRIPTOR_WAIT_STEPS = 100
 #: a batch this many steps behind the newest processed step means its source restarted
 RESTART_GAP = 50
+#: successive steps every filter must send before a restart or a jump of the step count is
+#: taken (a replay of old batches, or a bad sender's far-off step, must not reset the tracks)
+CONFIRM_STEPS = 5
 #: the fused track of every ship is kept every TRACK_EVERY steps, TRACK_STEPS records
 TRACK_EVERY = 5
 TRACK_STEPS = 240
@@ -432,6 +435,10 @@ class FleetMonitor:
         self.events: list[StatusChange] = []
         #: fused position of each ship every TRACK_EVERY steps: (step, time, ship ids, (n, 3))
         self.tracks: deque[tuple[int, float, IntArray, Array]] = deque(maxlen=TRACK_STEPS)
+        #: filters whose batches came from far behind (a restart once all of them do)
+        self._stale: dict[int, tuple[int, int]] = {}
+        #: filters whose batches came from far ahead (a jump once all of them do)
+        self._ahead: dict[int, tuple[int, int]] = {}
         #: descriptors a restored calibration was made for (a different one voids it)
         self._calibrated_for: dict[int, dict[str, Any]] = {}
         for d in descriptors:
@@ -718,7 +725,30 @@ class FleetMonitor:
         if b.filter_id not in self.known:
             raise Rejected("unknown_filter", f"no descriptor of {self.fleet}/{b.filter_id} yet")
         if b.step + RESTART_GAP < self.last_processed:
+            # a source that restarts sends every filter's steps from the start again; stale
+            # or replayed batches must not reset every track (seen in the fuzz test)
+            if not _confirmed(self._stale, b, self.n_filters):
+                raise Rejected(
+                    "stale_step",
+                    f"{self.fleet}/{b.filter_id} step {b.step} is {self.last_processed - b.step}"
+                    f" steps behind (a restart is taken once every filter sends {CONFIRM_STEPS}"
+                    " successive steps of the new count)",
+                )
             self._restart(b.step)
+        else:
+            self._stale.pop(b.filter_id, None)
+        ref = self.last_processed if self.last_processed >= 0 else min(self.pending, default=-1)
+        if ref >= 0 and b.step > ref + RESTART_GAP:
+            # likewise batches far ahead of the stream: one bad sender's step would make
+            # every real step late
+            if not _confirmed(self._ahead, b, self.n_filters):
+                raise Rejected(
+                    "future_step",
+                    f"{self.fleet}/{b.filter_id} step {b.step} is {b.step - ref} steps ahead "
+                    f"(a jump is taken once every filter sends {CONFIRM_STEPS} successive steps)",
+                )
+        else:
+            self._ahead.pop(b.filter_id, None)
         if b.step <= self.last_processed:
             raise Rejected("late_step", f"{self.fleet}/{b.filter_id} step {b.step} came late")
         slot = self.pending.setdefault(b.step, {})
@@ -1227,6 +1257,22 @@ class FleetMonitor:
                 )
             )
         return out
+
+
+def _confirmed(seen: dict[int, tuple[int, int]], b: EstimateArrays, n_filters: int) -> bool:
+    """Record ``b`` as evidence of a new step count; True (and forget the evidence) once every
+    filter has sent CONFIRM_STEPS successive steps of it, within RESTART_GAP of each other."""
+    last, run = seen.get(b.filter_id, (-10, 0))
+    seen[b.filter_id] = (b.step, run + 1 if b.step == last + 1 else 1)
+    steps = [s for s, _ in seen.values()]
+    ok = (
+        len(seen) == n_filters
+        and all(r >= CONFIRM_STEPS for _, r in seen.values())
+        and max(steps) - min(steps) <= RESTART_GAP
+    )
+    if ok:
+        seen.clear()
+    return ok
 
 
 def _descriptor_key(d: FilterDescriptor) -> dict[str, Any]:

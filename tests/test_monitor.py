@@ -5,7 +5,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from fdi_service.monitor import Monitor, MonitorConfig, Rejected
+from fdi_service.monitor import CONFIRM_STEPS, Monitor, MonitorConfig, Rejected
 from fdi_service.schema import FaultCommand
 from vessel_sim.fleet import Fleet, FleetConfig
 
@@ -85,11 +85,33 @@ def test_restarted_source_resumes(small):
     for _ in range(200):
         for e in fleet.step().estimates:
             mon.ingest(e)
+    # one stale batch (a replay, a delayed duplicate) is dropped and resets nothing
+    old = Fleet(FleetConfig(ships=6, path="eight", seed=6)).step().estimates[0]
+    with pytest.raises(Rejected) as exc:
+        mon.ingest(old)
+    assert exc.value.reason == "stale_step" and fm.restarts == 0
+    for e in fleet.step().estimates:  # the stream goes on: that filter is not restarting
+        mon.ingest(e)
+    # nor does one batch from far ahead make every real step late
+    ahead = fleet.step().estimates
+    jump = dataclasses.replace(ahead[2], step=ahead[2].step + 10**6)
+    with pytest.raises(Rejected) as exc:
+        mon.ingest(jump)
+    assert exc.value.reason == "future_step"
+    for e in ahead:
+        mon.ingest(e)
+    assert fm.last_processed >= ahead[0].step - fm.cfg.max_delay_steps
     restarted = Fleet(FleetConfig(ships=6, path="eight", seed=6))
+    rejected = 0
     for _ in range(20):
         for e in restarted.step().estimates:
-            mon.ingest(e)
+            try:
+                mon.ingest(e)
+            except Rejected:
+                rejected += 1
     assert fm.restarts == 1
+    # the first CONFIRM_STEPS steps, but for the last filter's last: the restart's evidence
+    assert rejected == CONFIRM_STEPS * fm.n_filters - 1
     assert fm.last_processed >= 20 - 1 - fm.cfg.max_delay_steps
 
 
