@@ -35,8 +35,10 @@ from typing import Annotated, Any
 
 from fastapi import Depends, FastAPI, Header, HTTPException, Path, Query, Request
 from fastapi.responses import PlainTextResponse, Response, StreamingResponse
+from fastapi.routing import APIRoute
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from fastapi.staticfiles import StaticFiles
+from pydantic import BaseModel
 
 from . import __version__
 from .bus import ServiceBus
@@ -70,7 +72,13 @@ SSE_KEEPALIVE = 15.0
 
 Creds = Annotated[HTTPAuthorizationCredentials | None, Depends(HTTPBearer(auto_error=False))]
 FleetPath = Annotated[str, Path(description="Fleet id", pattern=r"^[A-Za-z0-9_\-]{1,64}$")]
-FilterPath = Annotated[int, Path(ge=0, description="Filter id (row-major, cell (0,0) = 0)")]
+#: largest integer a query may carry (SQLite's INTEGER is 64-bit; found by schemathesis)
+MAX_INT = 2**62
+#: filter ids: grids are at most 64 x 64
+MAX_FILTER = 64 * 64 - 1
+FilterPath = Annotated[
+    int, Path(ge=0, le=MAX_FILTER, description="Filter id (row-major, cell (0,0) = 0)")
+]
 
 
 def _unprocessable(field: str, message: str) -> HTTPException:
@@ -120,15 +128,17 @@ def create_app(
         check(creds)
 
     async def need_read(creds: Creds, request: Request) -> None:
-        if protect_reads:
-            # EventSource cannot set headers: the token may come as ?token= on reads
-            q = request.query_params.get("token")
-            if q is not None:
-                creds = HTTPAuthorizationCredentials(scheme="Bearer", credentials=q)
-            check(creds)
+        # EventSource cannot set headers: the token may come as ?token= on reads
+        q = request.query_params.get("token")
+        if q is not None:
+            creds = HTTPAuthorizationCredentials(scheme="Bearer", credentials=q)
+        check(creds)
+
+    async def open_read() -> None:
+        """Reads are open: no security scheme in the OpenAPI document either."""
 
     Write = Depends(need_token)
-    Read = Depends(need_read)
+    Read = Depends(need_read if protect_reads else open_read)
 
     def fleet_monitor(fleet: str) -> FleetMonitor:
         fm = bus.monitor.fleets.get(fleet)
@@ -216,7 +226,8 @@ def create_app(
         since: Annotated[float | None, Query(description="Windows ending after [s]")] = None,
         until: Annotated[float | None, Query(description="Windows ending at or before [s]")] = None,
         before: Annotated[
-            int | None, Query(ge=0, description="Windows with a smaller index (paging)")
+            int | None,
+            Query(ge=0, le=MAX_INT, description="Windows with a smaller index (paging)"),
         ] = None,
         limit: Annotated[int, Query(ge=1, le=1000)] = 100,
     ) -> FilterHistory:
@@ -239,7 +250,7 @@ def create_app(
     @app.get("/api/v1/fleets/{fleet}/tracks", response_model=Tracks, dependencies=[Read])
     def tracks(
         fleet: FleetPath,
-        ship: Annotated[int | None, Query(ge=0, description="Only this ship")] = None,
+        ship: Annotated[int | None, Query(ge=0, le=MAX_INT, description="Only this ship")] = None,
         since: Annotated[float | None, Query(description="Points after this time [s]")] = None,
     ) -> Tracks:
         from .monitor import TRACK_EVERY
@@ -338,7 +349,8 @@ def create_app(
         ] = None,
         until: Annotated[float | None, Query(description="Windows ending at or before [s]")] = None,
         before: Annotated[
-            int | None, Query(ge=0, description="Windows with a smaller index (paging)")
+            int | None,
+            Query(ge=0, le=MAX_INT, description="Windows with a smaller index (paging)"),
         ] = None,
         alarm: Annotated[bool, Query(description="Only windows with an alarm")] = False,
     ) -> list[dict[str, Any]]:
@@ -352,7 +364,9 @@ def create_app(
     def alarms(
         fleet: FleetPath,
         limit: Annotated[int, Query(ge=1, le=10_000)] = 100,
-        filter_id: Annotated[int | None, Query(ge=0, description="Only this filter")] = None,
+        filter_id: Annotated[
+            int | None, Query(ge=0, le=MAX_FILTER, description="Only this filter")
+        ] = None,
     ) -> list[Transition]:
         """Status transitions (healthy -> faulty and back, calibration), newest first."""
         if fleet not in bus.monitor.fleets and fleet not in store.fleets():
@@ -404,9 +418,34 @@ def create_app(
             media_type="text/plain; version=0.0.4",
         )
 
+    _document_errors(app, protect_reads=protect_reads and token is not None)
     if STATIC.is_dir():
         app.mount("/", StaticFiles(directory=STATIC, html=True), name="dashboard")
     return app
+
+
+class ErrorBody(BaseModel):
+    """An error answer: ``detail`` says what was wrong (a list naming fields on 422)."""
+
+    detail: Any
+
+
+def _document_errors(app: FastAPI, *, protect_reads: bool) -> None:
+    """The 404s and 401s the routes answer, in the OpenAPI document."""
+    for r in app.routes:
+        if not isinstance(r, APIRoute):
+            continue
+        if "{fleet}" in r.path:
+            r.responses.setdefault(
+                404,
+                {"model": ErrorBody, "description": "Unknown fleet or filter, or none yet"},
+            )
+        if (r.methods or set()) & {"PUT", "POST"} or protect_reads:
+            r.responses.setdefault(
+                401, {"model": ErrorBody, "description": "A valid bearer token is needed"}
+            )
+        if (r.methods or set()) & {"PUT", "POST"}:
+            r.responses.setdefault(400, {"model": ErrorBody, "description": "The body is not JSON"})
 
 
 def _updated(cfg: MonitorConfig, body: ConfigUpdate) -> MonitorConfig:

@@ -635,9 +635,14 @@ class CalibrateRequest(BaseModel):
     )
 
     start_step: int | None = Field(
-        None, ge=0, description="First step of the period (default: the next step) [steps]"
+        None,
+        ge=0,
+        le=2**62,
+        description="First step of the period (default: the next step) [steps]",
     )
-    steps: int | None = Field(None, ge=50, description="Its length (default: as configured)")
+    steps: int | None = Field(
+        None, ge=50, le=10**9, description="Its length (default: as configured)"
+    )
 
 
 class CalibrateAccepted(BaseModel):
@@ -664,7 +669,10 @@ class ConfigUpdate(BaseModel):
     alpha: float | None = Field(None, gt=0, lt=0.5, description="Family-wise significance")
     window: int | None = Field(None, ge=50, le=1_000_000, description="N [samples]")
     stride: int | None = Field(
-        None, ge=1, description="Samples between window ends; a divisor of N (0: tumbling)"
+        None,
+        ge=0,
+        le=1_000_000,
+        description="Samples between window ends; a divisor of N (0: tumbling)",
     )
     target: Literal["F", "Z"] | None = None
     channels: list[Literal["x", "y", "psi"]] | None = Field(None, min_length=1)
