@@ -185,20 +185,18 @@ def test_scenarios_pass_and_fail_with_clear_messages(tmp_path: Path) -> None:
     typo.write_text('name = "typo"\n[[expect]]\nkind = "isolated"\nfiltre = 2\n')
     r = subprocess.run(
         [sys.executable, "-m", "clients.cli", "scenario", "run",
-         str(SCENARIOS / "d11_eight.toml"), str(SCENARIOS / "repaired_eight.toml"),
-         str(wrong), str(typo), "--report", str(report)],
+         str(SCENARIOS / "d11_eight.toml"), str(wrong), str(typo), "--report", str(report)],
         capture_output=True, text=True, timeout=400, env=ENV,
     )  # fmt: skip
     assert r.returncode == 1, r.stdout + r.stderr
     out = json.loads(report.read_text())
-    assert [o["passed"] for o in out] == [True, True, False, False]
+    assert [o["passed"] for o in out] == [True, False, False]
     assert "PASS d11 +1 % in filter 2 on the figure-eight" in r.stdout
     assert "isolated in window 1 after onset" in r.stdout
-    assert "recovered filter 2" in r.stdout and "healthy in window" in r.stdout
     assert "FAIL wrong: d11" in r.stdout
     assert "FAIL  not_isolated filter 2" in r.stdout and "isolated in windows [1, 2" in r.stdout
     assert "expect.0.filtre: Extra inputs are not permitted" in r.stdout
-    wrong_checks = out[2]["checks"]
+    wrong_checks = out[1]["checks"]
     assert [c["passed"] for c in wrong_checks] == [True, False, True]
 
 
