@@ -44,7 +44,7 @@ from . import __version__
 from .bus import ServiceBus
 from .core.surrogate import channel_indices
 from .metrics import family, label
-from .monitor import FleetMonitor, MonitorConfig
+from .monitor import TRACK_EVERY, FleetMonitor, MonitorConfig
 from .schema import (
     CalibrateAccepted,
     CalibrateRequest,
@@ -206,14 +206,13 @@ def create_app(
         response_model=FilterHealth,
         dependencies=[Read],
     )
-    def one_filter(fleet: FleetPath, filter_id: FilterPath) -> FilterHealth:
-        out = bus.health(fleet)
-        if out is not None and filter_id < len(out):
-            return out[filter_id]
-        with bus.lock:
-            fm = fleet_monitor(fleet)
-            known_filter(fm, fleet, filter_id)
-            return fm.health(filter_id)
+    def one_filter(fleet: FleetPath, filter_id: FilterPath) -> Response:
+        body = bus.health_one(fleet, filter_id)  # as last published, like the list
+        if body is None:
+            with bus.lock:
+                known_filter(fleet_monitor(fleet), fleet, filter_id)
+            raise HTTPException(404, f"fleet {fleet!r} has not published its health yet")
+        return Response(body, media_type="application/json")
 
     @app.get(
         "/api/v1/fleets/{fleet}/filters/{filter_id}/history",
@@ -253,8 +252,6 @@ def create_app(
         ship: Annotated[int | None, Query(ge=0, le=MAX_INT, description="Only this ship")] = None,
         since: Annotated[float | None, Query(description="Points after this time [s]")] = None,
     ) -> Tracks:
-        from .monitor import TRACK_EVERY
-
         with bus.lock:
             per = fleet_monitor(fleet).fused_tracks(ship)
         ships = []

@@ -49,7 +49,6 @@ from .schema import (
     Diagnosis,
     EstimateArrays,
     FilterDescriptor,
-    FilterHealth,
     StatusChange,
     alarms_key,
     decode_estimates,
@@ -145,7 +144,6 @@ class ServiceBus:
         # health of every filter as published (the queryable answers from it, never waiting
         # for the worker's lock)
         self._health: dict[str, bytes] = {}
-        self._health_models: dict[str, list[FilterHealth]] = {}
         self._health_lists: dict[tuple[str, str | None], bytes] = {}
         self._health_lock = threading.Lock()
         self.lock = threading.RLock()  # guards the monitor (worker writes, API reads)
@@ -364,7 +362,7 @@ class ServiceBus:
                 )
                 self._saved_cal[fleet] = fm.calibration
         touched = {d.fleet for d in diagnoses} | {c.fleet for c in changes}
-        touched |= set(self.monitor.fleets) - set(self._health_models)
+        touched |= {f for f in self.monitor.fleets if (f, None) not in self._health_lists}
         for fleet in touched:
             fm = self.monitor.fleets[fleet]
             models = [fm.health(l) for l in range(fm.n_filters)]
@@ -375,7 +373,6 @@ class ServiceBus:
                 for st in (None, "calibrating", "healthy", "faulty")
             }  # fmt: skip
             with self._health_lock:
-                self._health_models[fleet] = models
                 self._health_lists.update(lists)
                 for h, body in zip(models, bodies, strict=True):
                     self._health[health_key(fleet, h.filter_id)] = body
@@ -387,10 +384,10 @@ class ServiceBus:
         with self._health_lock:
             return self._health_lists.get((fleet, status))
 
-    def health(self, fleet: str) -> list[FilterHealth] | None:
-        """The filters' health as last published (no wait for the monitor's lock)."""
+    def health_one(self, fleet: str, filter_id: int) -> bytes | None:
+        """One filter's health JSON as last published (what the queryable answers)."""
         with self._health_lock:
-            return self._health_models.get(fleet)
+            return self._health.get(health_key(fleet, filter_id))
 
     def _announce(self, diagnoses: list[Diagnosis], changes: list[StatusChange]) -> None:
         """Publish (Zenoh, SSE) what _commit stored; outside the monitor's lock."""

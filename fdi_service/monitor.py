@@ -408,13 +408,11 @@ class FleetMonitor:
         self.state: Literal["calibrating", "monitoring"] = "calibrating"
         self.ref_first: int | None = None
         self.ref_steps: tuple[int, int] = (0, 0)
-        self.ref_fused = _Store()
-        self.ref_bank = {l: _Store() for l in range(nl)}
+        self._clear_reference()
         self.ref_consistency: dict[int, ConsistencySums] = {}
         self.twins: dict[int, TwinBank] = {}
         # per filter, the last step's twin sensitivities: ship slots (n,) and G (n, 3, P)
         self.last_twin: dict[int, tuple[npt.NDArray[np.intp], Array]] = {}
-        self.ref_phys = {l: _Store() for l in range(nl)}
         self.phys_cal: dict[int, Calibration] = {}
         self.fused: FusedSurrogate | None = None
         self.fused_cal: Calibration | None = None
@@ -422,10 +420,7 @@ class FleetMonitor:
         self.bank_cal: dict[int, Calibration] = {}
         self.calibration: CalibrationInfo | None = None
         self.window = WindowSums()  # the block being filled
-        stride = cfg.stride or cfg.window
-        if stride <= 0 or cfg.window % stride:
-            raise ValueError(f"stride {stride} must divide the window N = {cfg.window}")
-        self.blocks: deque[WindowSums] = deque(maxlen=cfg.window // stride)
+        self.blocks = self._new_blocks()
         self.windows_done = 0
         self.status: dict[int, FilterStatus] = dict.fromkeys(range(nl), "calibrating")
         self.latest: Diagnosis | None = None
@@ -460,6 +455,19 @@ class FleetMonitor:
                 d.filter_id,
             )
             self.recalibrate()
+
+    def _clear_reference(self) -> None:
+        """Empty the stores of the reference period's rows."""
+        self.ref_fused = _Store()
+        self.ref_bank = {l: _Store() for l in range(self.n_filters)}
+        self.ref_phys = {l: _Store() for l in range(self.n_filters)}
+
+    def _new_blocks(self) -> deque[WindowSums]:
+        """The ring of stride-long blocks that make up a window (tumbling: one block)."""
+        stride = self.cfg.stride or self.cfg.window
+        if stride <= 0 or self.cfg.window % stride:
+            raise ValueError(f"stride {stride} must divide the window N = {self.cfg.window}")
+        return deque(maxlen=self.cfg.window // stride)
 
     def _bank_columns(self) -> npt.NDArray[np.intp]:
         """The own-increment columns of the bank model for the bank channels."""
@@ -533,14 +541,12 @@ class FleetMonitor:
         )
         self.state = "calibrating"
         self.ref_first = None
-        self.ref_fused = _Store()
-        self.ref_bank = {l: _Store() for l in range(self.n_filters)}
-        self.ref_phys = {l: _Store() for l in range(self.n_filters)}
+        self._clear_reference()
         self.ref_consistency = {}
         self.phys_cal, self.bank, self.bank_cal = {}, {}, {}
         self.fused, self.fused_cal, self.calibration = None, None, None
         self.window = WindowSums()
-        self.blocks = deque(maxlen=self.cfg.window // (self.cfg.stride or self.cfg.window))
+        self.blocks = self._new_blocks()
         self._calibrated_for = {}
         self._set_status(
             dict.fromkeys(range(self.n_filters), "calibrating"), summary="recalibration started"
@@ -562,7 +568,7 @@ class FleetMonitor:
             return True
         if old.stride != cfg.stride:
             self.window = WindowSums()
-            self.blocks = deque(maxlen=cfg.window // (cfg.stride or cfg.window))
+            self.blocks = self._new_blocks()
         return False
 
     def export_state(self) -> bytes:
@@ -613,9 +619,7 @@ class FleetMonitor:
             setattr(self, name, st[name])
         self._calibrated_for = dict(st["descriptors"])
         self.state = "monitoring"
-        self.ref_fused = _Store()
-        self.ref_bank = {l: _Store() for l in range(self.n_filters)}
-        self.ref_phys = {l: _Store() for l in range(self.n_filters)}
+        self._clear_reference()
         restored: dict[int, FilterStatus] = dict.fromkeys(range(self.n_filters), "healthy")
         restored.update({int(k): v for k, v in (status or {}).items() if int(k) in restored})
         self._set_status(restored, summary="calibration restored after a restart")
@@ -653,22 +657,29 @@ class FleetMonitor:
 
     def fused_tracks(self, ship: int | None = None) -> dict[int, Array]:
         """Recent fused positions per ship: (n, 4) rows of time [s], x [m], y [m], psi [rad]."""
-        per: dict[int, list[Array]] = defaultdict(list)
-        for _k, t, ids, xyp in self.tracks:
-            sel = np.arange(ids.size) if ship is None else np.nonzero(ids == ship)[0]
-            for i in sel:
-                per[int(ids[i])].append(np.concatenate([[t], xyp[i]]))
-        return {s: np.array(rows) for s, rows in sorted(per.items())}
+        if not self.tracks:
+            return {}
+        ids = np.concatenate([r[2] for r in self.tracks])
+        rows = np.concatenate(
+            [np.column_stack([np.full(r[2].size, r[1]), r[3]]) for r in self.tracks]
+        )
+        if ship is not None:
+            keep = ids == ship
+            ids, rows = ids[keep], rows[keep]
+        order = np.argsort(ids, kind="stable")  # by ship, oldest first within each
+        ids, rows = ids[order], rows[order]
+        cuts = np.flatnonzero(np.diff(ids)) + 1
+        return (
+            {int(g[0]): r for g, r in zip(np.split(ids, cuts), np.split(rows, cuts), strict=True)}
+            if ids.size
+            else {}
+        )
 
-    def _log_track(self, t: float, k: int, batches: dict[int, EstimateArrays]) -> None:
-        ns, nl = self.ship_ids.size, self.n_filters
-        have = np.zeros((ns, nl), bool)
-        y = np.zeros((nl, ns, 3))
-        for l, b in batches.items():
-            if b.ship_ids.size:
-                idx = self._slots(b.ship_ids)
-                have[idx, l] = True
-                y[l, idx] = b.y_pred
+    def _log_track(self, t: float, k: int) -> None:
+        """The fused estimate of every ship some filter reported at step k (from the rings:
+        their current outputs, heading unwrapped, which is all one to sin and cos)."""
+        have = (self.rings.last_step == k).T  # (ns, L)
+        y = self.rings.hy[:, :, HISTORY]  # (L, ns, 3)
         ships = np.nonzero(have.any(axis=1))[0]
         if not ships.size:
             return
@@ -820,7 +831,7 @@ class FleetMonitor:
             valid[l, idx] = (self.rings.run[l, idx] > HISTORY) & (b.track_age >= self.cfg.warmup)
         self.last_valid, self.last_z = valid, z_cur
         if k % TRACK_EVERY == 0 and t is not None:
-            self._log_track(float(t), k, batches)
+            self._log_track(float(t), k)
         if valid.any() and t is not None:
             return self._samples(k, float(t), valid, z_cur, phys)
         return []
@@ -1046,9 +1057,7 @@ class FleetMonitor:
             channels=list(cfg.channels),
             ar_basis=cfg.ar_basis,
         )
-        self.ref_fused = _Store()
-        self.ref_bank = {l: _Store() for l in range(self.n_filters)}
-        self.ref_phys = {l: _Store() for l in range(self.n_filters)}
+        self._clear_reference()
         self.state = "monitoring"
         self._calibrated_for = {l: _descriptor_key(d) for l, d in self.descriptors.items()}
         self._set_status(

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import time
 from collections.abc import Sequence
 from typing import Any
 
@@ -149,8 +150,6 @@ def main(argv: Sequence[str] | None = None) -> int:
                             est.innovation_cov, est.u, est.z,
                         )  # fmt: skip
             log.info("published %d steps", a.steps)
-            import time
-
             time.sleep(3.0)  # Zenoh has no flush: let a slower subscriber take the last steps
         finally:
             for r in reporters:
