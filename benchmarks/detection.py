@@ -107,10 +107,12 @@ def _logp(stat: npt.ArrayLike, dof: npt.ArrayLike) -> list[float]:
 def _record(d: Diagnosis, rec: Record, which: str) -> None:
     """Fill ``rec`` with the tests of diagnosis ``d`` (``which`` = "Z" or "F" monitor)."""
     nan = float("nan")
-    tests = [d.global_, *d.minmax, *d.sensitivity]
+    g = d.global_
+    assert g is not None, "the detection benchmark runs with the fused test on"
+    tests = [g, *d.minmax, *d.sensitivity]
     lp = _logp([t.statistic for t in tests], [t.dof for t in tests])
     rec.fused[which] = {
-        "global": [lp[0], d.global_.statistic, d.global_.dof],
+        "global": [lp[0], g.statistic, g.dof],
         "minmax": lp[1 : 1 + L],
         "sensitivity": lp[1 + L :],
     }

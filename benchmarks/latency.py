@@ -51,6 +51,23 @@ RESULTS = Path(__file__).parent / "results"
 ONSET = 2100
 
 
+def fleet_publishers(session: Any, fleet: Fleet) -> list[Any]:
+    """Put the fleet's descriptors, then one reliable, blocking publisher per local filter
+    (nothing is lost between the benchmark and the service)."""
+    import zenoh
+
+    for d in fleet.descriptors():
+        session.put(descriptor_key(fleet.cfg.fleet, d.filter_id), d.model_dump_json())
+    return [
+        session.declare_publisher(
+            estimates_key(fleet.cfg.fleet, l),
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE,
+        )
+        for l in range(fleet.grid.n_cells)
+    ]
+
+
 def _sse(url: str, out: list[tuple[float, dict[str, Any]]], stop: threading.Event) -> None:
     """Collect (arrival time, data) of every SSE ``alarm`` event until ``stop`` (or until the
     service goes away at the end of the run)."""
@@ -103,16 +120,7 @@ def main(argv: list[str] | None = None) -> None:
                     zen.append((time.perf_counter(), ev))
 
                 sub: Any = s.declare_subscriber("fdi/default/alarms/*", on_alarm)
-                for d in fleet.descriptors():
-                    s.put(descriptor_key("default", d.filter_id), d.model_dump_json())
-                pubs = [
-                    s.declare_publisher(
-                        estimates_key("default", l),
-                        congestion_control=zenoh.CongestionControl.BLOCK,
-                        reliability=zenoh.Reliability.RELIABLE,
-                    )
-                    for l in range(fleet.grid.n_cells)
-                ]
+                pubs = fleet_publishers(s, fleet)
                 time.sleep(1.0)
                 t0 = time.perf_counter()
                 reader: threading.Thread | None = None

@@ -154,10 +154,13 @@ def print_diagnosis(d: Diagnosis) -> None:
         f"fleet {d.fleet}  window {d.window_index}  [{d.window_start:.0f} s, "
         f"{d.window_end:.0f} s]  N={d.n_samples}  alarm={'YES' if d.alarm else 'no'}"
     )
-    print(
-        f"  fused global chi2: {g.statistic:.1f} (dof {g.dof}, threshold {g.threshold:.1f}, "
-        f"p={g.p_value:.3g})"
-    )
+    if g is None:
+        print("  fused test off")
+    else:
+        print(
+            f"  fused global chi2: {g.statistic:.1f} (dof {g.dof}, threshold {g.threshold:.1f}, "
+            f"p={g.p_value:.3g})"
+        )
     print(f"  {d.summary}")
     for p in sorted((p for p in d.physical if p.exceeded), key=lambda p: -p.statistic)[:5]:
         print(

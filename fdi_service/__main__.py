@@ -124,7 +124,35 @@ def parser() -> argparse.ArgumentParser:
         action="store_true",
         help="let the fused global test raise alarms (off: it is reported only)",
     )
+    p.add_argument(
+        "--no-fused-test",
+        dest="fused_test",
+        action="store_false",
+        help="skip the fused TS-ARMAX model and its tests: for large grids, where its "
+        "L (C q + 2) parameters cost O(L^2) per sample (the bank and physical tests remain)",
+    )
+    p.add_argument(
+        "--reference-samples",
+        type=int,
+        default=40_000,
+        help="most fused samples the reference keeps (a larger fleet keeps a fixed subset "
+        "of its ships' tracks)",
+    )
     p.add_argument("--lag-depth", type=int, default=None, help="fixed I (default: from data)")
+    p.add_argument("--queue-size", type=int, default=10_000, help="ingest queue bound [messages]")
+    p.add_argument(
+        "--queue-mb",
+        type=float,
+        default=64.0,
+        help="ingest queue bound [MiB of payload]; beyond either bound the publisher is held "
+        "back, then messages are dropped (counted as overload)",
+    )
+    p.add_argument(
+        "--queue-wait",
+        type=float,
+        default=5.0,
+        help="seconds a message may wait for room in a full queue before it is dropped",
+    )
     p.add_argument("--log-level", default="INFO")
     p.add_argument(
         "--log-format",
@@ -211,7 +239,15 @@ def build(settings: Settings) -> FastAPI:
         file=settings.zenoh_config,
         mode=None if settings.zenoh_config is not None else "peer",
     )
-    bus = ServiceBus(conf, settings.fleet, monitor, store, queue_size=settings.queue_size)
+    bus = ServiceBus(
+        conf,
+        settings.fleet,
+        monitor,
+        store,
+        queue_size=settings.queue_size,
+        queue_bytes=int(settings.queue_mb * (1 << 20)),
+        put_timeout=settings.queue_wait,
+    )
 
     @contextlib.asynccontextmanager
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:

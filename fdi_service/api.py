@@ -156,7 +156,10 @@ def create_app(
                 **bus.counters.snapshot(),
                 queue_depth=bus.queue_depth,
                 queue_capacity=bus.queue_size,
+                queue_bytes=bus.queued_bytes,
+                queue_bytes_capacity=bus.queue_bytes,
                 samples_per_s=bus.sample_rate.rate(),
+                samples_total=bus.sample_rate.total,
             ),
             fleets=sorted(bus.monitor.fleets),
         )
@@ -520,6 +523,12 @@ def _metrics_text(bus: ServiceBus, uptime: float) -> str:
         [f"fdi_ingest_samples_per_second {bus.sample_rate.rate():.3f}"],
     )
     lines += family(
+        "fdi_ingest_samples_total",
+        "counter",
+        "(filter, ship) samples ingested since start.",
+        [f"fdi_ingest_samples_total {bus.sample_rate.total}"],
+    )
+    lines += family(
         "fdi_ingest_queue_depth",
         "gauge",
         "Messages waiting.",
@@ -530,6 +539,18 @@ def _metrics_text(bus: ServiceBus, uptime: float) -> str:
         "gauge",
         "Capacity of the ingest queue.",
         [f"fdi_ingest_queue_capacity {bus.queue_size}"],
+    )
+    lines += family(
+        "fdi_ingest_queue_bytes",
+        "gauge",
+        "Payload bytes waiting in the ingest queue.",
+        [f"fdi_ingest_queue_bytes {bus.queued_bytes}"],
+    )
+    lines += family(
+        "fdi_ingest_queue_bytes_capacity",
+        "gauge",
+        "Byte bound of the ingest queue.",
+        [f"fdi_ingest_queue_bytes_capacity {bus.queue_bytes}"],
     )
     lines += family(
         "fdi_batch_seconds",

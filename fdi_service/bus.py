@@ -1,8 +1,10 @@
 """Zenoh side of the service: subscribe, decode, hand to the monitor; publish alarms.
 
 Zenoh callbacks only copy the payload into a bounded queue; one worker thread decodes,
-validates and feeds the monitor, so a slow test never runs on Zenoh's threads. When the queue
-is full the callback waits (back-pressure through Zenoh to the publisher) up to
+validates and feeds the monitor, so a slow test never runs on Zenoh's threads. The queue is
+bounded twice, in messages (``queue_size``) and in payload bytes (``queue_bytes``: a batch of
+1,000 ships is 160 kB, so a count alone would let a backlog take gigabytes). When either bound
+is reached the callback waits (back-pressure through Zenoh to the publisher) up to
 ``put_timeout`` seconds, then drops the message and counts it as ``overload``.
 
 Malformed messages are counted under ``dropped`` by reason, logged once per reason, and
@@ -27,9 +29,10 @@ saved options, calibration, window count and statuses are restored.
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import logging
 import os
-import queue
 import socket
 import threading
 import time
@@ -61,6 +64,11 @@ from .store import ReportStore
 log = logging.getLogger(__name__)
 
 _STOP = object()
+#: how often the worker hands freed heap back to the OS (release_memory) [s]. Measured at
+#: 1,000 ships x 16 filters: without it the resident set grew by ~130 MB of freed per-step
+#: temporaries (glibc's mmap threshold adapts upwards, so large arrays come from the heap);
+#: one trim costs 5-12 ms, so once a second is ~1 % of the worker's time.
+TRIM_SECONDS = 1.0
 _T = TypeVar("_T")
 
 
@@ -100,6 +108,76 @@ class IngestCounters:
             }
 
 
+def _libc() -> Any:
+    name = ctypes.util.find_library("c")
+    try:
+        return None if name is None else ctypes.CDLL(name)
+    except OSError:
+        return None
+
+
+def release_memory() -> None:
+    """Hand freed heap back to the OS (glibc's ``malloc_trim``; nothing elsewhere).
+
+    A calibration holds the whole reference period at once (hundreds of MB at 1,000 ships),
+    and a drained ingest backlog up to ``queue_bytes``; glibc keeps most of such a heap
+    mapped, so the resident set would stay at the peak (seen: 367 MB steady at 200 ships,
+    190 MB after the trim). Called after each calibration and every TRIM_SECONDS.
+    """
+    libc = _libc()
+    if libc is not None and hasattr(libc, "malloc_trim"):
+        libc.malloc_trim(0)
+
+
+class IngestQueue:
+    """FIFO bounded in items and in payload bytes; ``put`` waits for room up to a timeout.
+
+    One message larger than the byte bound is still taken when the queue is empty, so a
+    legal payload is never refused for its size alone.
+    """
+
+    def __init__(self, max_items: int, max_bytes: int) -> None:
+        self.max_items = max_items
+        self.max_bytes = max_bytes
+        self.bytes = 0
+        self._items: deque[tuple[Any, int]] = deque()
+        self._cond = threading.Condition()
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def put(self, item: Any, nbytes: int, timeout: float) -> bool:
+        """Append ``item`` (of ``nbytes``); False if no room came within ``timeout`` [s]."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while self._items and (
+                len(self._items) >= self.max_items or self.bytes + nbytes > self.max_bytes
+            ):
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._cond.wait(left)
+            self._items.append((item, nbytes))
+            self.bytes += nbytes
+            self._cond.notify_all()
+            return True
+
+    def put_nowait(self, item: Any) -> None:
+        """Append a control item (no size, never refused)."""
+        with self._cond:
+            self._items.append((item, 0))
+            self._cond.notify_all()
+
+    def get(self) -> Any:
+        with self._cond:
+            while not self._items:
+                self._cond.wait()
+            item, nbytes = self._items.popleft()
+            self.bytes -= nbytes
+            self._cond.notify_all()
+            return item
+
+
 class ServiceBus:
     """Owns the Zenoh session of the service, the ingest queue and the worker thread.
 
@@ -122,6 +200,7 @@ class ServiceBus:
         store: ReportStore,
         *,
         queue_size: int = 10_000,
+        queue_bytes: int = 64 << 20,
         put_timeout: float = 5.0,
         orphan_limit: int = 1_000,
         on_diagnosis: Callable[[Diagnosis], None] | None = None,
@@ -147,7 +226,8 @@ class ServiceBus:
         self._health_lists: dict[tuple[str, str | None], bytes] = {}
         self._health_lock = threading.Lock()
         self.lock = threading.RLock()  # guards the monitor (worker writes, API reads)
-        self._q: queue.Queue[Any] = queue.Queue(maxsize=queue_size)
+        self.queue_bytes = queue_bytes
+        self._q = IngestQueue(queue_size, queue_bytes)
         self._put_timeout = put_timeout
         self._on_diagnosis = on_diagnosis
         self._session: Any = None
@@ -181,7 +261,7 @@ class ServiceBus:
 
     def stop(self) -> None:
         if self._worker is not None:
-            self._q.put(_STOP)
+            self._q.put_nowait(_STOP)
             self._worker.join(timeout=10)
             self._worker = None
         for e in self._entities:
@@ -200,23 +280,30 @@ class ServiceBus:
 
     @property
     def queue_depth(self) -> int:
-        return self._q.qsize()
+        return len(self._q)
+
+    @property
+    def queued_bytes(self) -> int:
+        return self._q.bytes
 
     # ---------------------------------------------------------------- zenoh threads
     def _enqueue(self, kind: str, sample: Any) -> None:
         self.counters.receive()
-        try:
-            item = (kind, str(sample.key_expr), sample.payload.to_bytes())
-            self._q.put(item, timeout=self._put_timeout)
-        except queue.Full:
+        payload = sample.payload.to_bytes()
+        if not self._q.put((kind, str(sample.key_expr), payload), len(payload), self._put_timeout):
             self.counters.drop("overload", f"ingest queue full for {self._put_timeout} s")
 
     # ---------------------------------------------------------------- worker
     def _run(self) -> None:
+        last_trim = time.monotonic()
         while True:
             item = self._q.get()
             if item is _STOP:
                 return
+            now = time.monotonic()
+            if now - last_trim > TRIM_SECONDS:
+                release_memory()
+                last_trim = now
             kind, key, payload = item
             try:
                 if kind == "descriptor":
@@ -361,6 +448,7 @@ class ServiceBus:
                     fleet, fm.cfg.calibration_key(), fm.calibration, fm.export_state()
                 )
                 self._saved_cal[fleet] = fm.calibration
+                release_memory()
         touched = {d.fleet for d in diagnoses} | {c.fleet for c in changes}
         touched |= {f for f in self.monitor.fleets if (f, None) not in self._health_lists}
         for fleet in touched:
@@ -448,9 +536,7 @@ class ServiceBus:
 
     def _enqueue_bytes(self, kind: str, payload: bytes) -> None:
         self.counters.receive()
-        try:
-            self._q.put((kind, "", payload), timeout=self._put_timeout)
-        except queue.Full:
+        if not self._q.put((kind, "", payload), len(payload), self._put_timeout):
             self.counters.drop("overload", "ingest queue full")
 
     def _publish_alarms(self, d: Diagnosis) -> None:

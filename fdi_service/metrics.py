@@ -51,6 +51,7 @@ class RateWindow:
         self.span = span
         self._marks: deque[list[int]] = deque()  # [second, count]
         self._lock = threading.Lock()
+        self.total = 0
 
     def _trim(self, sec: int) -> None:
         while self._marks and self._marks[0][0] <= sec - self.span:
@@ -59,6 +60,7 @@ class RateWindow:
     def add(self, n: int = 1) -> None:
         sec = int(time.monotonic())
         with self._lock:
+            self.total += n
             if self._marks and self._marks[-1][0] == sec:
                 self._marks[-1][1] += n
             else:

@@ -49,7 +49,7 @@ from typing import Any, Literal, TypeVar
 
 import numpy as np
 import numpy.typing as npt
-from scipy import special, stats
+from scipy import special
 
 from .core.armax import exact_armax, steady_state_gain
 from .core.consistency import (
@@ -99,7 +99,7 @@ from .twins import TwinBank, linearised_model, score
 log = logging.getLogger(__name__)
 _G = TypeVar("_G", bound=np.generic)
 _WLAG = max(WHITENESS_LAGS)
-_Z90 = float(stats.norm.isf(0.1))
+_Z90 = float(-special.ndtri(0.1))
 #: largest relative difference of the innovation gains for "descriptor agrees": fault-free
 #: 0.5 % (figure-eight, 4 filters); a descriptor whose m11 is 30 % off shows 7.4 %, d11 9 %
 ARMAX_TOLERANCE = 0.03
@@ -127,6 +127,7 @@ CALIBRATION_FIELDS = (
     "lag_depth",
     "max_lag",
     "physical",
+    "fused_test",
 )
 #: version of FleetMonitor.export_state's format; a saved state of another is not restored
 STATE_FORMAT = 1
@@ -155,6 +156,16 @@ class MonitorConfig:
     lag_depth : fixed I of Eq. 10.199, or None to choose it from the data.
     max_lag : largest data-chosen I.
     max_delay_steps : how far a step may lag behind the newest before it is processed.
+    fused_test : fit the fused TS-ARMAX model and run its global, sensitivity and min-max
+        tests (on by default). Its parameters grow as L (C q + 2), so it costs O(L^2) per
+        sample and O(L^4) per window (the min-max test of every filter): an 8 x 8 grid has
+        p = 1,472. Off, the alarm family (per-filter bank, physical test) is unchanged and
+        the cost is linear in the number of filters; the report's ``global`` is then null
+        and its sensitivity and min-max lists empty.
+    reference_samples : most fused samples the reference period keeps [-]. A larger fleet
+        keeps whole tracks of a fixed subset of its ships (by a hash of the ship id), so the
+        calibration's memory does not grow with the fleet (1,000 ships x 16 filters over 100
+        steps needed 4 GB); the 8-ship default setting keeps everything (12,000 samples).
     stride : samples between the ends of consecutive windows; None = N (tumbling windows),
         a divisor of N for sliding windows (e.g. N = 2000, stride = 500: a report every 500
         samples on the last 2000).
@@ -180,6 +191,8 @@ class MonitorConfig:
     lag_depth: int | None = None
     max_lag: int = 200
     max_delay_steps: int = 3
+    reference_samples: int = 40_000
+    fused_test: bool = True
     fused_alarm: bool = False
     stride: int | None = None
     physical: bool = False
@@ -233,7 +246,33 @@ def _filter_result(r: ChiSquareResult, filter_id: int) -> FilterTestResult:
 
 def _log_pvalue(r: TestResult) -> float:
     """log P(chi2 > t): ranks tests whose p-values underflow to 0."""
-    return float(stats.chi2.logsf(r.statistic, r.dof))
+    return chi2_logsf(r.statistic, r.dof)
+
+
+def chi2_logsf(x: float, dof: int) -> float:
+    """log P(chi2(dof) > x), finite where the p-value underflows.
+
+    Below ~1e-300 it uses the asymptotic series of the upper incomplete gamma function,
+    log Gamma(a, y) = (a - 1) log y - y + log(1 + (a-1)/y + (a-1)(a-2)/y^2) - log Gamma(a)
+    with a = dof / 2, y = x / 2 (relative error O(a^3 / y^3): y > 690 there, so it ranks
+    tests correctly; at 92 dof and p ~ 1e-253 it is off by 3e-7 relative; scipy.stats.chi2.logsf
+    returns -inf there, so the tests it ranked were tied).
+    """
+    q = float(special.chdtrc(dof, x))
+    if q > 1e-300:
+        return float(np.log(q))
+    a, y = 0.5 * dof, 0.5 * x
+    series = 1.0 + (a - 1) / y + (a - 1) * (a - 2) / (y * y)
+    return float((a - 1) * np.log(y) - y + np.log(series) - special.gammaln(a))
+
+
+def kept_ships(ship_ids: IntArray, fraction: float) -> npt.NDArray[np.bool_]:
+    """Which ships a reference keeping ``fraction`` of the fleet keeps: a fixed subset,
+    by a multiplicative hash of the ship id (the same ships at every step: whole tracks)."""
+    if fraction >= 1.0:
+        return np.ones(ship_ids.shape, bool)
+    h = (ship_ids.astype(np.uint64) * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(11)
+    return np.asarray(h.astype(np.float64) * 2.0**-53 < fraction)
 
 
 class _Store:
@@ -307,6 +346,16 @@ class WindowSums:
         )
 
 
+def _as_slice(idx: npt.NDArray[np.intp]) -> slice | npt.NDArray[np.intp]:
+    """``idx`` as a slice when it is a run of consecutive slots (the usual batch: every ship
+    of a cell in slot order), so that the rings are shifted in place instead of gathered and
+    scattered (a third of the ring cost at 1,000 ships)."""
+    n = idx.size
+    if n and idx[-1] - idx[0] == n - 1 and (n < 2 or bool(np.all(np.diff(idx) == 1))):
+        return slice(int(idx[0]), int(idx[-1]) + 1)
+    return idx
+
+
 class TrackRings:
     """The last steps of every (row, ship) track: outputs, innovations, inputs, whitened
     innovations, and how many contiguous steps each track has.
@@ -364,13 +413,17 @@ class TrackRings:
         Returns the measurements z = y_pred + innovation (n, 3), heading unwrapped like the
         outputs.
         """
-        contig = self.last_step[row, idx] == k - 1
-        self.run[row, idx] = np.where(contig, self.run[row, idx] + 1, 1)
-        self.last_step[row, idx] = k
+        sel = _as_slice(idx)
+        contig = self.last_step[row, sel] == k - 1
+        self.run[row, sel] = np.where(contig, self.run[row, sel] + 1, 1)
+        self.last_step[row, sel] = k
         for ring in (self.hy, self.he, self.hu, self.hw):
-            r = ring[row, idx]
-            r[:, :-1] = r[:, 1:]
-            ring[row, idx] = r
+            if isinstance(sel, slice):  # a view: shift in place (numpy buffers the overlap)
+                ring[row, sel, :-1] = ring[row, sel, 1:]
+            else:
+                r = ring[row, idx]
+                r[:, :-1] = r[:, 1:]
+                ring[row, idx] = r
         y = y_pred.copy()
         prev_psi = self.hy[row, idx, HISTORY - 1, 2]
         y[:, 2] = np.where(contig, prev_psi + wrap_angle(y[:, 2] - prev_psi), y[:, 2])
@@ -458,6 +511,8 @@ class FleetMonitor:
 
     def _clear_reference(self) -> None:
         """Empty the stores of the reference period's rows."""
+        self.ref_keep = 1.0  # fraction of the ships whose tracks the reference keeps
+        self.ref_seen = 0  # fused samples of the reference period, kept or not
         self.ref_fused = _Store()
         self.ref_bank = {l: _Store() for l in range(self.n_filters)}
         self.ref_phys = {l: _Store() for l in range(self.n_filters)}
@@ -875,6 +930,8 @@ class FleetMonitor:
                 if cfg.calibration_start is not None and k < cfg.calibration_start:
                     return []
                 self.ref_first = k
+                expected = ships.size * cfg.calibration_steps
+                self.ref_keep = min(1.0, cfg.reference_samples / max(expected, 1))
         # ---- bank rows
         bank_rows = {}
         for l in range(self.n_filters):
@@ -899,6 +956,8 @@ class FleetMonitor:
                 sums.setdefault(l, ConsistencySums()).add(
                     he[l, sel, HISTORY], hw[:, _WLAG], hw[:, _WLAG - lags], run[l, sel, None] > lags
                 )
+        if not cfg.fused_test:
+            return self._without_fused(k, t, ships, v, hy, bank_rows, phys)
         # ---- fused rows
         rows = fused_rows(
             hy,
@@ -917,45 +976,100 @@ class FleetMonitor:
         ftrack = ships.astype(np.int64)
 
         if self.state == "calibrating":
-            steps = np.full(ships.size, k, np.int64)
+            self.ref_seen += ships.size
+            keep = kept_ships(self.ship_ids[ships], self.ref_keep)  # (m,) over ``ships``
+            kf = np.nonzero(keep)[0]
             self.ref_fused.add(
-                phi=phi_f, base=base_f, w=w, pos=pos, target=target_f, track=ftrack, step=steps
+                phi=phi_f[kf],
+                base=base_f[kf],
+                w=w[kf],
+                pos=pos[kf],
+                target=target_f[kf],
+                track=ftrack[kf],
+                step=np.full(kf.size, k, np.int64),
             )
-            # the filter's own next output increment (body frame), for the ARMAX cross-check
-            own = rotate_to_body(
-                hy[:, :, HISTORY - 1, 2], hy[:, :, HISTORY] - hy[:, :, HISTORY - 1]
-            )
-            for l, (ph, ba, tg, tr) in bank_rows.items():
-                sel = np.nonzero(v[l])[0]
-                self.ref_bank[l].add(
-                    phi=ph,
-                    base=ba,
-                    target=tg,
-                    own=own[l, sel][:, self.bch],
-                    track=tr,
-                    step=np.full(tr.size, k, np.int64),
-                )
-            for l, (h, gram, slots) in phys.items():
-                self.ref_phys[l].add(
-                    h=h, gram=gram[None], track=slots, step=np.full(slots.size, k, np.int64)
-                )
-            assert self.ref_first is not None
-            if k - self.ref_first + 1 >= cfg.calibration_steps:
-                self.ref_steps = (self.ref_first, k)
-                self._calibrate()
+            self._add_reference(k, v, hy, keep, bank_rows, phys)
             return []
 
+        win = self._open_window(t, k)
+        assert self.fused is not None
+        yts, g = self.fused.gradient(phi_f, base_f, w, pos)
+        g2 = g.reshape(-1, g.shape[2])  # (n C, p): the sums as BLAS products
+        hf = (yts - target_f).reshape(-1) @ g2
+        gf = g2.T @ g2
+        win.fused_sum = hf if win.fused_sum is None else win.fused_sum + hf
+        win.fused_gram = gf if win.fused_gram is None else win.fused_gram + gf
+        win.fused_n += g.shape[0]
+        return self._add_to_window(bank_rows, phys)
+
+    def _add_reference(
+        self,
+        k: int,
+        v: npt.NDArray[np.bool_],
+        hy: Array,
+        keep: npt.NDArray[np.bool_],
+        bank_rows: dict[int, tuple[Array, Array, Array, IntArray]],
+        phys: dict[int, tuple[Array, Array, IntArray]],
+    ) -> None:
+        """Add step k's bank and physical rows (of the ships ``keep`` marks) to the
+        reference; calibrate once the reference period is complete."""
+        # the filter's own next output increment (body frame), for the ARMAX cross-check
+        own = rotate_to_body(hy[:, :, HISTORY - 1, 2], hy[:, :, HISTORY] - hy[:, :, HISTORY - 1])
+        for l, (ph, ba, tg, tr) in bank_rows.items():
+            sel = np.nonzero(v[l])[0]
+            kb = np.nonzero(keep[sel])[0]
+            self.ref_bank[l].add(
+                phi=ph[kb],
+                base=ba[kb],
+                target=tg[kb],
+                own=own[l, sel[kb]][:, self.bch],
+                track=tr[kb],
+                step=np.full(kb.size, k, np.int64),
+            )
+        for l, (h, gram, slots) in phys.items():  # small (9 parameters): all of it
+            self.ref_phys[l].add(
+                h=h, gram=gram[None], track=slots, step=np.full(slots.size, k, np.int64)
+            )
+        assert self.ref_first is not None
+        if k - self.ref_first + 1 >= self.cfg.calibration_steps:
+            self.ref_steps = (self.ref_first, k)
+            self._calibrate()
+
+    def _without_fused(
+        self,
+        k: int,
+        t: float,
+        ships: npt.NDArray[np.intp],
+        v: npt.NDArray[np.bool_],
+        hy: Array,
+        bank_rows: dict[int, tuple[Array, Array, Array, IntArray]],
+        phys: dict[int, tuple[Array, Array, IntArray]],
+    ) -> list[Diagnosis]:
+        """The rest of :meth:`_samples` with ``fused_test`` off: the bank and physical rows
+        only; the window still counts fused samples (ships) as its N."""
+        if self.state == "calibrating":
+            self.ref_seen += ships.size
+            keep = kept_ships(self.ship_ids[ships], self.ref_keep)
+            self._add_reference(k, v, hy, keep, bank_rows, phys)
+            return []
+        self._open_window(t, k).fused_n += ships.size
+        return self._add_to_window(bank_rows, phys)
+
+    def _open_window(self, t: float, k: int) -> WindowSums:
+        """The open window (block), with step k at time t [s] as its latest sample."""
         win = self.window
         if win.t_start is None:
             win.t_start = t
         win.t_end, win.step_end = t, k
-        assert self.fused is not None
-        yts, g = self.fused.gradient(phi_f, base_f, w, pos)
-        hf = np.einsum("nc,ncp->p", yts - target_f, g)
-        gf = np.einsum("ncp,ncq->pq", g, g)
-        win.fused_sum = hf if win.fused_sum is None else win.fused_sum + hf
-        win.fused_gram = gf if win.fused_gram is None else win.fused_gram + gf
-        win.fused_n += g.shape[0]
+        return win
+
+    def _add_to_window(
+        self,
+        bank_rows: dict[int, tuple[Array, Array, Array, IntArray]],
+        phys: dict[int, tuple[Array, Array, IntArray]],
+    ) -> list[Diagnosis]:
+        """Add a step's bank and physical rows to the open window; close it when full."""
+        cfg, win = self.cfg, self.window
         for l, (ph, ba, tg, _tr) in bank_rows.items():
             if l in self.bank:
                 sur = self.bank[l]
@@ -983,20 +1097,24 @@ class FleetMonitor:
     # ---------------------------------------------------------------- calibration
     def _calibrate(self) -> None:
         cfg = self.cfg
-        rf = self.ref_fused
-        phi, base, w, pos, target = (rf.get(k) for k in ("phi", "base", "w", "pos", "target"))
-        track, step = rf.get("track"), rf.get("step")
-        self.fused = fit_fused(phi, base, w, pos, target, self.centres, self.spread)
-        yts, g = self.fused.gradient(phi, base, w, pos)
-        h = np.einsum("nc,ncp->np", yts - target, g)
-        gram = np.einsum("ncp,ncq->pq", g, g)
         # T: the steps a window of N fused samples spans, at the reference's ships per step
+        # (all of them: ref_seen counts the samples of the ships the reference left out too)
         n_steps = self.ref_steps[1] - self.ref_steps[0] + 1
-        t_win = cfg.window / max(h.shape[0] / n_steps, 1e-9)
+        t_win = cfg.window / max(self.ref_seen / n_steps, 1e-9)
         opts: dict[str, Any] = dict(
             lag_depth=cfg.lag_depth, max_lag=cfg.max_lag, window_steps=t_win
         )
-        cal_f = calibrate(h, gram, track, step, **opts)
+        cal_f: Calibration | None = None
+        n_ref = self.ref_seen
+        if cfg.fused_test:
+            rf = self.ref_fused
+            phi, base, w, pos, target = (rf.get(k) for k in ("phi", "base", "w", "pos", "target"))
+            self.fused = fit_fused(phi, base, w, pos, target, self.centres, self.spread)
+            h, gram = self.fused.primary_and_gram(phi, base, w, pos, target)
+            del phi, base, w, pos, target
+            cal_f = calibrate(h, gram, rf.get("track"), rf.get("step"), **opts)
+            n_ref = h.shape[0]
+            del h
         self.fused_cal = cal_f
         lags: list[int] = []
         reasons: list[str] = []
@@ -1043,13 +1161,13 @@ class FleetMonitor:
                 )
         self.calibration = CalibrationInfo(
             reference_steps=self.ref_steps,
-            n_samples=int(h.shape[0]),
-            p_fused=cal_f.p,
+            n_samples=int(n_ref),
+            p_fused=0 if cal_f is None else cal_f.p,
             p_bank=N_BODY * len(self.bch),
-            lag_depth_fused=cal_f.lag_depth,
+            lag_depth_fused=-1 if cal_f is None else cal_f.lag_depth,
             lag_depth_bank=lags,
             lag_depth_physical=phys_lags,
-            lag_reason=cal_f.lag_reason,
+            lag_reason="fused test off" if cal_f is None else cal_f.lag_reason,
             lag_reason_bank=reasons,
             window_steps=float(t_win),
             armax=armax,
@@ -1065,12 +1183,12 @@ class FleetMonitor:
             summary=f"calibrated on steps {self.ref_steps[0]}-{self.ref_steps[1]}",
         )
         log.info(
-            "fleet %s calibrated on steps %s: p=%d, I=%d (%s)",
+            "fleet %s calibrated on steps %s: fused p=%d, I=%d (%s)",
             self.fleet,
             self.ref_steps,
-            cal_f.p,
-            cal_f.lag_depth,
-            cal_f.lag_reason,
+            self.calibration.p_fused,
+            self.calibration.lag_depth_fused,
+            self.calibration.lag_reason,
         )
 
     def _armax_check(self, l: int) -> ArmaxCheck | None:
@@ -1111,8 +1229,6 @@ class FleetMonitor:
     def diagnose(self, win: WindowSums) -> Diagnosis:
         """The tests and the decision of one window's sums (also the latest diagnosis)."""
         cfg = self.cfg
-        assert self.fused_cal is not None and self.fused is not None
-        assert win.fused_sum is not None and win.fused_gram is not None
         nl = self.n_filters
         # the alarm families share alpha (Bonferroni): the bank, the physical-parameter test
         # when on, the fused global test when it joins (fused_alarm)
@@ -1120,18 +1236,22 @@ class FleetMonitor:
         a_fam = cfg.alpha / n_fam
         a_det = a_fam / nl
         a_iso = cfg.alpha / nl
-        x, fused_tests = LocalTests.for_window(
-            self.fused_cal, win.fused_sum, win.fused_gram, win.fused_n
-        )
-        g = fused_tests.global_test(x, a_fam if cfg.fused_alarm else a_det)
-        bank: list[FilterTestResult] = []
-        bank_global: list[FilterTestResult] = []
+        g: ChiSquareResult | None = None
         sens: list[FilterTestResult] = []
         mm: list[FilterTestResult] = []
+        if self.fused_cal is not None and self.fused is not None:
+            assert win.fused_sum is not None and win.fused_gram is not None
+            x, fused_tests = LocalTests.for_window(
+                self.fused_cal, win.fused_sum, win.fused_gram, win.fused_n
+            )
+            g = fused_tests.global_test(x, a_fam if cfg.fused_alarm else a_det)
+            for l in range(nl):
+                cols = self.fused.rule_columns(l)
+                sens.append(_filter_result(fused_tests.sensitivity_test(x, cols, a_iso), l))
+                mm.append(_filter_result(fused_tests.minmax_test(x, cols, a_iso), l))
+        bank: list[FilterTestResult] = []
+        bank_global: list[FilterTestResult] = []
         for l in range(nl):
-            cols = self.fused.rule_columns(l)
-            sens.append(_filter_result(fused_tests.sensitivity_test(x, cols, a_iso), l))
-            mm.append(_filter_result(fused_tests.minmax_test(x, cols, a_iso), l))
             if l in self.bank_cal and win.bank_n.get(l, 0) > 0:
                 xb, bt = LocalTests.for_window(
                     self.bank_cal[l], win.bank_sum[l], win.bank_gram[l], win.bank_n[l]
@@ -1160,7 +1280,8 @@ class FleetMonitor:
             ]
         evidence.sort()
         isolated = list(dict.fromkeys(l for _, l, _ in evidence))
-        raised = (["global"] if g.exceeded and cfg.fused_alarm else []) + [e for *_, e in evidence]
+        fused_raised = g is not None and g.exceeded and cfg.fused_alarm
+        raised = (["global"] if fused_raised else []) + [e for *_, e in evidence]
         alarm = bool(raised)
         if alarm and not isolated:
             for family, results in (("minmax", mm), ("sensitivity", sens)):
@@ -1196,7 +1317,7 @@ class FleetMonitor:
             step_end=int(win.step_end),
             n_samples=int(win.fused_n),
             alarm=alarm,
-            global_=_result(g),
+            global_=None if g is None else _result(g),
             isolated=isolated,
             raised_by=raised,
             bank=bank,

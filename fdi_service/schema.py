@@ -310,7 +310,8 @@ def decode_estimates(payload: bytes) -> EstimateArrays:
     rows = np.frombuffer(payload, "<f8", n * _FLOATS_PER_SHIP, off).reshape(n, _FLOATS_PER_SHIP)
     if step < 0 or (n and (ids.min() < 0 or age.min() < 0)):
         raise DecodeError("bad_ids", "negative step, ship id or track age")
-    if n and np.unique(ids).size != n:
+    # publishers send ids in order; only an unordered batch needs the sort
+    if n > 1 and not bool(np.all(ids[1:] > ids[:-1])) and np.unique(ids).size != n:
         raise DecodeError("bad_ids", "duplicate ship id in one batch")
     if not (np.isfinite(rows).all() and np.isfinite(time)):
         raise DecodeError("non_finite", "NaN or inf in the batch")
@@ -319,9 +320,10 @@ def decode_estimates(payload: bytes) -> EstimateArrays:
     cov[:, _TRIU[1], _TRIU[0]] = rows[:, 6:12]
     if n:
         # Sylvester's criterion on the 3x3 stacks: leading minors all positive.
-        m1 = cov[:, 0, 0]
-        m2 = m1 * cov[:, 1, 1] - cov[:, 0, 1] ** 2
-        m3 = np.linalg.det(cov)
+        a, b, c, d, e, f = (rows[:, 6 + i] for i in range(6))  # upper triangle, row-wise
+        m1 = a
+        m2 = a * d - b * b
+        m3 = a * (d * f - e * e) - b * (b * f - e * c) + c * (b * e - d * c)
         if not ((m1 > 0).all() and (m2 > 0).all() and (m3 > 0).all()):
             raise DecodeError("bad_covariance", "innovation covariance not positive definite")
     return EstimateArrays(
@@ -490,7 +492,11 @@ class Diagnosis(BaseModel):
     step_end: int
     n_samples: int
     alarm: bool
-    global_: TestResult = Field(alias="global")
+    global_: TestResult | None = Field(
+        alias="global",
+        description="The fused global chi-square test (Eq. 10.200); null when the service runs "
+        "with the fused test off (--no-fused-test)",
+    )
     isolated: list[int] = Field(description="Filter ids judged faulty, most significant first")
     raised_by: list[str] = Field(description="Tests over threshold, e.g. 'bank:2', 'global'")
     bank: list[FilterTestResult] = Field(
@@ -565,7 +571,10 @@ class IngestInfo(BaseModel):
     dropped_total: int
     queue_depth: int
     queue_capacity: int
+    queue_bytes: int = Field(0, description="Payload bytes waiting in the ingest queue [B]")
+    queue_bytes_capacity: int = Field(0, description="Byte bound of the ingest queue [B]")
     samples_per_s: float = Field(description="(filter, ship) samples ingested, last 10 s [1/s]")
+    samples_total: int = Field(0, description="(filter, ship) samples ingested since start")
 
 
 class Health(BaseModel):

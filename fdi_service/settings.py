@@ -39,8 +39,14 @@ class Settings(BaseSettings):
     frame: Literal["body", "earth"] = "body"
     lag_depth: int | None = Field(None, ge=0)
     fused_alarm: bool = False
+    fused_test: bool = Field(True, description="The fused TS-ARMAX tests (off: large grids)")
+    reference_samples: int = Field(40_000, ge=1_000, description="Most reference samples")
     physical: bool = False
-    queue_size: int = Field(10_000, ge=10)
+    queue_size: int = Field(10_000, ge=10, description="Ingest queue bound [messages]")
+    queue_mb: float = Field(64.0, gt=0, description="Ingest queue bound [MiB of payload]")
+    queue_wait: float = Field(
+        5.0, ge=0, description="How long a message waits for room in a full queue [s]"
+    )
     log_level: str = "INFO"
     log_format: Literal["text", "json"] = "text"
     api_token: SecretStr | None = Field(

@@ -5,7 +5,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from fdi_service.monitor import CONFIRM_STEPS, Monitor, MonitorConfig, Rejected
+from fdi_service.monitor import CONFIRM_STEPS, Monitor, MonitorConfig, Rejected, kept_ships
 from fdi_service.schema import FaultCommand
 from vessel_sim.fleet import Fleet, FleetConfig
 
@@ -208,3 +208,44 @@ def test_steps_wait_for_a_filter_whose_descriptor_is_late():
     mon.add_descriptor(descs[3])
     _, rejected = mon.ingest_many(held)  # the bus's replay: no batch is late
     assert rejected == [] and fm.last_processed == 19
+
+
+def test_fused_test_off_keeps_the_alarm_family_and_a_capped_reference_keeps_whole_tracks():
+    fleet = Fleet(FleetConfig(ships=8, path="eight", seed=5))
+    fleet.inject(FaultCommand(filter_id=2, param="d11", change=0.02, at=1300))
+    base = MonitorConfig(window=1000, calibration_steps=800, warmup=300)
+    mons = {
+        "on": Monitor(base),
+        "off": Monitor(dataclasses.replace(base, fused_test=False)),
+        "capped": Monitor(dataclasses.replace(base, reference_samples=3000)),
+    }
+    for m in mons.values():
+        for d in fleet.descriptors():
+            m.add_descriptor(d)
+    out: dict[str, list] = {k: [] for k in mons}
+    for _ in range(1800):
+        for e in fleet.step().estimates:
+            for k, m in mons.items():
+                out[k].extend(m.ingest(e))
+    on, off, capped = out["on"], out["off"], out["capped"]
+    assert len(on) == len(off) >= 4
+    for a, b in zip(on, off, strict=True):
+        assert b.global_ is None and not b.sensitivity and not b.minmax
+        assert [r.statistic for r in a.bank] == pytest.approx([r.statistic for r in b.bank])
+        assert a.isolated == b.isolated
+    assert any(d.isolated[:1] == [2] for d in off if d.window_end > 1300)
+    cal = {k: m.fleets["default"].calibration for k, m in mons.items()}
+    assert cal["off"].p_fused == 0 and cal["on"].p_fused > 0
+    # the capped reference kept about 3000 of its 6400 fused samples, whole tracks of a
+    # subset of ships, and still sizes its windows by the whole fleet's samples per step
+    assert 1000 < cal["capped"].n_samples < 6400 == cal["on"].n_samples
+    assert cal["capped"].window_steps == pytest.approx(cal["on"].window_steps)
+    assert len(capped) == len(on)
+
+
+def test_kept_ships_is_a_fixed_fraction_of_the_fleet():
+    ids = np.arange(10_000, dtype=np.int64)
+    keep = kept_ships(ids, 0.3)
+    assert abs(keep.sum() - 3000) < 4 * np.sqrt(10_000 * 0.3 * 0.7)
+    assert (kept_ships(ids[::-1], 0.3) == keep[::-1]).all()  # by id, not by position
+    assert kept_ships(ids, 1.0).all()

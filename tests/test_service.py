@@ -334,3 +334,38 @@ def test_kill_9_mid_run_while_the_simulator_keeps_publishing(tmp_path: Path) -> 
         sim.kill()
         sim.wait()
         svc.stop()
+
+
+def test_simulator_killed_and_restarted_mid_run_service_carries_on(tmp_path: Path) -> None:
+    svc = start_service(tmp_path)
+    pid = svc.proc.pid
+    sim = subprocess.Popen(_sim(svc, steps=6000, speed=300.0), env=ENV, stdout=subprocess.DEVNULL)
+    try:
+        svc.wait_window_end(2049, timeout=60)  # calibrated, the first windows tested
+        sim.send_signal(signal.SIGKILL)  # mid-run, mid-window
+        sim.wait()
+        time.sleep(1.0)  # what was on its way is processed
+        before = {r["window_index"]: r for r in svc.get("/fleets/default/reports").json()}
+        cal = svc.get("/fleets/default/calibration").json()
+        # the simulator starts again from step 0; the service is not touched
+        sim = subprocess.Popen(_sim(svc, steps=1400), env=ENV, stdout=subprocess.DEVNULL)
+        assert sim.wait(timeout=120) == 0
+        deadline = time.monotonic() + 60
+        new: list[dict[str, Any]] = []
+        while time.monotonic() < deadline and len(new) < 3:
+            now = svc.get("/fleets/default/reports", limit=1000).json()
+            new = [r for r in now if r["window_index"] > max(before)]
+            time.sleep(0.3)
+        assert len(new) >= 3, svc.log_path.read_text()[-2000:]
+        assert all(r["window_end"] < 1400 for r in new)  # windows of the restarted run
+        assert not any(r["alarm"] for r in new)
+        fleet = svc.get("/fleets").json()[0]
+        assert fleet["state"] == "monitoring" and fleet["restarts"] == 1
+        assert svc.get("/fleets/default/calibration").json() == cal  # no new reference
+        assert svc.proc.poll() is None and svc.proc.pid == pid
+        assert svc.get("/health").json()["ingest"]["dropped"].get("internal_error", 0) == 0
+    finally:
+        if sim.poll() is None:
+            sim.kill()
+            sim.wait()
+        svc.stop()

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-from scipy import linalg, signal
+from scipy import linalg
 
 Array = npt.NDArray[np.float64]
 
@@ -59,7 +59,13 @@ def steady_state_gain(a: Array, c: Array, q: Array, r: Array) -> Array:
 
 
 def exact_armax(a: Array, b: Array, c: Array, k: Array) -> ArmaxForm:
-    """ARMAX form of the predictor (module docstring) by ``scipy.signal.ss2tf``.
+    """ARMAX form of the predictor (module docstring), the transfer functions of (A, G, C).
+
+    Each entry is c_i (zI - A)^-1 g_j = (det(zI - A + g_j c_i) - det(zI - A)) / det(zI - A)
+    by the matrix determinant lemma: numerator ``poly(A - g_j c_i) - poly(A)`` over the common
+    denominator ``poly(A)``, what ``scipy.signal.ss2tf`` computes (the tests compare the two);
+    written out so that the service does not import scipy.signal, which with scipy.stats adds
+    ~75 MB to its resident set.
 
     Parameters
     ----------
@@ -73,13 +79,13 @@ def exact_armax(a: Array, b: Array, c: Array, k: Array) -> ArmaxForm:
         Filter gain K (the predictor's gain is A K).
     """
     g = np.concatenate([b, a @ k], axis=1)
-    d = np.zeros((c.shape[0], g.shape[1]))
-    nums = []
-    den = np.ones(1)
-    for j in range(g.shape[1]):
-        num, den = signal.ss2tf(a, g, c, d, input=j)
-        nums.append(np.asarray(num))
-    num_all = np.stack(nums, axis=1)  # (n_y, n_u + n_y, n + 1)
+    den = np.poly(a)
+    num_all = np.array(
+        [
+            [np.poly(a - np.outer(g[:, j], c[i])) - den for j in range(g.shape[1])]
+            for i in range(c.shape[0])
+        ]
+    )  # (n_y, n_u + n_y, n + 1); fmt: skip
     nu = b.shape[1]
     return ArmaxForm(np.asarray(den), num_all[:, :nu], num_all[:, nu:])
 

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import numpy.typing as npt
-from scipy import stats
+from scipy import special
 
 Array = npt.NDArray[np.float64]
 
@@ -114,25 +114,26 @@ def consistency_tests(s: ConsistencySums, alpha: float, mse_reference: float) ->
     if s.n == 0:
         raise ValueError("no samples")
     dof = s.n * s.m
-    lo, hi = stats.chi2.ppf(alpha / 2, dof) / s.n, stats.chi2.isf(alpha / 2, dof) / s.n
-    cdf = stats.chi2.cdf(s.nis, dof)
+    # scipy.special's chi-square ufuncs (scipy.stats would add ~45 MB to the service)
+    lo, hi = special.chdtri(dof, 1 - alpha / 2) / s.n, special.chdtri(dof, alpha / 2) / s.n
+    cdf, sf = special.chdtr(dof, s.nis), special.chdtrc(dof, s.nis)
     ok = s.lag_n > 0
     rho = np.where(ok, s.lag_sum / (s.m * np.maximum(s.lag_n, 1)), 0.0)
     q = float(np.sum(s.m * s.lag_n * rho * rho))
     jdof = int(ok.sum())
     nme = float(s.w_sum @ s.w_sum / s.n)
-    z = stats.norm.isf(alpha)
+    z = -special.ndtri(alpha)
     return ConsistencyResult(
         nis_mean=s.nis / s.n,
         nis_bounds=(float(lo), float(hi)),
-        nis_pvalue=float(min(1.0, 2 * min(cdf, 1 - cdf))),
+        nis_pvalue=float(min(1.0, 2 * min(cdf, sf))),
         whiteness=q,
         whiteness_dof=jdof,
-        whiteness_threshold=float(stats.chi2.isf(alpha, max(jdof, 1))),
-        whiteness_pvalue=float(stats.chi2.sf(q, max(jdof, 1))),
+        whiteness_threshold=float(special.chdtri(max(jdof, 1), alpha)),
+        whiteness_pvalue=float(special.chdtrc(max(jdof, 1), q)),
         nme=nme,
-        nme_threshold=float(stats.chi2.isf(alpha, s.m)),
-        nme_pvalue=float(stats.chi2.sf(nme, s.m)),
+        nme_threshold=float(special.chdtri(s.m, alpha)),
+        nme_pvalue=float(special.chdtrc(s.m, nme)),
         mse=s.mse,
         mse_reference=mse_reference,
         mse_ratio=s.mse / mse_reference if mse_reference > 0 else float("nan"),

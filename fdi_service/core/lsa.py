@@ -37,11 +37,14 @@ marginal test's 5.8, 1.3 % and 6.1, 1.8 % (benchmarks/RESULTS.md).
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
 from scipy import special
+from scipy.fft import irfft, next_fast_len, rfft
+from scipy.linalg import qr, solve_triangular
 
 from .errors import CalibrationError, DimensionError
 
@@ -77,52 +80,84 @@ def chi2_result(statistic: float, dof: int, alpha: float) -> ChiSquareResult:
 
 
 # ------------------------------------------------------------------ lag structure
-def _dense(h: Array, track: IntArray, step: IntArray, max_lag: int) -> tuple[Array, Array]:
-    """H on a dense time axis: each track's samples at their steps, tracks ``max_lag`` + 1
-    zeros apart, so that products of rows m <= max_lag apart pair samples of one track
-    exactly m steps apart. Returns the (T, p) array and the (T,) occupancy."""
+#: size of one block of the dense time axis (see _dense_blocks) [bytes]
+_BLOCK_BYTES = 8 << 20
+
+
+def _dense_blocks(
+    h: Array, track: IntArray, step: IntArray, max_lag: int, max_rows: int | None = None
+) -> Iterator[tuple[Array, Array]]:
+    """H on a dense time axis, in blocks of whole tracks: each track's samples at their steps,
+    tracks ``max_lag`` + 1 zeros apart, so that products of rows m <= max_lag apart pair
+    samples of one track exactly m steps apart. Yields (rows, p) arrays and their occupancy.
+
+    Tracks never share a lag pair, so any sum over pairs is the sum of the blocks' sums;
+    cutting the axis into blocks of about ``max_rows`` rows (default: 8 MB of rows) bounds
+    the memory of the FFTs by the block instead of the reference period (1,000 ships x 100
+    steps with p = 92 made one 240 MB axis and ~1 GB of transforms).
+    """
+    if max_rows is None:
+        max_rows = max(1024, _BLOCK_BYTES // (8 * max(h.shape[1], 1)))
     order = np.lexsort((step, track))
     h, track, step = h[order], track[order], step[order]
     first = np.r_[True, track[1:] != track[:-1]]
+    heads = np.nonzero(first)[0]
     start = np.maximum.accumulate(np.where(first, np.arange(track.size), 0))
     offset = step - step[start]  # steps since the track's first sample
-    track_len = np.zeros(track.size, np.int64)
-    ends = np.r_[np.nonzero(first)[0][1:], track.size] - 1
-    track_len[np.nonzero(first)[0]] = offset[ends] + 1 + max_lag + 1
-    base = np.cumsum(track_len) - track_len  # position of each track's first sample
-    pos = base[start] + offset
-    dense = np.zeros((int(track_len.sum()), h.shape[1]))
-    dense[pos] = h
-    occ = np.zeros(dense.shape[0])
-    occ[pos] = 1.0
-    return dense, occ
+    ends = np.r_[heads[1:], track.size] - 1
+    track_len = offset[ends] + 1 + max_lag + 1  # rows of each track, its gap included
+    base = np.cumsum(track_len) - track_len  # first row of each track
+    row = base[np.cumsum(first) - 1] + offset  # row of every sample on the whole axis
+    block = base // max_rows  # a track belongs to the block its first row falls in
+    cuts = np.r_[0, np.nonzero(np.diff(block))[0] + 1, heads.size]
+    for a, b in zip(cuts[:-1], cuts[1:], strict=True):
+        lo, hi = heads[a], (heads[b] if b < heads.size else track.size)
+        row0 = base[a]
+        pos = row[lo:hi] - row0
+        dense = np.zeros((int(base[b - 1] + track_len[b - 1] - row0), h.shape[1]))
+        dense[pos] = h[lo:hi]
+        occ = np.zeros(dense.shape[0])
+        occ[pos] = 1.0
+        yield dense, occ
 
 
-def _lag_sums(a: Array, b: Array, max_lag: int) -> Array:
-    """sum_t a[t] * b[t + m] per column, m = 0..max_lag (FFT correlation): (max_lag + 1, p)."""
-    from scipy.fft import irfft, next_fast_len, rfft
-
+def _lag_sums(a: Array, b: Array | None, max_lag: int) -> Array:
+    """sum_t a[t] * b[t + m] per column, m = 0..max_lag (FFT correlation): (max_lag + 1, p).
+    ``b`` None means ``a`` (one transform instead of two)."""
     n = next_fast_len(a.shape[0] + max_lag + 1, real=True)
-    fa, fb = rfft(a, n, axis=0), rfft(b, n, axis=0)
-    return np.asarray(irfft(np.conj(fa) * fb, n, axis=0)[: max_lag + 1])
+    fa = rfft(a, n, axis=0)
+    prod = fa.real**2 + fa.imag**2 if b is None else np.conj(fa) * rfft(b, n, axis=0)
+    return np.asarray(irfft(prod, n, axis=0)[: max_lag + 1])
+
+
+def _lag_filter(a: Array, w: Array) -> Array:
+    """c[t] = sum_{m=1..I} w[m-1] a[t + m] along axis 0 (zeros beyond the end): (T, p)."""
+    lag = w.size
+    n = next_fast_len(a.shape[0] + lag + 1, real=True)
+    k = np.zeros(lag + 1)
+    k[1:] = w
+    fk = np.conj(rfft(k, n))
+    return np.asarray(irfft(rfft(a, n, axis=0) * fk[:, None], n, axis=0)[: a.shape[0]])
 
 
 def _pair_counts(occ: Array, max_lag: int) -> Array:
     """Number of same-track sample pairs m steps apart, m = 0..max_lag."""
-    return np.rint(_lag_sums(occ[:, None], occ[:, None], max_lag)[:, 0])
+    return np.rint(_lag_sums(occ[:, None], None, max_lag)[:, 0])
 
 
 def autocorrelation(h: Array, track: IntArray, step: IntArray, max_lag: int) -> Array:
     """Per-component autocorrelation of centred H within tracks, lags 0..max_lag: (I+1, p).
 
     rho_m = mean over same-track pairs m steps apart of h_k h_{k+m}, over the lag-0 variance;
-    computed by FFT on a dense time axis (:func:`_dense`) in O(T p log T).
+    computed by FFT on a dense time axis (:func:`_dense_blocks`) in O(T p log T).
     """
-    dense, occ = _dense(h, track, step, max_lag)
-    var = np.mean(h * h, axis=0)
+    var = np.einsum("np,np->p", h, h) / max(h.shape[0], 1)  # no (n, p) temporary
     var = np.where(var > 0, var, 1.0)
-    sums = _lag_sums(dense, dense, max_lag)
-    counts = _pair_counts(occ, max_lag)
+    sums = np.zeros((max_lag + 1, h.shape[1]))
+    counts = np.zeros(max_lag + 1)
+    for dense, occ in _dense_blocks(h, track, step, max_lag):
+        sums += _lag_sums(dense, None, max_lag)
+        counts += _pair_counts(occ, max_lag)
     return np.where(counts[:, None] > 0, sums / np.maximum(counts, 1)[:, None], 0.0) / var
 
 
@@ -184,17 +219,16 @@ def lagged_covariance(
     s = h.T @ h / n
     if lag_depth <= 0:
         return s
-    dense, occ = _dense(h, track, step, lag_depth)
-    counts = _pair_counts(occ, lag_depth)[1:]
+    counts = np.zeros(lag_depth + 1)
+    for _, occ in _dense_blocks(h, track, step, lag_depth):
+        counts += _pair_counts(occ, lag_depth)
+    counts = counts[1:]
     w = np.where(counts > 0, 1.0 / np.maximum(counts, 1), 0.0)  # weight of lag m = 1..I
     if window_steps is not None:
         w = w * np.maximum(0.0, 1.0 - np.arange(1, lag_depth + 1) / window_steps)
-    from scipy.signal import fftconvolve
-
-    full = fftconvolve(dense, w[::-1, None], mode="full", axes=0)  # (T + I - 1, p)
-    c = np.zeros_like(dense)  # c[t] = sum_m w_m dense[t + m]; the last row has no successor
-    c[:-1] = full[lag_depth:]
-    g = dense.T @ c
+    g = np.zeros((p, p))
+    for dense, _ in _dense_blocks(h, track, step, lag_depth):  # a second pass, block by block
+        g += dense.T @ _lag_filter(dense, w)  # c[t] = sum_m w_m dense[t + m]
     return np.asarray(s + g + g.T)
 
 
@@ -365,16 +399,23 @@ class LocalTests:
         return x, cls(v, m_w)
 
     def _whiten(self, a: Array) -> Array:
-        from scipy.linalg import solve_triangular
-
         return np.asarray(solve_triangular(self._chol, a, lower=True))
 
     @staticmethod
     def _basis(a: Array) -> Array:
-        """Orthonormal basis of col(a) (rank-revealing through the SVD)."""
-        u, sv, _ = np.linalg.svd(a, full_matrices=False)
-        rank = int(np.sum(sv > sv.max() * max(a.shape) * np.finfo(float).eps)) if sv.size else 0
-        return u[:, :rank]
+        """Orthonormal basis of col(a), rank-revealing through the column-pivoted QR.
+
+        |R_ii| decrease, and |R_00| is within sqrt(k) of the largest singular value, so the
+        SVD's rank rule (sigma > sigma_max max(shape) eps) carries over; LAPACK's pivoted QR
+        is ~3.5x faster than the SVD on the 92 x 69 blocks of the min-max test, and a window
+        needs ~17 of them.
+        """
+        if a.size == 0:
+            return np.zeros((a.shape[0], 0))
+        q, r, _ = qr(a, mode="economic", pivoting=True)
+        d = np.abs(np.diag(r))
+        rank = int(np.sum(d > d[0] * max(a.shape) * np.finfo(float).eps)) if d[0] > 0 else 0
+        return np.asarray(q[:, :rank])
 
     def global_test(self, x: Array, alpha: float) -> ChiSquareResult:
         """Global chi-square test, Eq. 10.200."""

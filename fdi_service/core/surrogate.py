@@ -106,8 +106,18 @@ def regressors(
 
 
 def _rms_scale(cols: Array) -> Array:
-    s = np.sqrt(np.mean(cols * cols, axis=0))
+    return _scale_from_mean_square(np.mean(cols * cols, axis=0))
+
+
+def _scale_from_mean_square(ms: Array) -> Array:
+    s = np.sqrt(ms)
     return np.where(s > 0, s, 1.0)
+
+
+def _chunk_rows(phi: Array, budget: int = 16 << 20) -> int:
+    """Rows of a chunk whose fused gradient temporaries fit in ``budget`` bytes."""
+    _, nl, c, q = phi.shape
+    return max(256, budget // (8 * c * (c * nl * q + c * nl * q + 2 * nl)))
 
 
 def _lstsq(a: Array, b: Array) -> Array:
@@ -222,6 +232,26 @@ class FusedSurrogate:
         yts, g = self.gradient(phi, base, w, pos)
         return np.einsum("nc,ncp->np", yts - target, g)
 
+    def primary_and_gram(
+        self, phi: Array, base: Array, w: Array, pos: Array, target: Array
+    ) -> tuple[Array, Array]:
+        """H (n, p) as :meth:`primary` and sum_k J_k^T J_k (p, p), in row chunks.
+
+        The gradient of a chunk is (rows, C, p) plus a (rows, C, C, L, q) temporary: formed
+        for all n reference samples at once (16 filters, n = 100,000) they took 1.7 GB.
+        """
+        n = phi.shape[0]
+        p = self.scale.size
+        h = np.empty((n, p))
+        gram = np.zeros((p, p))
+        for a in range(0, n, _chunk_rows(phi)):
+            b = min(n, a + _chunk_rows(phi))
+            yts, g = self.gradient(phi[a:b], base[a:b], w[a:b], pos[a:b])
+            h[a:b] = np.matmul((yts - target[a:b])[:, None, :], g)[:, 0]
+            g2 = g.reshape(-1, p)
+            gram += g2.T @ g2
+        return h, gram
+
 
 def fit_fused(
     phi: Array, base: Array, w: Array, pos: Array, target: Array, centres: Array, spread: float
@@ -258,8 +288,13 @@ def fit_fused(
         spread=float(spread),
         scale=np.ones(c * nl * q + 2 * nl),
     )
-    _, g = provisional.gradient(phi, base, w, pos)
-    scale = _rms_scale(g.reshape(-1, g.shape[-1]))
+    # the RMS of every gradient column, over the samples in chunks (see primary_and_gram)
+    sq = np.zeros(provisional.scale.size)
+    for i0 in range(0, n, _chunk_rows(phi)):
+        sl = slice(i0, min(n, i0 + _chunk_rows(phi)))
+        _, g = provisional.gradient(phi[sl], base[sl], w[sl], pos[sl])
+        sq += np.einsum("ncp,ncp->p", g, g)
+    scale = _scale_from_mean_square(sq / (n * c))
     return FusedSurrogate(
         theta=provisional.theta,
         centres=provisional.centres,

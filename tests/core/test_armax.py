@@ -44,3 +44,14 @@ def test_leading_coefficients_are_markov_parameters(rng):
     assert_allclose(f.input_gain, cb, atol=1e-12)
     assert_allclose(f.innovation_gain, cak, atol=1e-12)
     assert_allclose(np.poly(a), f.den, atol=1e-12)
+
+
+def test_numerators_equal_scipy_ss2tf(rng):
+    a, b, c, k = _system(rng)
+    f = exact_armax(a, b, c, k)
+    g = np.concatenate([b, a @ k], axis=1)
+    for j in range(g.shape[1]):
+        num, den = signal.ss2tf(a, g, c, np.zeros((2, g.shape[1])), input=j)
+        assert_allclose(f.den, den, atol=1e-12)
+        got = f.num_u[:, j] if j < b.shape[1] else f.num_e[:, j - b.shape[1]]
+        assert_allclose(got, num, atol=1e-12)

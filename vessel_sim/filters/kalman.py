@@ -20,6 +20,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -57,6 +58,10 @@ class GridKalmanFilters:
         Sampling period [s].
     p0_velocity : float
         Initial velocity variance of a new track [m^2/s^2].
+    engine : {"compiled", "numpy"}
+        ``compiled`` (default): one Numba loop over the (filter, ship) slots
+        (:mod:`vessel_sim.filters._ekf_kernel`, ~1 M updates/s on one core); ``numpy``: the
+        stacked-array form below, kept as the reference the tests compare the kernel with.
     """
 
     def __init__(
@@ -68,7 +73,11 @@ class GridKalmanFilters:
         ts: float,
         *,
         p0_velocity: float = 4.0,
+        engine: Literal["compiled", "numpy"] = "compiled",
     ) -> None:
+        if engine not in ("compiled", "numpy"):
+            raise ValueError(f"engine must be 'compiled' or 'numpy', not {engine!r}")
+        self.engine = engine
         self.n_filters = len(parameters)
         self.n_ships = n_ships
         self.q = np.asarray(q, float)
@@ -106,7 +115,9 @@ class GridKalmanFilters:
         What-if copies of one local filter (the detection benchmark runs every fault variant
         of the faulty filter on the same measurements).
         """
-        out = GridKalmanFilters(parameters, self.n_ships, self.q, self.r, self.ts)
+        out = GridKalmanFilters(
+            parameters, self.n_ships, self.q, self.r, self.ts, engine=self.engine
+        )
         out._p0 = self._p0.copy()
         out.x[:] = self.x[l]
         out.p[:] = self.p[l]
@@ -123,6 +134,8 @@ class GridKalmanFilters:
 
         Returns the outputs of the measurement update for the ships tracked before it.
         """
+        if self.engine == "compiled":
+            return self._step_compiled(z, u, coverage)
         stop = self.tracked & ~coverage
         self.tracked &= ~stop
         start = coverage & ~self.tracked
@@ -171,4 +184,43 @@ class GridKalmanFilters:
             self.x[act] = xn
             self.p[act] = f @ self.p[act] @ np.swapaxes(f, 1, 2) + self.q
             self.age[act] += 1
+        return out
+
+    def _step_compiled(self, z: Array, u: Array, coverage: BoolArray) -> FilterOutput:
+        """:meth:`step` by the compiled kernel (same formulas, one slot at a time).
+
+        Numba is imported here, on the first compiled step, not with the module: the
+        service imports this class for its twins (``--physical`` only), and Numba with
+        LLVM adds ~65 MB to the resident set of a process that never steps a bank.
+        """
+        from ._ekf_kernel import ekf_bank_step
+
+        shape = (self.n_filters, self.n_ships)
+        out = FilterOutput(
+            tracked=np.empty(shape, bool),
+            track_age=np.empty(shape, np.int64),
+            y_pred=np.empty((*shape, 3)),
+            innovation=np.empty((*shape, 3)),
+            innovation_cov=np.empty((*shape, 3, 3)),
+        )
+        ekf_bank_step(
+            self.x,
+            self.p,
+            self.tracked,
+            self.age,
+            self.m_inv,
+            self.d,
+            self.q,
+            self.r,
+            self._p0,
+            np.ascontiguousarray(z, float),
+            np.ascontiguousarray(u, float),
+            np.ascontiguousarray(coverage, bool),
+            self.ts,
+            out.tracked,
+            out.track_age,
+            out.y_pred,
+            out.innovation,
+            out.innovation_cov,
+        )
         return out
