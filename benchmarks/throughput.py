@@ -237,19 +237,26 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ships", type=int, default=None)
     ap.add_argument("--rate", type=float, default=50.0, help="steps/s published; 0 = flat out")
     ap.add_argument("--seconds", type=float, default=None, help="length of each measurement")
+    ap.add_argument(
+        "--only", type=int, default=None, help="run only this row of the plan (0-based)"
+    )
     a = ap.parse_args(argv)
     seconds = a.seconds or (10.0 if a.quick else 60.0)
     ships = a.ships or (200 if a.quick else 1000)
     plan: list[tuple[int, int, int, float]] = [(ships, 2, 2000, a.rate)]
     if not a.quick:
-        # 16 filters: the memory target, at 10 steps/s (the fused model has 4x the
-        # parameters, so each fused sample costs ~16x the 2x2 grid's, see scaling.py)
+        # 16 filters: the memory target, at 5 steps/s, which the service sustains at both N
+        # (the fused model has 4x the parameters, so each fused sample costs ~16x the 2x2
+        # grid's, see scaling.py); memory is compared at a sustained rate, since in
+        # saturation the queue adds up to --queue-mb of backlog
         plan += [
             (ships, 2, 20000, a.rate),
             (ships, 2, 2000, 0.0),
-            (ships, 4, 2000, 10.0),
-            (ships, 4, 20000, 10.0),
+            (ships, 4, 2000, 5.0),
+            (ships, 4, 20000, 5.0),
         ]
+    if a.only is not None:
+        plan = [plan[a.only]]
     runs = []
     for n, g, w, rate in plan:
         r = run(n, g, rate=rate, seconds=seconds, window=w)

@@ -31,7 +31,7 @@ from collections.abc import Sequence
 import numpy as np
 import numpy.typing as npt
 
-from ..models.ship import ShipParameters, rk4_step, wrap_angle
+from ..models.ship import ShipParameters, wrap_angle
 from .kalman import FilterOutput
 
 Array = npt.NDArray[np.float64]
@@ -173,12 +173,16 @@ class GridParticleFilters:
             self.logw[si] = -np.log(self.n_particles)
             self.age[si] = 0
             self.tracked |= start
+        from ._ekf_kernel import rk4_rows  # Numba on first use (GridKalmanFilters)
+
         for l in range(self.n_filters):  # one model per filter: L calls, not one per sample
             ships = np.nonzero(self.tracked[l])[0]
             if ships.size == 0:
                 continue
             x = self.particles[l, ships]  # (m, N, 6)
-            xn, _ = rk4_step(x, u[ships][:, None, :], self.m_inv[l], self.d[l], self.ts)
+            rows = x.reshape(-1, 6)
+            u_rows = np.repeat(u[ships], self.n_particles, axis=0)  # each ship's input per particle
+            xn = rk4_rows(rows, u_rows, self.m_inv[l], self.d[l], self.ts).reshape(x.shape)
             noise = self.rng.standard_normal(xn.shape) @ self.q_chol.T
             self.particles[l, ships] = xn + noise
         self.age[self.tracked] += 1

@@ -29,7 +29,7 @@ import numpy as np
 import numpy.typing as npt
 
 from ..models.augmented import N_AUG, CoastalRadar, augmented_rk4
-from ..models.ship import ShipParameters, rk4_step, wrap_angle
+from ..models.ship import ShipParameters, wrap_angle
 from .grid_pf import resample
 
 Array = npt.NDArray[np.float64]
@@ -139,7 +139,12 @@ class ParticleFilter:
     def _step(self, xp: Array, u: Array) -> Array:
         if self.n_states == N_AUG:
             return augmented_rk4(xp, u, self.m_inv, self.d, self.ts)[0]
-        return rk4_step(xp, u, self.m_inv, self.d, self.ts)[0]
+        # the 6-state model: the compiled RK4 over the particles (ship.rk4_step's arithmetic;
+        # Numba is imported on first use, see GridKalmanFilters._step_compiled)
+        from ._ekf_kernel import rk4_rows
+
+        ub = np.broadcast_to(u, (xp.shape[0], 3))
+        return np.asarray(rk4_rows(np.ascontiguousarray(xp), ub, self.m_inv, self.d, self.ts))
 
     def update(self, z: Array) -> None:
         """Measurement update (Eqs. 10.33-10.37) with z (4,)."""
