@@ -263,10 +263,11 @@ def main(argv: list[str] | None = None) -> int:
         print(show(r), flush=True)
         runs.append(r)
     first = runs[0]
+    target = "" if a.quick else " (target >= 200,000 at 1,000 ships x 4 filters x 50 Hz)"
     print(
-        f"sustained at {first.rate_steps:.0f} steps/s: {first.processed:,.0f} samples/s "
-        f"(target >= 200,000 at 1,000 ships x 4 filters x 50 Hz); "
-        f"{first.processed / max(first.offered, 1):.3f} of the offered rate"
+        f"{first.ships:,} ships at {first.rate_steps:.0f} steps/s: "
+        f"{first.offered:,.0f} samples/s offered, "
+        f"{'kept up' if first.keeps_up else 'not kept up'}{target}"
     )
     RESULTS.mkdir(exist_ok=True)
     name = "throughput_quick.json" if a.quick else "throughput.json"

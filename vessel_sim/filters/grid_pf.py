@@ -49,7 +49,7 @@ def resample(logw: Array, x: Array, rng: np.random.Generator, roughening: float)
     m, n, dim = x.shape
     w = np.exp(logw)
     dev = x - np.einsum("mn,mni->mi", w, x)[:, None, :]
-    cov = np.einsum("mn,mni,mnj->mij", w, dev, dev)
+    cov = np.matmul((w[..., None] * dev).transpose(0, 2, 1), dev)
     cdf = np.cumsum(w, axis=1)
     cdf[:, -1] = 1.0
     offsets = np.arange(m)[:, None]
@@ -61,7 +61,7 @@ def resample(logw: Array, x: Array, rng: np.random.Generator, roughening: float)
         h = roughening * (4.0 / (n * (dim + 2))) ** (1.0 / (dim + 4))
         diag = np.diagonal(cov, 0, 1, 2)
         chol = np.linalg.cholesky(cov + (diag * 1e-9 + 1e-30)[:, :, None] * np.eye(dim))
-        out = out + h * np.einsum("mij,mnj->mni", chol, rng.standard_normal(out.shape))
+        out = out + h * np.matmul(rng.standard_normal(out.shape), chol.transpose(0, 2, 1))
     return np.asarray(out)
 
 
@@ -115,7 +115,7 @@ class GridParticleFilters:
         mean[:, 2] = np.angle(np.einsum("mn,mn->m", w, np.exp(1j * pose[..., 2])))
         dev = pose - mean[:, None, :]
         dev[..., 2] = wrap_angle(dev[..., 2])
-        cov = np.einsum("mn,mni,mnj->mij", w, dev, dev)
+        cov = np.matmul((w[..., None] * dev).transpose(0, 2, 1), dev)
         return mean, cov
 
     def _resample(self, idx: tuple[npt.NDArray[np.intp], ...]) -> None:
@@ -147,7 +147,7 @@ class GridParticleFilters:
             s[idx] = cov + self.r
             d = z[idx][:, None, :] - self.particles[idx][..., :3]
             d[..., 2] = wrap_angle(d[..., 2])
-            logw = self.logw[idx] - 0.5 * np.einsum("mni,ij,mnj->mn", d, self.r_inv, d)
+            logw = self.logw[idx] - 0.5 * np.sum((d @ self.r_inv) * d, axis=-1)
             top = logw.max(axis=1, keepdims=True)
             w = np.exp(logw - top)
             tot = w.sum(axis=1, keepdims=True)
