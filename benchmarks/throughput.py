@@ -46,6 +46,7 @@ from pathlib import Path
 
 import httpx
 
+from clients.api_client import parse_metrics
 from fdi_service.schema import encode_estimates
 from fdi_service.zenoh_config import zenoh_config
 from vessel_sim.fleet import Fleet, FleetConfig
@@ -93,12 +94,7 @@ def _mem_mb(pid: int) -> tuple[float, float, float]:
 
 
 def _metrics(api: str) -> dict[str, float]:
-    out: dict[str, float] = {}
-    for line in httpx.get(f"{api}/metrics", timeout=10).text.splitlines():
-        if line and not line.startswith("#"):
-            name, _, value = line.rpartition(" ")
-            out[name] = float(value)
-    return out
+    return parse_metrics(httpx.get(f"{api}/metrics", timeout=10).text)
 
 
 def run(

@@ -88,6 +88,17 @@ def read_token(path: str | Path | None = None) -> str | None:
     return p.read_text().strip() or None if p.is_file() else None
 
 
+def parse_metrics(text: str) -> dict[str, float]:
+    """``/metrics`` text (Prometheus exposition format) as {sample name with labels: value},
+    e.g. ``out['fdi_ingest_dropped_total{reason="overload"}']``."""
+    out: dict[str, float] = {}
+    for line in text.splitlines():
+        if line and not line.startswith("#"):
+            name, _, value = line.rpartition(" ")
+            out[name] = float(value)
+    return out
+
+
 def _raise_for(r: httpx.Response) -> None:
     if r.status_code < 400:
         return

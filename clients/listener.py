@@ -18,13 +18,14 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
-from typing import Any
+from typing import Any, TypeVar
 
-from pydantic import ValidationError
+from pydantic import BaseModel, ValidationError
 
 from fdi_service.schema import AlarmEvent, FilterHealth
 
 log = logging.getLogger(__name__)
+_M = TypeVar("_M", bound=BaseModel)
 
 
 class Listener:
@@ -83,31 +84,25 @@ class Listener:
         """Every filter's health now, from the service's queryable (fleet, filter order)."""
         out = []
         for r in self.session.get(f"fdi/{self.fleet}/health/**", timeout=timeout):
-            if r.ok is not None:
-                try:
-                    out.append(FilterHealth.model_validate_json(r.ok.payload.to_bytes()))
-                except ValidationError as exc:
-                    self._bad(exc)
+            if r.ok is not None and (h := self._parse(FilterHealth, r.ok)) is not None:
+                out.append(h)
         return sorted(out, key=lambda h: (h.fleet, h.filter_id))
 
-    def _bad(self, exc: ValidationError) -> None:
-        self.invalid += 1
-        log.warning("skipping a message that does not parse: %s", str(exc).splitlines()[0])
+    def _parse(self, model: type[_M], sample: Any) -> _M | None:
+        """The sample's payload as ``model``, or None (counted and logged) if it does not parse."""
+        try:
+            return model.model_validate_json(sample.payload.to_bytes())
+        except ValidationError as exc:
+            self.invalid += 1
+            log.warning("skipping a message that does not parse: %s", str(exc).splitlines()[0])
+            return None
 
     def _alarm(self, sample: Any) -> None:
-        try:
-            ev = AlarmEvent.model_validate_json(sample.payload.to_bytes())
-        except ValidationError as exc:
-            self._bad(exc)
-            return
-        if self.on_alarm is not None:
+        ev = self._parse(AlarmEvent, sample)
+        if ev is not None and self.on_alarm is not None:
             self.on_alarm(ev)
 
     def _health(self, sample: Any) -> None:
-        try:
-            h = FilterHealth.model_validate_json(sample.payload.to_bytes())
-        except ValidationError as exc:
-            self._bad(exc)
-            return
-        if self.on_health is not None:
+        h = self._parse(FilterHealth, sample)
+        if h is not None and self.on_health is not None:
             self.on_health(h)

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import functools
 import logging
 import os
 import socket
@@ -108,7 +109,9 @@ class IngestCounters:
             }
 
 
+@functools.cache
 def _libc() -> Any:
+    """The C library, looked up once (``find_library`` runs ``ldconfig`` in a subprocess)."""
     name = ctypes.util.find_library("c")
     try:
         return None if name is None else ctypes.CDLL(name)

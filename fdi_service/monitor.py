@@ -425,12 +425,12 @@ class TrackRings:
                 r[:, :-1] = r[:, 1:]
                 ring[row, idx] = r
         y = y_pred.copy()
-        prev_psi = self.hy[row, idx, HISTORY - 1, 2]
+        prev_psi = self.hy[row, sel, HISTORY - 1, 2]
         y[:, 2] = np.where(contig, prev_psi + wrap_angle(y[:, 2] - prev_psi), y[:, 2])
-        self.hy[row, idx, HISTORY] = y
-        self.he[row, idx, HISTORY] = innovation
-        self.hu[row, idx, HISTORY] = u
-        self.hw[row, idx, _WLAG] = whiten(innovation, innovation_cov)
+        self.hy[row, sel, HISTORY] = y
+        self.he[row, sel, HISTORY] = innovation
+        self.hu[row, sel, HISTORY] = u
+        self.hw[row, sel, _WLAG] = whiten(innovation, innovation_cov)
         return y + innovation
 
 
@@ -932,6 +932,8 @@ class FleetMonitor:
                 self.ref_first = k
                 expected = ships.size * cfg.calibration_steps
                 self.ref_keep = min(1.0, cfg.reference_samples / max(expected, 1))
+            self.ref_seen += ships.size
+            keep = kept_ships(self.ship_ids[ships], self.ref_keep)  # (m,) over ``ships``
         # ---- bank rows
         bank_rows = {}
         for l in range(self.n_filters):
@@ -957,7 +959,11 @@ class FleetMonitor:
                     he[l, sel, HISTORY], hw[:, _WLAG], hw[:, _WLAG - lags], run[l, sel, None] > lags
                 )
         if not cfg.fused_test:
-            return self._without_fused(k, t, ships, v, hy, bank_rows, phys)
+            if self.state == "calibrating":
+                self._add_reference(k, v, hy, keep, bank_rows, phys)
+                return []
+            self._open_window(t, k).fused_n += ships.size
+            return self._add_to_window(bank_rows, phys)
         # ---- fused rows
         rows = fused_rows(
             hy,
@@ -976,8 +982,6 @@ class FleetMonitor:
         ftrack = ships.astype(np.int64)
 
         if self.state == "calibrating":
-            self.ref_seen += ships.size
-            keep = kept_ships(self.ship_ids[ships], self.ref_keep)  # (m,) over ``ships``
             kf = np.nonzero(keep)[0]
             self.ref_fused.add(
                 phi=phi_f[kf],
@@ -1034,26 +1038,6 @@ class FleetMonitor:
         if k - self.ref_first + 1 >= self.cfg.calibration_steps:
             self.ref_steps = (self.ref_first, k)
             self._calibrate()
-
-    def _without_fused(
-        self,
-        k: int,
-        t: float,
-        ships: npt.NDArray[np.intp],
-        v: npt.NDArray[np.bool_],
-        hy: Array,
-        bank_rows: dict[int, tuple[Array, Array, Array, IntArray]],
-        phys: dict[int, tuple[Array, Array, IntArray]],
-    ) -> list[Diagnosis]:
-        """The rest of :meth:`_samples` with ``fused_test`` off: the bank and physical rows
-        only; the window still counts fused samples (ships) as its N."""
-        if self.state == "calibrating":
-            self.ref_seen += ships.size
-            keep = kept_ships(self.ship_ids[ships], self.ref_keep)
-            self._add_reference(k, v, hy, keep, bank_rows, phys)
-            return []
-        self._open_window(t, k).fused_n += ships.size
-        return self._add_to_window(bank_rows, phys)
 
     def _open_window(self, t: float, k: int) -> WindowSums:
         """The open window (block), with step k at time t [s] as its latest sample."""

@@ -19,6 +19,7 @@ from typing import Any
 import httpx
 import pytest
 
+from clients.api_client import parse_metrics
 from fdi_service.schema import descriptor_key, encode_estimates, estimates_key
 from fdi_service.zenoh_config import zenoh_config
 from vessel_sim.fleet import Fleet, FleetConfig
@@ -32,12 +33,7 @@ QUEUE = 200  # messages
 
 
 def _metrics(api: str) -> dict[str, float]:
-    out = {}
-    for line in httpx.get(f"{api}/metrics", timeout=10).text.splitlines():
-        if line and not line.startswith("#"):
-            name, _, value = line.rpartition(" ")
-            out[name] = float(value)
-    return out
+    return parse_metrics(httpx.get(f"{api}/metrics", timeout=10).text)
 
 
 def _batch_seconds(m: dict[str, float]) -> tuple[float, float]:

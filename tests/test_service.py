@@ -20,6 +20,7 @@ from typing import Any
 import httpx
 import pytest
 
+from clients.api_client import parse_metrics
 from fdi_service.schema import FilterHealth
 from fdi_service.zenoh_config import zenoh_config
 
@@ -177,11 +178,7 @@ def test_filters_history_tracks_and_alarms(run: FaultyRun) -> None:
 def test_metrics_in_prometheus_format(run: FaultyRun) -> None:
     r = httpx.get(f"{run.svc.api}/metrics", timeout=5)
     assert r.status_code == 200 and r.headers["content-type"].startswith("text/plain")
-    values: dict[str, float] = {}
-    for line in r.text.splitlines():
-        if line and not line.startswith("#"):
-            name, _, v = line.rpartition(" ")
-            values[name] = float(v)
+    values = parse_metrics(r.text)
     assert values['fdi_windows_total{fleet="default"}'] >= 7
     assert values['fdi_filter_status{fleet="default",filter="2",status="faulty"}'] == 1
     assert values['fdi_filter_status{fleet="default",filter="0",status="healthy"}'] == 1

@@ -98,16 +98,16 @@ def _dense_blocks(
     """
     if max_rows is None:
         max_rows = max(1024, _BLOCK_BYTES // (8 * max(h.shape[1], 1)))
-    order = np.lexsort((step, track))
-    h, track, step = h[order], track[order], step[order]
+    order = np.lexsort((step, track))  # H itself is gathered block by block, not sorted whole
+    track, step = track[order], step[order]
     first = np.r_[True, track[1:] != track[:-1]]
     heads = np.nonzero(first)[0]
-    start = np.maximum.accumulate(np.where(first, np.arange(track.size), 0))
-    offset = step - step[start]  # steps since the track's first sample
+    tid = np.cumsum(first) - 1  # track index of every sample
+    offset = step - step[heads[tid]]  # steps since the track's first sample
     ends = np.r_[heads[1:], track.size] - 1
     track_len = offset[ends] + 1 + max_lag + 1  # rows of each track, its gap included
     base = np.cumsum(track_len) - track_len  # first row of each track
-    row = base[np.cumsum(first) - 1] + offset  # row of every sample on the whole axis
+    row = base[tid] + offset  # row of every sample on the whole axis
     block = base // max_rows  # a track belongs to the block its first row falls in
     cuts = np.r_[0, np.nonzero(np.diff(block))[0] + 1, heads.size]
     for a, b in zip(cuts[:-1], cuts[1:], strict=True):
@@ -115,19 +115,18 @@ def _dense_blocks(
         row0 = base[a]
         pos = row[lo:hi] - row0
         dense = np.zeros((int(base[b - 1] + track_len[b - 1] - row0), h.shape[1]))
-        dense[pos] = h[lo:hi]
+        dense[pos] = h[order[lo:hi]]
         occ = np.zeros(dense.shape[0])
         occ[pos] = 1.0
         yield dense, occ
 
 
-def _lag_sums(a: Array, b: Array | None, max_lag: int) -> Array:
-    """sum_t a[t] * b[t + m] per column, m = 0..max_lag (FFT correlation): (max_lag + 1, p).
-    ``b`` None means ``a`` (one transform instead of two)."""
+def _lag_sums(a: Array, max_lag: int) -> Array:
+    """sum_t a[t] * a[t + m] per column, m = 0..max_lag (FFT autocorrelation):
+    (max_lag + 1, p)."""
     n = next_fast_len(a.shape[0] + max_lag + 1, real=True)
     fa = rfft(a, n, axis=0)
-    prod = fa.real**2 + fa.imag**2 if b is None else np.conj(fa) * rfft(b, n, axis=0)
-    return np.asarray(irfft(prod, n, axis=0)[: max_lag + 1])
+    return np.asarray(irfft(fa.real**2 + fa.imag**2, n, axis=0)[: max_lag + 1])
 
 
 def _lag_filter(a: Array, w: Array) -> Array:
@@ -142,7 +141,7 @@ def _lag_filter(a: Array, w: Array) -> Array:
 
 def _pair_counts(occ: Array, max_lag: int) -> Array:
     """Number of same-track sample pairs m steps apart, m = 0..max_lag."""
-    return np.rint(_lag_sums(occ[:, None], None, max_lag)[:, 0])
+    return np.rint(_lag_sums(occ[:, None], max_lag)[:, 0])
 
 
 def autocorrelation(h: Array, track: IntArray, step: IntArray, max_lag: int) -> Array:
@@ -156,7 +155,7 @@ def autocorrelation(h: Array, track: IntArray, step: IntArray, max_lag: int) -> 
     sums = np.zeros((max_lag + 1, h.shape[1]))
     counts = np.zeros(max_lag + 1)
     for dense, occ in _dense_blocks(h, track, step, max_lag):
-        sums += _lag_sums(dense, None, max_lag)
+        sums += _lag_sums(dense, max_lag)
         counts += _pair_counts(occ, max_lag)
     return np.where(counts[:, None] > 0, sums / np.maximum(counts, 1)[:, None], 0.0) / var
 
@@ -220,7 +219,7 @@ def lagged_covariance(
     if lag_depth <= 0:
         return s
     counts = np.zeros(lag_depth + 1)
-    for _, occ in _dense_blocks(h, track, step, lag_depth):
+    for _, occ in _dense_blocks(h[:, :0], track, step, lag_depth):  # occupancy only
         counts += _pair_counts(occ, lag_depth)
     counts = counts[1:]
     w = np.where(counts > 0, 1.0 / np.maximum(counts, 1), 0.0)  # weight of lag m = 1..I

@@ -305,7 +305,12 @@ def ekf_bank_step(
 @njit(cache=True, fastmath=_FAST, nogil=True)
 def rk4_rows(x: Array, u: Array, m_inv: Array, d: Array, h: float) -> Array:
     """One RK4 step (ship.rk4_step, no Jacobian) of every row of x (m, 6), inputs u (m, 3)
-    (a broadcast view is fine), one model (m_inv, d); the particles of a particle filter."""
+    (a broadcast view is fine), one model (m_inv, d); the particles of a particle filter.
+
+    The stages are written out here rather than taken from :func:`_rk4_jacobian` with its
+    Jacobian switched off: through that routine's scratch views the 1,000-particle step took
+    0.17 ms instead of 0.085 ms.
+    """
     m = x.shape[0]
     out = np.empty((m, 6))
     k = np.empty((4, 6))
