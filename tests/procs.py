@@ -93,6 +93,21 @@ class Service:
             time.sleep(0.3)
         raise AssertionError(f"no report up to {t_end} s within {timeout} s")
 
+    def wait_idle(self, timeout: float = 60, quiet: float = 0.5) -> dict[str, Any]:
+        """Wait until the ingest queue is empty and no message arrived or was processed for
+        ``quiet`` seconds; returns /health's ingest block (a sleep is not enough on a loaded
+        machine: the queue may still hold seconds of batches)."""
+        deadline = time.monotonic() + timeout
+        last: tuple[int, int, int] | None = None
+        while time.monotonic() < deadline:
+            h = self.get("/health").json()["ingest"]
+            now = (h["received"], h["processed"], h["dropped_total"])
+            if h["queue_depth"] == 0 and now == last:
+                return dict(h)
+            last = now if h["queue_depth"] == 0 else None
+            time.sleep(quiet)
+        raise AssertionError(f"the service did not go idle within {timeout} s")
+
     def wait_fleet(self, timeout: float = 30) -> None:
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:

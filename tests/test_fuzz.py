@@ -147,7 +147,7 @@ def _run(tmp: Path, *, fuzz: bool) -> tuple[list[dict[str, Any]], dict[str, Any]
                 flooder.join(timeout=120)  # the flood goes on past the stream's end
                 stop.set()
         reports = svc.wait_window_end(STEPS - 51, timeout=120)
-        time.sleep(1.0)
+        svc.wait_idle()
         health = svc.get("/health").json()
         assert health["status"] == "ok" and svc.proc.poll() is None
     finally:

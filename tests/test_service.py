@@ -341,21 +341,18 @@ def test_simulator_killed_and_restarted_mid_run_service_carries_on(tmp_path: Pat
         svc.wait_window_end(2049, timeout=60)  # calibrated, the first windows tested
         sim.send_signal(signal.SIGKILL)  # mid-run, mid-window
         sim.wait()
-        time.sleep(1.0)  # what was on its way is processed
+        svc.wait_idle()  # what was on its way is processed
         before = {r["window_index"]: r for r in svc.get("/fleets/default/reports").json()}
         cal = svc.get("/fleets/default/calibration").json()
         # the simulator starts again from step 0; the service is not touched
         sim = subprocess.Popen(_sim(svc, steps=1400), env=ENV, stdout=subprocess.DEVNULL)
         assert sim.wait(timeout=120) == 0
-        deadline = time.monotonic() + 60
-        new: list[dict[str, Any]] = []
-        while time.monotonic() < deadline and len(new) < 3:
-            now = svc.get("/fleets/default/reports", limit=1000).json()
-            new = [r for r in now if r["window_index"] > max(before)]
-            time.sleep(0.3)
+        health = svc.wait_idle()
+        now = svc.get("/fleets/default/reports", limit=1000).json()
+        new = [r for r in now if r["window_index"] > max(before)]
         assert len(new) >= 3, svc.log_path.read_text()[-2000:]
         assert all(r["window_end"] < 1400 for r in new)  # windows of the restarted run
-        assert not any(r["alarm"] for r in new)
+        assert not any(r["alarm"] for r in new), (health, [r for r in new if r["alarm"]])
         fleet = svc.get("/fleets").json()[0]
         assert fleet["state"] == "monitoring" and fleet["restarts"] == 1
         assert svc.get("/fleets/default/calibration").json() == cal  # no new reference
