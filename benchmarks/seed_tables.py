@@ -7,7 +7,8 @@
 - Table 10.2: PF cycle time (one measurement and one time update) for 800 ... 2200
   particles, 12-state model, and the variance of the heading estimate's error. The chapter's
   Matlab on a 2 GHz Core Duo took 0.355-1.097 s per cycle; the times here are medians of
-  repeated cycles, with the 6-state model beside them.
+  repeated cycles, with the 6-state model beside them (compiled, and the stacked-numpy engine
+  as the baseline of the same run).
 - Disturbance estimation error of the EKF and the PF (mean and sd after the transient).
 - DFNKF (Section 10.3): disturbance-estimation error and tracking error of the hovercraft
   under flatness control with compensation, for two disturbance-noise settings.
@@ -55,7 +56,7 @@ CHAPTER_10_2 = {
 }
 
 
-def _cycle_time(n: int, states: int, repeats: int) -> float:
+def _cycle_time(n: int, states: int, repeats: int, engine: str = "compiled") -> float:
     """Median wall time of one PF cycle with ``n`` particles [s]."""
     cfg = PositioningConfig()
     r = cfg.measurement_noise()
@@ -64,7 +65,15 @@ def _cycle_time(n: int, states: int, repeats: int) -> float:
     x0 = np.zeros(12)
     x0[6] = 1.0
     pf = ParticleFilter(
-        cfg.vessel, q[np.ix_(idx, idx)], r, cfg.ts, cfg.radar, x0[idx], np.eye(states) * 1e-2, n
+        cfg.vessel,
+        q[np.ix_(idx, idx)],
+        r,
+        cfg.ts,
+        cfg.radar,
+        x0[idx],
+        np.eye(states) * 1e-2,
+        n,
+        engine=engine,  # type: ignore[arg-type]
     )
     z = cfg.radar.measure(x0)
     u = np.array([8e4, 0.0, 0.0])
@@ -108,15 +117,24 @@ def main(argv: list[str] | None = None) -> int:
             f"  {name:>3}: {v[0]:9.3e} {v[1]:9.3e} {v[2]:9.3e}   chapter "
             f"{ch[0]:9.3e} {ch[1]:9.3e} {ch[2]:9.3e} (units not stated)"
         )
-    print("\nTable 10.2: PF cycle time [ms] (12-state / 6-state) and var(psi error) [rad^2]")
+    print(
+        "\nTable 10.2: PF cycle time [ms] (12-state / 6-state; 6-state in stacked numpy, the"
+        " baseline) and var(psi error) [rad^2]"
+    )
+    reps = 100 if a.quick else 400
+    t6 = {}
     for n in ns:
-        t12 = _cycle_time(n, 12, 30 if a.quick else 200)
-        t6 = _cycle_time(n, 6, 30 if a.quick else 200)
+        t12 = _cycle_time(n, 12, reps // 4)
+        t6[n] = _cycle_time(n, 6, reps)
+        t6_np = _cycle_time(n, 6, reps // 4, "numpy")
         ch_t, ch_v = CHAPTER_10_2[n]
         print(
-            f"  N = {n:4d}: {1e3 * t12:6.3f} / {1e3 * t6:6.3f} ms, var {np.mean(runs[n]):9.3e}"
+            f"  N = {n:4d}: {1e3 * t12:6.3f} / {1e3 * t6[n]:6.3f} ms (numpy {1e3 * t6_np:6.3f},"
+            f" ratio {t6_np / t6[n]:4.2f}), var {np.mean(runs[n]):9.3e}"
             f"   chapter {1e3 * ch_t:6.0f} ms, var {ch_v:9.3e}"
         )
+    verdict = "met" if t6[1000] <= 0.3e-3 else "NOT met"
+    print(f"  target: 6-state cycle at N = 1000 <= 0.3 ms: {1e3 * t6[1000]:.3f} ms, {verdict}")
     print("\ndisturbance estimation error after 300 steps, mean +- sd [N, N, N m]")
     for name in ("EKF", "PF"):
         d = np.concatenate(derr[name])

@@ -1,5 +1,5 @@
-"""Compiled step of the grid's EKF bank (:class:`~vessel_sim.filters.kalman.GridKalmanFilters`),
-and the RK4 step of many particles (:func:`rk4_rows`, the particle filters' time update).
+"""Compiled step of the grid's EKF bank (:class:`~vessel_sim.filters.kalman.GridKalmanFilters`);
+its ship derivative also serves the particle filters' time update (:mod:`._pf_kernel`).
 
 One loop over every (filter, ship) slot, compiled by Numba, doing per slot what the stacked
 numpy form does for all of them at once -- the same formulas in the same order:
@@ -41,8 +41,22 @@ def _deriv(
 ) -> None:
     """dx/dt of the ship (ship.dynamics) into ``out`` and, ``with_jac``, its nonzero Jacobian
     blocks into ``jac`` (3, 4): column 0 = d acc / d psi, columns 1-3 = d acc / d eta_dot."""
-    c = math.cos(x[2])
-    s = math.sin(x[2])
+    _deriv_trig(x, u, mi, dm, out, jac, with_jac, math.cos(x[2]), math.sin(x[2]))
+
+
+@njit(cache=True, fastmath=_FAST, nogil=True)
+def _deriv_trig(
+    x: Array,
+    u: Array,
+    mi: Array,
+    dm: Array,
+    out: Array,
+    jac: Array,
+    with_jac: bool,
+    c: float,
+    s: float,
+) -> None:
+    """:func:`_deriv` with c = cos(psi), s = sin(psi) computed by the caller."""
     xd, yd, rr = x[3], x[4], x[5]
     # body-frame input and velocity, R^T u and R^T eta_dot
     ub0 = c * u[0] + s * u[1]
@@ -300,35 +314,3 @@ def ekf_bank_step(
             age[l, i] += 1
             count += 1
     return count
-
-
-@njit(cache=True, fastmath=_FAST, nogil=True)
-def rk4_rows(x: Array, u: Array, m_inv: Array, d: Array, h: float) -> Array:
-    """One RK4 step (ship.rk4_step, no Jacobian) of every row of x (m, 6), inputs u (m, 3)
-    (a broadcast view is fine), one model (m_inv, d); the particles of a particle filter.
-
-    The stages are written out here rather than taken from :func:`_rk4_jacobian` with its
-    Jacobian switched off: through that routine's scratch views the 1,000-particle step took
-    0.17 ms instead of 0.085 ms.
-    """
-    m = x.shape[0]
-    out = np.empty((m, 6))
-    k = np.empty((4, 6))
-    xs = np.empty(6)
-    jac = np.empty((3, 4))
-    for i in range(m):
-        xi = x[i]
-        ui = u[i]
-        _deriv(xi, ui, m_inv, d, k[0], jac, False)
-        for j in range(6):
-            xs[j] = xi[j] + 0.5 * h * k[0, j]
-        _deriv(xs, ui, m_inv, d, k[1], jac, False)
-        for j in range(6):
-            xs[j] = xi[j] + 0.5 * h * k[1, j]
-        _deriv(xs, ui, m_inv, d, k[2], jac, False)
-        for j in range(6):
-            xs[j] = xi[j] + h * k[2, j]
-        _deriv(xs, ui, m_inv, d, k[3], jac, False)
-        for j in range(6):
-            out[i, j] = xi[j] + (h / 6.0) * (k[0, j] + 2 * k[1, j] + 2 * k[2, j] + k[3, j])
-    return out

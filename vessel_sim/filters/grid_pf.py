@@ -10,8 +10,8 @@ One particle filter per (cell, ship), all stepped together: particles (L, n, N, 
   both alike;
 - weights w proportional to w p(z | particle) (Section 10.2.7, DESIGN §4), systematic
   resampling of the tracks whose effective size fell below half the particles (one
-  ``searchsorted`` over all of them), then a regularisation jitter shaped by each track's
-  covariance (see :mod:`vessel_sim.filters.joint`);
+  compiled pass over all of them, :mod:`._pf_kernel`), then a regularisation jitter shaped
+  by each track's covariance (see :mod:`vessel_sim.filters.joint`);
 - propagation through the filter's RK4 step plus process noise drawn from Q.
 
 New tracks start at the measurement (position and heading spread by R, velocities by
@@ -27,6 +27,7 @@ under the tiny process noise).
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -37,31 +38,47 @@ from .kalman import FilterOutput
 Array = npt.NDArray[np.float64]
 
 
-def resample(logw: Array, x: Array, rng: np.random.Generator, roughening: float) -> Array:
+def resample(
+    logw: Array,
+    x: Array,
+    rng: np.random.Generator,
+    roughening: float,
+    engine: Literal["compiled", "numpy"] = "compiled",
+) -> Array:
     """Systematically resample m particle sets at once, then regularise.
 
-    logw (m, N) normalised log-weights, x (m, N, d) particles. One uniform offset per set and
-    one ``searchsorted`` over all sets (each set's cumulative weights shifted by its index).
-    Then a Gaussian jitter shaped by each set's weighted covariance, bandwidth ``roughening``
-    x Silverman's (Musso, Oudjane & Le Gland 2001), so that copies of one particle do not stay
-    identical under a process noise far smaller than the estimation error.
+    logw (m, N) normalised log-weights, x (m, N, d) particles. One uniform offset per set
+    places its N equally spaced positions on the cumulative weights. Then a Gaussian jitter
+    shaped by each set's weighted covariance, bandwidth ``roughening`` x Silverman's (Musso,
+    Oudjane & Le Gland 2001), so that copies of one particle do not stay identical under a
+    process noise far smaller than the estimation error. The draws are taken here, offsets
+    first, then the jitter's normals; ``engine`` "compiled" runs the loop of
+    :func:`._pf_kernel.resample_sets`, "numpy" the stacked form (one ``searchsorted`` over
+    all sets, each set's cumulative weights shifted by its index), kept as the reference.
     """
     m, n, dim = x.shape
+    offsets = rng.random((m,))
+    h = roughening * (4.0 / (n * (dim + 2))) ** (1.0 / (dim + 4))
+    normals = rng.standard_normal(x.shape) if roughening > 0 else np.zeros((0, 0, 0))
+    if engine == "compiled":
+        from ._pf_kernel import resample_sets  # Numba on first use (GridKalmanFilters)
+
+        h = h if roughening > 0 else 0.0
+        return np.asarray(resample_sets(logw, np.ascontiguousarray(x), offsets, normals, h))
     w = np.exp(logw)
-    dev = x - np.einsum("mn,mni->mi", w, x)[:, None, :]
-    cov = np.matmul((w[..., None] * dev).transpose(0, 2, 1), dev)
     cdf = np.cumsum(w, axis=1)
     cdf[:, -1] = 1.0
-    offsets = np.arange(m)[:, None]
-    pos = (rng.random((m, 1)) + np.arange(n)) / n
-    flat = np.searchsorted((cdf + offsets).ravel(), (pos + offsets).ravel())
-    pick = np.minimum(flat.reshape(m, n) - offsets * n, n - 1)
+    shift = np.arange(m)[:, None]
+    pos = (offsets[:, None] + np.arange(n)) / n
+    flat = np.searchsorted((cdf + shift).ravel(), (pos + shift).ravel())
+    pick = np.minimum(flat.reshape(m, n) - shift * n, n - 1)
     out = np.take_along_axis(x, pick[..., None], axis=1)
     if roughening > 0:
-        h = roughening * (4.0 / (n * (dim + 2))) ** (1.0 / (dim + 4))
+        dev = x - np.einsum("mn,mni->mi", w, x)[:, None, :]
+        cov = np.matmul((w[..., None] * dev).transpose(0, 2, 1), dev)
         diag = np.diagonal(cov, 0, 1, 2)
         chol = np.linalg.cholesky(cov + (diag * 1e-9 + 1e-30)[:, :, None] * np.eye(dim))
-        out = out + h * np.matmul(rng.standard_normal(out.shape), chol.transpose(0, 2, 1))
+        out = out + h * np.matmul(normals, chol.transpose(0, 2, 1))
     return np.asarray(out)
 
 
@@ -173,7 +190,7 @@ class GridParticleFilters:
             self.logw[si] = -np.log(self.n_particles)
             self.age[si] = 0
             self.tracked |= start
-        from ._ekf_kernel import rk4_rows  # Numba on first use (GridKalmanFilters)
+        from ._pf_kernel import predict_rows  # Numba on first use (GridKalmanFilters)
 
         for l in range(self.n_filters):  # one model per filter: L calls, not one per sample
             ships = np.nonzero(self.tracked[l])[0]
@@ -182,8 +199,9 @@ class GridParticleFilters:
             x = self.particles[l, ships]  # (m, N, 6)
             rows = x.reshape(-1, 6)
             u_rows = np.repeat(u[ships], self.n_particles, axis=0)  # each ship's input per particle
-            xn = rk4_rows(rows, u_rows, self.m_inv[l], self.d[l], self.ts).reshape(x.shape)
-            noise = self.rng.standard_normal(xn.shape) @ self.q_chol.T
-            self.particles[l, ships] = xn + noise
+            normals = self.rng.standard_normal(rows.shape)
+            self.particles[l, ships] = predict_rows(
+                rows, u_rows, self.m_inv[l], self.d[l], self.ts, normals, self.q_chol
+            ).reshape(x.shape)
         self.age[self.tracked] += 1
         return out
