@@ -115,6 +115,14 @@ def parser() -> argparse.ArgumentParser:
     i.add_argument("--timeout", type=float, default=5.0)
     d = sub.add_parser("demo", parents=[common], help="service + simulator + a fault, end to end")
     d.add_argument("--ships", type=int, default=8)
+    d.add_argument(
+        "--vessels",
+        choices=["ships", "mixed"],
+        default="ships",
+        help="fleet composition preset: ships only, or mixed: the ships plus 4 hovercraft "
+        "(flatness control) and 4 USVs (H-infinity control), 12 local filters "
+        "(--fleet stays the fleet id)",
+    )
     d.add_argument("--path", default="eight", choices=["circle", "eight", "complex"])
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--http", default="127.0.0.1:8000", metavar="HOST:PORT")
@@ -498,8 +506,16 @@ def cmd_demo(a: argparse.Namespace) -> int:
         "100000",
         "--zenoh-connect",
         endpoint,
+        "--vessels",
+        a.vessels,
     ]
-    print(f"fleet-fdi demo: {a.ships} ships on a {a.path}, 2x2 grid of local Kalman filters")
+    if a.vessels == "mixed":
+        print(
+            f"fleet-fdi demo: {a.ships} ships, 4 hovercraft and 4 USVs on a {a.path}, 2x2 grid"
+            " of local Kalman filters per vessel class (12 filters)"
+        )
+    else:
+        print(f"fleet-fdi demo: {a.ships} ships on a {a.path}, 2x2 grid of local Kalman filters")
     print(f"  service : {' '.join(svc_cmd[1:])}  (log {logs / 'demo-service.log'})")
     with open(logs / "demo-service.log", "w") as svc_log:
         svc = subprocess.Popen(svc_cmd, stdout=svc_log, stderr=subprocess.STDOUT, env=env)

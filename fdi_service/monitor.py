@@ -876,7 +876,7 @@ class FleetMonitor:
             if b.ship_ids.size == 0:
                 continue
             idx = self._slots(b.ship_ids)
-            if self.cfg.physical:
+            if self.cfg.physical and self.descriptors[l].model_kind == "ship3dof":
                 phys_rows = self._twin_step(l, b, idx, ns)
                 if phys_rows is not None:
                     phys[l] = phys_rows

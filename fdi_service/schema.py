@@ -119,7 +119,12 @@ class FilterDescriptor(_Message):
     coverage: tuple[float, float, float, float] = Field(
         description="Area the filter tracks ships in: x_min, x_max, y_min, y_max [m]"
     )
-    model_kind: Literal["ship3dof"] = "ship3dof"
+    model_kind: Literal["ship3dof", "usv"] = Field(
+        "ship3dof",
+        description="ship3dof: the 3-DOF ship of Eqs. 10.12-10.17 (input: earth-frame force "
+        "[N, N, N m]); usv: the underactuated vessel of Eq. 10.119 (input [tau_u, 0, tau_r] "
+        "[m/s^2, -, rad/s^2]; parameters M = I, D = diag(0, beta, 0))",
+    )
     filter_kind: str = "sdkf-ekf"
     parameters: dict[str, float] = Field(description="Nominal model parameters (SI units)")
     ts: float = Field(gt=0, description="Sampling period Ts [s]")

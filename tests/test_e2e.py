@@ -190,7 +190,8 @@ def test_bad_input_and_fault_commands(service: Service) -> None:
         sim.wait(timeout=15)
 
 
-def test_demo_isolates_the_injected_fault(tmp_path: Path) -> None:
+@pytest.mark.parametrize("vessels", ["ships", "mixed"])
+def test_demo_isolates_the_injected_fault(tmp_path: Path, vessels: str) -> None:
     hp, zp = free_port(), free_port()
     r = subprocess.run(
         [
@@ -207,6 +208,8 @@ def test_demo_isolates_the_injected_fault(tmp_path: Path) -> None:
             str(tmp_path / "demo.sqlite"),
             "--deadline",
             "150",
+            "--vessels",
+            vessels,
         ],
         capture_output=True,
         text=True,
@@ -216,3 +219,8 @@ def test_demo_isolates_the_injected_fault(tmp_path: Path) -> None:
     )
     assert r.returncode == 0, r.stdout + r.stderr
     assert "filter 2 isolated" in r.stdout
+    if vessels == "mixed":  # 12 filters, the ships' filter 2 faulty, the other classes healthy
+        table = r.stdout[r.stdout.index("filter      status") :]
+        rows = [line.split() for line in table.splitlines()[1:13]]
+        assert [int(row[0]) for row in rows] == list(range(12))
+        assert [row[1] for row in rows] == ["healthy"] * 2 + ["faulty"] + ["healthy"] * 9

@@ -20,6 +20,7 @@ from fdi_service.zenoh_config import add_zenoh_arguments, default_endpoints, zen
 
 from .faults import parse_change, parse_fault_spec
 from .fleet import Fleet, FleetConfig
+from .mixed import MixedConfig, MixedFleet
 from .references import PATHS
 
 log = logging.getLogger("vessel_sim")
@@ -83,6 +84,18 @@ def parser() -> argparse.ArgumentParser:
         help="the grid's local filters: Kalman (10.161-10.162) or particle filters "
         "(10.29-10.38, 1000 particles per filter and ship)",
     )
+    r.add_argument(
+        "--vessels",
+        choices=("ships", "mixed"),
+        default="ships",
+        help="fleet composition: ships only, or mixed: the ships plus --hovercraft hovercraft "
+        "(flatness control) and --usvs USVs (H-infinity control), each class with its own "
+        "local filter per cell (filters C..2C-1 and 2C..3C-1)",
+    )
+    r.add_argument(
+        "--hovercraft", type=int, default=4, help="hovercraft in a mixed fleet (default 4)"
+    )
+    r.add_argument("--usvs", type=int, default=4, help="USVs in a mixed fleet (default 4)")
     r.add_argument(
         "--shared-sensors",
         action="store_true",
@@ -168,7 +181,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         actuators=a.actuators,
         local_filter=a.local_filter,
     )
-    fleet = Fleet(cfg)
+    fleet: Fleet | MixedFleet = Fleet(cfg)
+    if a.vessels == "mixed":
+        if a.hovercraft < 0 or a.usvs < 0:
+            print("fleet-sim: --hovercraft and --usvs must be >= 0", file=sys.stderr)
+            return 2
+        fleet = MixedFleet(cfg, MixedConfig(hovercraft=a.hovercraft, usvs=a.usvs))
     listen, connect, file = default_endpoints(a, role="client")
     conf = zenoh_config(
         listen=listen, connect=connect, file=file, mode=None if file is not None else "peer"
@@ -187,9 +205,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                 a.wait_subscribers,
             )
         log.info(
-            "fleet %s: %d ships, %dx%d grid, %s path, speed %g",
+            "fleet %s: %d ships%s, %dx%d grid, %s path, speed %g",
             a.fleet,
             a.ships,
+            f", {a.hovercraft} hovercraft, {a.usvs} USVs" if a.vessels == "mixed" else "",
             a.grid[0],
             a.grid[1],
             a.path,

@@ -30,17 +30,19 @@ from fdi_service.schema import (
 )
 
 from .fleet import Fleet
+from .mixed import MixedFleet
 
 log = logging.getLogger(__name__)
 
 
 class SimulatorBus:
-    """Runs a :class:`Fleet` and publishes it over one Zenoh session."""
+    """Runs a :class:`Fleet` (or a :class:`~vessel_sim.mixed.MixedFleet`) and publishes it
+    over one Zenoh session."""
 
     def __init__(
         self,
         conf: Any,
-        fleet: Fleet,
+        fleet: Fleet | MixedFleet,
         *,
         publish_truth: bool = True,
         descriptor_every: int = 200,
@@ -67,7 +69,7 @@ class SimulatorBus:
                 congestion_control=zenoh.CongestionControl.BLOCK,
                 reliability=zenoh.Reliability.RELIABLE,
             )
-            for l in range(self.fleet.grid.n_cells)
+            for l in range(self.fleet.n_filters)
         ]
         self._descriptors = {
             descriptor_key(name, d.filter_id): d.model_dump_json() for d in self.fleet.descriptors()
@@ -148,7 +150,7 @@ class SimulatorBus:
             for est in r.estimates:
                 self._pubs[est.filter_id].put(encode_estimates(est))
             if self.publish_truth:
-                for s_id in range(cfg.ships):
+                for s_id in range(self.fleet.n_vessels):
                     truth = ShipTruth(
                         fleet=cfg.fleet,
                         ship_id=s_id,

@@ -131,14 +131,44 @@ class FleetConfig:
         """Q for the filters: the random force as a piecewise-constant acceleration over Ts."""
         p = self.vessel
         a_xy = max(self.force_noise[0] / p.m11, self.force_noise[1] / p.m22)
-        a_psi = self.force_noise[2] / p.m33
-        t = self.ts
-        q = np.zeros((6, 6))
-        for i, a in ((0, a_xy), (1, a_xy), (2, a_psi)):
-            q[i, i] = a * a * t**4 / 4
-            q[i, i + 3] = q[i + 3, i] = a * a * t**3 / 2
-            q[i + 3, i + 3] = a * a * t**2
-        return q
+        return acceleration_noise(a_xy, self.force_noise[2] / p.m33, self.ts)
+
+
+def acceleration_noise(a_xy: float, a_psi: float, ts: float) -> Array:
+    """Q (6, 6) of [position, heading, their rates] for random accelerations a_xy [m/s^2]
+    and a_psi [rad/s^2] held over each period ts [s] (the discrete white-noise acceleration
+    model: a^2 ts^4/4, a^2 ts^3/2, a^2 ts^2 per axis)."""
+    q = np.zeros((6, 6))
+    for i, a in ((0, a_xy), (1, a_xy), (2, a_psi)):
+        q[i, i] = a * a * ts**4 / 4
+        q[i, i + 3] = q[i + 3, i] = a * a * ts**3 / 2
+        q[i + 3, i + 3] = a * a * ts**2
+    return q
+
+
+def schedule_fault(
+    faults: FaultSchedule, cmd: FaultCommand, index: int, now: int, ts: float, what: str
+) -> FaultAck:
+    """Add ``cmd`` to ``faults`` as a fault of its filter number ``index`` there, at step
+    ``now``: ``at``/``end`` are simulated times [s] (None = from now, no end), a start in the
+    past is now; the acknowledgement says "filter L: <what> +x % from step S"."""
+    start = max(now if cmd.at is None else int(np.ceil(cmd.at / ts)), now)
+    end = None if cmd.end is None else int(np.ceil(cmd.end / ts))
+    try:
+        if end is not None and end <= start:
+            raise ValueError(f"end step {end} is not after start {start}")
+        faults.add(Fault(index, cmd.param, cmd.change, start, end))
+    except ValueError as exc:
+        return FaultAck(accepted=False, message=str(exc), command=cmd)
+    return FaultAck(
+        accepted=True,
+        command=cmd,
+        start_step=start,
+        message=(
+            f"filter {cmd.filter_id}: {what} {cmd.change * 100:+.3g} % from step {start}"
+            + ("" if end is None else f" to step {end}")
+        ),
+    )
 
 
 @dataclass(frozen=True)
@@ -203,6 +233,15 @@ class Fleet:
         self.step_index = 0
         self._r_chol = np.linalg.cholesky(cfg.measurement_noise())
 
+    @property
+    def n_filters(self) -> int:
+        """Local filters of the fleet: one per grid cell."""
+        return self.grid.n_cells
+
+    @property
+    def n_vessels(self) -> int:
+        return self.cfg.ships
+
     # ---------------------------------------------------------------- descriptors, faults
     def descriptors(self) -> list[FilterDescriptor]:
         g = self.grid
@@ -229,23 +268,8 @@ class Fleet:
         """Schedule a fault; ``at``/``end`` are simulated times [s] (None = from now)."""
         if cmd.fleet != self.cfg.fleet:
             return FaultAck(accepted=False, message=f"this simulator runs fleet {self.cfg.fleet!r}")
-        start = self.step_index if cmd.at is None else int(np.ceil(cmd.at / self.cfg.ts))
-        start = max(start, self.step_index)
-        end = None if cmd.end is None else int(np.ceil(cmd.end / self.cfg.ts))
-        if end is not None and end <= start:
-            return FaultAck(accepted=False, message=f"end step {end} is not after start {start}")
-        try:
-            self.faults.add(Fault(cmd.filter_id, cmd.param, cmd.change, start, end))
-        except ValueError as exc:
-            return FaultAck(accepted=False, message=str(exc), command=cmd)
-        return FaultAck(
-            accepted=True,
-            command=cmd,
-            start_step=start,
-            message=(
-                f"filter {cmd.filter_id}: {cmd.param} {cmd.change * 100:+.3g} % from step {start}"
-                + ("" if end is None else f" to step {end}")
-            ),
+        return schedule_fault(
+            self.faults, cmd, cmd.filter_id, self.step_index, self.cfg.ts, cmd.param
         )
 
     # ---------------------------------------------------------------- the loop

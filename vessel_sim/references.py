@@ -44,11 +44,20 @@ class HarmonicPaths:
         return int(self.centre.shape[0])
 
     @staticmethod
-    def _derivs(a: Array, w: Array, p: Array, t: float) -> Array:
-        """Derivatives 0..3 of sum_k a sin(w t + p): (4, n)."""
+    def _derivs(a: Array, w: Array, p: Array, t: float, order: int = 3) -> Array:
+        """Derivatives 0..order of sum_k a sin(w t + p): (order + 1, n)."""
         return np.stack(
-            [np.sum(a * w**k * np.sin(w * t + p + k * np.pi / 2), axis=1) for k in range(4)]
+            [np.sum(a * w**k * np.sin(w * t + p + k * np.pi / 2), axis=1) for k in range(order + 1)]
         )
+
+    def flat_outputs(self, t: float, order: int = 4) -> Array:
+        """The position and its derivatives 0..order at t, (order + 1, n, 2) [m, m/s, ...]:
+        the flat outputs that flatness-based and H-infinity tracking of the USV need."""
+        dx = self._derivs(self.ax, self.wx, self.px, t, order)
+        dy = self._derivs(self.ay, self.wy, self.py, t, order)
+        out = np.stack([dx, dy], axis=-1)
+        out[0] += self.centre
+        return out
 
     def pose(self, t: float) -> tuple[Array, Array, Array]:
         """Reference eta_d, eta_d_dot, eta_d_ddot at time t [s], each (n, 3)."""

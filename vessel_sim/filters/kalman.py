@@ -26,6 +26,7 @@ import numpy as np
 import numpy.typing as npt
 
 from ..models.ship import ShipParameters, rk4_step, wrap_angle
+from ..models.usv import usv_rk4_step
 
 Array = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
@@ -62,6 +63,12 @@ class GridKalmanFilters:
         ``compiled`` (default): one Numba loop over the (filter, ship) slots
         (:mod:`vessel_sim.filters._ekf_kernel`, ~1 M updates/s on one core); ``numpy``: the
         stacked-array form below, kept as the reference the tests compare the kernel with.
+    model : {"ship", "usv"}
+        ``ship`` (default): the 3-DOF ship of Eqs. 10.12-10.17, state [eta, eta_dot], input
+        the earth-frame force; ``usv``: the underactuated vessel of Eq. 10.119 (hovercraft or
+        H-infinity-controlled USV), state [x, y, psi, u, v, r], input [tau_u, 0, tau_r] (body
+        accelerations [m/s^2, -, rad/s^2]), its parameter beta = d22 / m22 of
+        :func:`vessel_sim.models.usv.usv_parameters`; numpy engine only.
     """
 
     def __init__(
@@ -74,10 +81,15 @@ class GridKalmanFilters:
         *,
         p0_velocity: float = 4.0,
         engine: Literal["compiled", "numpy"] = "compiled",
+        model: Literal["ship", "usv"] = "ship",
     ) -> None:
         if engine not in ("compiled", "numpy"):
             raise ValueError(f"engine must be 'compiled' or 'numpy', not {engine!r}")
-        self.engine = engine
+        if model not in ("ship", "usv"):
+            raise ValueError(f"model must be 'ship' or 'usv', not {model!r}")
+        if model == "usv" and engine == "compiled":
+            raise ValueError("the compiled kernel runs the ship model; model='usv' needs numpy")
+        self.engine, self.model = engine, model
         self.n_filters = len(parameters)
         self.n_ships = n_ships
         self.q = np.asarray(q, float)
@@ -85,6 +97,7 @@ class GridKalmanFilters:
         self.ts = float(ts)
         self.m_inv = np.zeros((self.n_filters, 3, 3))
         self.d = np.zeros((self.n_filters, 3, 3))
+        self.beta = np.zeros(self.n_filters)
         for l, p in enumerate(parameters):
             self.set_parameters(l, p)
         shape = (self.n_filters, n_ships)
@@ -116,7 +129,7 @@ class GridKalmanFilters:
         of the faulty filter on the same measurements).
         """
         out = GridKalmanFilters(
-            parameters, self.n_ships, self.q, self.r, self.ts, engine=self.engine
+            parameters, self.n_ships, self.q, self.r, self.ts, engine=self.engine, model=self.model
         )
         out._p0 = self._p0.copy()
         out.x[:] = self.x[l]
@@ -128,6 +141,7 @@ class GridKalmanFilters:
     def set_parameters(self, l: int, params: ShipParameters) -> None:
         """Replace filter ``l``'s model (fault injection or repair)."""
         self.m_inv[l], self.d[l] = params.model_matrices()
+        self.beta[l] = params.d22 / params.m22
 
     def step(self, z: Array, u: Array, coverage: BoolArray) -> FilterOutput:
         """Measurement update with z (L, n, 3), then time update with u (n, 3).
@@ -172,15 +186,19 @@ class GridKalmanFilters:
 
         act = np.nonzero(self.tracked)
         if act[0].size:
-            xn, f = rk4_step(
-                self.x[act],
-                u[act[1]],
-                self.m_inv[act[0]],
-                self.d[act[0]],
-                self.ts,
-                with_jacobian=True,
-            )
-            assert f is not None
+            if self.model == "usv":
+                xn, f = usv_rk4_step(self.x[act], u[act[1]][:, [0, 2]], self.beta[act[0]], self.ts)
+            else:
+                xn, f_ship = rk4_step(
+                    self.x[act],
+                    u[act[1]],
+                    self.m_inv[act[0]],
+                    self.d[act[0]],
+                    self.ts,
+                    with_jacobian=True,
+                )
+                assert f_ship is not None
+                f = f_ship
             self.x[act] = xn
             self.p[act] = f @ self.p[act] @ np.swapaxes(f, 1, 2) + self.q
             self.age[act] += 1

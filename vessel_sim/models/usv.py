@@ -21,14 +21,14 @@ from __future__ import annotations
 import numpy as np
 import numpy.typing as npt
 
-from .ship import CYBERSHIP_II, rk4
+from .ship import CYBERSHIP_II, ShipParameters, rk4
 
 Array = npt.NDArray[np.float64]
 #: beta of CyberShip II, d22 / m22 [1/s]
 BETA_CYBERSHIP = CYBERSHIP_II.d22 / CYBERSHIP_II.m22
 
 
-def usv_dynamics(x: Array, tau: Array, beta: float) -> Array:
+def usv_dynamics(x: Array, tau: Array, beta: float | Array) -> Array:
     """dx/dt of Eq. 10.119, shape (..., 6); tau (..., 2)."""
     psi, u, v, r = x[..., 2], x[..., 3], x[..., 4], x[..., 5]
     c, s = np.cos(psi), np.sin(psi)
@@ -45,24 +45,48 @@ def usv_dynamics(x: Array, tau: Array, beta: float) -> Array:
     )
 
 
-def usv_jacobians(x: Array, beta: float) -> tuple[Array, Array]:
-    """A = df/dx (Eq. 10.123) and B = g (Eq. 10.122) at x, shapes (6, 6) and (6, 2)."""
-    psi, u, v, r = x[2], x[3], x[4], x[5]
+def usv_jacobians(x: Array, beta: float | Array) -> tuple[Array, Array]:
+    """A = df/dx (Eq. 10.123) and B = g (Eq. 10.122) at x (..., 6), shapes (..., 6, 6) and
+    (..., 6, 2); ``beta`` a float or an array broadcasting against x[..., 0]."""
+    psi, u, v, r = x[..., 2], x[..., 3], x[..., 4], x[..., 5]
     c, s = np.cos(psi), np.sin(psi)
-    a = np.zeros((6, 6))
-    a[0, 2], a[0, 3], a[0, 4] = -u * s - v * c, c, -s
-    a[1, 2], a[1, 3], a[1, 4] = u * c - v * s, s, c
-    a[2, 5] = 1.0
-    a[3, 4], a[3, 5] = r, v
-    a[4, 3], a[4, 4], a[4, 5] = -r, -beta, -u
-    b = np.zeros((6, 2))
-    b[3, 0] = b[5, 1] = 1.0
+    a = np.zeros((*x.shape[:-1], 6, 6))
+    a[..., 0, 2], a[..., 0, 3], a[..., 0, 4] = -u * s - v * c, c, -s
+    a[..., 1, 2], a[..., 1, 3], a[..., 1, 4] = u * c - v * s, s, c
+    a[..., 2, 5] = 1.0
+    a[..., 3, 4], a[..., 3, 5] = r, v
+    a[..., 4, 3], a[..., 4, 4], a[..., 4, 5] = -r, -beta, -u
+    b = np.zeros((*x.shape[:-1], 6, 2))
+    b[..., 3, 0] = b[..., 5, 1] = 1.0
     return a, b
 
 
 def usv_rk4(x: Array, tau: Array, beta: float, dt: float) -> Array:
     """One RK4 step with zero-order-held input (:func:`vessel_sim.models.ship.rk4`)."""
     return rk4(lambda y: usv_dynamics(y, tau, beta), x, dt)[0]
+
+
+def usv_rk4_step(x: Array, tau: Array, beta: float | Array, dt: float) -> tuple[Array, Array]:
+    """One RK4 step of x (..., 6) under tau (..., 2) and the exact Jacobian of the step
+    (..., 6, 6), chained through the stages (the local EKF's transition matrix)."""
+    step, jac = rk4(
+        lambda y: usv_dynamics(y, tau, beta), x, dt, lambda y: usv_jacobians(y, beta)[0]
+    )
+    assert jac is not None
+    return step, jac
+
+
+def usv_parameters(beta: float) -> ShipParameters:
+    """The USV of Eq. 10.119 in the 3-DOF ship's parameters: M = I (the inputs are
+    accelerations), D = diag(0, beta, 0), so beta = d22 / m22 is its one physical parameter.
+
+    The two models differ beyond the parameters: the USV's body frame carries the rigid-body
+    Coriolis terms (v r, -u r), the ship of Eq. 10.12 does not, and the USV's input is in
+    the body frame; a filter's descriptor says which model it runs (``model_kind``).
+    """
+    return ShipParameters(
+        m11=1.0, m22=1.0, m23=0.0, m33=1.0, d11=0.0, d22=float(beta), d23=0.0, d32=0.0, d33=0.0
+    )
 
 
 def flat_reference(p: Array, dp: Array, ddp: Array, dddp: Array, beta: float) -> Array:

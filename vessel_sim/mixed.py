@@ -1,0 +1,258 @@
+"""A mixed fleet: ships, hovercraft and H-infinity-controlled USVs on one grid of filters.
+
+``fdi demo --vessels mixed`` and ``fleet-sim run --vessels mixed`` run it. Pure computation
+(no I/O), with the interface of :class:`vessel_sim.fleet.Fleet`.
+
+Composition, on the grid of C cells of the fleet's :class:`~vessel_sim.fleet.FleetConfig`:
+
+- the ships of :class:`~vessel_sim.fleet.Fleet` (3-DOF supply vessels, feedback
+  linearisation with bias compensation, Eq. 10.18), local filters 0 ... C-1;
+- ``hovercraft`` underactuated vessels of Eq. 10.119 under flatness-based control with
+  dynamic extension (Eqs. 10.84-10.104, :class:`~vessel_sim.control.flatness.FlatnessController`,
+  safe start and singularity guard), local filters C ... 2C-1;
+- ``usvs`` vessels of the same model under nonlinear H-infinity control, the Riccati equation
+  solved at every step (Eqs. 10.117-10.145, :class:`~vessel_sim.control.hinf.HInfinityController`),
+  local filters 2C ... 3C-1.
+
+Each cell runs one local filter per vessel class, as a tracker runs one motion model per
+target class: the ships' filters the ship model, the others an EKF of the USV model
+(:class:`~vessel_sim.filters.kalman.GridKalmanFilters` with ``model="usv"``, its one
+parameter beta = d22 / m22). Every filter publishes the same EstimateBatch, the USVs' input
+as [tau_u, 0, tau_r] [m/s^2, -, rad/s^2]; the monitor sees 3C filters, each class's vessels
+tracked by that class's filters only, and tests them all alike. Vessel ids: the ships first,
+then the hovercraft, then the USVs.
+
+The USVs' controllers act once per sampling period (zero-order hold over Ts, like the
+ships'), with gains slow enough for that: the flatness controller's poles at ``flat_lambda``,
+the H-infinity controller's input weight ``hinf_r``. Their true motion gets random surge and
+yaw accelerations (``accel_noise``); their sensors are the cells' sensors of the ships.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import numpy.typing as npt
+
+from fdi_service.schema import EstimateArrays, FaultAck, FaultCommand, FilterDescriptor
+
+from .control.flatness import FlatnessController
+from .control.hinf import HInfinityController, smallest_rho
+from .faults import FaultSchedule
+from .filters.kalman import FilterOutput, GridKalmanFilters
+from .fleet import Fleet, FleetConfig, StepResult, acceleration_noise, schedule_fault
+from .models.ship import wrap_angle
+from .models.usv import flat_reference, usv_jacobians, usv_parameters, usv_rk4
+from .references import make_paths
+
+Array = npt.NDArray[np.float64]
+UsvKind = Literal["hovercraft", "usv"]
+
+
+@dataclass(frozen=True)
+class MixedConfig:
+    """The underactuated vessels of a mixed fleet (SI units)."""
+
+    hovercraft: int = 4
+    usvs: int = 4
+    #: sway damping of both classes, beta = d22 / m22 [1/s]
+    beta: float = 0.2
+    #: closed-loop pole of the flatness controller [1/s]
+    flat_lambda: float = 0.05
+    #: input weight of the H-infinity controller (state weight I)
+    hinf_r: float = 1e4
+    #: standard deviations of the random surge and yaw accelerations [m/s^2, rad/s^2]
+    accel_noise: tuple[float, float] = (1e-3, 1e-5)
+    #: integration substeps of the true motion per sampling period
+    substeps: int = 4
+
+
+class UsvGroup:
+    """``n`` underactuated vessels of one controller class and their C local EKFs."""
+
+    def __init__(
+        self, kind: UsvKind, n: int, cfg: FleetConfig, mix: MixedConfig, seed: int
+    ) -> None:
+        self.kind, self.n, self.cfg, self.mix = kind, n, cfg, mix
+        self.rng = np.random.default_rng(seed)
+        grid = cfg.grid
+        half = 0.5 * min(cfg.rows, cfg.cols) * cfg.cell_size
+        self.paths = make_paths(
+            cfg.path, n, centre=grid.centre, size=0.8 * half, speed=cfg.speed_range, rng=self.rng
+        )
+        self.nominal = usv_parameters(mix.beta)
+        self.faults = FaultSchedule(self.nominal, grid.n_cells)
+        self.filters = GridKalmanFilters(
+            [self.nominal] * grid.n_cells,
+            n,
+            self.process_noise(),
+            cfg.measurement_noise(),
+            cfg.ts,
+            engine="numpy",
+            model="usv",
+        )
+        self._r_chol = np.linalg.cholesky(cfg.measurement_noise())
+        ref = self.reference(0.0)
+        self.x = ref.copy()
+        flat = self.paths.flat_outputs(0.0)
+        if kind == "hovercraft":
+            self.flat = [FlatnessController(beta=mix.beta, lam=mix.flat_lambda) for _ in range(n)]
+            for i, c in enumerate(self.flat):
+                c.start(self.x[i], flat[1, i], flat[2, i])  # S(0) > 0 (Eq. 10.82)
+        else:
+            a, b = usv_jacobians(self.x[0], mix.beta)
+            rho = 1.5 * smallest_rho(a, b, np.eye(6), np.eye(6), mix.hinf_r)
+            self.hinf = [
+                HInfinityController(beta=mix.beta, r=mix.hinf_r, rho=rho) for _ in range(n)
+            ]
+
+    def process_noise(self) -> Array:
+        """Q of the USV EKF: the random accelerations, piecewise constant over Ts."""
+        a_u, a_r = self.mix.accel_noise
+        return acceleration_noise(a_u, a_r, self.cfg.ts)
+
+    def reference(self, t: float) -> Array:
+        """The reference states (n, 6) from the flat outputs at t [s]."""
+        p = self.paths.flat_outputs(t, 3)
+        return np.asarray(flat_reference(p[0], p[1], p[2], p[3], self.mix.beta))
+
+    def control(self, t: float) -> Array:
+        """[tau_u, tau_r] (n, 2) of every vessel's controller at t, from the true state."""
+        tau = np.zeros((self.n, 2))
+        if self.kind == "hovercraft":
+            flat = self.paths.flat_outputs(t, 4)
+            for i, c in enumerate(self.flat):
+                ref = (flat[0, i], flat[1, i], flat[2, i], flat[3, i], flat[4, i])
+                tau[i] = c.control(self.x[i], ref, self.cfg.ts)
+        else:
+            x_ref = self.reference(t)
+            for i, h in enumerate(self.hinf):
+                tau[i] = h.control(self.x[i], x_ref[i])
+        return tau
+
+    def step(
+        self, k: int
+    ) -> tuple[Array, Array, Array, Array, npt.NDArray[np.bool_], FilterOutput]:
+        """One period: (eta, body velocity, eta_ref, z (C, n, 3), coverage, FilterOutput)."""
+        cfg, t = self.cfg, k * self.cfg.ts
+        for l in self.faults.changed_at(k):
+            self.filters.set_parameters(l, self.faults.parameters(l, k))
+        nl = cfg.grid.n_cells
+        z = self.x[None, :, 0:3] + self.rng.standard_normal((nl, self.n, 3)) @ self._r_chol.T
+        z[..., 2] = wrap_angle(z[..., 2])
+        tau = self.control(t)
+        u_pub = np.stack([tau[:, 0], np.zeros(self.n), tau[:, 1]], axis=1)
+        coverage = cfg.grid.covers(self.x[:, 0:2])
+        out = self.filters.step(z, u_pub, coverage)
+        eta, nu, eta_ref = self.x[:, 0:3].copy(), self.x[:, 3:6].copy(), self.reference(t)[:, :3]
+        w = self.rng.standard_normal((self.n, 2)) * np.asarray(self.mix.accel_noise)
+        h = cfg.ts / self.mix.substeps
+        for _ in range(self.mix.substeps):
+            self.x = usv_rk4(self.x, tau + w, self.mix.beta, h)
+        self.last_input = u_pub
+        return eta, nu, eta_ref, z, coverage, out
+
+
+class MixedFleet:
+    """Ships, hovercraft and USVs on one grid (module docstring); the Fleet interface."""
+
+    def __init__(self, cfg: FleetConfig, mix: MixedConfig | None = None) -> None:
+        self.cfg, self.mix = cfg, mix or MixedConfig()
+        self.ships = Fleet(cfg)
+        self.grid = self.ships.grid
+        self.groups = [
+            UsvGroup("hovercraft", self.mix.hovercraft, cfg, self.mix, cfg.seed + 101),
+            UsvGroup("usv", self.mix.usvs, cfg, self.mix, cfg.seed + 202),
+        ]
+        c = self.grid.n_cells
+        self.n_filters = c * (1 + len(self.groups))
+        self.n_vessels = cfg.ships + sum(g.n for g in self.groups)
+        #: (filter offset, vessel-id offset) of each group
+        self._offsets = [
+            (c * (j + 1), cfg.ships + sum(g.n for g in self.groups[:j])) for j in range(2)
+        ]
+
+    @property
+    def step_index(self) -> int:
+        return self.ships.step_index
+
+    def descriptors(self) -> list[FilterDescriptor]:
+        ships = [
+            d.model_copy(update={"n_filters": self.n_filters}) for d in self.ships.descriptors()
+        ]
+        out = list(ships)
+        for g, (f0, _) in zip(self.groups, self._offsets, strict=True):
+            for d in ships:
+                out.append(
+                    d.model_copy(
+                        update={
+                            "filter_id": f0 + d.filter_id,
+                            "model_kind": "usv",
+                            "filter_kind": f"ekf-usv ({g.kind})",
+                            "parameters": g.nominal.as_dict(),
+                            "process_noise": g.process_noise().tolist(),
+                        }
+                    )
+                )
+        return out
+
+    def inject(self, cmd: FaultCommand) -> FaultAck:
+        """Schedule a fault in any of the 3C filters (the USVs' filters: d22, i.e. beta)."""
+        c = self.grid.n_cells
+        if cmd.fleet != self.cfg.fleet or cmd.filter_id < c:
+            return self.ships.inject(cmd)
+        j = cmd.filter_id // c - 1
+        if j >= len(self.groups):
+            return FaultAck(
+                accepted=False, message=f"no filter {cmd.filter_id}: the fleet has {self.n_filters}"
+            )
+        if cmd.param != "d22":
+            return FaultAck(
+                accepted=False,
+                command=cmd,
+                message=f"filter {cmd.filter_id} runs the USV model (Eq. 10.119), whose one "
+                f"parameter is beta = d22 / m22: choose param d22, not {cmd.param}",
+            )
+        g = self.groups[j]
+        return schedule_fault(
+            g.faults, cmd, cmd.filter_id - c * (j + 1), self.step_index, self.cfg.ts,
+            f"{g.kind} beta",
+        )  # fmt: skip
+
+    def step(self) -> StepResult:
+        k = self.step_index
+        r = self.ships.step()
+        c, n_all = self.grid.n_cells, self.n_vessels
+        eta, nu, eta_ref = np.zeros((n_all, 3)), np.zeros((n_all, 3)), np.zeros((n_all, 3))
+        z = np.zeros((self.n_filters, n_all, 3))
+        coverage = np.zeros((self.n_filters, n_all), bool)
+        u = np.zeros((n_all, 3))
+        ns = self.cfg.ships
+        eta[:ns], nu[:ns], eta_ref[:ns], u[:ns] = r.eta, r.nu, r.eta_ref, r.u
+        z[:c, :ns], coverage[:c, :ns] = r.z, r.coverage
+        estimates = list(r.estimates)
+        for g, (f0, v0) in zip(self.groups, self._offsets, strict=True):
+            sl = slice(v0, v0 + g.n)
+            eta[sl], nu[sl], eta_ref[sl], zg, cov, out = g.step(k)
+            u[sl] = g.last_input
+            z[f0 : f0 + c, sl], coverage[f0 : f0 + c, sl] = zg, cov
+            for l in range(c):
+                sel = np.nonzero(out.tracked[l])[0]
+                estimates.append(
+                    EstimateArrays(
+                        fleet=self.cfg.fleet,
+                        filter_id=f0 + l,
+                        step=k,
+                        time=r.time,
+                        ship_ids=(v0 + sel).astype(np.int64),
+                        track_age=out.track_age[l, sel],
+                        y_pred=out.y_pred[l, sel],
+                        innovation=out.innovation[l, sel],
+                        innovation_cov=out.innovation_cov[l, sel],
+                        u=g.last_input[sel],
+                        z=zg[l, sel],
+                    )
+                )
+        return StepResult(k, r.time, estimates, eta, nu, eta_ref, z, u, coverage)
