@@ -15,12 +15,13 @@ Composition, on the grid of C cells of the fleet's :class:`~vessel_sim.fleet.Fle
   local filters 2C ... 3C-1.
 
 Each cell runs one local filter per vessel class, as a tracker runs one motion model per
-target class: the ships' filters the ship model, the others an EKF of the USV model
+target class: the ships' filters the ship model, the hovercraft's an EKF of the USV model
 (:class:`~vessel_sim.filters.kalman.GridKalmanFilters` with ``model="usv"``, its one
-parameter beta = d22 / m22). Every filter publishes the same EstimateBatch, the USVs' input
-as [tau_u, 0, tau_r] [m/s^2, -, rad/s^2]; the monitor sees 3C filters, each class's vessels
-tracked by that class's filters only, and tests them all alike. Vessel ids: the ships first,
-then the hovercraft, then the USVs.
+parameter beta = d22 / m22), the USVs' an H-infinity Kalman filter of that model
+(Eqs. 10.158-10.159, ``theta`` = ``hinf_theta``). Every filter publishes the same
+EstimateBatch, the USVs' input as [tau_u, 0, tau_r] [m/s^2, -, rad/s^2]; the monitor sees 3C
+filters, each class's vessels tracked by that class's filters only, and tests them all alike.
+Vessel ids: the ships first, then the hovercraft, then the USVs.
 
 The USVs' controllers act once per sampling period (zero-order hold over Ts, like the
 ships'), with gains slow enough for that: the flatness controller's poles at ``flat_lambda``,
@@ -63,6 +64,8 @@ class MixedConfig:
     flat_lambda: float = 0.05
     #: input weight of the H-infinity controller (state weight I)
     hinf_r: float = 1e4
+    #: robustness level theta of the USVs' local H-infinity Kalman filters (0: EKFs)
+    hinf_theta: float = 0.1
     #: standard deviations of the random surge and yaw accelerations [m/s^2, rad/s^2]
     accel_noise: tuple[float, float] = (1e-3, 1e-5)
     #: integration substeps of the true motion per sampling period
@@ -92,7 +95,9 @@ class UsvGroup:
             cfg.ts,
             engine="numpy",
             model="usv",
+            theta=mix.hinf_theta if kind == "usv" else 0.0,
         )
+        self.filter_kind = "hinf-kf-usv" if kind == "usv" and mix.hinf_theta > 0 else "ekf-usv"
         self._r_chol = np.linalg.cholesky(cfg.measurement_noise())
         ref = self.reference(0.0)
         self.x = ref.copy()
@@ -190,7 +195,7 @@ class MixedFleet:
                         update={
                             "filter_id": f0 + d.filter_id,
                             "model_kind": "usv",
-                            "filter_kind": f"ekf-usv ({g.kind})",
+                            "filter_kind": f"{g.filter_kind} ({g.kind})",
                             "parameters": g.nominal.as_dict(),
                             "process_noise": g.process_noise().tolist(),
                         }

@@ -5,6 +5,8 @@ import pytest
 from numpy.testing import assert_allclose
 
 from fdi_service.schema import FaultCommand
+from vessel_sim.filters.hinf_kf import HInfinityFilterError
+from vessel_sim.filters.kalman import GridKalmanFilters
 from vessel_sim.fleet import FleetConfig
 from vessel_sim.mixed import MixedConfig, MixedFleet
 from vessel_sim.models.usv import usv_dynamics, usv_parameters, usv_rk4_step
@@ -95,6 +97,7 @@ def test_descriptors_say_which_model_each_filter_runs():
     assert [d.filter_id for d in ds] == list(range(12))
     assert {d.n_filters for d in ds} == {12}
     assert [d.model_kind for d in ds] == ["ship3dof"] * 4 + ["usv"] * 8
+    assert ds[5].filter_kind.startswith("ekf-usv") and ds[9].filter_kind.startswith("hinf-kf")
     assert ds[5].cell_centre == ds[1].cell_centre and ds[9].cell_centre == ds[1].cell_centre
     assert ds[7].parameters["d22"] == 0.25 and ds[7].parameters["m22"] == 1.0
     assert fleet.n_vessels == 5
@@ -118,3 +121,45 @@ def test_faults_go_to_the_filter_named():
     assert_allclose(usv.beta, [0.2, 0.22, 0.2, 0.2])  # filter 9 = the USVs' filter of cell 1
     assert_allclose(fleet.groups[0].filters.beta, 0.2)
     assert fleet.ships.filters.d[2, 0, 0] == pytest.approx(1.1 * fleet.cfg.vessel.d11)
+
+
+def _usv_banks(theta, rng):
+    cfg = FleetConfig()
+    args = ([usv_parameters(0.2)] * 2, 3, np.eye(6) * 1e-6, cfg.measurement_noise(), 1.0)
+    kf = GridKalmanFilters(*args, engine="numpy", model="usv")
+    hinf = GridKalmanFilters(*args, engine="numpy", model="usv", theta=theta)
+    x = np.zeros((3, 6))
+    x[:, 0:2] = rng.normal(0, 50, (3, 2))
+    x[:, 3] = 1.5
+    return kf, hinf, x
+
+
+@pytest.mark.parametrize("theta", [0.0, 0.1])
+def test_grid_hinf_kalman_filter_is_the_kf_at_theta_zero_and_wider_above(rng, theta):
+    """Against the Joseph-form EKF: equal at theta = 0 (Eqs. 10.158-10.159 reduce to the
+    Kalman filter), a larger innovation covariance for theta > 0 (the robust filter's P is
+    an upper bound of the KF's)."""
+    kf, hinf, x = _usv_banks(theta, rng)
+    cov = np.ones((2, 3), bool)
+    tau = np.array([[0.01, 0.0, 0.001]] * 3)
+    for _ in range(30):
+        z = x[None, :, :3] + rng.normal(0, 1, (2, 3, 3)) * [1, 1, 0.003]
+        a, b = kf.step(z, tau, cov), hinf.step(z, tau, cov)
+        x = usv_rk4_step(x, tau[:, [0, 2]], 0.2, 1.0)[0]
+    m = a.tracked
+    if theta == 0:
+        assert_allclose(b.y_pred[m], a.y_pred[m], rtol=1e-9, atol=1e-9)
+        assert_allclose(b.innovation_cov[m], a.innovation_cov[m], rtol=1e-9, atol=1e-12)
+    else:
+        gap = b.innovation_cov[m] - a.innovation_cov[m]
+        assert np.all(np.linalg.eigvalsh(gap) > -1e-12)
+        assert np.trace(gap, axis1=1, axis2=2).min() > 0
+
+
+def test_grid_hinf_kalman_filter_refuses_a_theta_that_breaks_positivity(rng):
+    _, hinf, x = _usv_banks(50.0, rng)
+    cov = np.ones((2, 3), bool)
+    z = np.broadcast_to(x[None, :, :3], (2, 3, 3)).copy()
+    hinf.step(z, np.zeros((3, 3)), cov)  # tracks start
+    with pytest.raises(HInfinityFilterError, match="not positive definite"):
+        hinf.step(z, np.zeros((3, 3)), cov)

@@ -27,6 +27,7 @@ import numpy.typing as npt
 
 from ..models.ship import ShipParameters, rk4_step, wrap_angle
 from ..models.usv import usv_rk4_step
+from .hinf_kf import HInfinityFilterError
 
 Array = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
@@ -69,6 +70,10 @@ class GridKalmanFilters:
         H-infinity-controlled USV), state [x, y, psi, u, v, r], input [tau_u, 0, tau_r] (body
         accelerations [m/s^2, -, rad/s^2]), its parameter beta = d22 / m22 of
         :func:`vessel_sim.models.usv.usv_parameters`; numpy engine only.
+    theta : float
+        0 (default): Kalman filters; > 0: H-infinity Kalman filters (Eqs. 10.158-10.159,
+        :mod:`vessel_sim.filters.hinf_kf`, W = I) with robustness level theta, numpy engine
+        only; what they publish is the same (S = C P^- C^T + R).
     """
 
     def __init__(
@@ -82,6 +87,7 @@ class GridKalmanFilters:
         p0_velocity: float = 4.0,
         engine: Literal["compiled", "numpy"] = "compiled",
         model: Literal["ship", "usv"] = "ship",
+        theta: float = 0.0,
     ) -> None:
         if engine not in ("compiled", "numpy"):
             raise ValueError(f"engine must be 'compiled' or 'numpy', not {engine!r}")
@@ -89,7 +95,9 @@ class GridKalmanFilters:
             raise ValueError(f"model must be 'ship' or 'usv', not {model!r}")
         if model == "usv" and engine == "compiled":
             raise ValueError("the compiled kernel runs the ship model; model='usv' needs numpy")
-        self.engine, self.model = engine, model
+        if theta < 0 or (theta > 0 and engine == "compiled"):
+            raise ValueError(f"theta >= 0, and theta > 0 needs engine='numpy' (got {theta})")
+        self.engine, self.model, self.theta = engine, model, float(theta)
         self.n_filters = len(parameters)
         self.n_ships = n_ships
         self.q = np.asarray(q, float)
@@ -129,7 +137,14 @@ class GridKalmanFilters:
         of the faulty filter on the same measurements).
         """
         out = GridKalmanFilters(
-            parameters, self.n_ships, self.q, self.r, self.ts, engine=self.engine, model=self.model
+            parameters,
+            self.n_ships,
+            self.q,
+            self.r,
+            self.ts,
+            engine=self.engine,
+            model=self.model,
+            theta=self.theta,
         )
         out._p0 = self._p0.copy()
         out.x[:] = self.x[l]
@@ -168,7 +183,9 @@ class GridKalmanFilters:
         )
 
         idx = np.nonzero(old)
-        if idx[0].size:
+        if idx[0].size and self.theta > 0:
+            self._hinf_update(idx, eps[idx])
+        elif idx[0].size:
             p = self.p[idx]
             kt = np.linalg.solve(s[idx], p[:, :3, :])  # K^T, (m, 3, 6)
             k = np.swapaxes(kt, 1, 2)
@@ -203,6 +220,32 @@ class GridKalmanFilters:
             self.p[act] = f @ self.p[act] @ np.swapaxes(f, 1, 2) + self.q
             self.age[act] += 1
         return out
+
+    def _hinf_update(self, idx: tuple[npt.NDArray[np.intp], ...], eps: Array) -> None:
+        """The H-infinity measurement update (Eq. 10.158, W = I) of the tracks ``idx``.
+
+        D = [I - theta P + C^T R^-1 C P]^-1, K = P D C^T R^-1, x += K eps, and P D in place
+        of the posterior covariance, so that the time update gives Eq. 10.159's F P D F^T + Q
+        (theta = 0: the Kalman filter's posterior (P^-1 + C^T R^-1 C)^-1). Checks
+        P^-1 - theta I + C^T R^-1 C > 0 for every track (HInfinityFilterError otherwise).
+        """
+        p = self.p[idx]
+        ctrc = np.zeros((6, 6))
+        ctrc[:3, :3] = np.linalg.inv(self.r)
+        info = np.linalg.inv(p) - self.theta * np.eye(6) + ctrc
+        low = np.linalg.eigvalsh(0.5 * (info + np.swapaxes(info, 1, 2))).min(axis=1)
+        if np.any(low <= 0):
+            bad = int(np.argmin(low))
+            raise HInfinityFilterError(
+                f"filter {idx[0][bad]}, ship {idx[1][bad]}: P^-1 - theta I + C^T R^-1 C is not "
+                f"positive definite (theta = {self.theta:g} too large)"
+            )
+        m = np.eye(6) - self.theta * p + ctrc @ p
+        pd = np.swapaxes(np.linalg.solve(np.swapaxes(m, 1, 2), np.swapaxes(p, 1, 2)), 1, 2)
+        pd = 0.5 * (pd + np.swapaxes(pd, 1, 2))  # P D, symmetric in exact arithmetic
+        k = pd[:, :, :3] @ ctrc[:3, :3]
+        self.x[idx] = self.x[idx] + np.einsum("mij,mj->mi", k, eps)
+        self.p[idx] = pd
 
     def _step_compiled(self, z: Array, u: Array, coverage: BoolArray) -> FilterOutput:
         """:meth:`step` by the compiled kernel (same formulas, one slot at a time).
