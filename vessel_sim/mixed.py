@@ -27,6 +27,10 @@ The USVs' controllers act once per sampling period (zero-order hold over Ts, lik
 ships'), with gains slow enough for that: the flatness controller's poles at ``flat_lambda``,
 the H-infinity controller's input weight ``hinf_r``. Their true motion gets random surge and
 yaw accelerations (``accel_noise``); their sensors are the cells' sensors of the ships.
+The controllers run per vessel (the chapter's scalar control laws): 0.2 ms per vessel and
+step for the flatness controller, 2 ms for the H-infinity one (a 6x6 Riccati equation per
+vessel and step, with its checks), fine for tens of such vessels; the ships and every filter
+bank stay vectorised.
 """
 
 from __future__ import annotations
@@ -70,6 +74,21 @@ class MixedConfig:
     accel_noise: tuple[float, float] = (1e-3, 1e-5)
     #: integration substeps of the true motion per sampling period
     substeps: int = 4
+
+
+@dataclass(frozen=True)
+class GroupStep:
+    """One period of a :class:`UsvGroup`: true pose, body velocity, reference pose (n, 3);
+    the cells' measurements z (C, n, 3) and coverage (C, n); what the filters published; the
+    published input [tau_u, 0, tau_r] (n, 3)."""
+
+    eta: Array
+    nu: Array
+    eta_ref: Array
+    z: Array
+    coverage: npt.NDArray[np.bool_]
+    out: FilterOutput
+    u: Array
 
 
 class UsvGroup:
@@ -137,10 +156,8 @@ class UsvGroup:
                 tau[i] = h.control(self.x[i], x_ref[i])
         return tau
 
-    def step(
-        self, k: int
-    ) -> tuple[Array, Array, Array, Array, npt.NDArray[np.bool_], FilterOutput]:
-        """One period: (eta, body velocity, eta_ref, z (C, n, 3), coverage, FilterOutput)."""
+    def step(self, k: int) -> GroupStep:
+        """Measure, control, filter and move over period k."""
         cfg, t = self.cfg, k * self.cfg.ts
         for l in self.faults.changed_at(k):
             self.filters.set_parameters(l, self.faults.parameters(l, k))
@@ -156,8 +173,7 @@ class UsvGroup:
         h = cfg.ts / self.mix.substeps
         for _ in range(self.mix.substeps):
             self.x = usv_rk4(self.x, tau + w, self.mix.beta, h)
-        self.last_input = u_pub
-        return eta, nu, eta_ref, z, coverage, out
+        return GroupStep(eta, nu, eta_ref, z, coverage, out, u_pub)
 
 
 class MixedFleet:
@@ -174,8 +190,8 @@ class MixedFleet:
         c = self.grid.n_cells
         self.n_filters = c * (1 + len(self.groups))
         self.n_vessels = cfg.ships + sum(g.n for g in self.groups)
-        #: (filter offset, vessel-id offset) of each group
-        self._offsets = [
+        #: (first filter id, first vessel id) of each group
+        self.offsets = [
             (c * (j + 1), cfg.ships + sum(g.n for g in self.groups[:j])) for j in range(2)
         ]
 
@@ -188,7 +204,7 @@ class MixedFleet:
             d.model_copy(update={"n_filters": self.n_filters}) for d in self.ships.descriptors()
         ]
         out = list(ships)
-        for g, (f0, _) in zip(self.groups, self._offsets, strict=True):
+        for g, (f0, _) in zip(self.groups, self.offsets, strict=True):
             for d in ships:
                 out.append(
                     d.model_copy(
@@ -238,11 +254,12 @@ class MixedFleet:
         eta[:ns], nu[:ns], eta_ref[:ns], u[:ns] = r.eta, r.nu, r.eta_ref, r.u
         z[:c, :ns], coverage[:c, :ns] = r.z, r.coverage
         estimates = list(r.estimates)
-        for g, (f0, v0) in zip(self.groups, self._offsets, strict=True):
+        for g, (f0, v0) in zip(self.groups, self.offsets, strict=True):
             sl = slice(v0, v0 + g.n)
-            eta[sl], nu[sl], eta_ref[sl], zg, cov, out = g.step(k)
-            u[sl] = g.last_input
-            z[f0 : f0 + c, sl], coverage[f0 : f0 + c, sl] = zg, cov
+            gs = g.step(k)
+            eta[sl], nu[sl], eta_ref[sl], u[sl] = gs.eta, gs.nu, gs.eta_ref, gs.u
+            z[f0 : f0 + c, sl], coverage[f0 : f0 + c, sl] = gs.z, gs.coverage
+            out = gs.out
             for l in range(c):
                 sel = np.nonzero(out.tracked[l])[0]
                 estimates.append(
@@ -256,8 +273,8 @@ class MixedFleet:
                         y_pred=out.y_pred[l, sel],
                         innovation=out.innovation[l, sel],
                         innovation_cov=out.innovation_cov[l, sel],
-                        u=g.last_input[sel],
-                        z=zg[l, sel],
+                        u=gs.u[sel],
+                        z=gs.z[l, sel],
                     )
                 )
         return StepResult(k, r.time, estimates, eta, nu, eta_ref, z, u, coverage)

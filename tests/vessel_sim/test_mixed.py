@@ -49,7 +49,7 @@ def run():
             if k > 200 and e.ship_ids.size:
                 s = np.linalg.solve(e.innovation_cov, e.innovation[..., None])[..., 0]
                 nis.setdefault(e.filter_id, []).extend(np.sum(e.innovation * s, axis=1))
-        for g, (_, v0) in zip(fleet.groups, fleet._offsets, strict=True):
+        for g, (_, v0) in zip(fleet.groups, fleet.offsets, strict=True):
             d = r.eta[v0 : v0 + g.n, :2] - r.eta_ref[v0 : v0 + g.n, :2]
             err[g.kind].append(np.hypot(d[:, 0], d[:, 1]))
     return fleet, nis, {k: np.array(v) for k, v in err.items()}, ids
