@@ -35,6 +35,7 @@ bank stay vectorised.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from typing import Literal
 
@@ -44,7 +45,7 @@ import numpy.typing as npt
 from fdi_service.schema import EstimateArrays, FaultAck, FaultCommand, FilterDescriptor
 
 from .control.flatness import FlatnessController
-from .control.hinf import HInfinityController, smallest_rho
+from .control.hinf import HInfinityController, RiccatiInfeasible, smallest_rho
 from .faults import FaultSchedule
 from .filters.kalman import FilterOutput, GridKalmanFilters
 from .fleet import Fleet, FleetConfig, StepResult, acceleration_noise, schedule_fault
@@ -52,6 +53,7 @@ from .models.ship import wrap_angle
 from .models.usv import flat_reference, usv_jacobians, usv_parameters, usv_rk4
 from .references import make_paths
 
+log = logging.getLogger(__name__)
 Array = npt.NDArray[np.float64]
 UsvKind = Literal["hovercraft", "usv"]
 
@@ -131,6 +133,8 @@ class UsvGroup:
             self.hinf = [
                 HInfinityController(beta=mix.beta, r=mix.hinf_r, rho=rho) for _ in range(n)
             ]
+        #: steps where a USV's Riccati equation had no feasible solution and its last gain held
+        self.riccati_holds = 0
 
     def process_noise(self) -> Array:
         """Q of the USV EKF: the random accelerations, piecewise constant over Ts."""
@@ -153,7 +157,15 @@ class UsvGroup:
         else:
             x_ref = self.reference(t)
             for i, h in enumerate(self.hinf):
-                tau[i] = h.control(self.x[i], x_ref[i])
+                try:
+                    tau[i] = h.control(self.x[i], x_ref[i])
+                except RiccatiInfeasible as exc:
+                    # a sharp turn where no rho up to rho_max is feasible: one vessel's step
+                    # must not stop the fleet; hold its last gain, count and log it
+                    if self.riccati_holds == 0:
+                        log.warning("USV %d at t = %g s: %s; holding its last gain", i, t, exc)
+                    self.riccati_holds += 1
+                    tau[i] = h.hold(self.x[i], x_ref[i])
         return tau
 
     def step(self, k: int) -> GroupStep:

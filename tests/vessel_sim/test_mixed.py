@@ -163,3 +163,23 @@ def test_grid_hinf_kalman_filter_refuses_a_theta_that_breaks_positivity(rng):
     hinf.step(z, np.zeros((3, 3)), cov)  # tracks start
     with pytest.raises(HInfinityFilterError, match="not positive definite"):
         hinf.step(z, np.zeros((3, 3)), cov)
+
+
+def test_a_usv_without_a_feasible_riccati_solution_holds_its_last_gain():
+    """Where no rho up to rho_max is feasible (sharp turns of the complex path: 41 of 32,000
+    vessel-steps), the USV keeps its last H-infinity gain instead of stopping the fleet."""
+    fleet = MixedFleet(FleetConfig(ships=1), MixedConfig(hovercraft=0, usvs=2))
+    for _ in range(5):
+        fleet.step()
+    group = fleet.groups[1]
+    ctrl = group.hinf[0]
+    gain = ctrl.gain.copy()
+    ctrl.rho = ctrl.rho_max = 1e-3  # nothing is feasible now
+    x, x_ref = group.x[0].copy(), group.reference(5.0)[0]
+    e = x - x_ref
+    e[2] = np.angle(np.exp(1j * e[2]))
+    r = fleet.step()
+    assert group.riccati_holds == 1  # USV 0 held, USV 1 solved its equation
+    assert_allclose(ctrl.gain, gain)
+    v0 = fleet.offsets[1][1]
+    assert_allclose(r.u[v0, [0, 2]], -gain @ e)  # the input applied and published

@@ -76,7 +76,8 @@ class HInfinityController:
     q : state weight (6, 6), default identity; L = identity (the chapter's choice). Where the
     Riccati equation has no solution for rho at the current operating point (slow or turning
     sharply), rho is raised by factors of 1.5 up to ``rho_max`` and the level used is kept in
-    ``rho_used``; beyond it (e.g. zero speed) RiccatiInfeasible propagates.
+    ``rho_used``; beyond it (e.g. zero speed) RiccatiInfeasible propagates. ``gain`` keeps the
+    last feedback gain K = (1/r) B^T P computed, for :meth:`hold`.
     """
 
     beta: float
@@ -85,6 +86,7 @@ class HInfinityController:
     q: Array | None = None
     rho_max: float = 1e3
     rho_used: float = 0.0
+    gain: Array | None = None
 
     def control(self, x: Array, x_ref: Array) -> Array:
         """[tau_u, tau_r] for state x (6,) and reference x_ref (6,)."""
@@ -102,6 +104,15 @@ class HInfinityController:
                 if rho > self.rho_max:
                     raise
         self.rho_used = rho
+        self.gain = (1.0 / self.r) * b.T @ p
+        return self.hold(x, x_ref)
+
+    def hold(self, x: Array, x_ref: Array) -> Array:
+        """[tau_u, tau_r] = -K (x - x_ref) with the last gain K computed (heading error
+        wrapped): what a caller may apply for a step where :meth:`control` found no
+        feasible Riccati solution."""
+        if self.gain is None:
+            raise RiccatiInfeasible("no feasible gain computed yet")
         e = x - x_ref
         e[2] = np.angle(np.exp(1j * e[2]))
-        return np.asarray(-(1.0 / self.r) * b.T @ p @ e)
+        return np.asarray(-self.gain @ e)
