@@ -101,6 +101,8 @@ class UsvGroup:
     ) -> None:
         self.kind, self.n, self.cfg, self.mix = kind, n, cfg, mix
         self.rng = np.random.default_rng(seed)
+        self.flat: list[FlatnessController] = []
+        self.hinf: list[HInfinityController] = []
         grid = cfg.grid
         half = 0.5 * min(cfg.rows, cfg.cols) * cfg.cell_size
         self.paths = make_paths(
@@ -127,7 +129,7 @@ class UsvGroup:
             self.flat = [FlatnessController(beta=mix.beta, lam=mix.flat_lambda) for _ in range(n)]
             for i, c in enumerate(self.flat):
                 c.start(self.x[i], flat[1, i], flat[2, i])  # S(0) > 0 (Eq. 10.82)
-        else:
+        elif n:
             a, b = usv_jacobians(self.x[0], mix.beta)
             rho = 1.5 * smallest_rho(a, b, np.eye(6), np.eye(6), mix.hinf_r)
             self.hinf = [

@@ -183,3 +183,12 @@ def test_a_usv_without_a_feasible_riccati_solution_holds_its_last_gain():
     assert_allclose(ctrl.gain, gain)
     v0 = fleet.offsets[1][1]
     assert_allclose(r.u[v0, [0, 2]], -gain @ e)  # the input applied and published
+
+
+@pytest.mark.parametrize("hovercraft, usvs", [(0, 0), (0, 3), (2, 0)])
+def test_a_class_may_be_empty(hovercraft, usvs):
+    fleet = MixedFleet(FleetConfig(ships=2), MixedConfig(hovercraft=hovercraft, usvs=usvs))
+    for _ in range(3):
+        r = fleet.step()
+    assert len(r.estimates) == 12 and r.eta.shape == (2 + hovercraft + usvs, 3)
+    assert len(fleet.descriptors()) == 12
