@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import os
 import time
+from collections import deque
 from typing import Any
 
 import httpx
@@ -61,11 +62,19 @@ def test_burst_at_three_times_the_sustainable_rate(tmp_path):
                 s.declare_publisher(estimates_key("default", l)) for l in range(per_step)
             ]  # default congestion control: a sensor stream, never held back by the service
 
+            ready: deque[list[tuple[int, bytes]]] = deque()  # encoded steps not yet sent
+
+            def simulate() -> list[tuple[int, bytes]]:
+                return [(e.filter_id, encode_estimates(e)) for e in fleet.step().estimates]
+
+            def next_step() -> list[tuple[int, bytes]]:
+                return ready.popleft() if ready else simulate()
+
             def publish(steps: int, rate: float) -> None:
                 t0 = time.perf_counter()
                 for k in range(steps):
-                    for e in fleet.step().estimates:
-                        pubs[e.filter_id].put(encode_estimates(e))
+                    for l, payload in next_step():
+                        pubs[l].put(payload)
                     lag = t0 + (k + 1) / rate - time.perf_counter()
                     if lag > 0:
                         time.sleep(lag)
@@ -87,16 +96,19 @@ def test_burst_at_three_times_the_sustainable_rate(tmp_path):
             sustainable = batches / busy / per_step  # steps/s the worker can handle
             windows_before = m1['fdi_windows_total{fleet="default"}']
 
-            # the burst, with the API polled throughout
+            # the burst, with the API polled throughout; its steps are simulated and encoded
+            # beforehand, so that the publisher's own work (the simulation takes ~1 ms a
+            # step) cannot hold the offered rate below 3x on a machine of two busy cores
             rate = 3.0 * sustainable
+            ready.extend([simulate() for _ in range(int(rate * BURST_SECONDS * 1.2) + 1)])
             polls: list[dict[str, Any]] = []
             t_end = time.perf_counter() + BURST_SECONDS
             sent = 0
             t0 = time.perf_counter()
             next_poll = t0
             while time.perf_counter() < t_end:
-                for e in fleet.step().estimates:
-                    pubs[e.filter_id].put(encode_estimates(e))
+                for l, payload in next_step():
+                    pubs[l].put(payload)
                 sent += 1
                 now = time.perf_counter()
                 if now >= next_poll:
