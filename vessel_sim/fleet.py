@@ -37,7 +37,7 @@ from .control.feedback_linearization import FeedbackLinearizingController
 from .faults import Fault, FaultSchedule
 from .filters import LocalFilterBank
 from .filters.grid_pf import GridParticleFilters
-from .filters.kalman import GridKalmanFilters
+from .filters.kalman import FilterOutput, GridKalmanFilters
 from .grid import Grid
 from .models.actuators import ActuatorModel
 from .models.ship import (
@@ -144,6 +144,41 @@ def acceleration_noise(a_xy: float, a_psi: float, ts: float) -> Array:
         q[i, i + 3] = q[i + 3, i] = a * a * ts**3 / 2
         q[i + 3, i + 3] = a * a * ts**2
     return q
+
+
+def estimate_batches(
+    fleet: str,
+    k: int,
+    t: float,
+    out: FilterOutput,
+    u: Array,
+    z: Array,
+    *,
+    first_filter: int = 0,
+    first_ship: int = 0,
+) -> list[EstimateArrays]:
+    """What each of a bank's filters publishes at step k, time t [s]: the ships it tracked
+    (ids from ``first_ship``), its outputs, the inputs u (n, 3) and its measurements z
+    (L, n, 3); filter ids from ``first_filter``."""
+    batches = []
+    for l in range(out.tracked.shape[0]):
+        sel = np.nonzero(out.tracked[l])[0]
+        batches.append(
+            EstimateArrays(
+                fleet=fleet,
+                filter_id=first_filter + l,
+                step=k,
+                time=t,
+                ship_ids=(first_ship + sel).astype(np.int64),
+                track_age=out.track_age[l, sel],
+                y_pred=out.y_pred[l, sel],
+                innovation=out.innovation[l, sel],
+                innovation_cov=out.innovation_cov[l, sel],
+                u=u[sel],
+                z=z[l, sel],
+            )
+        )
+    return batches
 
 
 def schedule_fault(
@@ -301,24 +336,7 @@ class Fleet:
         coverage = self.grid.covers(self.x[:, 0:2])
         out = self.filters.step(z, u_pub, coverage)
 
-        estimates = []
-        for l in range(nl):
-            sel = np.nonzero(out.tracked[l])[0]
-            estimates.append(
-                EstimateArrays(
-                    fleet=cfg.fleet,
-                    filter_id=l,
-                    step=k,
-                    time=t,
-                    ship_ids=sel.astype(np.int64),
-                    track_age=out.track_age[l, sel],
-                    y_pred=out.y_pred[l, sel],
-                    innovation=out.innovation[l, sel],
-                    innovation_cov=out.innovation_cov[l, sel],
-                    u=u_pub[sel],
-                    z=z[l, sel],
-                )
-            )
+        estimates = estimate_batches(cfg.fleet, k, t, out, u_pub, z)
         w_body = self.rng.standard_normal((n, 3)) * np.asarray(cfg.force_noise)
         u_true = force + self.bias + np.einsum("nij,nj->ni", rot, w_body)
         h = cfg.ts / cfg.substeps

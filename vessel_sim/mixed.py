@@ -42,13 +42,20 @@ from typing import Literal
 import numpy as np
 import numpy.typing as npt
 
-from fdi_service.schema import EstimateArrays, FaultAck, FaultCommand, FilterDescriptor
+from fdi_service.schema import FaultAck, FaultCommand, FilterDescriptor
 
 from .control.flatness import FlatnessController
 from .control.hinf import HInfinityController, RiccatiInfeasible, smallest_rho
 from .faults import FaultSchedule
 from .filters.kalman import FilterOutput, GridKalmanFilters
-from .fleet import Fleet, FleetConfig, StepResult, acceleration_noise, schedule_fault
+from .fleet import (
+    Fleet,
+    FleetConfig,
+    StepResult,
+    acceleration_noise,
+    estimate_batches,
+    schedule_fault,
+)
 from .models.ship import wrap_angle
 from .models.usv import flat_reference, usv_jacobians, usv_parameters, usv_rk4
 from .references import make_paths
@@ -273,22 +280,7 @@ class MixedFleet:
             gs = g.step(k)
             eta[sl], nu[sl], eta_ref[sl], u[sl] = gs.eta, gs.nu, gs.eta_ref, gs.u
             z[f0 : f0 + c, sl], coverage[f0 : f0 + c, sl] = gs.z, gs.coverage
-            out = gs.out
-            for l in range(c):
-                sel = np.nonzero(out.tracked[l])[0]
-                estimates.append(
-                    EstimateArrays(
-                        fleet=self.cfg.fleet,
-                        filter_id=f0 + l,
-                        step=k,
-                        time=r.time,
-                        ship_ids=(v0 + sel).astype(np.int64),
-                        track_age=out.track_age[l, sel],
-                        y_pred=out.y_pred[l, sel],
-                        innovation=out.innovation[l, sel],
-                        innovation_cov=out.innovation_cov[l, sel],
-                        u=gs.u[sel],
-                        z=gs.z[l, sel],
-                    )
-                )
+            estimates += estimate_batches(
+                self.cfg.fleet, k, r.time, gs.out, gs.u, gs.z, first_filter=f0, first_ship=v0
+            )
         return StepResult(k, r.time, estimates, eta, nu, eta_ref, z, u, coverage)
