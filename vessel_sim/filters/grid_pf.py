@@ -58,12 +58,11 @@ def resample(
     """
     m, n, dim = x.shape
     offsets = rng.random((m,))
-    h = roughening * (4.0 / (n * (dim + 2))) ** (1.0 / (dim + 4))
+    h = roughening * (4.0 / (n * (dim + 2))) ** (1.0 / (dim + 4)) if roughening > 0 else 0.0
     normals = rng.standard_normal(x.shape) if roughening > 0 else np.zeros((0, 0, 0))
     if engine == "compiled":
         from ._pf_kernel import resample_sets  # Numba on first use (GridKalmanFilters)
 
-        h = h if roughening > 0 else 0.0
         return np.asarray(resample_sets(logw, np.ascontiguousarray(x), offsets, normals, h))
     w = np.exp(logw)
     cdf = np.cumsum(w, axis=1)
