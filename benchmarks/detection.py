@@ -92,6 +92,7 @@ class Record:
     bank_stat: dict[str, list[float]] = field(default_factory=dict)
     bank_dof: dict[str, int] = field(default_factory=dict)
     phys: list[list[float]] = field(default_factory=list)  # (L, P) log p
+    phys_logw: list[list[float]] = field(default_factory=list)  # (L, P) log of level / sum
     phys_stat: list[list[float]] = field(default_factory=list)
     phys_delta: list[list[float]] = field(default_factory=list)
     nis: list[float] = field(default_factory=list)  # log p
@@ -131,6 +132,9 @@ def _record(d: Diagnosis, rec: Record, which: str) -> None:
     )
     rec.phys_stat = ps.tolist()
     rec.phys = stats.chi2.logsf(ps, 1).tolist()
+    # the monitor's levels (weighted Bonferroni), as shares of the family's alpha
+    lv = np.array([[phys[l, q].alpha if (l, q) in phys else nan for q in names] for l in range(L)])
+    rec.phys_logw = np.log(lv / np.nansum(lv)).tolist()
     rec.phys_delta = [
         [phys[l, q].delta if (l, q) in phys else nan for q in names] for l in range(L)
     ]
@@ -436,6 +440,17 @@ def _family(logp: list[float], n_tests: int, alpha: float) -> Decision:
     return bool(a[j] < np.log(alpha / n_tests)), j
 
 
+def _physical_adjusted(r: Record) -> Array:
+    """The physical tests' log p-values adjusted by their levels: log(p_j / w_j), (L, P).
+
+    w_j = the monitor's level of test j over the family's alpha (uniform: 1 / (L P)). At an
+    alpha other than the service's, the same shares are used: still a weighted Bonferroni.
+    """
+    ph = np.asarray(r.phys, float)
+    w = np.asarray(r.phys_logw, float) if r.phys_logw else np.full(ph.shape, -np.log(ph.size))
+    return ph - w
+
+
 def decisions(r: Record, alpha: float) -> dict[str, Decision]:
     """Every test's decision on one window at family-wise level ``alpha``."""
     out: dict[str, Decision] = {}
@@ -445,16 +460,17 @@ def decisions(r: Record, alpha: float) -> dict[str, Decision]:
         out[f"fused {w}"] = (det, _argmin(f["minmax"]) if det else -1)
     out["bank meas."] = _family(r.bank["Z"], L, alpha)
     out["bank output"] = _family(r.bank["F"], L, alpha)
-    ph = np.asarray(r.phys, float)
+    ph = _physical_adjusted(r)
     if ph.size:
-        det, j = _family(list(ph.ravel()), ph.size, alpha)
+        det, j = _family(list(ph.ravel()), 1, alpha)
         out["physical"] = (det, j // ph.shape[1] if j >= 0 else -1)
     out["NIS"] = _family(r.nis, L, alpha)
     out["MSE"] = _family(r.mse, L, alpha)
     # the product's decision (FleetMonitor.diagnose): the own-measurement bank and the
     # physical-parameter test, Bonferroni across the two families
-    fam = [(r.bank["Z"], L)] + ([(list(ph.ravel()), ph.size)] if ph.size else [])
-    adj = [np.asarray(x, float) + np.log(n * len(fam)) for x, n in fam]
+    fam = [np.asarray(r.bank["Z"], float) + np.log(L)]
+    fam += [ph.ravel()] if ph.size else []
+    adj = [x + np.log(len(fam)) for x in fam]
     best = min((float(np.nanmin(x)), i) for i, x in enumerate(adj) if np.isfinite(x).any())
     j = int(np.nanargmin(adj[best[1]]))
     iso = j // ph.shape[1] if best[1] == 1 else j
@@ -463,10 +479,10 @@ def decisions(r: Record, alpha: float) -> dict[str, Decision]:
 
 
 def _named(r: Record, alpha: float) -> bool:
-    ph = np.asarray(r.phys, float)
+    ph = _physical_adjusted(r)
     if not ph.size or r.param is None:
         return False
-    det, j = _family(list(ph.ravel()), ph.size, alpha)
+    det, j = _family(list(ph.ravel()), 1, alpha)
     return det and divmod(j, ph.shape[1]) == (r.faulty, PHYSICAL_PARAMETERS.index(r.param))
 
 

@@ -120,6 +120,19 @@ def parser() -> argparse.ArgumentParser:
         help="run the physical-parameter test (twins of every filter; joins the alarm family)",
     )
     p.add_argument(
+        "--physical-levels",
+        choices=["power", "uniform"],
+        default="power",
+        help="split of the physical test's alpha: 'power' spends it where the window can see "
+        "a change of --physical-design (weighted Bonferroni), 'uniform' equally",
+    )
+    p.add_argument(
+        "--physical-design",
+        type=float,
+        default=0.005,
+        help="relative parameter change the 'power' levels are tuned for (default 0.005)",
+    )
+    p.add_argument(
         "--fused-alarm",
         action="store_true",
         help="let the fused global test raise alarms (off: it is reported only)",

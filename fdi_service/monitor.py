@@ -51,6 +51,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy import special
 
+from .core.allocation import power_levels
 from .core.armax import exact_armax, steady_state_gain
 from .core.consistency import (
     WHITENESS_LAGS,
@@ -172,6 +173,12 @@ class MonitorConfig:
     physical : run the physical-parameter test (fdi_service.twins): per filter and parameter a
         1-dof test, the estimated relative change and the smallest detectable change; it joins
         the alarm family (then the bank and it get alpha / 2 each). It doubles the cost.
+    physical_levels : how the physical family's alpha is split over its L x 9 tests:
+        "power" (default) spends it where the window can see a change of ``physical_design``
+        (weighted Bonferroni, fdi_service.core.allocation; a tenth of it stays uniform),
+        "uniform" gives each test alpha / (L 9).
+    physical_design : the relative parameter change the "power" levels are tuned for [-]
+        (0.005: +-0.5 %).
     fused_alarm : whether the fused global test joins the alarm family. Off by default: on
         manoeuvring traffic it is not calibrated (benchmarks/RESULTS.md); the fused tests are
         still computed and reported in every window.
@@ -196,6 +203,12 @@ class MonitorConfig:
     fused_alarm: bool = False
     stride: int | None = None
     physical: bool = False
+    physical_levels: Literal["power", "uniform"] = "power"
+    physical_design: float = 0.005
+
+    def __post_init__(self) -> None:
+        if not 0 < self.physical_design < 1:
+            raise ValueError(f"physical_design must lie in (0, 1), got {self.physical_design}")
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready options (tuples as lists)."""
@@ -1245,17 +1258,16 @@ class FleetMonitor:
         physical = self._physical(win, a_fam)
 
         # evidence: every fired test of the alarm families, ranked by its Bonferroni-adjusted
-        # p-value (log, so that p-values that underflow still rank)
+        # p-value p alpha / alpha_test (log, so that p-values that underflow still rank)
         evidence: list[tuple[float, int, str]] = [
-            (_log_pvalue(r) + np.log(nl * n_fam), r.filter_id, f"bank:{r.filter_id}")
+            (_log_pvalue(r) - np.log(r.alpha / cfg.alpha), r.filter_id, f"bank:{r.filter_id}")
             for r in bank
             if r.exceeded
         ]
         if cfg.physical:
-            n_phys = max(len(physical), 1)
             evidence += [
                 (
-                    _log_pvalue(r) + np.log(n_phys * n_fam),
+                    _log_pvalue(r) - np.log(r.alpha / cfg.alpha),
                     r.filter_id,
                     f"physical:{r.filter_id}:{r.param}",
                 )
@@ -1318,23 +1330,46 @@ class FleetMonitor:
         return d
 
     def _physical(self, win: WindowSums, a_fam: float) -> list[PhysicalTestResult]:
-        """Per (filter, parameter) 1-dof tests at a_fam / (L P), estimates and detectability."""
-        out = []
+        """Per (filter, parameter) 1-dof tests, their levels, estimates and detectability.
+
+        The tests share ``a_fam``: uniformly (a_fam / (L P)) or, with ``physical_levels``
+        "power", by the weighted Bonferroni levels of :func:`core.allocation.power_levels`
+        at the shifts sqrt(N) |M_jj| delta* / sqrt(V_jj) that a change delta* =
+        ``physical_design`` of each parameter would cause in this window. Those depend on
+        the window's sensitivities and the reference's S (the traffic), not on the tested
+        innovations, so the family-wise level holds given the traffic.
+        """
+        per_filter = []
         for l in sorted(win.phys_n):
             cal, n = self.phys_cal[l], win.phys_n[l]
             x, v, m_w = window_statistics(cal, win.phys_sum[l], win.phys_gram[l], n)
+            per_filter.append((l, n, x, np.sqrt(np.diag(v)), np.diag(m_w)))
+        if not per_filter:
+            return []
+        n_tests = sum(x.size for _, _, x, _, _ in per_filter)
+        if self.cfg.physical_levels == "power":
+            mu = np.concatenate(
+                [
+                    np.sqrt(n) * np.abs(m_jj) * self.cfg.physical_design / sd
+                    for _, n, _, sd, m_jj in per_filter
+                ]
+            )
+            cuts = np.cumsum([x.size for _, _, x, _, _ in per_filter])[:-1]
+            levels = np.split(power_levels(mu, a_fam), cuts)
+        else:
+            levels = [np.full(x.size, a_fam / n_tests) for _, _, x, _, _ in per_filter]
+        out = []
+        for (l, n, x, sd, m_jj), alpha in zip(per_filter, levels, strict=True):
             # marginal 1-dof score tests, one parameter changed at a time (the single-fault
             # hypothesis): t_j = X_j^2 / V_jj; X_j ~ N(sqrt(N) M_jj delta_j, V_jj)
-            sd, m_jj = np.sqrt(np.diag(v)), np.diag(m_w)
             t = (x / sd) ** 2
             delta = x / (np.sqrt(n) * m_jj)
             ci = 1.96 * sd / (np.sqrt(n) * np.abs(m_jj))
-            alpha = a_fam / (self.n_filters * cal.p)
             # power 0.9: sqrt(lambda) = sqrt(threshold) + z_0.9, lambda = N delta^2 M_jj^2 / V_jj
-            thr = float(special.chdtri(1, alpha))
+            thr = special.chdtri(1, alpha)
             detectable = (np.sqrt(thr) + _Z90) * sd / (np.sqrt(n) * np.abs(m_jj))
             for j, name in enumerate(self.twins[l].params):
-                r = chi2_result(float(t[j]), 1, alpha)
+                r = chi2_result(float(t[j]), 1, float(alpha[j]))
                 out.append(
                     PhysicalTestResult.model_validate(
                         {

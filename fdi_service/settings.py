@@ -42,6 +42,12 @@ class Settings(BaseSettings):
     fused_test: bool = Field(True, description="The fused TS-ARMAX tests (off: large grids)")
     reference_samples: int = Field(40_000, ge=1_000, description="Most reference samples")
     physical: bool = False
+    physical_levels: Literal["power", "uniform"] = Field(
+        "power", description="How the physical test's alpha is split over its tests"
+    )
+    physical_design: float = Field(
+        0.005, gt=0, lt=1, description="Relative change the 'power' levels are tuned for"
+    )
     queue_size: int = Field(10_000, ge=10, description="Ingest queue bound [messages]")
     queue_mb: float = Field(64.0, gt=0, description="Ingest queue bound [MiB of payload]")
     queue_wait: float = Field(

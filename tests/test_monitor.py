@@ -154,8 +154,21 @@ def test_physical_parameter_test_names_the_parameter():
         assert max((p for p in d.physical if p.filter_id == 1), key=lambda p: p.statistic) == d11
         assert "filter 1: d11 off by +" in d.summary
     others = [p for d in diags for p in d.physical if p.filter_id != 1]
-    assert sum(p.exceeded for p in others) <= 1  # 27 tests x 9 windows at alpha / 72 each
+    # 27 tests x 9 windows sharing 3/4 of alpha / 2 per window: 0.03 false alarms expected
+    assert sum(p.exceeded for p in others) <= 1
     assert any(r.startswith("physical:1:d11") for d in after for r in d.raised_by)
+    # the levels (weighted Bonferroni): the family's alpha / 2, spent where the window sees a
+    # 0.5 % change -- d11 gets more than alpha / 72, d22 (ships barely sway) less
+    for d in diags:
+        lv = {(p.filter_id, p.param): p.alpha for p in d.physical}
+        assert sum(lv.values()) == pytest.approx(0.005, rel=1e-9)
+        assert all(lv[l, "d11"] > 0.01 / 72 > lv[l, "d22"] for l in range(4))
+    # uniform levels, on the same sums: alpha / 72 each, and the fault still named
+    fm = mon.fleets["default"]
+    fm.cfg = dataclasses.replace(fm.cfg, physical_levels="uniform")
+    d = fm.diagnose(fm.blocks[-1])
+    assert [p.alpha for p in d.physical] == pytest.approx([0.01 / 72] * 36)
+    assert d.isolated == [1] and "filter 1: d11 off by +" in d.summary
     # detectability: a d11 change of 2 % is well above what these windows resolve; the
     # windows before the onset say what they could have seen
     assert all(
