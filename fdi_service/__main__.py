@@ -133,6 +133,13 @@ def parser() -> argparse.ArgumentParser:
         help="relative parameter change the 'power' levels are tuned for (default 0.005)",
     )
     p.add_argument(
+        "--no-physical-contrast",
+        dest="physical_contrast",
+        action="store_false",
+        help="test each filter's physical score on its own, not against the same parameter's "
+        "scores of the filters that share its ships (cross-filter contrasts)",
+    )
+    p.add_argument(
         "--fused-alarm",
         action="store_true",
         help="let the fused global test raise alarms (off: it is reported only)",

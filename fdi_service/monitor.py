@@ -20,8 +20,10 @@ Tests per window (alpha = family-wise significance):
     primary residual's six own-increment components, chi2(6) (core.lsa, module docstring:
     the sensitivity test on the full 84-dim S over-rejects);
   * with ``physical``, the physical-parameter test (fdi_service.twins): per filter and
-    parameter the marginal 1-dof score test, with the estimated change and the smallest
-    change the window detects with probability 0.9;
+    parameter the marginal 1-dof score test -- against the same parameter's scores of the
+    filters that share its ships (core.contrast), isolated step-down -- with the estimated
+    change and the smallest change the window detects with probability 0.9, at weighted
+    Bonferroni levels (core.allocation);
   * with ``fused_alarm``, the fused global chi-square (Eq. 10.200);
 
 - the fused global test, and the sensitivity (Eq. 10.203) and min-max (Eq. 10.212) tests of
@@ -59,6 +61,7 @@ from .core.consistency import (
     consistency_tests,
     whiten,
 )
+from .core.contrast import common_rows, contrast, contrast_sets, control_weights
 from .core.errors import CalibrationError
 from .core.fusion import weights, wrap_angle
 from .core.lsa import (
@@ -66,6 +69,7 @@ from .core.lsa import (
     ChiSquareResult,
     LocalTests,
     calibrate,
+    calibrate_window_lags,
     chi2_result,
     window_statistics,
 )
@@ -131,7 +135,7 @@ CALIBRATION_FIELDS = (
     "fused_test",
 )
 #: version of FleetMonitor.export_state's format; a saved state of another is not restored
-STATE_FORMAT = 1
+STATE_FORMAT = 2
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 
@@ -179,6 +183,10 @@ class MonitorConfig:
         "uniform" gives each test alpha / (L 9).
     physical_design : the relative parameter change the "power" levels are tuned for [-]
         (0.005: +-0.5 %).
+    physical_contrast : test each filter's physical score against the same parameter's
+        scores of the filters that share its ships (control variates, removing the ships'
+        common random motion; fdi_service.core.contrast) where the calibration has them;
+        off, every filter is tested on its own score.
     fused_alarm : whether the fused global test joins the alarm family. Off by default: on
         manoeuvring traffic it is not calibrated (benchmarks/RESULTS.md); the fused tests are
         still computed and reported in every window.
@@ -205,6 +213,7 @@ class MonitorConfig:
     physical: bool = False
     physical_levels: Literal["power", "uniform"] = "power"
     physical_design: float = 0.005
+    physical_contrast: bool = True
 
     def __post_init__(self) -> None:
         if not 0 < self.physical_design < 1:
@@ -286,6 +295,17 @@ def kept_ships(ship_ids: IntArray, fraction: float) -> npt.NDArray[np.bool_]:
         return np.ones(ship_ids.shape, bool)
     h = (ship_ids.astype(np.uint64) * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(11)
     return np.asarray(h.astype(np.float64) * 2.0**-53 < fraction)
+
+
+@dataclass(frozen=True)
+class ContrastCalibration:
+    """One cross-filter contrast of the physical test (fdi_service.core.contrast)."""
+
+    filter_id: int
+    excluded: int | None  # the filter isolated first, left out of the controls
+    controls: tuple[int, ...]
+    beta: Array  # (len(controls), P)
+    cal: Calibration  # of the contrast rows
 
 
 class _Store:
@@ -480,6 +500,7 @@ class FleetMonitor:
         # per filter, the last step's twin sensitivities: ship slots (n,) and G (n, 3, P)
         self.last_twin: dict[int, tuple[npt.NDArray[np.intp], Array]] = {}
         self.phys_cal: dict[int, Calibration] = {}
+        self.phys_contrast: dict[tuple[int, int | None], ContrastCalibration] = {}
         self.fused: FusedSurrogate | None = None
         self.fused_cal: Calibration | None = None
         self.bank: dict[int, LocalSurrogate] = {}
@@ -612,6 +633,7 @@ class FleetMonitor:
         self._clear_reference()
         self.ref_consistency = {}
         self.phys_cal, self.bank, self.bank_cal = {}, {}, {}
+        self.phys_contrast = {}
         self.fused, self.fused_cal, self.calibration = None, None, None
         self.window = WindowSums()
         self.blocks = self._new_blocks()
@@ -657,6 +679,7 @@ class FleetMonitor:
                 "bank": self.bank,
                 "bank_cal": self.bank_cal,
                 "phys_cal": self.phys_cal,
+                "phys_contrast": self.phys_contrast,
                 "ref_consistency": self.ref_consistency,
                 "ref_steps": self.ref_steps,
                 "calibration": self.calibration,
@@ -680,6 +703,7 @@ class FleetMonitor:
             "bank",
             "bank_cal",
             "phys_cal",
+            "phys_contrast",
             "ref_consistency",
             "ref_steps",
             "calibration",
@@ -1156,6 +1180,7 @@ class FleetMonitor:
                 log.warning(
                     "fleet %s filter %d: physical test not calibrated: %s", self.fleet, l, exc
                 )
+        self.phys_contrast = self._contrast_calibration(opts)
         self.calibration = CalibrationInfo(
             reference_steps=self.ref_steps,
             n_samples=int(n_ref),
@@ -1187,6 +1212,55 @@ class FleetMonitor:
             self.calibration.lag_depth_fused,
             self.calibration.lag_reason,
         )
+
+    def _contrast_calibration(
+        self, opts: dict[str, Any]
+    ) -> dict[tuple[int, int | None], ContrastCalibration]:
+        """The cross-filter contrasts of the physical test (fdi_service.core.contrast), or
+        none where fewer than three filters share (90 % of) their reference rows."""
+        ls = sorted(self.phys_cal)
+        if len(ls) < 3:
+            return {}
+        stores = [self.ref_phys[l] for l in ls]
+        width = int(max(int(st.get("track").max()) for st in stores)) + 1
+        keys = [st.get("step") * width + st.get("track") for st in stores]
+        common, index = common_rows(keys)
+        if common.size < 0.9 * max(k.size for k in keys):
+            log.info(
+                "fleet %s: physical test on the filters' own scores: they share %d of %d "
+                "reference rows (contrasts need 90 %%)",
+                self.fleet,
+                common.size,
+                max(k.size for k in keys),
+            )
+            return {}
+        h = [stores[i].get("h")[index[i]] - self.phys_cal[l].h_mean for i, l in enumerate(ls)]
+        track, step = common % width, common // width
+        # Bartlett lags of the contrasts: a twentieth of the reference (1500 steps: 75), where
+        # the estimate's sd is ~6 % of the lag-0 variance (core.lsa.calibrate_window_lags)
+        n_steps = self.ref_steps[1] - self.ref_steps[0] + 1
+        max_lag = max(n_steps // 20, 1)
+        pos = {l: i for i, l in enumerate(ls)}
+        out: dict[tuple[int, int | None], ContrastCalibration] = {}
+        try:
+            for l, excluded, ctrl in contrast_sets(ls):
+                beta = control_weights(
+                    h, track, step, pos[l], [pos[c] for c in ctrl], opts["window_steps"]
+                )
+                rows = contrast(h[pos[l]], np.stack([h[pos[c]] for c in ctrl]), beta)
+                cal = calibrate_window_lags(
+                    rows,
+                    self.phys_cal[l].m * common.size,
+                    track,
+                    step,
+                    max_lag=max_lag,
+                    samples_per_step=common.size / n_steps,
+                )
+                out[l, excluded] = ContrastCalibration(l, excluded, tuple(ctrl), beta, cal)
+        except CalibrationError as exc:
+            log.warning("fleet %s: physical test on the filters' own scores: %s", self.fleet, exc)
+            return {}
+        return out
 
     def _armax_check(self, l: int) -> ArmaxCheck | None:
         """Filter l's exact ARMAX form (descriptor) beside its fitted bank model."""
@@ -1332,6 +1406,12 @@ class FleetMonitor:
     def _physical(self, win: WindowSums, a_fam: float) -> list[PhysicalTestResult]:
         """Per (filter, parameter) 1-dof tests, their levels, estimates and detectability.
 
+        Each filter's score is tested against the same parameter's scores of the filters
+        that share its ships (a cross-filter contrast, fdi_service.core.contrast) where the
+        calibration has them and ``physical_contrast`` is on, else on its own. Isolation is
+        step-down: once the most significant filter is found, the others are re-tested with
+        it removed from their controls, so its fault does not drag healthy filters along.
+
         The tests share ``a_fam``: uniformly (a_fam / (L P)) or, with ``physical_levels``
         "power", by the weighted Bonferroni levels of :func:`core.allocation.power_levels`
         at the shifts sqrt(N) |M_jj| delta* / sqrt(V_jj) that a change delta* =
@@ -1339,27 +1419,38 @@ class FleetMonitor:
         the window's sensitivities and the reference's S (the traffic), not on the tested
         innovations, so the family-wise level holds given the traffic.
         """
-        per_filter = []
-        for l in sorted(win.phys_n):
-            cal, n = self.phys_cal[l], win.phys_n[l]
-            x, v, m_w = window_statistics(cal, win.phys_sum[l], win.phys_gram[l], n)
-            per_filter.append((l, n, x, np.sqrt(np.diag(v)), np.diag(m_w)))
-        if not per_filter:
+        ls = sorted(win.phys_n)
+        if not ls:
             return []
-        n_tests = sum(x.size for _, _, x, _, _ in per_filter)
+        first = {l: self._physical_statistics(win, l, None) for l in ls}
         if self.cfg.physical_levels == "power":
             mu = np.concatenate(
                 [
                     np.sqrt(n) * np.abs(m_jj) * self.cfg.physical_design / sd
-                    for _, n, _, sd, m_jj in per_filter
+                    for n, _, sd, m_jj, _ in first.values()
                 ]
             )
-            cuts = np.cumsum([x.size for _, _, x, _, _ in per_filter])[:-1]
-            levels = np.split(power_levels(mu, a_fam), cuts)
+            cuts = np.cumsum([v[1].size for v in first.values()])[:-1]
+            levels = dict(zip(ls, np.split(power_levels(mu, a_fam), cuts), strict=True))
         else:
-            levels = [np.full(x.size, a_fam / n_tests) for _, _, x, _, _ in per_filter]
+            n_tests = sum(v[1].size for v in first.values())
+            levels = {l: np.full(v[1].size, a_fam / n_tests) for l, v in first.items()}
+        final = dict(first)
+        # step-down: the most significant fired test's filter, then the others without it
+        log_adj = {
+            l: special.log_ndtr(-np.abs(x / sd)) + np.log(2) - np.log(levels[l])
+            for l, (_, x, sd, _, _) in first.items()
+        }
+        fired = [(float(v.min()), l) for l, v in log_adj.items() if v.min() < 0]
+        if fired and any(first[l][4] for l in ls):
+            top = min(fired)[1]
+            for l in ls:
+                if l != top and (l, top) in self.phys_contrast:
+                    final[l] = self._physical_statistics(win, l, top)
         out = []
-        for (l, n, x, sd, m_jj), alpha in zip(per_filter, levels, strict=True):
+        for l in ls:
+            n, x, sd, m_jj, controls = final[l]
+            alpha = levels[l]
             # marginal 1-dof score tests, one parameter changed at a time (the single-fault
             # hypothesis): t_j = X_j^2 / V_jj; X_j ~ N(sqrt(N) M_jj delta_j, V_jj)
             t = (x / sd) ** 2
@@ -1379,10 +1470,32 @@ class FleetMonitor:
                             "delta": float(delta[j]),
                             "delta_ci": float(ci[j]),
                             "detectable": float(detectable[j]),
+                            "controls": list(controls),
                         }
                     )
                 )
         return out
+
+    def _physical_statistics(
+        self, win: WindowSums, l: int, excluded: int | None
+    ) -> tuple[int, Array, Array, Array, tuple[int, ...]]:
+        """Filter l's physical X, sqrt(diag V), diag M_w and controls in this window.
+
+        With a contrast calibration for (l, excluded) whose controls all have about the
+        same samples in the window (within 5 %), X is the contrast's; else l's own score.
+        """
+        n = win.phys_n[l]
+        cc = self.phys_contrast.get((l, excluded)) if self.cfg.physical_contrast else None
+        if cc is not None and all(abs(win.phys_n.get(c, 0) - n) <= 0.05 * n for c in cc.controls):
+
+            def centred(k: int) -> Array:
+                return win.phys_sum[k] - win.phys_n[k] * self.phys_cal[k].h_mean
+
+            total = contrast(centred(l), np.stack([centred(c) for c in cc.controls]), cc.beta)
+            x, v, m_w = window_statistics(cc.cal, total, win.phys_gram[l], n)
+            return n, x, np.sqrt(np.diag(v)), np.diag(m_w), cc.controls
+        x, v, m_w = window_statistics(self.phys_cal[l], win.phys_sum[l], win.phys_gram[l], n)
+        return n, x, np.sqrt(np.diag(v)), np.diag(m_w), ()
 
     def _consistency(self, win: WindowSums) -> list[ConsistencyReport]:
         out = []

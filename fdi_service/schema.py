@@ -415,6 +415,11 @@ class PhysicalTestResult(FilterTestResult):
     detectable: float = Field(
         description="Smallest relative change this window detects with probability 0.9 [-]"
     )
+    controls: list[int] = Field(
+        default_factory=list,
+        description="Filters whose scores of the same parameter served as control variates "
+        "(a cross-filter contrast); empty: the filter's own score",
+    )
 
 
 class ConsistencyReport(BaseModel):

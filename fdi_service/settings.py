@@ -48,6 +48,9 @@ class Settings(BaseSettings):
     physical_design: float = Field(
         0.005, gt=0, lt=1, description="Relative change the 'power' levels are tuned for"
     )
+    physical_contrast: bool = Field(
+        True, description="Test each filter against the filters sharing its ships"
+    )
     queue_size: int = Field(10_000, ge=10, description="Ingest queue bound [messages]")
     queue_mb: float = Field(64.0, gt=0, description="Ingest queue bound [MiB of payload]")
     queue_wait: float = Field(

@@ -18,7 +18,9 @@ the sensitivity test through the full V^-1 over-rejected (mean 1.1-1.7 for dof 1
 0.8-1.4 for the marginal, figure-eight, N = 500) -- the estimate
 delta_hat_j = X_j / (sqrt(N) M_jj) with a 95 % interval 1.96 sqrt(V_jj) / (sqrt(N) |M_jj|),
 and the smallest change detected with probability 0.9,
-(sqrt(chi2_1,1-a) + z_0.9) sqrt(V_jj) / (sqrt(N) |M_jj|).
+(sqrt(chi2_1,1-a) + z_0.9) sqrt(V_jj) / (sqrt(N) |M_jj|). Where the filters share their
+ships, each filter's score is first contrasted with the same parameter's scores of the others
+(:mod:`fdi_service.core.contrast`), which removes the ships' common random motion.
 
 The twins implement the descriptor's model kind ``ship3dof`` with the simulator's filter code
 (:mod:`vessel_sim.filters.kalman`, pure numpy): a user's own filter of the same model kind

@@ -150,6 +150,9 @@ def test_physical_parameter_test_names_the_parameter():
     for d in after:
         d11 = next(p for p in d.physical if p.filter_id == 1 and p.param == "d11")
         assert d11.exceeded
+        # cross-filter contrasts, step-down: the healthy filters are re-tested without filter 1
+        assert d11.controls == [0, 2, 3] and d.isolated == [1]
+        assert all(1 not in p.controls for p in d.physical if p.filter_id != 1)
         assert abs(d11.delta - 0.02) < max(2 * d11.delta_ci, 0.005)
         assert max((p for p in d.physical if p.filter_id == 1), key=lambda p: p.statistic) == d11
         assert "filter 1: d11 off by +" in d.summary
@@ -169,6 +172,16 @@ def test_physical_parameter_test_names_the_parameter():
     d = fm.diagnose(fm.blocks[-1])
     assert [p.alpha for p in d.physical] == pytest.approx([0.01 / 72] * 36)
     assert d.isolated == [1] and "filter 1: d11 off by +" in d.summary
+    # each filter on its own score: wider intervals, the same decision
+    with_contrast = {(p.filter_id, p.param): p.delta_ci for p in d.physical}
+    fm.cfg = dataclasses.replace(fm.cfg, physical_contrast=False)
+    d = fm.diagnose(fm.blocks[-1])
+    assert all(p.controls == [] for p in d.physical) and d.isolated == [1]
+    own = {(p.filter_id, p.param): p.delta_ci for p in d.physical}
+    # narrower with the contrasts; only by 6 % with this short reference (800 steps x 6
+    # ships), whose contrasts keep at least half their lag-0 variance (core.lsa floor)
+    assert own[1, "d11"] > with_contrast[1, "d11"]
+    assert fm.phys_contrast[1, None].cal.floor == pytest.approx(0.50, abs=0.01)
     # detectability: a d11 change of 2 % is well above what these windows resolve; the
     # windows before the onset say what they could have seen
     assert all(
@@ -179,6 +192,17 @@ def test_physical_parameter_test_names_the_parameter():
     )
     before = [d for d in diags if d.window_end < 1500]
     assert before and all("detects (90 %) changes of at least" in d.summary for d in before)
+
+
+def test_physical_test_without_contrasts_where_filters_copy_each_other():
+    """One sensor for every filter: healthy filters are copies, contrasts are refused."""
+    fleet = Fleet(FleetConfig(ships=6, path="eight", seed=5, shared_sensors=True))
+    mon = Monitor(MonitorConfig(window=1200, calibration_steps=800, warmup=300, physical=True))
+    for d in fleet.descriptors():
+        mon.add_descriptor(d)
+    diags = _run(fleet, mon, 1300)
+    assert diags and mon.fleets["default"].phys_contrast == {}
+    assert all(p.controls == [] for d in diags for p in d.physical)
 
 
 def test_armax_cross_check_flags_a_wrong_descriptor():

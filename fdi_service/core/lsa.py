@@ -231,6 +231,41 @@ def lagged_covariance(
     return np.asarray(s + g + g.T)
 
 
+def lag_products(h: Array, track: IntArray, step: IntArray, max_lag: int) -> Array:
+    """Gamma_m, the mean of h_k h_{k+m}^T over same-track pairs m steps apart, m = 0..max_lag:
+    (max_lag + 1, p, p), by FFT cross-correlation on the dense time axis (p FFT products per
+    block: meant for small p)."""
+    p = h.shape[1]
+    sums = np.zeros((max_lag + 1, p, p))
+    counts = np.zeros(max_lag + 1)
+    for dense, occ in _dense_blocks(h, track, step, max_lag):
+        n = next_fast_len(dense.shape[0] + max_lag + 1, real=True)
+        f = rfft(dense, n, axis=0)
+        for i in range(p):  # sums[m, i, j] = sum_t dense[t, i] dense[t + m, j]
+            sums[:, i, :] += irfft(np.conj(f[:, i])[:, None] * f, n, axis=0)[: max_lag + 1]
+        counts += _pair_counts(occ, max_lag)
+    return np.where(counts[:, None, None] > 0, sums / np.maximum(counts, 1)[:, None, None], 0.0)
+
+
+def window_covariance(gammas: Array, window_steps: float) -> Array:
+    """Cov of a sum over T = ``window_steps`` consecutive steps of a track, per sample:
+    Gamma_0 + sum_{m<T} (1 - m/T) (Gamma_m + Gamma_m^T), from the lags ``gammas`` has."""
+    lags = min(gammas.shape[0] - 1, max(int(np.ceil(window_steps)) - 1, 0))
+    w = 1.0 - np.arange(1, lags + 1) / window_steps
+    g = np.einsum("m,mij->ij", w, gammas[1 : lags + 1])
+    return np.asarray(gammas[0] + g + g.T)
+
+
+def _clip_relative(s: Array, g0: Array, share: float) -> Array:
+    """``s`` with the eigenvalues of D^-1/2 s D^-1/2 (D = diag g0) raised to ``share``: every
+    direction keeps at least that share of its lag-0 variance (so every V_jj >= share g0_jj)."""
+    d = np.sqrt(np.diag(g0))
+    r = 0.5 * (s + s.T) / np.outer(d, d)
+    vals, vecs = np.linalg.eigh(r)
+    r = (vecs * np.maximum(vals, share)) @ vecs.T
+    return np.asarray(r * np.outer(d, d))
+
+
 def _make_pd(s: Array, floor: float | None = None) -> tuple[Array, bool]:
     """Symmetrise; clip eigenvalues below ``floor`` (default 1e-10 of the largest)."""
     s = 0.5 * (s + s.T)
@@ -256,6 +291,12 @@ class Calibration:
     n: int
     regularised: bool
     s_long: Array | None = None  # long-run covariance (None: the same as s)
+    # lag products Gamma_0..M (M+1, p, p): S is then taken for each window's own length
+    # (window_covariance), with T = the window's samples / samples_per_step, each direction
+    # keeping at least the share ``floor`` of its lag-0 variance (_clip_relative)
+    gammas: Array | None = None
+    samples_per_step: float = 0.0
+    floor: float = 0.0
 
     @property
     def p(self) -> int:
@@ -272,6 +313,7 @@ def calibrate(
     max_lag: int = 200,
     focus: npt.ArrayLike | None = None,
     window_steps: float | None = None,
+    floor_share: float = 0.1,
 ) -> Calibration:
     """Reference mean, S and M from fault-free reference data.
 
@@ -298,6 +340,9 @@ def calibrate(
         for the reference-estimation term (``Calibration.s_long``). Measured on the
         physical-parameter test (N = 500, T = 62): without the weights the mean 1-dof
         statistic of some parameters ran to 1.3 at I = 50 and 1.8 at I = 100.
+    floor_share : eigenvalues of S below this share of the smallest eigenvalue of the
+        lag-0 covariance are clipped to it [-] (residuals whose lags cancel much of their
+        variance, as cross-filter contrasts, need a lower one).
     """
     n, p = h.shape
     if n < 5 * p:
@@ -314,10 +359,11 @@ def calibrate(
     else:
         reason = f"fixed by configuration (I = {lag_depth})"
     s0 = hc.T @ hc / n
-    # The truncated sum of Eq. 10.199 need not be positive definite; eigenvalues below a
-    # tenth of the smallest eigenvalue of the lag-0 covariance (positive definite) are
-    # clipped to it: those directions' long-run variance is not resolved by the data.
-    floor = 0.1 * float(np.linalg.eigvalsh(s0).min())
+    # The truncated sum of Eq. 10.199 need not be positive definite; eigenvalues below
+    # ``floor_share`` (a tenth) of the smallest eigenvalue of the lag-0 covariance
+    # (positive definite) are clipped to it: those directions' long-run variance is not
+    # resolved by the data.
+    floor = floor_share * float(np.linalg.eigvalsh(s0).min())
     if floor <= 0:
         raise CalibrationError("the reference primary residuals are linearly dependent")
     s_long, reg = _make_pd(lagged_covariance(hc, track, step, lag_depth), floor)
@@ -333,6 +379,68 @@ def calibrate(
     if np.linalg.matrix_rank(m) < p:
         raise CalibrationError(f"sensitivity matrix M has rank < p = {p}")
     return Calibration(h_mean, s_win, m, int(lag_depth), reason, int(n), reg, s_long)
+
+
+def calibrate_window_lags(
+    h: Array,
+    gram: Array,
+    track: IntArray,
+    step: IntArray,
+    *,
+    max_lag: int,
+    samples_per_step: float,
+    max_rel_sd: float = 0.15,
+) -> Calibration:
+    """Reference statistics of residuals whose lags matter up to the window's length.
+
+    For residuals with small correlations at many lags that add up over a window -- the
+    cross-filter contrasts of :mod:`fdi_service.core.contrast`, whose lags *cancel* most of
+    their variance -- a lag depth chosen where the autocorrelation "dies out" misses them.
+    Here every lag m <= ``max_lag`` is kept (Gamma_m, :func:`lag_products`) and each
+    window's covariance is the Bartlett sum over its own length T
+    (:func:`window_covariance`, in :func:`window_statistics`). Bartlett's estimate over M
+    lags from n samples has a standard deviation of about sqrt(2 M / 3 n) of the lag-0
+    variance, so M is kept to a small share of the reference (the monitor: 1/20 of its
+    steps). Truncating lags that cancel variance errs on the safe side (a larger V).
+
+    Where the lags cancel nearly all of it, the estimate is mostly noise -- it came out
+    negative for d33 contrasts over windows of 250 steps -- and a test that divides by it
+    fires at random. So every direction keeps at least the share
+    phi = sqrt(2 M / 3 n) / ``max_rel_sd`` of its lag-0 variance: down to phi the estimate's
+    noise is at most ``max_rel_sd`` of it (a larger relative error fattens the tails that a
+    test at alpha / 72 reads: with 0.5 the chi2(1) test at 1e-3 fires ten times too often).
+
+    Parameters
+    ----------
+    h, gram, track, step
+        As for :func:`calibrate`.
+    max_lag : int
+        M, the lags kept [steps].
+    samples_per_step : float
+        Reference samples per step [-], to turn a window's samples into its steps T.
+    max_rel_sd : float
+        Largest relative standard deviation of a window's variance estimate [-] (above).
+    """
+    n, p = h.shape
+    if n < 5 * p:
+        raise CalibrationError(f"{n} reference samples are too few for p = {p} (need >= {5 * p})")
+    h_mean = h.mean(axis=0)
+    gammas = lag_products(h - h_mean, track, step, max_lag)
+    if float(np.linalg.eigvalsh(gammas[0]).min()) <= 0:
+        raise CalibrationError("the reference primary residuals are linearly dependent")
+    share = min(1.0, float(np.sqrt(2 * max_lag / (3 * n))) / max_rel_sd)
+    g = gammas[1:].sum(axis=0)
+    s_long = _clip_relative(gammas[0] + g + g.T, gammas[0], share)
+    m = gram / n
+    if np.linalg.matrix_rank(m) < p:
+        raise CalibrationError(f"sensitivity matrix M has rank < p = {p}")
+    reason = (
+        f"all lags to {max_lag} kept; Bartlett sums over each window's own length, each "
+        f"direction at least {share:.2f} of its lag-0 variance"
+    )
+    return Calibration(
+        h_mean, s_long, m, max_lag, reason, n, False, s_long, gammas, samples_per_step, share
+    )
 
 
 # ------------------------------------------------------------------ tests
@@ -374,7 +482,12 @@ def window_statistics(
     m_w = gram_sum / n
     a = np.linalg.solve(cal.m, m_w)  # M^-1 M_w
     s_long = cal.s if cal.s_long is None else cal.s_long
-    v = cal.s + (n / cal.n) * (a.T @ s_long @ a)
+    s = cal.s
+    if cal.gammas is not None:
+        s = _clip_relative(
+            window_covariance(cal.gammas, n / cal.samples_per_step), cal.gammas[0], cal.floor
+        )
+    v = s + (n / cal.n) * (a.T @ s_long @ a)
     v, _ = _make_pd(v)
     return x, v, m_w
 

@@ -14,9 +14,12 @@ from fdi_service.core.lsa import (
     LocalTests,
     autocorrelation,
     calibrate,
+    calibrate_window_lags,
     chi2_result,
     choose_lag_depth,
+    lag_products,
     lagged_covariance,
+    window_covariance,
     window_statistics,
 )
 
@@ -162,3 +165,53 @@ def test_marginal_test_uses_only_its_block_of_v(rng):
     sub = [1, 3]
     want = x[sub] @ np.linalg.solve(v[np.ix_(sub, sub)], x[sub])
     assert_allclose(t.marginal_test(x, sub, 0.01).statistic, want, rtol=1e-10)
+
+
+def test_lag_products_equal_brute_force_and_give_the_tapered_sums(rng):
+    track = np.repeat([5, 1, 9], [40, 25, 3])
+    step = np.concatenate([np.arange(40), np.r_[np.arange(10), np.arange(15, 30)], [7, 8, 10]])
+    h = rng.standard_normal((track.size, 3))
+    h[1:] += 0.6 * h[:-1]
+    order = rng.permutation(track.size)
+    h, track, step = h[order], track[order], step[order]
+    g = lag_products(h, track, step, 12)
+    for m in (0, 1, 7):
+        a, b = np.array(
+            [
+                (i, j)
+                for i in range(h.shape[0])
+                for j in range(h.shape[0])
+                if track[i] == track[j] and step[j] - step[i] == m
+            ]
+        ).T
+        np.testing.assert_allclose(g[m], h[a].T @ h[b] / a.size, atol=1e-12)
+    for t in (1.0, 5.0, 12.5, 40.0):  # T beyond the lags kept: truncated at 12
+        lags = min(12, int(np.ceil(t)) - 1)
+        np.testing.assert_allclose(
+            window_covariance(g, t),
+            lagged_covariance(h, track, step, lags, window_steps=t),
+            atol=1e-12,
+        )
+
+
+def test_window_lags_calibrate_a_residual_whose_lags_cancel(rng):
+    """MA(1) with coefficient -0.9: lag 0 says 1.81, a window of T steps 0.01 + 1.8 / T.
+
+    The data-driven lag depth sees a white-looking series and keeps the lag-0 variance; the
+    window lags give each window's variance, for any T, from one calibration -- down to the
+    share of the lag-0 variance that the estimate resolves (sqrt(2 M / 3 n) / 0.15 = 0.19).
+    """
+    e = rng.standard_normal(40_001)
+    h = (e[1:] - 0.9 * e[:-1])[:, None]
+    n = h.shape[0]
+    track, step = np.zeros(n, np.int64), np.arange(n)
+    cal = calibrate_window_lags(h, np.eye(1) * n, track, step, max_lag=50, samples_per_step=1.0)
+    assert cal.floor == pytest.approx(np.sqrt(100 / (3 * n)) / 0.15)
+    floor = cal.floor * cal.gammas[0, 0, 0]
+    for t in (4, 40):
+        _, v, _ = window_statistics(cal, np.zeros(1), np.eye(1) * t, t)
+        exact = 0.01 + 2 * 0.9 / t  # Var(sum of T) / T for the MA(1)
+        s = h[: n // t * t, 0].reshape(-1, t).sum(axis=1)
+        assert s.var() / t == pytest.approx(exact, rel=0.1)
+        # T = 4: resolved (0.46); T = 40: 0.055, below the floor 0.35, so the floor
+        assert v[0, 0] == pytest.approx(max(exact, floor) + t / n * floor, rel=0.1)
