@@ -1410,7 +1410,10 @@ class FleetMonitor:
         that share its ships (a cross-filter contrast, fdi_service.core.contrast) where the
         calibration has them and ``physical_contrast`` is on, else on its own. Isolation is
         step-down: once the most significant filter is found, the others are re-tested with
-        it removed from their controls, so its fault does not drag healthy filters along.
+        it removed from their controls, so its fault does not drag healthy filters along;
+        if another filter still fires then, more than one filter is off, and the window is
+        tested on the filters' own scores (two faulty controls drag a healthy filter's
+        contrast as far as a faulty filter's own).
 
         The tests share ``a_fam``: uniformly (a_fam / (L P)) or, with ``physical_levels``
         "power", by the weighted Bonferroni levels of :func:`core.allocation.power_levels`
@@ -1437,16 +1440,18 @@ class FleetMonitor:
             levels = {l: np.full(v[1].size, a_fam / n_tests) for l, v in first.items()}
         final = dict(first)
         # step-down: the most significant fired test's filter, then the others without it
-        log_adj = {
-            l: special.log_ndtr(-np.abs(x / sd)) + np.log(2) - np.log(levels[l])
-            for l, (_, x, sd, _, _) in first.items()
-        }
-        fired = [(float(v.min()), l) for l, v in log_adj.items() if v.min() < 0]
+        fired = _fired(first, levels)
         if fired and any(first[l][4] for l in ls):
             top = min(fired)[1]
             for l in ls:
                 if l != top and (l, top) in self.phys_contrast:
                     final[l] = self._physical_statistics(win, l, top)
+            if _fired({l: v for l, v in final.items() if l != top}, levels):
+                # another filter still fires without the first: more than one filter is off
+                # (two faulty controls drag a healthy filter's contrast as far as a faulty
+                # one's), so this window is tested on the filters' own scores. Only windows
+                # whose contrasts fired get here: the family-wise level is unchanged.
+                final = {l: self._physical_statistics(win, l, None, own=True) for l in ls}
         out = []
         for l in ls:
             n, x, sd, m_jj, controls = final[l]
@@ -1477,15 +1482,17 @@ class FleetMonitor:
         return out
 
     def _physical_statistics(
-        self, win: WindowSums, l: int, excluded: int | None
+        self, win: WindowSums, l: int, excluded: int | None, *, own: bool = False
     ) -> tuple[int, Array, Array, Array, tuple[int, ...]]:
         """Filter l's physical X, sqrt(diag V), diag M_w and controls in this window.
 
         With a contrast calibration for (l, excluded) whose controls all have about the
-        same samples in the window (within 5 %), X is the contrast's; else l's own score.
+        same samples in the window (within 5 %), X is the contrast's; else (or ``own``)
+        l's own score.
         """
         n = win.phys_n[l]
-        cc = self.phys_contrast.get((l, excluded)) if self.cfg.physical_contrast else None
+        use = self.cfg.physical_contrast and not own
+        cc = self.phys_contrast.get((l, excluded)) if use else None
         if cc is not None and all(abs(win.phys_n.get(c, 0) - n) <= 0.05 * n for c in cc.controls):
 
             def centred(k: int) -> Array:
@@ -1519,6 +1526,18 @@ class FleetMonitor:
                 )
             )
         return out
+
+
+def _fired(
+    stats: dict[int, tuple[int, Array, Array, Array, tuple[int, ...]]], levels: dict[int, Array]
+) -> list[tuple[float, int]]:
+    """(log of p / level, filter) of the filters whose most significant physical test fired."""
+    out = []
+    for l, (_, x, sd, _, _) in stats.items():
+        adj = special.log_ndtr(-np.abs(x / sd)) + np.log(2) - np.log(levels[l])
+        if adj.min() < 0:
+            out.append((float(adj.min()), l))
+    return out
 
 
 def _confirmed(seen: dict[int, tuple[int, int]], b: EstimateArrays, n_filters: int) -> bool:
