@@ -61,7 +61,13 @@ from .core.consistency import (
     consistency_tests,
     whiten,
 )
-from .core.contrast import common_rows, contrast, contrast_sets, control_weights
+from .core.contrast import (
+    common_rows,
+    contrast,
+    contrast_sets,
+    control_weights,
+    filter_covariances,
+)
 from .core.errors import CalibrationError
 from .core.fusion import weights, wrap_angle
 from .core.lsa import (
@@ -299,10 +305,9 @@ def kept_ships(ship_ids: IntArray, fraction: float) -> npt.NDArray[np.bool_]:
 
 @dataclass(frozen=True)
 class ContrastCalibration:
-    """One cross-filter contrast of the physical test (fdi_service.core.contrast)."""
+    """One cross-filter contrast of the physical test (fdi_service.core.contrast), kept
+    under (tested filter, filter isolated first and left out of the controls, or None)."""
 
-    filter_id: int
-    excluded: int | None  # the filter isolated first, left out of the controls
     controls: tuple[int, ...]
     beta: Array  # (len(controls), P)
     cal: Calibration  # of the contrast rows
@@ -1241,12 +1246,11 @@ class FleetMonitor:
         n_steps = self.ref_steps[1] - self.ref_steps[0] + 1
         max_lag = max(n_steps // 20, 1)
         pos = {l: i for i, l in enumerate(ls)}
+        cov = filter_covariances(h, track, step, opts["window_steps"])
         out: dict[tuple[int, int | None], ContrastCalibration] = {}
         try:
             for l, excluded, ctrl in contrast_sets(ls):
-                beta = control_weights(
-                    h, track, step, pos[l], [pos[c] for c in ctrl], opts["window_steps"]
-                )
+                beta = control_weights(cov, pos[l], [pos[c] for c in ctrl])
                 rows = contrast(h[pos[l]], np.stack([h[pos[c]] for c in ctrl]), beta)
                 cal = calibrate_window_lags(
                     rows,
@@ -1256,7 +1260,7 @@ class FleetMonitor:
                     max_lag=max_lag,
                     samples_per_step=common.size / n_steps,
                 )
-                out[l, excluded] = ContrastCalibration(l, excluded, tuple(ctrl), beta, cal)
+                out[l, excluded] = ContrastCalibration(tuple(ctrl), beta, cal)
         except CalibrationError as exc:
             log.warning("fleet %s: physical test on the filters' own scores: %s", self.fleet, exc)
             return {}

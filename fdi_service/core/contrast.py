@@ -78,20 +78,14 @@ def common_rows(keys: list[IntArray]) -> tuple[IntArray, list[npt.NDArray[np.int
     return common.astype(np.int64), index
 
 
-def control_weights(
-    h: list[Array],
-    track: IntArray,
-    step: IntArray,
-    l: int,
-    controls: list[int],
-    window_steps: float,
+def filter_covariances(
+    h: list[Array], track: IntArray, step: IntArray, window_steps: float
 ) -> Array:
-    """beta (len(controls), P): per parameter, the best linear predictor of filter l's
-    window score sum from the controls' sums, from their joint covariance over a window.
+    """(P, L, L): per parameter, the covariance across filters of their window score sums.
 
-    The covariance is the Bartlett estimate of a window of T = ``window_steps`` steps per
-    track: lags m < T weighted 1 - m/T (:func:`fdi_service.core.lsa.lagged_covariance`),
-    which keeps the slow common part of the scores that a lag-0 covariance would miss.
+    The Bartlett estimate of a window of T = ``window_steps`` steps per track: lags m < T
+    weighted 1 - m/T (:func:`fdi_service.core.lsa.lagged_covariance`), which keeps the slow
+    common part of the scores that a lag-0 covariance would miss.
 
     Parameters
     ----------
@@ -99,26 +93,44 @@ def control_weights(
         Centred scores of every filter on the common rows.
     track, step : (n,) int arrays
         Ship and step of each common row (lags are taken within a ship's track).
-    l : int
-        Index (into ``h``) of the tested filter.
-    controls : list of int
-        Indices of the control filters.
     window_steps : float
         T, the steps a test window spans per track.
     """
-    n, p = h[l].shape
     lags = max(int(np.ceil(window_steps)) - 1, 0)
+    return np.stack(
+        [
+            lagged_covariance(
+                np.stack([hl[:, j] for hl in h], axis=1), track, step, lags, window_steps
+            )
+            for j in range(h[0].shape[1])
+        ]
+    )
+
+
+def control_weights(cov: Array, l: int, controls: list[int]) -> Array:
+    """beta (len(controls), P): per parameter, the best linear predictor of filter l's
+    window score sum from the controls' sums.
+
+    Parameters
+    ----------
+    cov : (P, L, L) array
+        The filters' window covariances (:func:`filter_covariances`).
+    l : int
+        Index (into ``cov``'s filter axes) of the tested filter.
+    controls : list of int
+        Indices of the control filters.
+    """
+    p = cov.shape[0]
     beta = np.zeros((len(controls), p))
     for j in range(p):
-        cols = np.stack([h[c][:, j] for c in [l, *controls]], axis=1)
-        cov = lagged_covariance(cols, track, step, lags, window_steps=window_steps)
-        cc, cl = cov[1:, 1:], cov[1:, 0]
+        cc, cl = cov[j][np.ix_(controls, controls)], cov[j][controls, l]
+        var = cov[j][l, l]
         try:
             beta[:, j] = np.linalg.solve(cc, cl)
         except np.linalg.LinAlgError:
             beta[:, j] = np.nan  # singular: controls that copy each other
         explained = float(cl @ beta[:, j])
-        if not cov[0, 0] - explained >= MIN_RESIDUAL_SHARE * cov[0, 0]:
+        if not var - explained >= MIN_RESIDUAL_SHARE * var:
             raise CalibrationError(
                 f"the other filters' scores predict filter {l}'s (parameter {j}) to within "
                 f"{100 * MIN_RESIDUAL_SHARE:.1g} % of its variance: the filters are copies of "

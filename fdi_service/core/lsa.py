@@ -313,7 +313,6 @@ def calibrate(
     max_lag: int = 200,
     focus: npt.ArrayLike | None = None,
     window_steps: float | None = None,
-    floor_share: float = 0.1,
 ) -> Calibration:
     """Reference mean, S and M from fault-free reference data.
 
@@ -340,9 +339,6 @@ def calibrate(
         for the reference-estimation term (``Calibration.s_long``). Measured on the
         physical-parameter test (N = 500, T = 62): without the weights the mean 1-dof
         statistic of some parameters ran to 1.3 at I = 50 and 1.8 at I = 100.
-    floor_share : eigenvalues of S below this share of the smallest eigenvalue of the
-        lag-0 covariance are clipped to it [-] (residuals whose lags cancel much of their
-        variance, as cross-filter contrasts, need a lower one).
     """
     n, p = h.shape
     if n < 5 * p:
@@ -359,11 +355,10 @@ def calibrate(
     else:
         reason = f"fixed by configuration (I = {lag_depth})"
     s0 = hc.T @ hc / n
-    # The truncated sum of Eq. 10.199 need not be positive definite; eigenvalues below
-    # ``floor_share`` (a tenth) of the smallest eigenvalue of the lag-0 covariance
-    # (positive definite) are clipped to it: those directions' long-run variance is not
-    # resolved by the data.
-    floor = floor_share * float(np.linalg.eigvalsh(s0).min())
+    # The truncated sum of Eq. 10.199 need not be positive definite; eigenvalues below a
+    # tenth of the smallest eigenvalue of the lag-0 covariance (positive definite) are
+    # clipped to it: those directions' long-run variance is not resolved by the data.
+    floor = 0.1 * float(np.linalg.eigvalsh(s0).min())
     if floor <= 0:
         raise CalibrationError("the reference primary residuals are linearly dependent")
     s_long, reg = _make_pd(lagged_covariance(hc, track, step, lag_depth), floor)

@@ -3,7 +3,13 @@
 import numpy as np
 import pytest
 
-from fdi_service.core.contrast import common_rows, contrast, contrast_sets, control_weights
+from fdi_service.core.contrast import (
+    common_rows,
+    contrast,
+    contrast_sets,
+    control_weights,
+    filter_covariances,
+)
 from fdi_service.core.errors import CalibrationError
 
 
@@ -32,7 +38,7 @@ def _common_mode(rng, n_steps, ships, common_share):
 def test_control_weights_remove_the_common_part():
     rng = np.random.default_rng(1)
     h, track, step = _common_mode(rng, 3000, 4, 0.3)
-    beta = control_weights(h, track, step, 0, [1, 2, 3], window_steps=100.0)
+    beta = control_weights(filter_covariances(h, track, step, 100.0), 0, [1, 2, 3])
     # exchangeable filters: equal weights near rho / (1 + 2 rho) for the window-level rho
     assert np.allclose(beta, beta.mean(axis=0), atol=0.05)
     assert np.all((beta > 0.2) & (beta < 0.4))
@@ -55,7 +61,7 @@ def test_copies_of_one_filter_are_refused():
     rng = np.random.default_rng(3)
     h, track, step = _common_mode(rng, 400, 2, 0.3)
     with pytest.raises(CalibrationError, match="copies"):
-        control_weights([h[0], h[0], h[0]], track, step, 0, [1, 2], window_steps=20.0)
+        control_weights(filter_covariances([h[0], h[0], h[0]], track, step, 20.0), 0, [1, 2])
 
 
 def test_step_down_sets():
