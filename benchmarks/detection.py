@@ -142,11 +142,9 @@ def _record(d: Diagnosis, rec: Record, which: str) -> None:
     rec.nis = [
         float(np.log(max(cons[l].nis_p_value, 1e-300))) if l in cons else nan for l in range(L)
     ]
-    z = [
-        (cons[l].mse_ratio - 1) / np.sqrt(2 / (3 * cons[l].n_samples)) if l in cons else nan
-        for l in range(L)
+    rec.mse = [
+        float(np.log(max(cons[l].mse_p_value, 1e-300))) if l in cons else nan for l in range(L)
     ]
-    rec.mse = stats.norm.logsf(z).tolist()
     rec.alarm = d.alarm
     rec.isolated = d.isolated[0] if d.isolated else -1
 

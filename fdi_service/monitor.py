@@ -86,6 +86,7 @@ from .core.surrogate import (
     LocalSurrogate,
     body_regressors,
     channel_indices,
+    cross_fitted_primary,
     fit_fused,
     fit_local,
     fused_rows,
@@ -141,7 +142,9 @@ CALIBRATION_FIELDS = (
     "fused_test",
 )
 #: version of FleetMonitor.export_state's format; a saved state of another is not restored
-STATE_FORMAT = 2
+STATE_FORMAT = 3
+#: folds of the bank's cross-fitted reference residuals (core.surrogate.cross_fitted_primary)
+BANK_FOLDS = 5
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 
@@ -1148,15 +1151,20 @@ class FleetMonitor:
             if st.n == 0:
                 lags.append(-1)
                 continue
-            ph, ba, tg = st.get("phi"), st.get("base"), st.get("target")
+            ph, ba, tg, stp = st.get("phi"), st.get("base"), st.get("target"), st.get("step")
             try:
                 sur = fit_local(ph, ba, tg)
+                # S from out-of-fold residuals (contiguous fifths of the reference), centred
+                # on the full fit's in-sample mean (core.surrogate.cross_fitted_primary)
+                fold = ((stp - self.ref_steps[0]) * BANK_FOLDS // n_steps).astype(np.intp)
                 cal = calibrate(
-                    sur.primary(ph, ba, tg),
+                    cross_fitted_primary(sur, ph, ba, tg, fold),
                     sur.gram(ph),
                     st.get("track"),
-                    st.get("step"),
+                    stp,
                     focus=self._bank_cols,
+                    samples_per_step=st.n / n_steps,
+                    centre=sur.primary(ph, ba, tg).mean(axis=0),
                     **opts,
                 )
             except CalibrationError as exc:
@@ -1178,6 +1186,7 @@ class FleetMonitor:
                     st.get("gram").sum(axis=0),
                     st.get("track"),
                     st.get("step"),
+                    samples_per_step=st.n / n_steps,
                     **opts,
                 )
                 phys_lags[l] = self.phys_cal[l].lag_depth
@@ -1511,8 +1520,7 @@ class FleetMonitor:
     def _consistency(self, win: WindowSums) -> list[ConsistencyReport]:
         out = []
         for l, sums in sorted(win.consistency.items()):
-            ref = self.ref_consistency.get(l)
-            r = consistency_tests(sums, self.cfg.alpha, ref.mse if ref else float("nan"))
+            r = consistency_tests(sums, self.cfg.alpha, self.ref_consistency.get(l))
             out.append(
                 ConsistencyReport(
                     filter_id=l,
@@ -1526,6 +1534,7 @@ class FleetMonitor:
                     mse_reference=r.mse_reference,
                     mse_ratio=r.mse_ratio,
                     mse_threshold=r.mse_threshold,
+                    mse_p_value=r.mse_pvalue,
                     failed=r.failed,
                 )
             )

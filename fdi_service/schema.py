@@ -438,6 +438,9 @@ class ConsistencyReport(BaseModel):
     mse_reference: float
     mse_ratio: float
     mse_threshold: float = Field(description="Ratio above which the MSE test flags")
+    mse_p_value: float = Field(
+        description="One-sided p-value of the MSE ratio (sd from the reference's kurtosis)"
+    )
     failed: list[str] = Field(description="Which of nis, whiteness, nme, mse failed")
 
 

@@ -10,8 +10,14 @@ sums (:class:`ConsistencySums`, mergeable with ``+``):
   1 / (m n_j) under H0; Q = sum_j m n_j rho_j^2 is chi2(J) over the chosen lags (a
   portmanteau form of the chapter's per-lag bands +-1.96 / sqrt(N));
 - normalised mean error (Eqs. 10.188-10.189): N |mean(w)|^2 is chi2(m);
-- the MSE test of Table 10.5: the mean squared innovation against its reference value, with
-  the chapter's ad-hoc style threshold made explicit (ratio > 1 + z_{1-alpha} sqrt(2 / (N m))).
+- the MSE test of Table 10.5: the mean squared innovation against its reference value,
+  one-sided, ratio > 1 + z_{1-alpha} sd with sd^2 = kappa (1 / N + 1 / N_ref) and
+  kappa = Var(|e|^2) / E(|e|^2)^2 measured on the reference (:attr:`ConsistencySums.kappa`).
+  The chapter's style of threshold, sd^2 = 2 / (N m), holds for m Gaussian channels of equal
+  variance and an exact reference. Here |e|^2 adds m^2 and rad^2, the heading's share is
+  ~1e-5, so |e|^2 is ~chi2(2), kappa ~ 1, not 2 / 3; and the reference mean is itself an
+  estimate. With both, sd at N = 2000 against a 12,000-sample reference is 0.024, not 0.018:
+  the old threshold fired in 0.03-0.08 of fault-free windows at alpha = 1 % (family of 4).
 
 NIS needs honest innovation covariances; on manoeuvres a filter that is over-confident fails
 it while the LSA estimates its S from data (DESIGN §3.10).
@@ -45,6 +51,7 @@ class ConsistencySums:
     nis: float = 0.0
     w_sum: Array = field(default_factory=lambda: np.zeros(3))
     sq: float = 0.0  # sum of |e|^2 [m^2]
+    sq2: float = 0.0  # sum of |e|^4 [m^4]
     lag_n: Array = field(default_factory=lambda: np.zeros(len(WHITENESS_LAGS)))
     lag_sum: Array = field(default_factory=lambda: np.zeros(len(WHITENESS_LAGS)))
 
@@ -56,7 +63,9 @@ class ConsistencySums:
         self.n += innovation.shape[0]
         self.nis += float(np.sum(w * w))
         self.w_sum = self.w_sum + w.sum(axis=0)
-        self.sq += float(np.sum(innovation * innovation))
+        q = np.einsum("nm,nm->n", innovation, innovation)
+        self.sq += float(q.sum())
+        self.sq2 += float(q @ q)
         prod = np.einsum("nm,njm->nj", w, w_lagged) * lag_ok
         self.lag_n = self.lag_n + lag_ok.sum(axis=0)
         self.lag_sum = self.lag_sum + prod.sum(axis=0)
@@ -68,6 +77,7 @@ class ConsistencySums:
             self.nis + other.nis,
             self.w_sum + other.w_sum,
             self.sq + other.sq,
+            self.sq2 + other.sq2,
             self.lag_n + other.lag_n,
             self.lag_sum + other.lag_sum,
         )
@@ -76,6 +86,14 @@ class ConsistencySums:
     def mse(self) -> float:
         """Mean squared innovation per sample [m^2 and rad^2 summed]."""
         return self.sq / max(self.n, 1)
+
+    @property
+    def kappa(self) -> float:
+        """Relative variance of the squared innovation, Var(|e|^2) / E(|e|^2)^2 [-] (nan
+        without samples): 2 / m for m Gaussian channels of equal variance."""
+        if self.n == 0 or self.sq <= 0:
+            return float("nan")
+        return max(self.sq2 * self.n / (self.sq * self.sq) - 1.0, 0.0)
 
 
 @dataclass(frozen=True)
@@ -94,6 +112,7 @@ class ConsistencyResult:
     mse_reference: float
     mse_ratio: float
     mse_threshold: float
+    mse_pvalue: float
 
     @property
     def failed(self) -> list[str]:
@@ -109,8 +128,21 @@ class ConsistencyResult:
         return out
 
 
-def consistency_tests(s: ConsistencySums, alpha: float, mse_reference: float) -> ConsistencyResult:
-    """The tests of the module docstring at significance ``alpha`` each."""
+def consistency_tests(
+    s: ConsistencySums, alpha: float, reference: ConsistencySums | None
+) -> ConsistencyResult:
+    """The tests of the module docstring at significance ``alpha`` each.
+
+    Parameters
+    ----------
+    s : ConsistencySums
+        The window's sums.
+    alpha : float
+        Significance of each test [-].
+    reference : ConsistencySums or None
+        The fault-free reference period's sums of the same filter, for the MSE test (its
+        results are nan without them).
+    """
     if s.n == 0:
         raise ValueError("no samples")
     dof = s.n * s.m
@@ -123,6 +155,12 @@ def consistency_tests(s: ConsistencySums, alpha: float, mse_reference: float) ->
     jdof = int(ok.sum())
     nme = float(s.w_sum @ s.w_sum / s.n)
     z = -special.ndtri(alpha)
+    nan = float("nan")
+    ref_mse, sd = nan, nan
+    if reference is not None and reference.n > 0 and reference.mse > 0:
+        ref_mse = reference.mse
+        sd = float(np.sqrt(reference.kappa * (1.0 / s.n + 1.0 / reference.n)))
+    ratio = s.mse / ref_mse if ref_mse > 0 else nan
     return ConsistencyResult(
         nis_mean=s.nis / s.n,
         nis_bounds=(float(lo), float(hi)),
@@ -135,7 +173,8 @@ def consistency_tests(s: ConsistencySums, alpha: float, mse_reference: float) ->
         nme_threshold=float(special.chdtri(s.m, alpha)),
         nme_pvalue=float(special.chdtrc(s.m, nme)),
         mse=s.mse,
-        mse_reference=mse_reference,
-        mse_ratio=s.mse / mse_reference if mse_reference > 0 else float("nan"),
-        mse_threshold=float(1 + z * np.sqrt(2.0 / dof)),
+        mse_reference=ref_mse,
+        mse_ratio=ratio,
+        mse_threshold=float(1.0 + z * sd),
+        mse_pvalue=float(special.ndtr(-(ratio - 1.0) / sd)) if sd > 0 else nan,
     )

@@ -293,10 +293,12 @@ class Calibration:
     s_long: Array | None = None  # long-run covariance (None: the same as s)
     # lag products Gamma_0..M (M+1, p, p): S is then taken for each window's own length
     # (window_covariance), with T = the window's samples / samples_per_step, each direction
-    # keeping at least the share ``floor`` of its lag-0 variance (_clip_relative)
+    # keeping at least the share ``floor`` of its lag-0 variance (_clip_relative), or, with
+    # floor = 0, every eigenvalue at least ``eig_floor`` (_make_pd)
     gammas: Array | None = None
     samples_per_step: float = 0.0
     floor: float = 0.0
+    eig_floor: float | None = None
 
     @property
     def p(self) -> int:
@@ -313,6 +315,8 @@ def calibrate(
     max_lag: int = 200,
     focus: npt.ArrayLike | None = None,
     window_steps: float | None = None,
+    samples_per_step: float | None = None,
+    centre: Array | None = None,
 ) -> Calibration:
     """Reference mean, S and M from fault-free reference data.
 
@@ -339,13 +343,24 @@ def calibrate(
         for the reference-estimation term (``Calibration.s_long``). Measured on the
         physical-parameter test (N = 500, T = 62): without the weights the mean 1-dof
         statistic of some parameters ran to 1.3 at I = 50 and 1.8 at I = 100.
+    samples_per_step : float, optional
+        Reference samples per step [-]. Given (with ``window_steps``), the lag products
+        Gamma_0..I are kept and each window's S is weighted for its *own* length T = its
+        samples / samples_per_step (:func:`window_statistics`), which equals the S above for
+        a window of ``window_steps``. A window four times longer (the detection benchmark's
+        N = 2000 windows on an N = 500 calibration) otherwise keeps the short window's
+        weights, too small where the lags add variance.
+    centre : (p,) array, optional
+        The reference mean h_bar to centre on; default the mean of ``h``. For residuals
+        other than the fitted model's own (cross-fitted ones,
+        :func:`fdi_service.core.surrogate.cross_fitted_primary`), the model's in-sample mean.
     """
     n, p = h.shape
     if n < 5 * p:
         raise CalibrationError(f"{n} reference samples are too few for p = {p} (need >= {5 * p})")
     if gram.shape != (p, p):
         raise DimensionError(f"gram {gram.shape} does not match p = {p}")
-    h_mean = h.mean(axis=0)
+    h_mean = h.mean(axis=0) if centre is None else np.asarray(centre, float)
     hc = h - h_mean
     if lag_depth is None:
         sub = hc if focus is None else hc[:, np.asarray(focus)]
@@ -365,15 +380,34 @@ def calibrate(
     if reg:
         reason += "; indefinite directions of S clipped"
     s_win = s_long
+    gammas = None
     if window_steps is not None and lag_depth > 0:
-        s_win, _ = _make_pd(
-            lagged_covariance(hc, track, step, lag_depth, window_steps=window_steps), floor
-        )
-        reason += f"; lags weighted 1 - m/T for windows of T = {window_steps:.0f} steps"
+        if samples_per_step is None:
+            s_win, _ = _make_pd(
+                lagged_covariance(hc, track, step, lag_depth, window_steps=window_steps), floor
+            )
+            reason += f"; lags weighted 1 - m/T for windows of T = {window_steps:.0f} steps"
+        else:
+            gammas = lag_products(hc, track, step, lag_depth)
+            s_win, _ = _make_pd(window_covariance(gammas, window_steps), floor)
+            reason += "; lags weighted 1 - m/T, T = each window's own length"
     m = gram / n
     if np.linalg.matrix_rank(m) < p:
         raise CalibrationError(f"sensitivity matrix M has rank < p = {p}")
-    return Calibration(h_mean, s_win, m, int(lag_depth), reason, int(n), reg, s_long)
+    return Calibration(
+        h_mean,
+        s_win,
+        m,
+        int(lag_depth),
+        reason,
+        int(n),
+        reg,
+        s_long,
+        gammas,
+        float(samples_per_step or 0.0),
+        0.0,
+        floor,
+    )
 
 
 def calibrate_window_lags(
@@ -479,9 +513,11 @@ def window_statistics(
     s_long = cal.s if cal.s_long is None else cal.s_long
     s = cal.s
     if cal.gammas is not None:
-        s = _clip_relative(
-            window_covariance(cal.gammas, n / cal.samples_per_step), cal.gammas[0], cal.floor
-        )
+        s = window_covariance(cal.gammas, n / cal.samples_per_step)
+        if cal.floor > 0:
+            s = _clip_relative(s, cal.gammas[0], cal.floor)
+        else:
+            s, _ = _make_pd(s, cal.eig_floor)
     v = s + (n / cal.n) * (a.T @ s_long @ a)
     v, _ = _make_pd(v)
     return x, v, m_w

@@ -181,6 +181,44 @@ def fit_local(phi: Array, base: Array, target: Array) -> LocalSurrogate:
     return LocalSurrogate(theta=theta, scale=scale)
 
 
+def cross_fitted_primary(
+    sur: LocalSurrogate, phi: Array, base: Array, target: Array, fold: npt.NDArray[np.intp]
+) -> Array:
+    """Out-of-fold primary residuals H (n, p): each fold's rows under consequents fitted on
+    the other folds, in ``sur``'s (the full fit's) scaled coordinates.
+
+    A test window's H comes from a model fitted on *other* data, the reference, whose
+    in-sample residuals are orthogonal to its regressors by construction. Where the model
+    is only an approximation -- the own-output bank: its targets carry no noise, its
+    residual is the ARMAX form's misfit of the filter -- the in-sample residuals understate
+    what a new window sees, and a covariance estimated from them is too small. Out-of-fold
+    residuals estimate it honestly (cross-fitting). Measured (figure-eight, independent
+    sensors, 12 realisations x 64 fault-free windows, each filter's 6-dof marginal test at
+    alpha / 4 = 0.25 %, S weighted for each window's own length): own-output bank with
+    in-sample S 0.62 % of the windows at N = 500 and 0.91 % at N = 2000, with 5 contiguous
+    folds 0.23 % and 0.52 %; the own-measurement bank,
+    whose residual is mostly measurement noise, moves from 0.26 % / 0.39 % to 0.23 % / 0.26 %.
+
+    Parameters
+    ----------
+    sur : LocalSurrogate
+        The fit on all rows (its scale is kept, so H is in the same coordinates).
+    phi, base, target : arrays
+        As for :func:`fit_local`.
+    fold : (n,) int array
+        Each row's fold, 0 .. K - 1 (contiguous time blocks: folds of single rows would
+        leave their neighbours, correlated with them, in the fit).
+    """
+    h = np.empty((phi.shape[0], sur.p))
+    for k in np.unique(fold):
+        out = fold == k
+        fit = fit_local(phi[~out], base[~out], target[~out])
+        h[out] = LocalSurrogate(theta=fit.theta, scale=sur.scale).primary(
+            phi[out], base[out], target[out]
+        )
+    return h
+
+
 # ------------------------------------------------------------------ the fused TS model
 @dataclass(frozen=True)
 class FusedSurrogate:

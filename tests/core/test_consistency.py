@@ -43,18 +43,49 @@ def test_whiten_inverts_the_covariance(rng):
 def test_calibrated_under_h0_and_sensitive_to_faults(rng):
     reps, alpha = 300, 0.05
     fails = {"nis": 0, "whiteness": 0, "nme": 0, "mse": 0}
-    ref = _sums(*_window(rng, 5000))
     for _ in range(reps):
-        r = consistency_tests(_sums(*_window(rng, 500)), alpha, ref.mse)
+        ref = _sums(*_window(rng, 5000))  # a new reference each time: its noise is in the sd
+        r = consistency_tests(_sums(*_window(rng, 500)), alpha, ref)
         for f in r.failed:
             fails[f] += 1
     tol = 4 * np.sqrt(alpha * (1 - alpha) / reps)
-    for name in ("nis", "whiteness", "nme"):
+    for name in fails:
         assert abs(fails[name] / reps - alpha) < tol, (name, fails)
-    assert consistency_tests(_sums(*_window(rng, 500, bias=0.3)), alpha, ref.mse).failed
-    assert (
-        "whiteness" in consistency_tests(_sums(*_window(rng, 500, rho=0.3)), alpha, ref.mse).failed
-    )
+    assert consistency_tests(_sums(*_window(rng, 500, bias=0.3)), alpha, ref).failed
+    assert "whiteness" in consistency_tests(_sums(*_window(rng, 500, rho=0.3)), alpha, ref).failed
+
+
+def _scaled(rng, n, scale):
+    """Innovations with channel sd ``scale`` (m and rad: the heading's is tiny), white."""
+    e = rng.standard_normal((n, 3)) * scale
+    cov = np.broadcast_to(np.diag(np.square(scale)), (n, 3, 3)).copy()
+    return e, cov
+
+
+def test_mse_threshold_follows_the_reference_kurtosis(rng):
+    """With a negligible heading channel |e|^2 is chi2(2): kappa = 1, and the MSE test keeps
+    its level; the chapter-style sd sqrt(2 / (3 N)) would fire ~3x too often at 1 %."""
+    scale = np.array([1.0, 1.0, 3e-3])
+    assert abs(_sums(*_scaled(rng, 20_000, scale)).kappa - 1.0) < 0.05
+    assert abs(_sums(*_scaled(rng, 20_000, np.ones(3))).kappa - 2 / 3) < 0.04
+    reps, alpha, n, n_ref = 2000, 0.01, 500, 5000
+    fired = old_rule = 0
+    for _ in range(reps):
+        ref = _sums(*_scaled(rng, n_ref, scale))
+        r = consistency_tests(_sums(*_scaled(rng, n, scale)), alpha, ref)
+        fired += "mse" in r.failed
+        old_rule += r.mse_ratio > 1 + 2.326 * np.sqrt(2 / (3 * n))
+        assert (r.mse_pvalue < alpha) == ("mse" in r.failed)
+    tol = 4 * np.sqrt(alpha * (1 - alpha) / reps)
+    assert abs(fired / reps - alpha) < tol, fired
+    assert old_rule / reps > alpha + tol, old_rule
+    r = consistency_tests(_sums(*_scaled(rng, n, scale * 1.1)), alpha, ref)
+    assert "mse" in r.failed and r.mse_pvalue < 1e-4
+
+
+def test_mse_without_reference_is_nan(rng):
+    r = consistency_tests(_sums(*_scaled(rng, 100, np.ones(3))), 0.01, None)
+    assert np.isnan(r.mse_reference) and np.isnan(r.mse_pvalue) and "mse" not in r.failed
 
 
 def test_sums_merge(rng):
@@ -62,3 +93,4 @@ def test_sums_merge(rng):
     a, b = _sums(e[:60], cov[:60]), _sums(e[60:], cov[60:])
     m = a + b
     assert m.n == 100 and m.nis == a.nis + b.nis
+    assert np.isclose(m.sq2, a.sq2 + b.sq2) and np.isclose(m.kappa, _sums(e, cov).kappa)

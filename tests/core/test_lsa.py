@@ -109,6 +109,27 @@ def test_window_covariance_includes_reference_estimation(rng):
     assert_allclose(v, cal.s * (1 + n / n_ref))
 
 
+def test_per_window_lengths_equal_a_calibration_for_that_length(rng):
+    """With samples_per_step, a window of T steps gets the S a calibration for T would give:
+    the configured T's and a four times longer window's (the benchmark's N = 2000 on an
+    N = 500 calibration)."""
+    tracks, steps, p, lag = 4, 3000, 3, 40
+    h = np.concatenate([_ar1(rng, steps, p, 0.9, np.eye(p)) for _ in range(tracks)])
+    track = np.repeat(np.arange(tracks), steps).astype(np.int64)
+    step = np.tile(np.arange(steps), tracks).astype(np.int64)
+    gram = np.eye(p) * h.shape[0]
+    kw = dict(lag_depth=lag, window_steps=30.0)
+    cal = calibrate(h, gram, track, step, samples_per_step=float(tracks), **kw)
+    for t_w in (30.0, 120.0):
+        n = int(t_w * tracks)
+        fixed = calibrate(h, gram, track, step, lag_depth=lag, window_steps=t_w)
+        _, v, _ = window_statistics(cal, np.zeros(p), gram * n / h.shape[0], n)
+        _, v_fixed, _ = window_statistics(fixed, np.zeros(p), gram * n / h.shape[0], n)
+        assert_allclose(v, v_fixed, rtol=1e-10)
+    # a long window's variance is larger for a positively correlated residual
+    assert cal.s[0, 0] < window_covariance(cal.gammas, 120.0)[0, 0]
+
+
 def test_lag_depth_zero_for_white_noise(rng):
     h = rng.normal(size=(20_000, 4))
     lag, _ = choose_lag_depth(h, np.zeros(20_000, np.int64), np.arange(20_000))

@@ -5,6 +5,7 @@ from fdi_service.core.fusion import weights
 from fdi_service.core.surrogate import (
     FusedSurrogate,
     body_regressors,
+    cross_fitted_primary,
     fit_fused,
     fit_local,
     regressors,
@@ -66,6 +67,33 @@ def test_fit_local_and_primary_zero_mean_on_reference(rng):
     h = sur.primary(phi, base, target)
     assert_allclose(h.mean(axis=0), 0.0, atol=1e-10)  # normal equations
     assert_allclose(sur.gram(phi), np.einsum("ncp,ncq->pq", sur.gradient(phi), sur.gradient(phi)))
+
+
+def test_cross_fitted_primary_leaves_each_fold_out(rng):
+    n, k = 200, 5  # 7 consequents per channel, 160 rows per fit: a gap of ~8 %
+    phi = rng.normal(size=(n, 3, 7))
+    base = rng.normal(size=(n, 3))
+    theta = rng.normal(size=(3, 7))
+    # a misfit the linear model cannot represent (the own-output bank's case), plus noise
+    target = base + np.einsum("nij,ij->ni", phi, theta) + 0.3 * phi[:, :, 0] ** 2
+    target += 0.05 * rng.normal(size=(n, 3))
+    fold = np.arange(n) * k // n
+    sur = fit_local(phi, base, target)
+    h = cross_fitted_primary(sur, phi, base, target, fold)
+    # fold 2 by hand: least squares on the other rows, in the full fit's scaled coordinates
+    out = fold == 2
+    for c in range(3):
+        th, *_ = np.linalg.lstsq(phi[~out, c], target[~out, c] - base[~out, c], rcond=None)
+        e = base[out, c] + phi[out, c] @ th - target[out, c]
+        assert_allclose(h[out, 7 * c : 7 * c + 7], e[:, None] * phi[out, c] / sur.scale[c])
+    # out of fold the misfit is larger than in sample (the generalisation gap)
+    h_in = sur.primary(phi, base, target)
+    assert np.mean(h * h) > 1.05 * np.mean(h_in * h_in)
+    # an exact model leaves nothing out of fold either
+    exact = base + np.einsum("nij,ij->ni", phi, theta)
+    assert_allclose(
+        cross_fitted_primary(fit_local(phi, base, exact), phi, base, exact, fold), 0.0, atol=1e-9
+    )
 
 
 def test_increments_basis_is_translation_invariant(rng):
