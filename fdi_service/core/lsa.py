@@ -51,6 +51,8 @@ from .errors import CalibrationError, DimensionError
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 
+_DIRECT_LAGS = 8  # lag_products: direct products up to this many lags, FFT beyond
+
 
 @dataclass(frozen=True)
 class ChiSquareResult:
@@ -233,16 +235,23 @@ def lagged_covariance(
 
 def lag_products(h: Array, track: IntArray, step: IntArray, max_lag: int) -> Array:
     """Gamma_m, the mean of h_k h_{k+m}^T over same-track pairs m steps apart, m = 0..max_lag:
-    (max_lag + 1, p, p), by FFT cross-correlation on the dense time axis (p FFT products per
-    block: meant for small p)."""
+    (max_lag + 1, p, p), on the dense time axis: one matrix product per lag up to
+    ``_DIRECT_LAGS`` lags, else by FFT cross-correlation (p FFT products per block). The bank
+    (p = 84) has I = 0-5 with the measurement target: for 6,000 rows and I = 5 the FFT
+    products took 0.64 s, the direct ones 0.025 s (equal to 1e-15)."""
     p = h.shape[1]
     sums = np.zeros((max_lag + 1, p, p))
     counts = np.zeros(max_lag + 1)
     for dense, occ in _dense_blocks(h, track, step, max_lag):
-        n = next_fast_len(dense.shape[0] + max_lag + 1, real=True)
-        f = rfft(dense, n, axis=0)
-        for i in range(p):  # sums[m, i, j] = sum_t dense[t, i] dense[t + m, j]
-            sums[:, i, :] += irfft(np.conj(f[:, i])[:, None] * f, n, axis=0)[: max_lag + 1]
+        rows = dense.shape[0]
+        if max_lag <= _DIRECT_LAGS:
+            for m in range(max_lag + 1):
+                sums[m] += dense[: rows - m].T @ dense[m:]
+        else:
+            n = next_fast_len(rows + max_lag + 1, real=True)
+            f = rfft(dense, n, axis=0)
+            for i in range(p):  # sums[m, i, j] = sum_t dense[t, i] dense[t + m, j]
+                sums[:, i, :] += irfft(np.conj(f[:, i])[:, None] * f, n, axis=0)[: max_lag + 1]
         counts += _pair_counts(occ, max_lag)
     return np.where(counts[:, None, None] > 0, sums / np.maximum(counts, 1)[:, None, None], 0.0)
 

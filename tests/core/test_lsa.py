@@ -206,6 +206,8 @@ def test_lag_products_equal_brute_force_and_give_the_tapered_sums(rng):
             ]
         ).T
         np.testing.assert_allclose(g[m], h[a].T @ h[b] / a.size, atol=1e-12)
+    # up to 8 lags the products are direct, beyond by FFT: the two agree
+    np.testing.assert_allclose(lag_products(h, track, step, 4), g[:5], atol=1e-12)
     for t in (1.0, 5.0, 12.5, 40.0):  # T beyond the lags kept: truncated at 12
         lags = min(12, int(np.ceil(t)) - 1)
         np.testing.assert_allclose(
