@@ -385,21 +385,25 @@ def calibrate(
     floor = 0.1 * float(np.linalg.eigvalsh(s0).min())
     if floor <= 0:
         raise CalibrationError("the reference primary residuals are linearly dependent")
-    s_long, reg = _make_pd(lagged_covariance(hc, track, step, lag_depth), floor)
+    # with per-window lengths, the lag products give both the long-run S and every window's
+    gammas = None
+    if window_steps is not None and samples_per_step is not None and lag_depth > 0:
+        gammas = lag_products(hc, track, step, lag_depth)
+        g = gammas[1:].sum(axis=0)
+        s_long, reg = _make_pd(gammas[0] + g + g.T, floor)
+    else:
+        s_long, reg = _make_pd(lagged_covariance(hc, track, step, lag_depth), floor)
     if reg:
         reason += "; indefinite directions of S clipped"
     s_win = s_long
-    gammas = None
-    if window_steps is not None and lag_depth > 0:
-        if samples_per_step is None:
-            s_win, _ = _make_pd(
-                lagged_covariance(hc, track, step, lag_depth, window_steps=window_steps), floor
-            )
-            reason += f"; lags weighted 1 - m/T for windows of T = {window_steps:.0f} steps"
-        else:
-            gammas = lag_products(hc, track, step, lag_depth)
-            s_win, _ = _make_pd(window_covariance(gammas, window_steps), floor)
-            reason += "; lags weighted 1 - m/T, T = each window's own length"
+    if gammas is not None and window_steps is not None:
+        s_win, _ = _make_pd(window_covariance(gammas, window_steps), floor)
+        reason += "; lags weighted 1 - m/T, T = each window's own length"
+    elif window_steps is not None and lag_depth > 0:
+        s_win, _ = _make_pd(
+            lagged_covariance(hc, track, step, lag_depth, window_steps=window_steps), floor
+        )
+        reason += f"; lags weighted 1 - m/T for windows of T = {window_steps:.0f} steps"
     m = gram / n
     if np.linalg.matrix_rank(m) < p:
         raise CalibrationError(f"sensitivity matrix M has rank < p = {p}")

@@ -196,8 +196,8 @@ def cross_fitted_primary(
     sensors, 12 realisations x 64 fault-free windows, each filter's 6-dof marginal test at
     alpha / 4 = 0.25 %, S weighted for each window's own length): own-output bank with
     in-sample S 0.62 % of the windows at N = 500 and 0.91 % at N = 2000, with 5 contiguous
-    folds 0.23 % and 0.52 %; the own-measurement bank,
-    whose residual is mostly measurement noise, moves from 0.26 % / 0.39 % to 0.23 % / 0.26 %.
+    folds 0.23 % and 0.52 %; the own-measurement bank, whose residual is mostly measurement
+    noise, moves from 0.26 % / 0.39 % to 0.23 % / 0.26 %.
 
     Parameters
     ----------

@@ -126,6 +126,7 @@ def test_per_window_lengths_equal_a_calibration_for_that_length(rng):
         _, v, _ = window_statistics(cal, np.zeros(p), gram * n / h.shape[0], n)
         _, v_fixed, _ = window_statistics(fixed, np.zeros(p), gram * n / h.shape[0], n)
         assert_allclose(v, v_fixed, rtol=1e-10)
+        assert_allclose(cal.s_long, fixed.s_long, rtol=1e-10)  # long-run S from the lags too
     # a long window's variance is larger for a positively correlated residual
     assert cal.s[0, 0] < window_covariance(cal.gammas, 120.0)[0, 0]
 
