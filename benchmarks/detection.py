@@ -48,7 +48,13 @@ from scipy import stats
 
 from fdi_service.core.consistency import WHITENESS_LAGS, ConsistencySums
 from fdi_service.core.surrogate import HISTORY, body_regressors, fused_rows
-from fdi_service.monitor import FleetMonitor, MonitorConfig, TrackRings, WindowSums
+from fdi_service.monitor import (
+    FleetMonitor,
+    MonitorConfig,
+    TrackRings,
+    WindowSums,
+    validation_factor,
+)
 from fdi_service.schema import PHYSICAL_PARAMETERS, Diagnosis
 from vessel_sim.filters.kalman import GridKalmanFilters
 from vessel_sim.fleet import Fleet, FleetConfig
@@ -156,6 +162,7 @@ class _VariantSums:
     v: int
     fused_sum: Array | None = None
     fused_gram: Array | None = None
+    fused_wgram: Array | None = None
     fused_n: int = 0
     bank_sum: Array | None = None
     bank_gram: Array | None = None
@@ -186,6 +193,7 @@ def _variant_blocks(
             nominal,
             fused_sum=None if acc.fused_sum is None else acc.fused_sum[v],
             fused_gram=None if acc.fused_gram is None else acc.fused_gram[v],
+            fused_wgram=None if acc.fused_wgram is None else acc.fused_wgram[v],
             fused_n=acc.fused_n,
             bank_sum=dict(nominal.bank_sum),
             bank_gram=dict(nominal.bank_gram),
@@ -250,6 +258,7 @@ def run(job: Job) -> list[Record]:
             break
     else:
         raise RuntimeError("the monitors never calibrated")
+    scales = _validate(fleet, mons)
     models = [fleet.cfg.vessel.changed(p, d) for p, d in job.variants]
     nv = len(models)
     if not isinstance(fleet.filters, GridKalmanFilters):
@@ -317,6 +326,7 @@ def run(job: Job) -> list[Record]:
                 for v, (p, d) in enumerate(job.variants)
             ]
             for w, m in mons.items():
+                m.fused_scale = scales[w][n_blocks]
                 part = blocks[w][sl]
                 nominal = WindowSums.merged([b[0] for b in part], start)
                 _record(m.diagnose(nominal), recs[0], w)
@@ -324,6 +334,38 @@ def run(job: Job) -> list[Record]:
                     merged = WindowSums.merged([b[1][v] for b in part], start)
                     _record(m.diagnose(merged), recs[1 + v], w)
             out.extend(recs)
+    return out
+
+
+def _validate(fleet: Fleet, mons: dict[str, FleetMonitor]) -> dict[str, dict[int, float]]:
+    """Run the fleet through the monitors' fused validation period, fault-free; return each
+    monitor's Cov(X) factor for windows of 1 and 4 blocks (N = 500 and 2000), measured as a
+    service configured with that N measures it (monitor.validation_factor)."""
+    blocks: dict[str, list[WindowSums]] = {w: [] for w in mons}
+    for _ in range(100_000):
+        if all(m.fused_scale is not None for m in mons.values()):
+            break
+        res = fleet.step()
+        before = {w: m.window for w, m in mons.items()}
+        for m in mons.values():
+            for e in res.estimates:
+                m.ingest(e)
+        for w, m in mons.items():
+            if m.window is not before[w]:
+                blocks[w].append(m.blocks[-1])
+    else:
+        raise RuntimeError("the monitors never validated")
+    out: dict[str, dict[int, float]] = {}
+    for w, m in mons.items():
+        out[w] = {}
+        for n_blocks in (1, 4):
+            m.fused_scale = 1.0
+            ratios = []
+            for start in range(0, len(blocks[w]) - n_blocks + 1, n_blocks):
+                d = m.diagnose(WindowSums.merged(blocks[w][start : start + n_blocks], start))
+                if d.global_ is not None and not d.alarm:
+                    ratios.append(d.global_.statistic / d.global_.dof)
+            out[w][n_blocks] = validation_factor(sum(ratios), len(ratios))
     return out
 
 
@@ -374,6 +416,9 @@ def _accumulate(
         gg = g.reshape(nv, -1, p)
         a.fused_sum = _add(a.fused_sum, h)
         a.fused_gram = _add(a.fused_gram, np.swapaxes(gg, 1, 2) @ gg)
+        if mon.fused_noise_chol is not None:
+            wg = np.einsum("dc,ndp->ncp", mon.fused_noise_chol, g).reshape(nv, -1, p)
+            a.fused_wgram = _add(a.fused_wgram, np.swapaxes(wg, 1, 2) @ wg)
         a.fused_n += m
         if fsel.size and faulty in mon.bank:
             sur = mon.bank[faulty]
@@ -699,6 +744,10 @@ def main(argv: list[str] | None = None) -> int:
     if any("=" not in o for o in a.set):
         raise SystemExit("--set wants KEY=VALUE")
     options = tuple((k, v) for k, _, v in (o.partition("=") for o in a.set))
+    if a.quick and not any(k == "fused_validation_steps" for k, _ in options):
+        # half the default validation period keeps the CI run under 2 min; the quick checks
+        # do not read the fused tests
+        options += (("fused_validation_steps", "1000"),)
     jobs = [
         Job(
             path,

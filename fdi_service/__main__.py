@@ -145,6 +145,13 @@ def parser() -> argparse.ArgumentParser:
         help="let the fused global test raise alarms (off: it is reported only)",
     )
     p.add_argument(
+        "--fused-validation-steps",
+        type=int,
+        default=2000,
+        help="steps after the reference whose fault-free windows measure the fused test's "
+        "out-of-sample variance factor (0: none; the fused test raises no alarm until then)",
+    )
+    p.add_argument(
         "--no-fused-test",
         dest="fused_test",
         action="store_false",

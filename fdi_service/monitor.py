@@ -77,6 +77,7 @@ from .core.lsa import (
     calibrate,
     calibrate_window_lags,
     chi2_result,
+    conditional_covariance,
     window_statistics,
 )
 from .core.surrogate import (
@@ -90,6 +91,8 @@ from .core.surrogate import (
     fit_fused,
     fit_local,
     fused_rows,
+    noise_factor,
+    noise_weighted_gram,
     rotate_to_body,
 )
 from .schema import (
@@ -140,9 +143,10 @@ CALIBRATION_FIELDS = (
     "max_lag",
     "physical",
     "fused_test",
+    "fused_validation_steps",
 )
 #: version of FleetMonitor.export_state's format; a saved state of another is not restored
-STATE_FORMAT = 3
+STATE_FORMAT = 4
 #: folds of the bank's cross-fitted reference residuals (core.surrogate.cross_fitted_primary)
 BANK_FOLDS = 5
 Array = npt.NDArray[np.float64]
@@ -196,9 +200,18 @@ class MonitorConfig:
         scores of the filters that share its ships (control variates, removing the ships'
         common random motion; fdi_service.core.contrast) where the calibration has them;
         off, every filter is tested on its own score.
-    fused_alarm : whether the fused global test joins the alarm family. Off by default: on
-        manoeuvring traffic it is not calibrated (benchmarks/RESULTS.md); the fused tests are
-        still computed and reported in every window.
+    fused_alarm : whether the fused global test joins the alarm family. Off by default
+        (benchmarks/RESULTS.md: with target Z it holds its level at N = 2000 once validated,
+        with target F it does not); the fused tests are still computed and reported in every
+        window.
+    fused_validation_steps : length of the fused test's validation period after the reference
+        [steps]; 0: none. The fault-free windows closing in it measure the fused statistic's
+        out-of-sample variance factor c = max(1, mean of X^T V^-1 X / dof), which then
+        scales Cov(X) of the fused tests (the report's ``fused_scale``; null while
+        validating, when the fused test raises no alarm). Why: the windows after any
+        reference differ from it by more than the reference itself shows (it is the data
+        the model was fitted on; its cross-validated folds run at 0.6-0.9 of their dof, the
+        windows after it at 1.05-1.25), so no figure of the reference alone predicts it.
     """
 
     alpha: float = 0.01
@@ -218,6 +231,7 @@ class MonitorConfig:
     reference_samples: int = 40_000
     fused_test: bool = True
     fused_alarm: bool = False
+    fused_validation_steps: int = 2000
     stride: int | None = None
     physical: bool = False
     physical_levels: Literal["power", "uniform"] = "power"
@@ -227,6 +241,10 @@ class MonitorConfig:
     def __post_init__(self) -> None:
         if not 0 < self.physical_design < 1:
             raise ValueError(f"physical_design must lie in (0, 1), got {self.physical_design}")
+        if self.fused_validation_steps < 0:
+            raise ValueError(
+                f"fused_validation_steps must be >= 0, got {self.fused_validation_steps}"
+            )
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready options (tuples as lists)."""
@@ -297,6 +315,15 @@ def chi2_logsf(x: float, dof: int) -> float:
     return float((a - 1) * np.log(y) - y + np.log(series) - special.gammaln(a))
 
 
+def validation_factor(total: float, count: int) -> float:
+    """The fused tests' Cov(X) factor c = max(1, mean of X^T V^-1 X / dof) from the sum
+    ``total`` of that ratio over ``count`` fault-free validation windows (never below 1: the
+    validation may widen Cov(X), not narrow it)."""
+    if count <= 0:
+        raise ValueError("no validation windows")
+    return max(1.0, total / count)
+
+
 def kept_ships(ship_ids: IntArray, fraction: float) -> npt.NDArray[np.bool_]:
     """Which ships a reference keeping ``fraction`` of the fleet keeps: a fixed subset,
     by a multiplicative hash of the ship id (the same ships at every step: whole tracks)."""
@@ -346,6 +373,7 @@ class WindowSums:
     index: int = 0
     fused_sum: Array | None = None
     fused_gram: Array | None = None
+    fused_wgram: Array | None = None  # sum_k J_k^T Sigma_e J_k (core.lsa.conditional_covariance)
     fused_n: int = 0
     bank_sum: dict[int, Array] = field(default_factory=dict)
     bank_gram: dict[int, Array] = field(default_factory=dict)
@@ -373,6 +401,7 @@ class WindowSums:
             index=index,
             fused_sum=_total([b.fused_sum for b in blocks]),
             fused_gram=_total([b.fused_gram for b in blocks]),
+            fused_wgram=_total([b.fused_wgram for b in blocks]),
             fused_n=sum(b.fused_n for b in blocks),
             bank_sum=add([b.bank_sum for b in blocks]),
             bank_gram=add([b.bank_gram for b in blocks]),
@@ -511,6 +540,7 @@ class FleetMonitor:
         self.phys_contrast: dict[tuple[int, int | None], ContrastCalibration] = {}
         self.fused: FusedSurrogate | None = None
         self.fused_cal: Calibration | None = None
+        self._clear_validation()
         self.bank: dict[int, LocalSurrogate] = {}
         self.bank_cal: dict[int, Calibration] = {}
         self.calibration: CalibrationInfo | None = None
@@ -550,6 +580,17 @@ class FleetMonitor:
                 d.filter_id,
             )
             self.recalibrate()
+
+    def _clear_validation(self) -> None:
+        """Forget the fused test's noise model and its validation (a new calibration)."""
+        #: Cholesky factor of the fused residual's covariance Sigma_e over the channels (target
+        #: Z: the window's own S, core.lsa.conditional_covariance), else None
+        self.fused_noise_chol: Array | None = None
+        #: the fused tests' Cov(X) factor (MonitorConfig.fused_validation_steps); None while
+        #: validating
+        self.fused_scale: float | None = None
+        #: sum of the validation windows' X^T V^-1 X / dof, and their number
+        self.fused_validation: tuple[float, int] = (0.0, 0)
 
     def _clear_reference(self) -> None:
         """Empty the stores of the reference period's rows."""
@@ -643,6 +684,7 @@ class FleetMonitor:
         self.phys_cal, self.bank, self.bank_cal = {}, {}, {}
         self.phys_contrast = {}
         self.fused, self.fused_cal, self.calibration = None, None, None
+        self._clear_validation()
         self.window = WindowSums()
         self.blocks = self._new_blocks()
         self._calibrated_for = {}
@@ -684,6 +726,9 @@ class FleetMonitor:
                 "descriptors": {l: _descriptor_key(d) for l, d in self.descriptors.items()},
                 "fused": self.fused,
                 "fused_cal": self.fused_cal,
+                "fused_noise_chol": self.fused_noise_chol,
+                "fused_scale": self.fused_scale,
+                "fused_validation": self.fused_validation,
                 "bank": self.bank,
                 "bank_cal": self.bank_cal,
                 "phys_cal": self.phys_cal,
@@ -708,6 +753,9 @@ class FleetMonitor:
         for name in (
             "fused",
             "fused_cal",
+            "fused_noise_chol",
+            "fused_scale",
+            "fused_validation",
             "bank",
             "bank_cal",
             "phys_cal",
@@ -1048,6 +1096,9 @@ class FleetMonitor:
         gf = g2.T @ g2
         win.fused_sum = hf if win.fused_sum is None else win.fused_sum + hf
         win.fused_gram = gf if win.fused_gram is None else win.fused_gram + gf
+        if self.fused_noise_chol is not None:
+            wf = noise_weighted_gram(g, self.fused_noise_chol)
+            win.fused_wgram = wf if win.fused_wgram is None else win.fused_wgram + wf
         win.fused_n += g.shape[0]
         return self._add_to_window(bank_rows, phys)
 
@@ -1121,7 +1172,29 @@ class FleetMonitor:
             return []
         merged = WindowSums.merged(list(self.blocks), self.windows_done)
         self.windows_done += 1
-        return [self.diagnose(merged)]
+        d = self.diagnose(merged)
+        self._validate(d)
+        return [d]
+
+    def _validate(self, d: Diagnosis) -> None:
+        """Count a live window towards the fused test's validation (fused_validation_steps).
+
+        Windows with an alarm of the other tests are left out (a fault must not set c).
+        """
+        if self.fused_scale is not None or d.global_ is None:
+            return
+        total, count = self.fused_validation
+        if not d.alarm:
+            total, count = total + d.global_.statistic / max(d.global_.dof, 1), count + 1
+        self.fused_validation = (total, count)
+        if count and d.step_end - self.ref_steps[1] >= self.cfg.fused_validation_steps:
+            self.fused_scale = validation_factor(total, count)
+            log.info(
+                "fleet %s: fused test validated on %d windows, Cov(X) factor %.3f",
+                self.fleet,
+                count,
+                self.fused_scale,
+            )
 
     # ---------------------------------------------------------------- calibration
     def _calibrate(self) -> None:
@@ -1140,11 +1213,16 @@ class FleetMonitor:
             phi, base, w, pos, target = (rf.get(k) for k in ("phi", "base", "w", "pos", "target"))
             self.fused = fit_fused(phi, base, w, pos, target, self.centres, self.spread)
             h, gram = self.fused.primary_and_gram(phi, base, w, pos, target)
+            if cfg.target == "Z":
+                _, yts = self.fused.evaluate(phi, base, w)
+                self.fused_noise_chol = noise_factor(yts - target)
             del phi, base, w, pos, target
             cal_f = calibrate(h, gram, rf.get("track"), rf.get("step"), **opts)
             n_ref = h.shape[0]
             del h
         self.fused_cal = cal_f
+        self.fused_scale = None if cfg.fused_validation_steps > 0 else 1.0
+        self.fused_validation = (0.0, 0)
         lags: list[int] = []
         reasons: list[str] = []
         for l, st in self.ref_bank.items():
@@ -1323,10 +1401,21 @@ class FleetMonitor:
         g: ChiSquareResult | None = None
         sens: list[FilterTestResult] = []
         mm: list[FilterTestResult] = []
+        fused_joins = cfg.fused_alarm and self.fused_scale is not None
         if self.fused_cal is not None and self.fused is not None:
             assert win.fused_sum is not None and win.fused_gram is not None
+            s_w = (
+                None
+                if win.fused_wgram is None
+                else conditional_covariance(win.fused_wgram, win.fused_n)
+            )
             x, fused_tests = LocalTests.for_window(
-                self.fused_cal, win.fused_sum, win.fused_gram, win.fused_n
+                self.fused_cal,
+                win.fused_sum,
+                win.fused_gram,
+                win.fused_n,
+                s_window=s_w,
+                scale=self.fused_scale or 1.0,
             )
             g = fused_tests.global_test(x, a_fam if cfg.fused_alarm else a_det)
             for l in range(nl):
@@ -1363,7 +1452,7 @@ class FleetMonitor:
             ]
         evidence.sort()
         isolated = list(dict.fromkeys(l for _, l, _ in evidence))
-        fused_raised = g is not None and g.exceeded and cfg.fused_alarm
+        fused_raised = g is not None and g.exceeded and fused_joins
         raised = (["global"] if fused_raised else []) + [e for *_, e in evidence]
         alarm = bool(raised)
         if alarm and not isolated:
@@ -1401,6 +1490,7 @@ class FleetMonitor:
             n_samples=int(win.fused_n),
             alarm=alarm,
             global_=None if g is None else _result(g),
+            fused_scale=self.fused_scale if g is not None else None,
             isolated=isolated,
             raised_by=raised,
             bank=bank,

@@ -510,6 +510,12 @@ class Diagnosis(BaseModel):
         description="The fused global chi-square test (Eq. 10.200); null when the service runs "
         "with the fused test off (--no-fused-test)",
     )
+    fused_scale: float | None = Field(
+        None,
+        description="Cov(X) factor of the fused tests, measured on the fault-free windows of "
+        "the validation period after the reference (>= 1); null while validating (the fused "
+        "test then raises no alarm) or with the fused test off",
+    )
     isolated: list[int] = Field(description="Filter ids judged faulty, most significant first")
     raised_by: list[str] = Field(description="Tests over threshold, e.g. 'bank:2', 'global'")
     bank: list[FilterTestResult] = Field(

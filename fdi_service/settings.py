@@ -39,6 +39,9 @@ class Settings(BaseSettings):
     frame: Literal["body", "earth"] = "body"
     lag_depth: int | None = Field(None, ge=0)
     fused_alarm: bool = False
+    fused_validation_steps: int = Field(
+        2000, ge=0, description="Validation period of the fused test after the reference [steps]"
+    )
     fused_test: bool = Field(True, description="The fused TS-ARMAX tests (off: large grids)")
     reference_samples: int = Field(40_000, ge=1_000, description="Most reference samples")
     physical: bool = False

@@ -5,7 +5,15 @@ import dataclasses
 import numpy as np
 import pytest
 
-from fdi_service.monitor import CONFIRM_STEPS, Monitor, MonitorConfig, Rejected, kept_ships
+from fdi_service.monitor import (
+    CONFIRM_STEPS,
+    FleetMonitor,
+    Monitor,
+    MonitorConfig,
+    Rejected,
+    kept_ships,
+    validation_factor,
+)
 from fdi_service.schema import FaultCommand
 from vessel_sim.fleet import Fleet, FleetConfig
 
@@ -286,3 +294,39 @@ def test_kept_ships_is_a_fixed_fraction_of_the_fleet():
     assert abs(keep.sum() - 3000) < 4 * np.sqrt(10_000 * 0.3 * 0.7)
     assert (kept_ships(ids[::-1], 0.3) == keep[::-1]).all()  # by id, not by position
     assert kept_ships(ids, 1.0).all()
+
+
+def test_fused_test_is_validated_before_it_may_raise_alarms():
+    cfg = MonitorConfig(
+        window=1200, calibration_steps=800, warmup=300, fused_alarm=True, fused_validation_steps=600
+    )
+    fleet = Fleet(FleetConfig(ships=6, path="eight", seed=5))
+    mon = Monitor(cfg)
+    for d in fleet.descriptors():
+        mon.add_descriptor(d)
+    diags = _run(fleet, mon, 2100)
+    fm = mon.fleets["default"]
+    assert fm.calibration is not None
+    end = fm.calibration.reference_steps[1]
+    pending = [d for d in diags if d.fused_scale is None]
+    validated = [d for d in diags if d.fused_scale is not None]
+    assert pending and validated and diags == pending + validated
+    # the window that completes the period is the first to end 600 steps after the reference
+    assert pending[-1].step_end - end >= 600 > pending[-2].step_end - end
+    assert not any("global" in d.raised_by for d in pending)
+    ratios = [d.global_.statistic / d.global_.dof for d in pending if d.global_ and not d.alarm]
+    assert fm.fused_scale == validated[0].fused_scale == validation_factor(sum(ratios), len(ratios))
+    assert fm.fused_scale >= 1.0
+    # Z target: the windows' own S comes from the reference residuals' covariance
+    assert fm.fused_noise_chol is not None and fm.fused_noise_chol.shape == (3, 3)
+    # the factor is part of the saved calibration
+    again = FleetMonitor("default", cfg, fleet.descriptors())
+    assert again.restore_state(fm.export_state())
+    assert again.fused_scale == fm.fused_scale
+
+
+def test_validation_factor_only_widens():
+    assert validation_factor(2.6, 2) == 1.3
+    assert validation_factor(1.8, 2) == 1.0
+    with pytest.raises(ValueError):
+        validation_factor(0.0, 0)

@@ -487,7 +487,7 @@ def calibrate_window_lags(
 
 # ------------------------------------------------------------------ tests
 def window_statistics(
-    cal: Calibration, h_sum: Array, gram_sum: Array, n: int
+    cal: Calibration, h_sum: Array, gram_sum: Array, n: int, s_window: Array | None = None
 ) -> tuple[Array, Array, Array]:
     """X, its covariance V under H0 and the window's M, from a window's running sums.
 
@@ -501,6 +501,10 @@ def window_statistics(
         Sum of J_k^T J_k over the window.
     n : int
         Number of samples N in the window.
+    s_window : (p, p) array, optional
+        The window's own covariance of its primary residuals, to use instead of the
+        reference's S (:func:`conditional_covariance`); the estimation term stays the
+        reference's.
 
     Returns
     -------
@@ -525,7 +529,9 @@ def window_statistics(
     a = np.linalg.solve(cal.m, m_w)  # M^-1 M_w
     s_long = cal.s if cal.s_long is None else cal.s_long
     s = cal.s
-    if cal.gammas is not None:
+    if s_window is not None:
+        s = s_window
+    elif cal.gammas is not None:
         s = window_covariance(cal.gammas, n / cal.samples_per_step)
         if cal.floor > 0:
             s = _clip_relative(s, cal.gammas[0], cal.floor)
@@ -534,6 +540,31 @@ def window_statistics(
     v = s + (n / cal.n) * (a.T @ s_long @ a)
     v, _ = _make_pd(v)
     return x, v, m_w
+
+
+def conditional_covariance(wgram_sum: Array, n: int) -> Array:
+    """S of a window conditional on its regressors, for residuals that are white.
+
+    Where the primary residual is H_k = J_k^T e_k with e_k white, of covariance Sigma_e and
+    independent of the regressors (the fused model with target Z: e is the measurement's
+    prediction error, its autocorrelation at lags 1-400 is below 0.01 on the reference),
+    Cov(sum_k H_k | J) = sum_k J_k^T Sigma_e J_k exactly. The reference's S is that sum
+    averaged over the *reference's* traffic; a window in which a cell holds twice the
+    reference's share of the ships has twice its variance in that rule's components, and
+    the reference's S then understates them (measured: per-component variances of X 2-23
+    times the reference's). ``wgram_sum`` is sum_k J_k^T Sigma_e J_k over the window (the
+    monitor's ``fused_wgram``); the result is that sum / N.
+
+    Parameters
+    ----------
+    wgram_sum : (p, p) array
+        sum_k J_k^T Sigma_e J_k over the window [(units of H)^2].
+    n : int
+        Samples in the window.
+    """
+    if n <= 0:
+        raise ValueError("no samples in the window")
+    return np.asarray(wgram_sum / n)
 
 
 class LocalTests:
@@ -548,11 +579,21 @@ class LocalTests:
 
     @classmethod
     def for_window(
-        cls, cal: Calibration, h_sum: Array, gram_sum: Array, n: int
+        cls,
+        cal: Calibration,
+        h_sum: Array,
+        gram_sum: Array,
+        n: int,
+        s_window: Array | None = None,
+        scale: float = 1.0,
     ) -> tuple[Array, LocalTests]:
-        """X and the tests of one window (see :func:`window_statistics`)."""
-        x, v, m_w = window_statistics(cal, h_sum, gram_sum, n)
-        return x, cls(v, m_w)
+        """X and the tests of one window (see :func:`window_statistics`).
+
+        ``scale`` multiplies Cov(X): the fused test's out-of-sample variance factor, measured
+        on the fault-free windows after the reference (the monitor's validation period).
+        """
+        x, v, m_w = window_statistics(cal, h_sum, gram_sum, n, s_window)
+        return x, cls(scale * v, m_w)
 
     def _whiten(self, a: Array) -> Array:
         return np.asarray(solve_triangular(self._chol, a, lower=True))

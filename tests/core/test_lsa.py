@@ -17,6 +17,7 @@ from fdi_service.core.lsa import (
     calibrate_window_lags,
     chi2_result,
     choose_lag_depth,
+    conditional_covariance,
     lag_products,
     lagged_covariance,
     window_covariance,
@@ -239,3 +240,51 @@ def test_window_lags_calibrate_a_residual_whose_lags_cancel(rng):
         assert s.var() / t == pytest.approx(exact, rel=0.1)
         # T = 4: resolved (0.46); T = 40: 0.055, below the floor 0.35, so the floor
         assert v[0, 0] == pytest.approx(max(exact, floor) + t / n * floor, rel=0.1)
+
+
+def test_conditional_covariance_holds_the_level_where_the_window_traffic_differs(rng):
+    """A least-squares model y = J theta + e with white e, theta fitted on the reference:
+    windows whose regressors are distributed unlike the reference's (half the parameters
+    three times as excited: a cell holding more of the ships) keep the global test's level
+    with the window's own S, not with the reference's."""
+    p, n_ref, n_win, reps, alpha = 6, 20_000, 1_000, 600, 0.05
+    sigma, theta = 0.7, rng.normal(size=p)
+
+    def rows(n, boost):
+        j = rng.standard_normal((n, p))
+        j[:, : p // 2] *= boost
+        return j, j @ theta + sigma * rng.standard_normal(n)
+
+    jr, yr = rows(n_ref, 1.0)
+    th = np.linalg.lstsq(jr, yr, rcond=None)[0]
+    er = jr @ th - yr
+    cal = calibrate(jr * er[:, None], jr.T @ jr, np.zeros(n_ref, np.int64), np.arange(n_ref))
+    s2 = float(er @ er / n_ref)
+    own, ref = [], []
+    for _ in range(reps):
+        j, y = rows(n_win, 3.0)
+        h_sum, gram = (j * (j @ th - y)[:, None]).sum(axis=0), j.T @ j
+        s_w = conditional_covariance(s2 * gram, n_win)
+        x, t_own = LocalTests.for_window(cal, h_sum, gram, n_win, s_window=s_w)
+        own.append(t_own.global_test(x, alpha).exceeded)
+        x, t_ref = LocalTests.for_window(cal, h_sum, gram, n_win)
+        ref.append(t_ref.global_test(x, alpha).exceeded)
+    tol = 4 * np.sqrt(alpha * (1 - alpha) / reps)
+    assert abs(np.mean(own) - alpha) < tol
+    assert np.mean(ref) > alpha + 5 * tol
+
+
+def test_scale_divides_every_fused_statistic(rng):
+    p, n = 5, 3_000
+    h = rng.standard_normal((n, p))
+    cal = calibrate(h, np.eye(p) * n, np.zeros(n, np.int64), np.arange(n))
+    h_sum, gram = rng.standard_normal(p) * 40, np.eye(p) * 800
+    x, t1 = LocalTests.for_window(cal, h_sum, gram, 800)
+    _, t2 = LocalTests.for_window(cal, h_sum, gram, 800, scale=1.7)
+    assert_allclose(t2.global_test(x, 0.01).statistic * 1.7, t1.global_test(x, 0.01).statistic)
+    cols = [0, 2]
+    assert_allclose(
+        t2.minmax_test(x, cols, 0.01).statistic * 1.7, t1.minmax_test(x, cols, 0.01).statistic
+    )
+    with pytest.raises(ValueError):
+        conditional_covariance(gram, 0)
