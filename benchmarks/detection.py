@@ -162,7 +162,7 @@ class _VariantSums:
     v: int
     fused_sum: Array | None = None
     fused_gram: Array | None = None
-    fused_wgram: Array | None = None
+    fused_outer: Array | None = None
     fused_n: int = 0
     bank_sum: Array | None = None
     bank_gram: Array | None = None
@@ -193,7 +193,7 @@ def _variant_blocks(
             nominal,
             fused_sum=None if acc.fused_sum is None else acc.fused_sum[v],
             fused_gram=None if acc.fused_gram is None else acc.fused_gram[v],
-            fused_wgram=None if acc.fused_wgram is None else acc.fused_wgram[v],
+            fused_outer=None if acc.fused_outer is None else acc.fused_outer[v],
             fused_n=acc.fused_n,
             bank_sum=dict(nominal.bank_sum),
             bank_gram=dict(nominal.bank_gram),
@@ -412,13 +412,13 @@ def _accumulate(
         )
         yts, g = mon.fused.gradient(rows.phi, rows.base, rows.w, rows.pos)
         p = g.shape[-1]
-        h = np.einsum("nc,ncp->np", yts - rows.target, g).reshape(nv, m, p).sum(axis=1)
+        hrow = np.einsum("nc,ncp->np", yts - rows.target, g).reshape(nv, m, p)
+        h = hrow.sum(axis=1)
         gg = g.reshape(nv, -1, p)
         a.fused_sum = _add(a.fused_sum, h)
         a.fused_gram = _add(a.fused_gram, np.swapaxes(gg, 1, 2) @ gg)
-        if mon.fused_noise_chol is not None:
-            wg = np.einsum("dc,ndp->ncp", mon.fused_noise_chol, g).reshape(nv, -1, p)
-            a.fused_wgram = _add(a.fused_wgram, np.swapaxes(wg, 1, 2) @ wg)
+        if mon.fused_own_s:
+            a.fused_outer = _add(a.fused_outer, np.swapaxes(hrow, 1, 2) @ hrow)
         a.fused_n += m
         if fsel.size and faulty in mon.bank:
             sur = mon.bank[faulty]

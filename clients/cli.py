@@ -165,9 +165,10 @@ def print_diagnosis(d: Diagnosis) -> None:
     if g is None:
         print("  fused test off")
     else:
+        scale = "validating" if d.fused_scale is None else f"variance factor {d.fused_scale:.2f}"
         print(
             f"  fused global chi2: {g.statistic:.1f} (dof {g.dof}, threshold {g.threshold:.1f}, "
-            f"p={g.p_value:.3g})"
+            f"p={g.p_value:.3g}; {scale})"
         )
     print(f"  {d.summary}")
     for p in sorted((p for p in d.physical if p.exceeded), key=lambda p: -p.statistic)[:5]:

@@ -28,7 +28,10 @@ Tests per window (alpha = family-wise significance):
 
 - the fused global test, and the sensitivity (Eq. 10.203) and min-max (Eq. 10.212) tests of
   each rule's parameters in the fused model (at alpha / L), are computed and reported in
-  every window, as are the bank's 84-dof global tests and the consistency tests.
+  every window, as are the bank's 84-dof global tests and the consistency tests. Their
+  Cov(X) takes the window's own S with target Z (core.lsa.window_own_covariance) and, after
+  the validation period (``fused_validation_steps``), the factor measured there
+  (``fused_scale``); until then the fused test raises no alarm.
 
 Isolated filters: those with a fired test of the alarm families, ranked by their most
 significant test's Bonferroni-adjusted p-value; ``raised_by`` lists the fired tests
@@ -77,7 +80,7 @@ from .core.lsa import (
     calibrate,
     calibrate_window_lags,
     chi2_result,
-    conditional_covariance,
+    window_own_covariance,
     window_statistics,
 )
 from .core.surrogate import (
@@ -91,8 +94,6 @@ from .core.surrogate import (
     fit_fused,
     fit_local,
     fused_rows,
-    noise_factor,
-    noise_weighted_gram,
     rotate_to_body,
 )
 from .schema import (
@@ -373,7 +374,7 @@ class WindowSums:
     index: int = 0
     fused_sum: Array | None = None
     fused_gram: Array | None = None
-    fused_wgram: Array | None = None  # sum_k J_k^T Sigma_e J_k (core.lsa.conditional_covariance)
+    fused_outer: Array | None = None  # sum_k H_k H_k^T (core.lsa.window_own_covariance)
     fused_n: int = 0
     bank_sum: dict[int, Array] = field(default_factory=dict)
     bank_gram: dict[int, Array] = field(default_factory=dict)
@@ -401,7 +402,7 @@ class WindowSums:
             index=index,
             fused_sum=_total([b.fused_sum for b in blocks]),
             fused_gram=_total([b.fused_gram for b in blocks]),
-            fused_wgram=_total([b.fused_wgram for b in blocks]),
+            fused_outer=_total([b.fused_outer for b in blocks]),
             fused_n=sum(b.fused_n for b in blocks),
             bank_sum=add([b.bank_sum for b in blocks]),
             bank_gram=add([b.bank_gram for b in blocks]),
@@ -583,9 +584,9 @@ class FleetMonitor:
 
     def _clear_validation(self) -> None:
         """Forget the fused test's noise model and its validation (a new calibration)."""
-        #: Cholesky factor of the fused residual's covariance Sigma_e over the channels (target
-        #: Z: the window's own S, core.lsa.conditional_covariance), else None
-        self.fused_noise_chol: Array | None = None
+        #: whether the fused tests take each window's own S (target Z, whose residuals are
+        #: white: core.lsa.window_own_covariance) rather than the reference's
+        self.fused_own_s = False
         #: the fused tests' Cov(X) factor (MonitorConfig.fused_validation_steps); None while
         #: validating
         self.fused_scale: float | None = None
@@ -726,7 +727,7 @@ class FleetMonitor:
                 "descriptors": {l: _descriptor_key(d) for l, d in self.descriptors.items()},
                 "fused": self.fused,
                 "fused_cal": self.fused_cal,
-                "fused_noise_chol": self.fused_noise_chol,
+                "fused_own_s": self.fused_own_s,
                 "fused_scale": self.fused_scale,
                 "fused_validation": self.fused_validation,
                 "bank": self.bank,
@@ -753,7 +754,7 @@ class FleetMonitor:
         for name in (
             "fused",
             "fused_cal",
-            "fused_noise_chol",
+            "fused_own_s",
             "fused_scale",
             "fused_validation",
             "bank",
@@ -1092,13 +1093,16 @@ class FleetMonitor:
         assert self.fused is not None
         yts, g = self.fused.gradient(phi_f, base_f, w, pos)
         g2 = g.reshape(-1, g.shape[2])  # (n C, p): the sums as BLAS products
-        hf = (yts - target_f).reshape(-1) @ g2
         gf = g2.T @ g2
+        if self.fused_own_s:
+            hrow = np.matmul((yts - target_f)[:, None, :], g)[:, 0]  # (m, p)
+            hf = hrow.sum(axis=0)
+            of = hrow.T @ hrow
+            win.fused_outer = of if win.fused_outer is None else win.fused_outer + of
+        else:
+            hf = (yts - target_f).reshape(-1) @ g2
         win.fused_sum = hf if win.fused_sum is None else win.fused_sum + hf
         win.fused_gram = gf if win.fused_gram is None else win.fused_gram + gf
-        if self.fused_noise_chol is not None:
-            wf = noise_weighted_gram(g, self.fused_noise_chol)
-            win.fused_wgram = wf if win.fused_wgram is None else win.fused_wgram + wf
         win.fused_n += g.shape[0]
         return self._add_to_window(bank_rows, phys)
 
@@ -1213,9 +1217,7 @@ class FleetMonitor:
             phi, base, w, pos, target = (rf.get(k) for k in ("phi", "base", "w", "pos", "target"))
             self.fused = fit_fused(phi, base, w, pos, target, self.centres, self.spread)
             h, gram = self.fused.primary_and_gram(phi, base, w, pos, target)
-            if cfg.target == "Z":
-                _, yts = self.fused.evaluate(phi, base, w)
-                self.fused_noise_chol = noise_factor(yts - target)
+            self.fused_own_s = cfg.target == "Z"
             del phi, base, w, pos, target
             cal_f = calibrate(h, gram, rf.get("track"), rf.get("step"), **opts)
             n_ref = h.shape[0]
@@ -1406,8 +1408,8 @@ class FleetMonitor:
             assert win.fused_sum is not None and win.fused_gram is not None
             s_w = (
                 None
-                if win.fused_wgram is None
-                else conditional_covariance(win.fused_wgram, win.fused_n)
+                if win.fused_outer is None
+                else window_own_covariance(win.fused_outer, win.fused_sum, win.fused_n)
             )
             x, fused_tests = LocalTests.for_window(
                 self.fused_cal,

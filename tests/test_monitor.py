@@ -317,8 +317,8 @@ def test_fused_test_is_validated_before_it_may_raise_alarms():
     ratios = [d.global_.statistic / d.global_.dof for d in pending if d.global_ and not d.alarm]
     assert fm.fused_scale == validated[0].fused_scale == validation_factor(sum(ratios), len(ratios))
     assert fm.fused_scale >= 1.0
-    # Z target: the windows' own S comes from the reference residuals' covariance
-    assert fm.fused_noise_chol is not None and fm.fused_noise_chol.shape == (3, 3)
+    # target Z: each window's own S
+    assert fm.fused_own_s
     # the factor is part of the saved calibration
     again = FleetMonitor("default", cfg, fleet.descriptors())
     assert again.restore_state(fm.export_state())

@@ -503,7 +503,7 @@ def window_statistics(
         Number of samples N in the window.
     s_window : (p, p) array, optional
         The window's own covariance of its primary residuals, to use instead of the
-        reference's S (:func:`conditional_covariance`); the estimation term stays the
+        reference's S (:func:`window_own_covariance`); the estimation term stays the
         reference's.
 
     Returns
@@ -542,37 +542,67 @@ def window_statistics(
     return x, v, m_w
 
 
-def conditional_covariance(wgram_sum: Array, n: int) -> Array:
-    """S of a window conditional on its regressors, for residuals that are white.
+def window_own_covariance(outer_sum: Array, h_sum: Array, n: int) -> Array:
+    """The window's own covariance of its primary residuals (lag 0, centred on its mean).
 
-    Where the primary residual is H_k = J_k^T e_k with e_k white, of covariance Sigma_e and
-    independent of the regressors (the fused model with target Z: e is the measurement's
-    prediction error, its autocorrelation at lags 1-400 is below 0.01 on the reference),
-    Cov(sum_k H_k | J) = sum_k J_k^T Sigma_e J_k exactly. The reference's S is that sum
-    averaged over the *reference's* traffic; a window in which a cell holds twice the
-    reference's share of the ships has twice its variance in that rule's components, and
-    the reference's S then understates them (measured: per-component variances of X 2-23
-    times the reference's). ``wgram_sum`` is sum_k J_k^T Sigma_e J_k over the window (the
-    monitor's ``fused_wgram``); the result is that sum / N.
+    For residuals white in time (the fused model with target Z: e is the measurement's
+    prediction error; the autocorrelation of H stays below 0.01 at lags 1-400 on the
+    reference), Cov(sum_k H_k) over a window is sum_k Cov(H_k), which the window's own
+    outer products estimate without assuming anything of the regressors or of how the noise
+    depends on them. The reference's S averages H H^T over the *reference's* traffic: a
+    window in which a cell holds more of the ships has more variance in that rule's
+    components (measured: per-component variances of X 2-23 times the reference's). An
+    estimate from the window's own rows, sum_k J_k^T Sigma_e J_k with the reference's
+    Sigma_e, was tried first: it assumes the noise independent of the regressors, and in
+    one circle realisation of the benchmark it ran at 1.2-2.9 times its dof where the
+    reference's S gave 0.6-1.1. With this estimate the tests use Hotelling's T^2
+    distribution (``LocalTests(hotelling_n=n)``).
 
     Parameters
     ----------
-    wgram_sum : (p, p) array
-        sum_k J_k^T Sigma_e J_k over the window [(units of H)^2].
+    outer_sum : (p, p) array
+        sum_k H_k H_k^T over the window's n samples.
+    h_sum : (p,) array
+        sum_k H_k.
     n : int
-        Samples in the window.
+        Samples in the window (more than 1).
+
+    Returns
+    -------
+    (p, p) array
+        The unbiased sample covariance (divisor n - 1).
     """
-    if n <= 0:
-        raise ValueError("no samples in the window")
-    return np.asarray(wgram_sum / n)
+    if n <= 1:
+        raise ValueError(f"{n} samples: a covariance needs at least 2")
+    m = h_sum / n
+    return np.asarray((outer_sum - n * np.outer(m, m)) / (n - 1))
+
+
+def hotelling_equivalent(t2: float, dof: int, n: int) -> float:
+    """The chi2(dof) value with the p-value of Hotelling's T^2 = ``t2`` (dof, n samples).
+
+    T^2 = X^T S^-1 X with S estimated on the window's n samples is distributed as
+    dof (n - 1) / (n - dof) F(dof, n - dof); the chi2 quantiles would over-reject (at
+    p = 92, n = 500 the mean is 23 % above dof). Where the p-value underflows, the F
+    statistic times dof (asymptotically the same) is returned, so the result is finite.
+    """
+    if n <= dof + 1:
+        return t2
+    f = t2 * (n - dof) / (dof * (n - 1))
+    pval = float(special.fdtrc(dof, n - dof, f))
+    if pval < 1e-300:
+        return f * dof
+    return float(special.chdtri(dof, pval))
 
 
 class LocalTests:
     """The global, sensitivity and min-max tests for X ~ N(M dtheta, V) (module docstring)."""
 
-    def __init__(self, v: Array, m: Array) -> None:
+    def __init__(self, v: Array, m: Array, hotelling_n: int | None = None) -> None:
         self.p = int(v.shape[0])
         self.v = v
+        #: samples S was estimated on, where it is the window's own (hotelling_equivalent)
+        self.hotelling_n = hotelling_n
         self._chol = np.linalg.cholesky(v)
         self._mt = self._whiten(m)
         self._q_all = self._basis(self._mt)
@@ -593,7 +623,12 @@ class LocalTests:
         on the fault-free windows after the reference (the monitor's validation period).
         """
         x, v, m_w = window_statistics(cal, h_sum, gram_sum, n, s_window)
-        return x, cls(scale * v, m_w)
+        return x, cls(scale * v, m_w, hotelling_n=None if s_window is None else n)
+
+    def _result(self, statistic: float, dof: int, alpha: float) -> ChiSquareResult:
+        if self.hotelling_n is not None:
+            statistic = hotelling_equivalent(statistic, dof, self.hotelling_n)
+        return chi2_result(statistic, dof, alpha)
 
     def _whiten(self, a: Array) -> Array:
         return np.asarray(solve_triangular(self._chol, a, lower=True))
@@ -617,19 +652,19 @@ class LocalTests:
     def global_test(self, x: Array, alpha: float) -> ChiSquareResult:
         """Global chi-square test, Eq. 10.200."""
         proj = self._q_all.T @ self._whiten(x)
-        return chi2_result(float(proj @ proj), self._q_all.shape[1], alpha)
+        return self._result(float(proj @ proj), self._q_all.shape[1], alpha)
 
     def sensitivity_test(self, x: Array, cols: npt.ArrayLike, alpha: float) -> ChiSquareResult:
         """Sensitivity test for the parameter subset ``cols``, Eq. 10.203."""
         q = self._basis(self._mt[:, np.asarray(cols)])
         proj = q.T @ self._whiten(x)
-        return chi2_result(float(proj @ proj), q.shape[1], alpha)
+        return self._result(float(proj @ proj), q.shape[1], alpha)
 
     def marginal_test(self, x: Array, cols: npt.ArrayLike, alpha: float) -> ChiSquareResult:
         """Chi-square test of the components ``cols`` of X alone (module docstring)."""
         c = np.asarray(cols)
         xc = x[c]
-        return chi2_result(float(xc @ np.linalg.solve(self.v[np.ix_(c, c)], xc)), c.size, alpha)
+        return self._result(float(xc @ np.linalg.solve(self.v[np.ix_(c, c)], xc)), c.size, alpha)
 
     def minmax_test(self, x: Array, cols: npt.ArrayLike, alpha: float) -> ChiSquareResult:
         """Min-max test for the subset ``cols``, robust to the other parameters, Eq. 10.212."""
@@ -641,4 +676,4 @@ class LocalTests:
             a = a - qb @ (qb.T @ a)
         q = self._basis(a)
         proj = q.T @ self._whiten(x)
-        return chi2_result(float(proj @ proj), q.shape[1], alpha)
+        return self._result(float(proj @ proj), q.shape[1], alpha)

@@ -291,26 +291,6 @@ class FusedSurrogate:
         return h, gram
 
 
-def noise_factor(e: Array) -> Array | None:
-    """Cholesky factor L (C, C) of the residuals' covariance Sigma_e = L L^T [m or rad].
-
-    ``e`` (n, C) are the fused model's reference residuals (prediction - target); None if
-    their covariance is singular (a channel without noise).
-    """
-    cov = np.asarray(e.T @ e / max(e.shape[0], 1))
-    try:
-        return np.asarray(np.linalg.cholesky(cov))
-    except np.linalg.LinAlgError:
-        return None
-
-
-def noise_weighted_gram(g: Array, chol: Array) -> Array:
-    """sum_k J_k^T Sigma_e J_k (p, p) of a batch of gradients ``g`` (n, C, p), with Sigma_e =
-    ``chol`` ``chol``^T (see core.lsa.conditional_covariance)."""
-    wg = np.einsum("dc,ndp->ncp", chol, g).reshape(-1, g.shape[2])
-    return np.asarray(wg.T @ wg)
-
-
 def fit_fused(
     phi: Array, base: Array, w: Array, pos: Array, target: Array, centres: Array, spread: float
 ) -> FusedSurrogate:

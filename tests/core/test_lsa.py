@@ -17,10 +17,11 @@ from fdi_service.core.lsa import (
     calibrate_window_lags,
     chi2_result,
     choose_lag_depth,
-    conditional_covariance,
+    hotelling_equivalent,
     lag_products,
     lagged_covariance,
     window_covariance,
+    window_own_covariance,
     window_statistics,
 )
 
@@ -242,29 +243,29 @@ def test_window_lags_calibrate_a_residual_whose_lags_cancel(rng):
         assert v[0, 0] == pytest.approx(max(exact, floor) + t / n * floor, rel=0.1)
 
 
-def test_conditional_covariance_holds_the_level_where_the_window_traffic_differs(rng):
-    """A least-squares model y = J theta + e with white e, theta fitted on the reference:
-    windows whose regressors are distributed unlike the reference's (half the parameters
-    three times as excited: a cell holding more of the ships) keep the global test's level
-    with the window's own S, not with the reference's."""
+def test_window_own_covariance_holds_the_level_where_the_window_traffic_differs(rng):
+    """A least-squares model y = J theta + e with white e whose size depends on the regressors,
+    theta fitted on the reference: windows whose regressors are distributed unlike the
+    reference's (half the parameters three times as excited: a cell holding more of the
+    ships) keep the global test's level with the window's own S, not with the reference's."""
     p, n_ref, n_win, reps, alpha = 6, 20_000, 1_000, 600, 0.05
-    sigma, theta = 0.7, rng.normal(size=p)
+    theta = rng.normal(size=p)
 
     def rows(n, boost):
         j = rng.standard_normal((n, p))
         j[:, : p // 2] *= boost
-        return j, j @ theta + sigma * rng.standard_normal(n)
+        return j, j @ theta + (0.5 + 0.3 * np.abs(j[:, 0])) * rng.standard_normal(n)
 
     jr, yr = rows(n_ref, 1.0)
     th = np.linalg.lstsq(jr, yr, rcond=None)[0]
-    er = jr @ th - yr
-    cal = calibrate(jr * er[:, None], jr.T @ jr, np.zeros(n_ref, np.int64), np.arange(n_ref))
-    s2 = float(er @ er / n_ref)
+    hr = jr * (jr @ th - yr)[:, None]
+    cal = calibrate(hr, jr.T @ jr, np.zeros(n_ref, np.int64), np.arange(n_ref))
     own, ref = [], []
     for _ in range(reps):
         j, y = rows(n_win, 3.0)
-        h_sum, gram = (j * (j @ th - y)[:, None]).sum(axis=0), j.T @ j
-        s_w = conditional_covariance(s2 * gram, n_win)
+        h = j * (j @ th - y)[:, None]
+        h_sum, gram = h.sum(axis=0), j.T @ j
+        s_w = window_own_covariance(h.T @ h, h_sum, n_win)
         x, t_own = LocalTests.for_window(cal, h_sum, gram, n_win, s_window=s_w)
         own.append(t_own.global_test(x, alpha).exceeded)
         x, t_ref = LocalTests.for_window(cal, h_sum, gram, n_win)
@@ -272,6 +273,26 @@ def test_conditional_covariance_holds_the_level_where_the_window_traffic_differs
     tol = 4 * np.sqrt(alpha * (1 - alpha) / reps)
     assert abs(np.mean(own) - alpha) < tol
     assert np.mean(ref) > alpha + 5 * tol
+
+
+def test_hotelling_levels_are_exact_where_chi2_over_rejects(rng):
+    """T^2 = n xbar^T S^-1 xbar with S from the same n samples: Hotelling's distribution."""
+    q, n, reps, alpha = 6, 30, 4000, 0.05
+    hot, chi = [], []
+    for _ in range(reps):
+        h = rng.standard_normal((n, q)) @ np.diag([1.0, 2, 3, 0.5, 1, 4])
+        s = window_own_covariance(h.T @ h, h.sum(axis=0), n)
+        x = h.sum(axis=0) / np.sqrt(n)
+        hot.append(LocalTests(s, np.eye(q), hotelling_n=n).global_test(x, alpha).exceeded)
+        chi.append(LocalTests(s, np.eye(q)).global_test(x, alpha).exceeded)
+    tol = 4 * np.sqrt(alpha * (1 - alpha) / reps)
+    assert abs(np.mean(hot) - alpha) < tol
+    assert np.mean(chi) > alpha + 5 * tol
+    # far in the tail the equivalent stays finite and ordered
+    assert np.isfinite(hotelling_equivalent(1e6, q, n))
+    assert hotelling_equivalent(1e6, q, n) > hotelling_equivalent(1e3, q, n)
+    with pytest.raises(ValueError):
+        window_own_covariance(np.eye(q), np.zeros(q), 1)
 
 
 def test_scale_divides_every_fused_statistic(rng):
@@ -286,5 +307,3 @@ def test_scale_divides_every_fused_statistic(rng):
     assert_allclose(
         t2.minmax_test(x, cols, 0.01).statistic * 1.7, t1.minmax_test(x, cols, 0.01).statistic
     )
-    with pytest.raises(ValueError):
-        conditional_covariance(gram, 0)

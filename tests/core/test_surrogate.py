@@ -8,8 +8,6 @@ from fdi_service.core.surrogate import (
     cross_fitted_primary,
     fit_fused,
     fit_local,
-    noise_factor,
-    noise_weighted_gram,
     regressors,
     rotate_to_body,
 )
@@ -124,15 +122,3 @@ def test_body_regressors_invariant_to_rotating_the_sea(rng):
     phi2, t2 = body_regressors(turn(hy, True), turn(he, False), turn(hu, False), turn(z, True))
     assert_allclose(phi1, phi2, atol=1e-9)
     assert_allclose(t1, t2, atol=1e-9)
-
-
-def test_noise_weighted_gram_is_the_sum_of_jt_sigma_j(rng):
-    e = rng.standard_normal((5000, 3)) @ np.array([[1.0, 0, 0], [0.4, 2.0, 0], [0, 0.3, 0.1]])
-    chol = noise_factor(e)
-    assert chol is not None
-    sigma = e.T @ e / e.shape[0]
-    assert_allclose(chol @ chol.T, sigma, rtol=1e-12)
-    g = rng.standard_normal((7, 3, 11))
-    direct = sum(g[k].T @ sigma @ g[k] for k in range(7))
-    assert_allclose(noise_weighted_gram(g, chol), direct, rtol=1e-10)
-    assert noise_factor(np.zeros((10, 2))) is None
