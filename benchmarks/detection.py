@@ -54,6 +54,7 @@ from fdi_service.monitor import (
     TrackRings,
     WindowSums,
     validation_factor,
+    validation_ratio,
 )
 from fdi_service.schema import PHYSICAL_PARAMETERS, Diagnosis
 from vessel_sim.filters.kalman import GridKalmanFilters
@@ -363,8 +364,8 @@ def _validate(fleet: Fleet, mons: dict[str, FleetMonitor]) -> dict[str, dict[int
             ratios = []
             for start in range(0, len(blocks[w]) - n_blocks + 1, n_blocks):
                 d = m.diagnose(WindowSums.merged(blocks[w][start : start + n_blocks], start))
-                if d.global_ is not None and not d.alarm:
-                    ratios.append(d.global_.statistic / d.global_.dof)
+                if (r := validation_ratio(d)) is not None:
+                    ratios.append(r)
             out[w][n_blocks] = validation_factor(sum(ratios), len(ratios))
     return out
 

@@ -325,6 +325,14 @@ def validation_factor(total: float, count: int) -> float:
     return max(1.0, total / count)
 
 
+def validation_ratio(d: Diagnosis) -> float | None:
+    """A window's contribution to the fused validation: its global statistic / dof, or None
+    if it has no fused test or an alarm of the other tests (a fault must not set c)."""
+    if d.global_ is None or d.alarm:
+        return None
+    return d.global_.statistic / max(d.global_.dof, 1)
+
+
 def kept_ships(ship_ids: IntArray, fraction: float) -> npt.NDArray[np.bool_]:
     """Which ships a reference keeping ``fraction`` of the fleet keeps: a fixed subset,
     by a multiplicative hash of the ship id (the same ships at every step: whole tracks)."""
@@ -583,7 +591,7 @@ class FleetMonitor:
             self.recalibrate()
 
     def _clear_validation(self) -> None:
-        """Forget the fused test's noise model and its validation (a new calibration)."""
+        """Forget the fused test's choice of S and its validation (a new calibration)."""
         #: whether the fused tests take each window's own S (target Z, whose residuals are
         #: white: core.lsa.window_own_covariance) rather than the reference's
         self.fused_own_s = False
@@ -1183,13 +1191,14 @@ class FleetMonitor:
     def _validate(self, d: Diagnosis) -> None:
         """Count a live window towards the fused test's validation (fused_validation_steps).
 
-        Windows with an alarm of the other tests are left out (a fault must not set c).
+        Windows with an alarm of the other tests are left out (validation_ratio).
         """
         if self.fused_scale is not None or d.global_ is None:
             return
         total, count = self.fused_validation
-        if not d.alarm:
-            total, count = total + d.global_.statistic / max(d.global_.dof, 1), count + 1
+        ratio = validation_ratio(d)
+        if ratio is not None:
+            total, count = total + ratio, count + 1
         self.fused_validation = (total, count)
         if count and d.step_end - self.ref_steps[1] >= self.cfg.fused_validation_steps:
             self.fused_scale = validation_factor(total, count)
