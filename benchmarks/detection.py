@@ -53,10 +53,11 @@ from fdi_service.monitor import (
     MonitorConfig,
     TrackRings,
     WindowSums,
+    learning_ratio,
     validation_factor,
     validation_ratio,
 )
-from fdi_service.schema import PHYSICAL_PARAMETERS, Diagnosis
+from fdi_service.schema import PHYSICAL_PARAMETERS, Diagnosis, FilterTestResult
 from vessel_sim.filters.kalman import GridKalmanFilters
 from vessel_sim.fleet import Fleet, FleetConfig
 
@@ -117,12 +118,16 @@ def _record(d: Diagnosis, rec: Record, which: str) -> None:
     nan = float("nan")
     g = d.global_
     assert g is not None, "the detection benchmark runs with the fused test on"
-    tests = [g, *d.minmax, *d.sensitivity]
-    lp = _logp([t.statistic for t in tests], [t.dof for t in tests])
+
+    def per_filter(results: list[FilterTestResult]) -> list[float]:
+        """log p per filter; NaN for a filter whose rule the window's fused tests left out."""
+        by = {r.filter_id: r for r in results}
+        return [_logp(by[l].statistic, by[l].dof)[0] if l in by else nan for l in range(L)]
+
     rec.fused[which] = {
-        "global": [lp[0], g.statistic, g.dof],
-        "minmax": lp[1 : 1 + L],
-        "sensitivity": lp[1 + L :],
+        "global": [_logp(g.statistic, g.dof)[0], g.statistic, g.dof],
+        "minmax": per_filter(d.minmax),
+        "sensitivity": per_filter(d.sensitivity),
     }
     bank = {r.filter_id: r for r in d.bank}
     stat = [bank[l].statistic if l in bank else nan for l in range(L)]
@@ -315,8 +320,12 @@ def run(job: Job) -> list[Record]:
             lam_blocks.append(acc["Z"].lam)
             acc = {w: _VariantSums(nv) for w in mons}
     # N = 2000: tumbling groups of four blocks; N = 500: the first block of each group (as
-    # many runs as N = 2000, and a quarter of the diagnoses of every block)
+    # many runs as N = 2000, and a quarter of the diagnoses of every block). The fused
+    # factor keeps learning from each run's own alarm-free windows, the nominal's and every
+    # variant's apart, as a service watching that stream would (fused_learning_steps; with
+    # N = 500 from a quarter of the windows a service sees)
     for n_blocks in (1, 4):
+        learned = {w: [scales[w][n_blocks]] * (1 + nv) for w in mons}
         step = 1 if n_blocks == 1 and job.every_block else 4
         for start in range(0, job.blocks - 3 if step == 4 else job.blocks, step):
             sl = slice(start, start + n_blocks)
@@ -327,21 +336,32 @@ def run(job: Job) -> list[Record]:
                 for v, (p, d) in enumerate(job.variants)
             ]
             for w, m in mons.items():
-                m.fused_scale = scales[w][n_blocks]
                 part = blocks[w][sl]
-                nominal = WindowSums.merged([b[0] for b in part], start)
-                _record(m.diagnose(nominal), recs[0], w)
-                for v in range(nv):
-                    merged = WindowSums.merged([b[1][v] for b in part], start)
-                    _record(m.diagnose(merged), recs[1 + v], w)
+                sums = [WindowSums.merged([b[0] for b in part], start)]
+                sums += [WindowSums.merged([b[1][v] for b in part], start) for v in range(nv)]
+                for i, win in enumerate(sums):
+                    m.fused_scale = validation_factor(*learned[w][i])
+                    d = m.diagnose(win)
+                    _record(d, recs[i], w)
+                    learned[w][i] = _learn(m, d, learned[w][i])
             out.extend(recs)
     return out
 
 
-def _validate(fleet: Fleet, mons: dict[str, FleetMonitor]) -> dict[str, dict[int, float]]:
+def _learn(m: FleetMonitor, d: Diagnosis, state: tuple[float, int]) -> tuple[float, int]:
+    """``state`` (sum of ratios, count) after window ``d``, by the monitor's learning rule
+    (monitor.learning_ratio)."""
+    ratio = learning_ratio(m.cfg, d, m.ref_steps[1])
+    return state if ratio is None else (state[0] + ratio, state[1] + 1)
+
+
+def _validate(
+    fleet: Fleet, mons: dict[str, FleetMonitor]
+) -> dict[str, dict[int, tuple[float, int]]]:
     """Run the fleet through the monitors' fused validation period, fault-free; return each
-    monitor's Cov(X) factor for windows of 1 and 4 blocks (N = 500 and 2000), measured as a
-    service configured with that N measures it (monitor.validation_factor)."""
+    monitor's validation (sum of ratios, count) for windows of 1 and 4 blocks (N = 500 and
+    2000), measured as a service configured with that N measures it
+    (monitor.validation_factor of it is the factor)."""
     blocks: dict[str, list[WindowSums]] = {w: [] for w in mons}
     for _ in range(100_000):
         if all(m.fused_scale is not None for m in mons.values()):
@@ -356,7 +376,7 @@ def _validate(fleet: Fleet, mons: dict[str, FleetMonitor]) -> dict[str, dict[int
                 blocks[w].append(m.blocks[-1])
     else:
         raise RuntimeError("the monitors never validated")
-    out: dict[str, dict[int, float]] = {}
+    out: dict[str, dict[int, tuple[float, int]]] = {}
     for w, m in mons.items():
         out[w] = {}
         for n_blocks in (1, 4):
@@ -366,7 +386,7 @@ def _validate(fleet: Fleet, mons: dict[str, FleetMonitor]) -> dict[str, dict[int
                 d = m.diagnose(WindowSums.merged(blocks[w][start : start + n_blocks], start))
                 if (r := validation_ratio(d)) is not None:
                     ratios.append(r)
-            out[w][n_blocks] = validation_factor(sum(ratios), len(ratios))
+            out[w][n_blocks] = (sum(ratios), len(ratios))
     return out
 
 

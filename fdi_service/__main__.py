@@ -152,6 +152,20 @@ def parser() -> argparse.ArgumentParser:
         "out-of-sample variance factor (0: none; the fused test raises no alarm until then)",
     )
     p.add_argument(
+        "--fused-learning-steps",
+        type=int,
+        default=8000,
+        help="steps after the reference whose alarm-free windows keep refining the fused "
+        "test's variance factor after the validation (then it stays fixed)",
+    )
+    p.add_argument(
+        "--fused-min-rule-share",
+        type=float,
+        default=0.1,
+        help="the fused tests of a window cover the rules (cells) whose consequents it "
+        "informs at least this share of the reference's rate (0: every rule)",
+    )
+    p.add_argument(
         "--no-fused-test",
         dest="fused_test",
         action="store_false",

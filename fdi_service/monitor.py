@@ -30,8 +30,10 @@ Tests per window (alpha = family-wise significance):
   each rule's parameters in the fused model (at alpha / L), are computed and reported in
   every window, as are the bank's 84-dof global tests and the consistency tests. Their
   Cov(X) takes the window's own S with target Z (core.lsa.window_own_covariance) and, after
-  the validation period (``fused_validation_steps``), the factor measured there
-  (``fused_scale``); until then the fused test raises no alarm.
+  the validation period (``fused_validation_steps``), the factor measured there and refined
+  until ``fused_learning_steps`` (``fused_scale``); until then the fused test raises no
+  alarm. They cover the rules the window informs (``fused_min_rule_share``,
+  ``fused_rules``).
 
 Isolated filters: those with a fired test of the alarm families, ranked by their most
 significant test's Bonferroni-adjusted p-value; ``raised_by`` lists the fired tests
@@ -80,6 +82,7 @@ from .core.lsa import (
     calibrate,
     calibrate_window_lags,
     chi2_result,
+    information_shares,
     window_own_covariance,
     window_statistics,
 )
@@ -145,9 +148,11 @@ CALIBRATION_FIELDS = (
     "physical",
     "fused_test",
     "fused_validation_steps",
+    "fused_learning_steps",
+    "fused_min_rule_share",
 )
 #: version of FleetMonitor.export_state's format; a saved state of another is not restored
-STATE_FORMAT = 4
+STATE_FORMAT = 5
 #: folds of the bank's cross-fitted reference residuals (core.surrogate.cross_fitted_primary)
 BANK_FOLDS = 5
 Array = npt.NDArray[np.float64]
@@ -208,11 +213,22 @@ class MonitorConfig:
     fused_validation_steps : length of the fused test's validation period after the reference
         [steps]; 0: none. The fault-free windows closing in it measure the fused statistic's
         out-of-sample variance factor c = max(1, mean of X^T V^-1 X / dof), which then
-        scales Cov(X) of the fused tests (the report's ``fused_scale``; null while
+        divides the fused tests' statistics (the report's ``fused_scale``; null while
         validating, when the fused test raises no alarm). Why: the windows after any
         reference differ from it by more than the reference itself shows (it is the data
         the model was fitted on; its cross-validated folds run at 0.6-0.9 of their dof, the
         windows after it at 1.05-1.25), so no figure of the reference alone predicts it.
+    fused_learning_steps : after the validation period the factor keeps learning: every
+        alarm-free window closing up to this many steps after the reference joins the mean
+        (the report's ``fused_scale`` follows it), later windows leave it fixed [steps]. A
+        factor from the 2000 validation steps alone (8 windows of 2000) is noisy: on the
+        eight it left the fused false-alarm rate at 0.022 at alpha = 1 %, learning up to 8000
+        steps brought it to 0.012 (12 realisations, 56 windows each, offline). A fault that
+        no test detects in the learning period widens the factor (the fused tests, nearly
+        blind to such faults, do not see it either).
+    fused_min_rule_share : the fused tests of a window cover only the rules (cells) whose
+        consequents it informs at least this share of the reference's rate [-]
+        (core.lsa.information_shares; the report's ``fused_rules``); 0: every rule.
     """
 
     alpha: float = 0.01
@@ -233,6 +249,8 @@ class MonitorConfig:
     fused_test: bool = True
     fused_alarm: bool = False
     fused_validation_steps: int = 2000
+    fused_learning_steps: int = 8000
+    fused_min_rule_share: float = 0.1
     stride: int | None = None
     physical: bool = False
     physical_levels: Literal["power", "uniform"] = "power"
@@ -242,6 +260,12 @@ class MonitorConfig:
     def __post_init__(self) -> None:
         if not 0 < self.physical_design < 1:
             raise ValueError(f"physical_design must lie in (0, 1), got {self.physical_design}")
+        if not 0 <= self.fused_min_rule_share < 1:
+            raise ValueError(
+                f"fused_min_rule_share must lie in [0, 1), got {self.fused_min_rule_share}"
+            )
+        if self.fused_learning_steps < 0:
+            raise ValueError(f"fused_learning_steps must be >= 0, got {self.fused_learning_steps}")
         if self.fused_validation_steps < 0:
             raise ValueError(
                 f"fused_validation_steps must be >= 0, got {self.fused_validation_steps}"
@@ -326,11 +350,22 @@ def validation_factor(total: float, count: int) -> float:
 
 
 def validation_ratio(d: Diagnosis) -> float | None:
-    """A window's contribution to the fused validation: its global statistic / dof, or None
-    if it has no fused test or an alarm of the other tests (a fault must not set c)."""
+    """A window's contribution to the fused validation: its unscaled global statistic / dof
+    (the statistic times the factor it was divided by), or None if it has no fused test or
+    an alarm (a fault must not set c)."""
     if d.global_ is None or d.alarm:
         return None
-    return d.global_.statistic / max(d.global_.dof, 1)
+    return d.global_.statistic * (d.fused_scale or 1.0) / max(d.global_.dof, 1)
+
+
+def learning_ratio(cfg: MonitorConfig, d: Diagnosis, ref_end: int) -> float | None:
+    """A window's contribution to the fused factor after the validation: as
+    :func:`validation_ratio`, for windows closing up to ``fused_learning_steps`` after the
+    reference (step ``ref_end``); None after it, or with no validation."""
+    horizon = max(cfg.fused_learning_steps, cfg.fused_validation_steps)
+    if cfg.fused_validation_steps == 0 or d.step_end - ref_end > horizon:
+        return None
+    return validation_ratio(d)
 
 
 def kept_ships(ship_ids: IntArray, fraction: float) -> npt.NDArray[np.bool_]:
@@ -1189,18 +1224,24 @@ class FleetMonitor:
         return [d]
 
     def _validate(self, d: Diagnosis) -> None:
-        """Count a live window towards the fused test's validation (fused_validation_steps).
+        """Count a live window towards the fused test's factor: its validation
+        (fused_validation_steps), then its learning (fused_learning_steps).
 
-        Windows with an alarm of the other tests are left out (validation_ratio).
+        Windows with an alarm are left out (validation_ratio).
         """
-        if self.fused_scale is not None or d.global_ is None:
+        cfg = self.cfg
+        if d.global_ is None or cfg.fused_validation_steps == 0:
             return
+        learning = self.fused_scale is not None
+        ref_end = self.ref_steps[1]
+        ratio = learning_ratio(cfg, d, ref_end) if learning else validation_ratio(d)
         total, count = self.fused_validation
-        ratio = validation_ratio(d)
         if ratio is not None:
             total, count = total + ratio, count + 1
-        self.fused_validation = (total, count)
-        if count and d.step_end - self.ref_steps[1] >= self.cfg.fused_validation_steps:
+            self.fused_validation = (total, count)
+            if learning:
+                self.fused_scale = validation_factor(total, count)
+        if not learning and count and d.step_end - ref_end >= cfg.fused_validation_steps:
             self.fused_scale = validation_factor(total, count)
             log.info(
                 "fleet %s: fused test validated on %d windows, Cov(X) factor %.3f",
@@ -1413,6 +1454,7 @@ class FleetMonitor:
         sens: list[FilterTestResult] = []
         mm: list[FilterTestResult] = []
         fused_joins = cfg.fused_alarm and self.fused_scale is not None
+        rules: list[int] = []
         if self.fused_cal is not None and self.fused is not None:
             assert win.fused_sum is not None and win.fused_gram is not None
             s_w = (
@@ -1428,11 +1470,22 @@ class FleetMonitor:
                 s_window=s_w,
                 scale=self.fused_scale or 1.0,
             )
-            g = fused_tests.global_test(x, a_fam if cfg.fused_alarm else a_det)
-            for l in range(nl):
-                cols = self.fused.rule_columns(l)
-                sens.append(_filter_result(fused_tests.sensitivity_test(x, cols, a_iso), l))
-                mm.append(_filter_result(fused_tests.minmax_test(x, cols, a_iso), l))
+            shares = information_shares(
+                fused_tests.m,
+                self.fused_cal.m,
+                [self.fused.consequent_columns(l) for l in range(nl)],
+            )
+            rules = [l for l in range(nl) if shares[l] >= cfg.fused_min_rule_share]
+            if not rules:
+                rules = [int(np.argmax(shares))]
+            keep = np.sort(np.concatenate([self.fused.rule_columns(l) for l in rules]))
+            tests = fused_tests.restricted(keep)
+            xk = x[keep]
+            g = tests.global_test(xk, a_fam if cfg.fused_alarm else a_det)
+            for l in rules:
+                cols = np.searchsorted(keep, self.fused.rule_columns(l))
+                sens.append(_filter_result(tests.sensitivity_test(xk, cols, a_iso), l))
+                mm.append(_filter_result(tests.minmax_test(xk, cols, a_iso), l))
         bank: list[FilterTestResult] = []
         bank_global: list[FilterTestResult] = []
         for l in range(nl):
@@ -1502,6 +1555,7 @@ class FleetMonitor:
             alarm=alarm,
             global_=None if g is None else _result(g),
             fused_scale=self.fused_scale if g is not None else None,
+            fused_rules=rules,
             isolated=isolated,
             raised_by=raised,
             bank=bank,

@@ -512,9 +512,16 @@ class Diagnosis(BaseModel):
     )
     fused_scale: float | None = Field(
         None,
-        description="Cov(X) factor of the fused tests, measured on the fault-free windows of "
-        "the validation period after the reference (>= 1); null while validating (the fused "
-        "test then raises no alarm) or with the fused test off",
+        description="Variance factor of the fused tests, measured on the fault-free windows "
+        "of the validation period after the reference and refined in the learning period "
+        "(>= 1); their statistics are divided by it; null while validating (the fused test "
+        "then raises no alarm) or with the fused test off",
+    )
+    fused_rules: list[int] = Field(
+        default_factory=list,
+        description="Filters (rules) the fused tests covered in this window: those whose "
+        "consequents it informs at >= fused_min_rule_share of the reference's rate; "
+        "sensitivity and minmax hold these filters only",
     )
     isolated: list[int] = Field(description="Filter ids judged faulty, most significant first")
     raised_by: list[str] = Field(description="Tests over threshold, e.g. 'bank:2', 'global'")

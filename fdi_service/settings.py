@@ -42,6 +42,19 @@ class Settings(BaseSettings):
     fused_validation_steps: int = Field(
         2000, ge=0, description="Validation period of the fused test after the reference [steps]"
     )
+    fused_learning_steps: int = Field(
+        8000,
+        ge=0,
+        description="Steps after the reference whose alarm-free windows refine the fused "
+        "test's variance factor [steps]",
+    )
+    fused_min_rule_share: float = Field(
+        0.1,
+        ge=0,
+        lt=1,
+        description="Least share of the reference's information on a rule for the fused "
+        "tests of a window to cover it [-]",
+    )
     fused_test: bool = Field(True, description="The fused TS-ARMAX tests (off: large grids)")
     reference_samples: int = Field(40_000, ge=1_000, description="Most reference samples")
     physical: bool = False

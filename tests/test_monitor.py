@@ -296,15 +296,25 @@ def test_kept_ships_is_a_fixed_fraction_of_the_fleet():
     assert kept_ships(ids, 1.0).all()
 
 
-def test_fused_test_is_validated_before_it_may_raise_alarms():
-    cfg = MonitorConfig(
-        window=1200, calibration_steps=800, warmup=300, fused_alarm=True, fused_validation_steps=600
-    )
+def _eight(cfg, steps):
+    """Six ships on the figure-eight (seed 5) through a monitor for ``steps`` steps."""
     fleet = Fleet(FleetConfig(ships=6, path="eight", seed=5))
     mon = Monitor(cfg)
     for d in fleet.descriptors():
         mon.add_descriptor(d)
-    diags = _run(fleet, mon, 2100)
+    return fleet, mon, _run(fleet, mon, steps)
+
+
+def test_fused_test_is_validated_before_it_may_raise_alarms():
+    cfg = MonitorConfig(
+        window=1200,
+        calibration_steps=800,
+        warmup=300,
+        fused_alarm=True,
+        fused_validation_steps=600,
+        fused_learning_steps=900,
+    )
+    fleet, mon, diags = _eight(cfg, 2500)
     fm = mon.fleets["default"]
     assert fm.calibration is not None
     end = fm.calibration.reference_steps[1]
@@ -315,8 +325,16 @@ def test_fused_test_is_validated_before_it_may_raise_alarms():
     assert pending[-1].step_end - end >= 600 > pending[-2].step_end - end
     assert not any("global" in d.raised_by for d in pending)
     ratios = [d.global_.statistic / d.global_.dof for d in pending if d.global_ and not d.alarm]
-    assert fm.fused_scale == validated[0].fused_scale == validation_factor(sum(ratios), len(ratios))
-    assert fm.fused_scale >= 1.0
+    assert validated[0].fused_scale == validation_factor(sum(ratios), len(ratios)) >= 1.0
+    # then the factor keeps learning from the alarm-free windows (their unscaled ratios),
+    # up to fused_learning_steps after the reference, and stays fixed after
+    for prev, d in zip(validated, validated[1:], strict=False):
+        assert prev.global_ is not None and d.global_ is not None
+        if not prev.alarm and prev.step_end - end <= cfg.fused_learning_steps:
+            ratios.append(prev.global_.statistic * prev.fused_scale / prev.global_.dof)
+        assert d.fused_scale == pytest.approx(validation_factor(sum(ratios), len(ratios)))
+    assert validated[-1].step_end - end > cfg.fused_learning_steps
+    assert validated[-1].fused_scale == validated[-2].fused_scale
     # target Z: each window's own S
     assert fm.fused_own_s
     # the factor is part of the saved calibration
@@ -330,3 +348,34 @@ def test_validation_factor_only_widens():
     assert validation_factor(1.8, 2) == 1.0
     with pytest.raises(ValueError):
         validation_factor(0.0, 0)
+
+
+def test_fused_tests_leave_out_the_rules_a_window_barely_visits():
+    cfg = MonitorConfig(window=1200, calibration_steps=800, warmup=300, fused_validation_steps=0)
+    _, mon, diags = _eight(cfg, 1700)
+    fm = mon.fleets["default"]
+    assert diags and fm.fused is not None and fm.blocks
+    d = fm.diagnose(fm.blocks[-1])
+    assert d.global_ is not None and d.fused_rules == [0, 1, 2, 3] and d.global_.dof == 92
+    # the same window as if its traffic reached cell 2 at a hundredth of its rate: rule 2's
+    # samples (and so its rows of J and H) scaled by 0.1
+    win = fm.blocks[-1]
+    scale = np.ones(fm.fused.p)
+    scale[fm.fused.consequent_columns(2)] = 0.1
+    assert win.fused_sum is not None and win.fused_gram is not None
+    assert win.fused_outer is not None
+    starved = dataclasses.replace(
+        win,
+        fused_sum=scale * win.fused_sum,
+        fused_gram=scale[:, None] * win.fused_gram * scale,
+        fused_outer=scale[:, None] * win.fused_outer * scale,
+    )
+    d = fm.diagnose(starved)
+    assert d.fused_rules == [0, 1, 3]
+    assert d.global_ is not None and d.global_.dof == 92 - fm.fused.rule_columns(2).size
+    assert [r.filter_id for r in d.sensitivity] == [r.filter_id for r in d.minmax] == [0, 1, 3]
+    assert "2" in d.status  # still reported on by the bank and the other tests
+    fm.cfg = dataclasses.replace(cfg, fused_min_rule_share=0.0)
+    assert fm.diagnose(starved).fused_rules == [0, 1, 2, 3]
+    with pytest.raises(ValueError, match="fused_min_rule_share"):
+        MonitorConfig(fused_min_rule_share=1.0)

@@ -578,6 +578,31 @@ def window_own_covariance(outer_sum: Array, h_sum: Array, n: int) -> Array:
     return np.asarray((outer_sum - n * np.outer(m, m)) / (n - 1))
 
 
+def information_shares(m_w: Array, m_ref: Array, groups: list[npt.NDArray[np.intp]]) -> Array:
+    """Each parameter group's information in a window, as a share of the reference's, (G,).
+
+    rho_g = tr(M_w[g, g]) / tr(M[g, g]): the window's mean sensitivity to the group's
+    parameters against the reference's mean (1: the window visits the group as the reference
+    did; 0.02: at a fiftieth of the rate). The fused tests pass the consequents of each rule
+    (cell) and leave out the rules under ``MonitorConfig.fused_min_rule_share``: where a
+    window's traffic barely reaches a cell, the few far, low-membership samples that reach
+    its rule carry the TS model's misfit in the tails of the membership, not information on
+    the rule. Measured in one circle realisation of the benchmark: a rule at rho = 0.01-0.03
+    in three windows of 2000 carried the fused statistic to 1.8-3.0 times its dof; without
+    it those windows ran at 1.2-1.6 times a dof of 69. Over 25 offline realisations (seeds
+    1-12 on the circle and the eight, and that one), a share of 0.1 left out a rule in 4 %
+    of the windows and brought the circle's false-alarm rate at alpha = 1 % from 0.009 to
+    0.006 (N = 500) and from 0.010 to 0.006 (N = 2000); the eight's did not move. Kish's
+    effective sample size of the rule's memberships does not see this: a cell that many
+    samples reach with small memberships has many effective samples, all of them far.
+    """
+    out = np.empty(len(groups))
+    for i, g in enumerate(groups):
+        ref = float(np.trace(m_ref[np.ix_(g, g)]))
+        out[i] = float(np.trace(m_w[np.ix_(g, g)])) / ref if ref > 0 else 0.0
+    return out
+
+
 def hotelling_equivalent(t2: float, dof: int, n: int) -> float:
     """The chi2(dof) value with the p-value of Hotelling's T^2 = ``t2`` (dof, n samples).
 
@@ -598,11 +623,16 @@ def hotelling_equivalent(t2: float, dof: int, n: int) -> float:
 class LocalTests:
     """The global, sensitivity and min-max tests for X ~ N(M dtheta, V) (module docstring)."""
 
-    def __init__(self, v: Array, m: Array, hotelling_n: int | None = None) -> None:
+    def __init__(
+        self, v: Array, m: Array, hotelling_n: int | None = None, scale: float = 1.0
+    ) -> None:
         self.p = int(v.shape[0])
         self.v = v
         #: samples S was estimated on, where it is the window's own (hotelling_equivalent)
         self.hotelling_n = hotelling_n
+        #: divides every statistic, after the conversion to its chi2 value (for_window)
+        self.scale = scale
+        self.m = m
         self._chol = np.linalg.cholesky(v)
         self._mt = self._whiten(m)
         self._q_all = self._basis(self._mt)
@@ -619,16 +649,30 @@ class LocalTests:
     ) -> tuple[Array, LocalTests]:
         """X and the tests of one window (see :func:`window_statistics`).
 
-        ``scale`` multiplies Cov(X): the fused test's out-of-sample variance factor, measured
-        on the fault-free windows after the reference (the monitor's validation period).
+        ``scale`` is the fused test's out-of-sample variance factor c, measured on the
+        fault-free windows after the reference (the monitor's validation period) as the mean
+        of their statistic / dof. Every statistic is divided by it after its conversion to
+        the chi2 value (hotelling_equivalent), the scale c was measured on; without that
+        conversion this is Cov(X) = c V. So statistic * scale is the window's unscaled value.
         """
         x, v, m_w = window_statistics(cal, h_sum, gram_sum, n, s_window)
-        return x, cls(scale * v, m_w, hotelling_n=None if s_window is None else n)
+        return x, cls(v, m_w, hotelling_n=None if s_window is None else n, scale=scale)
+
+    def restricted(self, keep: npt.ArrayLike) -> LocalTests:
+        """The tests of the components ``keep`` of X alone, on the parameters ``keep``.
+
+        X_keep ~ N(M_keep,keep dtheta_keep, V_keep,keep): the marginal of X, with the other
+        parameters taken as not moving. Column indices of the tests of the result refer to
+        positions in ``keep``. The fused tests use it to leave out the rules a window barely
+        visits (:func:`information_shares`).
+        """
+        k = np.asarray(keep)
+        return LocalTests(self.v[np.ix_(k, k)], self.m[np.ix_(k, k)], self.hotelling_n, self.scale)
 
     def _result(self, statistic: float, dof: int, alpha: float) -> ChiSquareResult:
         if self.hotelling_n is not None:
             statistic = hotelling_equivalent(statistic, dof, self.hotelling_n)
-        return chi2_result(statistic, dof, alpha)
+        return chi2_result(statistic / self.scale, dof, alpha)
 
     def _whiten(self, a: Array) -> Array:
         return np.asarray(solve_triangular(self._chol, a, lower=True))

@@ -241,12 +241,16 @@ class FusedSurrogate:
     def p(self) -> int:
         return int(self.theta.size + self.centres.size)
 
+    def consequent_columns(self, l: int) -> npt.NDArray[np.intp]:
+        """Indices in theta of rule ``l``'s consequents."""
+        c, nl, q = self.theta.shape
+        return np.arange(c * nl * q).reshape(c, nl, q)[:, l, :].ravel()
+
     def rule_columns(self, l: int) -> npt.NDArray[np.intp]:
         """Indices in theta of rule ``l``'s parameters (its consequents and its centre)."""
-        c, nl, q = self.theta.shape
-        cons = np.arange(c * nl * q).reshape(c, nl, q)[:, l, :].ravel()
-        cen = c * nl * q + np.arange(2 * nl).reshape(nl, 2)[l]
-        return np.concatenate([cons, cen])
+        nl = self.n_rules
+        cen = self.theta.size + np.arange(2 * nl).reshape(nl, 2)[l]
+        return np.concatenate([self.consequent_columns(l), cen])
 
     def evaluate(self, phi: Array, base: Array, w: Array) -> tuple[Array, Array]:
         """Rule outputs (n, L, C) and TS output (n, C); phi is (n, L, C, q), base (n, L, C)."""

@@ -18,6 +18,7 @@ from fdi_service.core.lsa import (
     chi2_result,
     choose_lag_depth,
     hotelling_equivalent,
+    information_shares,
     lag_products,
     lagged_covariance,
     window_covariance,
@@ -307,3 +308,45 @@ def test_scale_divides_every_fused_statistic(rng):
     assert_allclose(
         t2.minmax_test(x, cols, 0.01).statistic * 1.7, t1.minmax_test(x, cols, 0.01).statistic
     )
+    # with the window's own S (Hotelling's distribution) the factor divides the chi2 value
+    # the validation measured it on, so statistic * scale is the window's unscaled value
+    own = np.eye(p) * 1.3
+    _, h1 = LocalTests.for_window(cal, h_sum, gram, 800, s_window=own)
+    _, h2 = LocalTests.for_window(cal, h_sum, gram, 800, s_window=own, scale=1.7)
+    g1, g2 = h1.global_test(x, 0.01), h2.global_test(x, 0.01)
+    assert_allclose(g2.statistic * 1.7, g1.statistic)
+    r2 = h2.restricted([0, 1, 3])
+    assert_allclose(
+        r2.global_test(x[[0, 1, 3]], 0.01).statistic * 1.7,
+        h1.marginal_test(x, [0, 1, 3], 0.01).statistic,
+    )
+
+
+def test_restricted_tests_are_those_of_the_marginal_of_x(rng):
+    p = 6
+    a = rng.standard_normal((p, p))
+    v = a @ a.T + p * np.eye(p)
+    m = rng.standard_normal((p, p)) + 3 * np.eye(p)
+    x = rng.standard_normal(p) * 3
+    full = LocalTests(v, m, hotelling_n=400)
+    keep = np.array([0, 2, 3, 5])
+    sub = full.restricted(keep)
+    g = sub.global_test(x[keep], 0.01)
+    marginal = full.marginal_test(x, keep, 0.01)
+    assert g.dof == marginal.dof == 4
+    assert_allclose(g.statistic, marginal.statistic)
+    # the parameters left out are not nuisance of the min-max test: a subset's test in the
+    # restricted problem is the min-max test of the 4 x 4 model alone
+    alone = LocalTests(v[np.ix_(keep, keep)], m[np.ix_(keep, keep)], hotelling_n=400)
+    assert_allclose(
+        sub.minmax_test(x[keep], [1, 2], 0.01).statistic,
+        alone.minmax_test(x[keep], [1, 2], 0.01).statistic,
+    )
+
+
+def test_information_shares_compare_each_group_with_the_reference():
+    m_ref = np.diag([2.0, 2.0, 1.0, 1.0, 4.0])
+    m_w = np.diag([1.0, 3.0, 0.02, 0.0, 4.0]) + 0.5 * (1 - np.eye(5))
+    groups = [np.array([0, 1]), np.array([2, 3]), np.array([4])]
+    assert_allclose(information_shares(m_w, m_ref, groups), [1.0, 0.01, 1.0])
+    assert information_shares(m_w, np.zeros((5, 5)), groups).tolist() == [0.0, 0.0, 0.0]
