@@ -39,6 +39,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import numpy.typing as npt
@@ -633,9 +634,20 @@ class LocalTests:
         #: divides every statistic, after the conversion to its chi2 value (for_window)
         self.scale = scale
         self.m = m
-        self._chol = np.linalg.cholesky(v)
-        self._mt = self._whiten(m)
-        self._q_all = self._basis(self._mt)
+
+    # factorisations on first use: the fused tests build a window's full tests only to take
+    # the part its visited rules span (restricted)
+    @cached_property
+    def _chol(self) -> Array:
+        return np.asarray(np.linalg.cholesky(self.v), dtype=np.float64)
+
+    @cached_property
+    def _mt(self) -> Array:
+        return self._whiten(self.m)
+
+    @cached_property
+    def _q_all(self) -> Array:
+        return self._basis(self._mt)
 
     @classmethod
     def for_window(
