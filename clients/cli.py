@@ -166,6 +166,8 @@ def print_diagnosis(d: Diagnosis) -> None:
         print("  fused test off")
     else:
         scale = "validating" if d.fused_scale is None else f"variance factor {d.fused_scale:.2f}"
+        if d.fused_rules and len(d.fused_rules) < len(d.status):
+            scale += "; rules " + ", ".join(map(str, d.fused_rules))
         print(
             f"  fused global chi2: {g.statistic:.1f} (dof {g.dof}, threshold {g.threshold:.1f}, "
             f"p={g.p_value:.3g}; {scale})"

@@ -5,6 +5,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from clients.cli import print_diagnosis
 from fdi_service.monitor import (
     CONFIRM_STEPS,
     FleetMonitor,
@@ -350,7 +351,7 @@ def test_validation_factor_only_widens():
         validation_factor(0.0, 0)
 
 
-def test_fused_tests_leave_out_the_rules_a_window_barely_visits():
+def test_fused_tests_leave_out_the_rules_a_window_barely_visits(capsys):
     cfg = MonitorConfig(window=1200, calibration_steps=800, warmup=300, fused_validation_steps=0)
     _, mon, diags = _eight(cfg, 1700)
     fm = mon.fleets["default"]
@@ -375,6 +376,9 @@ def test_fused_tests_leave_out_the_rules_a_window_barely_visits():
     assert d.global_ is not None and d.global_.dof == 92 - fm.fused.rule_columns(2).size
     assert [r.filter_id for r in d.sensitivity] == [r.filter_id for r in d.minmax] == [0, 1, 3]
     assert "2" in d.status  # still reported on by the bank and the other tests
+    print_diagnosis(d)
+    line = next(x for x in capsys.readouterr().out.splitlines() if "fused global" in x)
+    assert "(dof 69," in line and line.endswith("; rules 0, 1, 3)")
     fm.cfg = dataclasses.replace(cfg, fused_min_rule_share=0.0)
     assert fm.diagnose(starved).fused_rules == [0, 1, 2, 3]
     with pytest.raises(ValueError, match="fused_min_rule_share"):
