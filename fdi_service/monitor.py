@@ -228,7 +228,8 @@ class MonitorConfig:
         blind to such faults, do not see it either).
     fused_min_rule_share : the fused tests of a window cover only the rules (cells) whose
         consequents it informs at least this share of the reference's rate [-]
-        (core.lsa.information_shares; the report's ``fused_rules``); 0: every rule.
+        (core.lsa.information_shares; the report's ``fused_rules``; at least the best
+        informed one); 0: every rule.
     """
 
     alpha: float = 0.01
