@@ -1479,12 +1479,13 @@ class FleetMonitor:
             rules = [l for l in range(nl) if shares[l] >= cfg.fused_min_rule_share]
             if not rules:
                 rules = [int(np.argmax(shares))]
-            keep = np.sort(np.concatenate([self.fused.rule_columns(l) for l in rules]))
+            cols_of = {l: self.fused.rule_columns(l) for l in rules}
+            keep = np.sort(np.concatenate(list(cols_of.values())))
             tests = fused_tests.restricted(keep)
             xk = x[keep]
             g = tests.global_test(xk, a_fam if cfg.fused_alarm else a_det)
             for l in rules:
-                cols = np.searchsorted(keep, self.fused.rule_columns(l))
+                cols = np.searchsorted(keep, cols_of[l])
                 sens.append(_filter_result(tests.sensitivity_test(xk, cols, a_iso), l))
                 mm.append(_filter_result(tests.minmax_test(xk, cols, a_iso), l))
         bank: list[FilterTestResult] = []
