@@ -47,6 +47,7 @@ import numpy.typing as npt
 from scipy import stats
 
 from fdi_service.core.consistency import WHITENESS_LAGS, ConsistencySums
+from fdi_service.core.null import LearnedNull
 from fdi_service.core.surrogate import HISTORY, body_regressors, fused_rows
 from fdi_service.monitor import (
     FleetMonitor,
@@ -54,7 +55,6 @@ from fdi_service.monitor import (
     TrackRings,
     WindowSums,
     learning_ratio,
-    validation_factor,
     validation_ratio,
 )
 from fdi_service.schema import PHYSICAL_PARAMETERS, Diagnosis, FilterTestResult
@@ -126,6 +126,8 @@ def _record(d: Diagnosis, rec: Record, which: str) -> None:
 
     rec.fused[which] = {
         "global": [_logp(g.statistic, g.dof)[0], g.statistic, g.dof],
+        "scale": [d.fused_scale or 1.0],
+        "ratio": [d.fused_ratio or float("nan")],
         "minmax": per_filter(d.minmax),
         "sensitivity": per_filter(d.sensitivity),
     }
@@ -340,7 +342,8 @@ def run(job: Job) -> list[Record]:
                 sums = [WindowSums.merged([b[0] for b in part], start)]
                 sums += [WindowSums.merged([b[1][v] for b in part], start) for v in range(nv)]
                 for i, win in enumerate(sums):
-                    m.fused_scale = validation_factor(*learned[w][i])
+                    m.fused_validation = learned[w][i]
+                    m.fused_scale = learned[w][i].factor
                     d = m.diagnose(win)
                     _record(d, recs[i], w)
                     learned[w][i] = _learn(m, d, learned[w][i])
@@ -348,20 +351,17 @@ def run(job: Job) -> list[Record]:
     return out
 
 
-def _learn(m: FleetMonitor, d: Diagnosis, state: tuple[float, int]) -> tuple[float, int]:
-    """``state`` (sum of ratios, count) after window ``d``, by the monitor's learning rule
-    (monitor.learning_ratio)."""
+def _learn(m: FleetMonitor, d: Diagnosis, state: LearnedNull) -> LearnedNull:
+    """``state`` after window ``d``, by the monitor's learning rule (monitor.learning_ratio)."""
     ratio = learning_ratio(m.cfg, d, m.ref_steps[1])
-    return state if ratio is None else (state[0] + ratio, state[1] + 1)
+    return state if ratio is None else state.add(ratio)
 
 
-def _validate(
-    fleet: Fleet, mons: dict[str, FleetMonitor]
-) -> dict[str, dict[int, tuple[float, int]]]:
+def _validate(fleet: Fleet, mons: dict[str, FleetMonitor]) -> dict[str, dict[int, LearnedNull]]:
     """Run the fleet through the monitors' fused validation period, fault-free; return each
-    monitor's validation (sum of ratios, count) for windows of 1 and 4 blocks (N = 500 and
-    2000), measured as a service configured with that N measures it
-    (monitor.validation_factor of it is the factor)."""
+    monitor's validation (core.null.LearnedNull: the factor and the learned null) for
+    windows of 1 and 4 blocks (N = 500 and 2000), measured as a service configured with
+    that N measures it."""
     blocks: dict[str, list[WindowSums]] = {w: [] for w in mons}
     for _ in range(100_000):
         if all(m.fused_scale is not None for m in mons.values()):
@@ -376,17 +376,17 @@ def _validate(
                 blocks[w].append(m.blocks[-1])
     else:
         raise RuntimeError("the monitors never validated")
-    out: dict[str, dict[int, tuple[float, int]]] = {}
+    out: dict[str, dict[int, LearnedNull]] = {}
     for w, m in mons.items():
         out[w] = {}
         for n_blocks in (1, 4):
-            m.fused_scale = 1.0
-            ratios = []
+            m.fused_scale = None
+            learned = LearnedNull()
             for start in range(0, len(blocks[w]) - n_blocks + 1, n_blocks):
                 d = m.diagnose(WindowSums.merged(blocks[w][start : start + n_blocks], start))
                 if (r := validation_ratio(d)) is not None:
-                    ratios.append(r)
-            out[w][n_blocks] = (sum(ratios), len(ratios))
+                    learned = learned.add(r)
+            out[w][n_blocks] = learned
     return out
 
 

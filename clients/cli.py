@@ -166,6 +166,8 @@ def print_diagnosis(d: Diagnosis) -> None:
         print("  fused test off")
     else:
         scale = "validating" if d.fused_scale is None else f"variance factor {d.fused_scale:.2f}"
+        if d.fused_null == "empirical":
+            scale += f", empirical null (t/dof {d.fused_ratio:.2f})"
         if d.fused_rules and len(d.fused_rules) < len(d.status):
             scale += "; rules " + ", ".join(map(str, d.fused_rules))
         print(

@@ -166,6 +166,21 @@ def parser() -> argparse.ArgumentParser:
         "informs at least this share of the reference's rate (0: every rule)",
     )
     p.add_argument(
+        "--fused-null",
+        choices=["chi2", "empirical"],
+        default="empirical",
+        help="null of the fused global test once validated: 'chi2' (t / variance factor as "
+        "chi2(dof)) or 'empirical' (default: the p-value of t / dof under the validation and "
+        "learning windows' learned null)",
+    )
+    p.add_argument(
+        "--fused-null-dof",
+        type=float,
+        default=6.0,
+        help="cap on the dof of the empirical null's Student t (heavier tails than the "
+        "learned windows show; default 6)",
+    )
+    p.add_argument(
         "--no-fused-test",
         dest="fused_test",
         action="store_false",

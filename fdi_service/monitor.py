@@ -32,8 +32,9 @@ Tests per window (alpha = family-wise significance):
   Cov(X) takes the window's own S with target Z (core.lsa.window_own_covariance) and, after
   the validation period (``fused_validation_steps``), the factor measured there and refined
   until ``fused_learning_steps`` (``fused_scale``); until then the fused test raises no
-  alarm. They cover the rules the window informs (``fused_min_rule_share``,
-  ``fused_rules``).
+  alarm. With ``fused_null`` "empirical" (the default) the global test's p-value comes from
+  the same windows' learned null (core.null). They cover the rules the
+  window informs (``fused_min_rule_share``, ``fused_rules``).
 
 Isolated filters: those with a fired test of the alarm families, ranked by their most
 significant test's Bonferroni-adjusted p-value; ``raised_by`` lists the fired tests
@@ -86,6 +87,7 @@ from .core.lsa import (
     window_own_covariance,
     window_statistics,
 )
+from .core.null import LearnedNull
 from .core.surrogate import (
     HISTORY,
     N_BODY,
@@ -152,7 +154,7 @@ CALIBRATION_FIELDS = (
     "fused_min_rule_share",
 )
 #: version of FleetMonitor.export_state's format; a saved state of another is not restored
-STATE_FORMAT = 5
+STATE_FORMAT = 6
 #: folds of the bank's cross-fitted reference residuals (core.surrogate.cross_fitted_primary)
 BANK_FOLDS = 5
 Array = npt.NDArray[np.float64]
@@ -230,6 +232,19 @@ class MonitorConfig:
         consequents it informs at least this share of the reference's rate [-]
         (core.lsa.information_shares; the report's ``fused_rules``; at least the best
         informed one); 0: every rule.
+    fused_null : the fused global test's null once validated: "chi2" takes t / c as
+        chi2(dof) (c = ``fused_scale``); "empirical" (default) takes the p-value of the
+        window's t / dof from the predictive null of the validation and learning windows'
+        log t / dof (core.null.LearnedNull; the report's ``fused_null``), reported as the
+        chi2(dof) value with that p-value (until 3 windows are learned: "chi2"). Why: with
+        target F, t / dof varies from window to window about twice as much as chi2(dof)
+        says (core.null), and the factor alone left 9-10 % false alarms at alpha = 1 %;
+        with target Z and a shared sensor 3-4 % (12 circle realisations, 288 windows), the
+        empirical null 0.7-1.0 %. The sensitivity and min-max tests keep the chi2 form with
+        the factor (they only rank rules).
+    fused_null_dof : cap on the dof of the empirical null's Student t (core.null: the
+        windows' heavier-than-normal tails and drift, which the learned windows do not show;
+        6 held the fused F test at 0.7-1.4 % at alpha = 1 %, no cap 1.7-2.8 %) [-].
     """
 
     alpha: float = 0.01
@@ -252,6 +267,8 @@ class MonitorConfig:
     fused_validation_steps: int = 2000
     fused_learning_steps: int = 8000
     fused_min_rule_share: float = 0.1
+    fused_null: Literal["chi2", "empirical"] = "empirical"
+    fused_null_dof: float = 6.0
     stride: int | None = None
     physical: bool = False
     physical_levels: Literal["power", "uniform"] = "power"
@@ -267,6 +284,10 @@ class MonitorConfig:
             )
         if self.fused_learning_steps < 0:
             raise ValueError(f"fused_learning_steps must be >= 0, got {self.fused_learning_steps}")
+        if self.fused_null not in ("chi2", "empirical"):
+            raise ValueError(f"fused_null must be chi2 or empirical, got {self.fused_null!r}")
+        if not self.fused_null_dof >= 1:
+            raise ValueError(f"fused_null_dof must be >= 1, got {self.fused_null_dof}")
         if self.fused_validation_steps < 0:
             raise ValueError(
                 f"fused_validation_steps must be >= 0, got {self.fused_validation_steps}"
@@ -341,22 +362,13 @@ def chi2_logsf(x: float, dof: int) -> float:
     return float((a - 1) * np.log(y) - y + np.log(series) - special.gammaln(a))
 
 
-def validation_factor(total: float, count: int) -> float:
-    """The fused tests' Cov(X) factor c = max(1, mean of X^T V^-1 X / dof) from the sum
-    ``total`` of that ratio over ``count`` fault-free validation windows (never below 1: the
-    validation may widen Cov(X), not narrow it)."""
-    if count <= 0:
-        raise ValueError("no validation windows")
-    return max(1.0, total / count)
-
-
 def validation_ratio(d: Diagnosis) -> float | None:
     """A window's contribution to the fused validation: its unscaled global statistic / dof
-    (the statistic times the factor it was divided by), or None if it has no fused test or
-    an alarm (a fault must not set c)."""
-    if d.global_ is None or d.alarm:
+    (the report's ``fused_ratio``), or None if it has no fused test or an alarm (a fault
+    must not set the factor or the null)."""
+    if d.fused_ratio is None or d.alarm or not d.fused_ratio > 0:
         return None
-    return d.global_.statistic * (d.fused_scale or 1.0) / max(d.global_.dof, 1)
+    return d.fused_ratio
 
 
 def learning_ratio(cfg: MonitorConfig, d: Diagnosis, ref_end: int) -> float | None:
@@ -634,8 +646,8 @@ class FleetMonitor:
         #: the fused tests' Cov(X) factor (MonitorConfig.fused_validation_steps); None while
         #: validating
         self.fused_scale: float | None = None
-        #: sum of the validation windows' X^T V^-1 X / dof, and their number
-        self.fused_validation: tuple[float, int] = (0.0, 0)
+        #: the validation and learning windows' X^T V^-1 X / dof (factor and learned null)
+        self.fused_validation = LearnedNull()
 
     def _clear_reference(self) -> None:
         """Empty the stores of the reference period's rows."""
@@ -1236,19 +1248,21 @@ class FleetMonitor:
         learning = self.fused_scale is not None
         ref_end = self.ref_steps[1]
         ratio = learning_ratio(cfg, d, ref_end) if learning else validation_ratio(d)
-        total, count = self.fused_validation
         if ratio is not None:
-            total, count = total + ratio, count + 1
-            self.fused_validation = (total, count)
+            self.fused_validation = self.fused_validation.add(ratio)
             if learning:
-                self.fused_scale = validation_factor(total, count)
-        if not learning and count and d.step_end - ref_end >= cfg.fused_validation_steps:
-            self.fused_scale = validation_factor(total, count)
+                self.fused_scale = self.fused_validation.factor
+        learned = self.fused_validation
+        if not learning and learned.count and d.step_end - ref_end >= cfg.fused_validation_steps:
+            self.fused_scale = learned.factor
             log.info(
-                "fleet %s: fused test validated on %d windows, Cov(X) factor %.3f",
+                "fleet %s: fused test validated on %d windows, Cov(X) factor %.3f, "
+                "log(t / dof) %.3f +- %.3f",
                 self.fleet,
-                count,
+                learned.count,
                 self.fused_scale,
+                learned.log_mean,
+                learned.log_sd if learned.count > 1 else float("nan"),
             )
 
     # ---------------------------------------------------------------- calibration
@@ -1275,7 +1289,7 @@ class FleetMonitor:
             del h
         self.fused_cal = cal_f
         self.fused_scale = None if cfg.fused_validation_steps > 0 else 1.0
-        self.fused_validation = (0.0, 0)
+        self.fused_validation = LearnedNull()
         lags: list[int] = []
         reasons: list[str] = []
         for l, st in self.ref_bank.items():
@@ -1456,6 +1470,8 @@ class FleetMonitor:
         mm: list[FilterTestResult] = []
         fused_joins = cfg.fused_alarm and self.fused_scale is not None
         rules: list[int] = []
+        ratio: float | None = None
+        null: Literal["chi2", "empirical"] | None = None
         if self.fused_cal is not None and self.fused is not None:
             assert win.fused_sum is not None and win.fused_gram is not None
             s_w = (
@@ -1484,6 +1500,18 @@ class FleetMonitor:
             tests = fused_tests.restricted(keep)
             xk = x[keep]
             g = tests.global_test(xk, a_fam if cfg.fused_alarm else a_det)
+            ratio = g.statistic * tests.scale / max(g.dof, 1)
+            null = "chi2"
+            learned = self.fused_validation
+            if (
+                cfg.fused_null == "empirical"
+                and self.fused_scale is not None
+                and learned.ready
+                and ratio > 0
+            ):
+                stat = learned.chi2_equivalent(ratio, g.dof, cfg.fused_null_dof)
+                g = chi2_result(stat, g.dof, g.alpha)
+                null = "empirical"
             for l in rules:
                 cols = np.searchsorted(keep, cols_of[l])
                 sens.append(_filter_result(tests.sensitivity_test(xk, cols, a_iso), l))
@@ -1557,6 +1585,8 @@ class FleetMonitor:
             alarm=alarm,
             global_=None if g is None else _result(g),
             fused_scale=self.fused_scale if g is not None else None,
+            fused_ratio=ratio,
+            fused_null=null,
             fused_rules=rules,
             isolated=isolated,
             raised_by=raised,

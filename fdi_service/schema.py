@@ -517,6 +517,18 @@ class Diagnosis(BaseModel):
         "(>= 1); their statistics are divided by it; null while validating (the fused test "
         "then raises no alarm) or with the fused test off",
     )
+    fused_ratio: float | None = Field(
+        None,
+        description="The window's unscaled fused global statistic over its dof, t / dof "
+        "(what the validation and learning periods learn from); null with the fused test off",
+    )
+    fused_null: Literal["chi2", "empirical"] | None = Field(
+        None,
+        description="Null distribution behind the fused global test's p-value: 'chi2' "
+        "(t / fused_scale as chi2(dof)) or 'empirical' (the predictive null of the learned "
+        "windows' log t / dof; the reported statistic is the chi2(dof) value with that "
+        "p-value); null with the fused test off",
+    )
     fused_rules: list[int] = Field(
         default_factory=list,
         description="Filters (rules) the fused tests covered in this window: those whose "

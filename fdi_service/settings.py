@@ -55,6 +55,14 @@ class Settings(BaseSettings):
         description="Least share of the reference's information on a rule for the fused "
         "tests of a window to cover it [-]",
     )
+    fused_null: Literal["chi2", "empirical"] = Field(
+        "empirical",
+        description="Null of the fused global test once validated: 'chi2' (scaled by the "
+        "variance factor) or 'empirical' (learned from the validation and learning windows)",
+    )
+    fused_null_dof: float = Field(
+        6.0, ge=1, description="Cap on the dof of the empirical null's Student t [-]"
+    )
     fused_test: bool = Field(True, description="The fused TS-ARMAX tests (off: large grids)")
     reference_samples: int = Field(40_000, ge=1_000, description="Most reference samples")
     physical: bool = False

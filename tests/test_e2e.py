@@ -82,6 +82,7 @@ def test_d11_fault_in_filter_2_is_isolated(service: Service) -> None:
     assert {"statistic", "dof", "threshold", "p_value"} <= set(d["global"])
     assert [b["filter_id"] for b in d["bank"]] == [0, 1, 2, 3]
     assert len(d["consistency"]) == 4 and d["fused_rules"]
+    assert d["fused_ratio"] > 0 and d["fused_null"] in ("chi2", "empirical")
     assert [r["filter_id"] for r in d["sensitivity"]] == d["fused_rules"]
     assert [r["filter_id"] for r in d["minmax"]] == d["fused_rules"]
     assert all(2.5 < c["nis_mean"] < 3.5 for c in d["consistency"])

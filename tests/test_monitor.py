@@ -4,8 +4,10 @@ import dataclasses
 
 import numpy as np
 import pytest
+from scipy import stats
 
 from clients.cli import print_diagnosis
+from fdi_service.core.null import MIN_WINDOWS, LearnedNull
 from fdi_service.monitor import (
     CONFIRM_STEPS,
     FleetMonitor,
@@ -13,7 +15,6 @@ from fdi_service.monitor import (
     MonitorConfig,
     Rejected,
     kept_ships,
-    validation_factor,
 )
 from fdi_service.schema import FaultCommand
 from vessel_sim.fleet import Fleet, FleetConfig
@@ -326,29 +327,82 @@ def test_fused_test_is_validated_before_it_may_raise_alarms():
     assert pending[-1].step_end - end >= 600 > pending[-2].step_end - end
     assert not any("global" in d.raised_by for d in pending)
     ratios = [d.global_.statistic / d.global_.dof for d in pending if d.global_ and not d.alarm]
-    assert validated[0].fused_scale == validation_factor(sum(ratios), len(ratios)) >= 1.0
+    assert [d.fused_ratio for d in pending if not d.alarm] == pytest.approx(ratios)
+    assert validated[0].fused_scale == pytest.approx(max(1.0, np.mean(ratios)))
     # then the factor keeps learning from the alarm-free windows (their unscaled ratios),
     # up to fused_learning_steps after the reference, and stays fixed after
     for prev, d in zip(validated, validated[1:], strict=False):
         assert prev.global_ is not None and d.global_ is not None
+        if prev.fused_null == "chi2":
+            assert prev.fused_ratio == pytest.approx(
+                prev.global_.statistic * prev.fused_scale / prev.global_.dof
+            )
         if not prev.alarm and prev.step_end - end <= cfg.fused_learning_steps:
-            ratios.append(prev.global_.statistic * prev.fused_scale / prev.global_.dof)
-        assert d.fused_scale == pytest.approx(validation_factor(sum(ratios), len(ratios)))
+            ratios.append(prev.fused_ratio)
+        assert d.fused_scale == pytest.approx(max(1.0, np.mean(ratios)))
+        # the empirical null once three windows are learned
+        assert d.fused_null == ("empirical" if len(ratios) >= MIN_WINDOWS else "chi2")
     assert validated[-1].step_end - end > cfg.fused_learning_steps
     assert validated[-1].fused_scale == validated[-2].fused_scale
     # target Z: each window's own S
     assert fm.fused_own_s
-    # the factor is part of the saved calibration
+    # the factor and the learned null are part of the saved calibration
     again = FleetMonitor("default", cfg, fleet.descriptors())
     assert again.restore_state(fm.export_state())
     assert again.fused_scale == fm.fused_scale
+    assert again.fused_validation == fm.fused_validation
+    learned = fm.fused_validation
+    assert learned.count == len(ratios) and learned.total == pytest.approx(sum(ratios))
+    assert learned.log_sum == pytest.approx(np.log(ratios).sum())
 
 
-def test_validation_factor_only_widens():
-    assert validation_factor(2.6, 2) == 1.3
-    assert validation_factor(1.8, 2) == 1.0
-    with pytest.raises(ValueError):
-        validation_factor(0.0, 0)
+def test_target_f_takes_its_p_value_from_the_learned_null(capsys):
+    """With target F (as with Z) the fused global test's p-value is the predictive t tail of the
+    validation and learning windows' log t / dof (core.null), reported as the chi2(dof)
+    value with that p-value; "chi2" keeps the scaled chi2 form on the same windows."""
+    kw = dict(
+        window=1200,
+        calibration_steps=800,
+        warmup=300,
+        target="F",
+        bank_target="output",
+        fused_validation_steps=600,
+        fused_learning_steps=900,
+    )
+    cfg = MonitorConfig(**kw)
+    _, mon, diags = _eight(cfg, 2300)
+    fm = mon.fleets["default"]
+    end = fm.ref_steps[1]
+    learned = LearnedNull()
+    empirical = 0
+    for d in diags:
+        assert d.global_ is not None and d.fused_ratio is not None
+        if d.fused_scale is not None and learned.ready:
+            assert d.fused_null == "empirical"
+            p = np.exp(learned.log_sf(d.fused_ratio, cfg.fused_null_dof))
+            assert d.global_.p_value == pytest.approx(p, rel=1e-6)
+            assert d.global_.statistic == pytest.approx(stats.chi2.isf(p, d.global_.dof), rel=1e-6)
+            empirical += 1
+        else:
+            assert d.fused_null == "chi2"
+        if not d.alarm and d.step_end - end <= cfg.fused_learning_steps:
+            learned = learned.add(d.fused_ratio)
+    assert empirical >= 2 and fm.fused_validation == learned
+    print_diagnosis(diags[-1])
+    line = next(x for x in capsys.readouterr().out.splitlines() if "fused global" in x)
+    assert f"empirical null (t/dof {diags[-1].fused_ratio:.2f})" in line
+    # the same windows under the scaled chi2 null
+    last = fm.blocks[-1]
+    fm.cfg = MonitorConfig(**kw, fused_null="chi2")
+    d = fm.diagnose(last)
+    assert d.fused_null == "chi2" and d.global_ is not None
+    assert d.global_.statistic == pytest.approx(d.fused_ratio * d.global_.dof / fm.fused_scale)
+
+
+@pytest.mark.parametrize(("field", "value"), [("fused_null", "bootstrap"), ("fused_null_dof", 0.5)])
+def test_fused_null_options_are_checked(field, value):
+    with pytest.raises(ValueError, match=field):
+        MonitorConfig(**{field: value})
 
 
 def test_fused_tests_leave_out_the_rules_a_window_barely_visits(capsys):
