@@ -209,8 +209,8 @@ class MonitorConfig:
         common random motion; fdi_service.core.contrast) where the calibration has them;
         off, every filter is tested on its own score.
     fused_alarm : whether the fused global test joins the alarm family. Off by default
-        (benchmarks/RESULTS.md: with target Z it holds its level with independent sensors
-        once validated, not with a shared sensor; with target F it does not); the fused
+        (benchmarks/RESULTS.md: with the learned null both targets hold their level, but with
+        independent sensors they add no power to the bank and the physical test); the fused
         tests are still computed and reported in every window.
     fused_validation_steps : length of the fused test's validation period after the reference
         [steps]; 0: none. The fault-free windows closing in it measure the fused statistic's
