@@ -236,7 +236,8 @@ class MonitorConfig:
         chi2(dof) (c = ``fused_scale``); "empirical" (default) takes the p-value of the
         window's t / dof from the predictive null of the validation and learning windows'
         log t / dof (core.null.LearnedNull; the report's ``fused_null``), reported as the
-        chi2(dof) value with that p-value (until 3 windows are learned: "chi2"). Why: with
+        chi2(dof) value with that p-value (until 3 windows are learned, and with
+        ``fused_validation_steps`` = 0, which learns nothing: "chi2"). Why: with
         target F, t / dof varies from window to window about twice as much as chi2(dof)
         says (core.null), and the factor alone left 9-10 % false alarms at alpha = 1 %;
         with target Z and a shared sensor 3-4 % (12 circle realisations, 288 windows), the
@@ -1262,7 +1263,7 @@ class FleetMonitor:
                 learned.count,
                 self.fused_scale,
                 learned.log_mean,
-                learned.log_sd if learned.count > 1 else float("nan"),
+                learned.log_sd,
             )
 
     # ---------------------------------------------------------------- calibration

@@ -94,8 +94,11 @@ class LearnedNull:
 
     @property
     def log_sd(self) -> float:
-        """s, the sd of log r over the learned windows (K - 1 in the denominator) [-]."""
+        """s, the sd of log r over the learned windows (K - 1 in the denominator; NaN for
+        fewer than two) [-]."""
         k = self.count
+        if k < 2:
+            return float("nan")
         var = (self.log_sq - k * self.log_mean**2) / (k - 1)
         return float(np.sqrt(max(var, 0.0)))
 

@@ -20,6 +20,7 @@ def test_sums_give_the_factor_and_the_log_moments():
     assert n.count == 4 and n.factor == pytest.approx(r.mean())
     assert n.log_mean == pytest.approx(np.log(r).mean())
     assert n.log_sd == pytest.approx(np.log(r).std(ddof=1))
+    assert np.isnan(_learned([1.2]).log_sd)
     # the factor never narrows Cov(X)
     assert _learned([0.6, 0.9]).factor == 1.0
     assert LearnedNull(2, 2.6).factor == 1.3
