@@ -113,8 +113,9 @@ def _logp(stat: npt.ArrayLike, dof: npt.ArrayLike) -> list[float]:
     return [float(v) for v in np.atleast_1d(stats.chi2.logsf(stat, dof))]
 
 
-def _record(d: Diagnosis, rec: Record, which: str) -> None:
-    """Fill ``rec`` with the tests of diagnosis ``d`` (``which`` = "Z" or "F" monitor)."""
+def _record(d: Diagnosis, rec: Record, which: str, learned: LearnedNull) -> None:
+    """Fill ``rec`` with the tests of diagnosis ``d`` (``which`` = "Z" or "F" monitor;
+    ``learned``: the fused null it was tested on)."""
     nan = float("nan")
     g = d.global_
     assert g is not None, "the detection benchmark runs with the fused test on"
@@ -128,6 +129,7 @@ def _record(d: Diagnosis, rec: Record, which: str) -> None:
         "global": [_logp(g.statistic, g.dof)[0], g.statistic, g.dof],
         "scale": [d.fused_scale or 1.0],
         "ratio": [d.fused_ratio or float("nan")],
+        "null": [learned.count, learned.log_mean, learned.log_sd] if learned.count else [0],
         "minmax": per_filter(d.minmax),
         "sensitivity": per_filter(d.sensitivity),
     }
@@ -345,7 +347,7 @@ def run(job: Job) -> list[Record]:
                     m.fused_validation = learned[w][i]
                     m.fused_scale = learned[w][i].factor
                     d = m.diagnose(win)
-                    _record(d, recs[i], w)
+                    _record(d, recs[i], w, learned[w][i])
                     learned[w][i] = _learn(m, d, learned[w][i])
             out.extend(recs)
     return out

@@ -244,8 +244,10 @@ class MonitorConfig:
         empirical null 0.7-1.0 %. The sensitivity and min-max tests keep the chi2 form with
         the factor (they only rank rules).
     fused_null_dof : cap on the dof of the empirical null's Student t (core.null: the
-        windows' heavier-than-normal tails and drift, which the learned windows do not show;
-        6 held the fused F test at 0.7-1.4 % at alpha = 1 %, no cap 1.7-2.8 %) [-].
+        windows' heavier-than-normal tails and drift, which the learned windows do not show).
+        With 6, at alpha = 1 % on 384 windows per cell: F 0.000-0.005 in every setting, Z
+        0.000-0.003 with independent sensors (conservative) and 0.013-0.018 with a shared
+        sensor (no cap: 0.021-0.026) [-].
     """
 
     alpha: float = 0.01

@@ -26,9 +26,20 @@ autocorrelation 0.23, alarms in consecutive windows), which K earlier windows do
 The t's dof are therefore capped (``tail_dof``, MonitorConfig.fused_null_dof). Measured on
 those realisations, with 8-24 learned windows before each tested one (288 windows per path
 and N; alpha = 1 %): no cap 1.7-2.8 % false alarms, cap 15 1.7-2.8 %, cap 10 1.7-2.4 %,
-cap 6 0.7-1.4 % (and 3.8-4.5 % at alpha = 5 %). The cap was chosen on these data; on 12
-realisations it had not seen (circle, one shared sensor) it held target Z, whose scaled chi2
-form gave 2.8-4.2 %, at 0.7-1.0 % (4.2 % at 5 %), and target F at 0.3 %.
+cap 6 0.7-1.4 % (and 3.8-4.5 % at alpha = 5 %). The cap was chosen on these data (which
+approximate the service's learning: without its validation windows). Checked afterwards with
+the learned state itself (validation windows included; 12 realisations x 32 windows = 384
+per cell, N = 500 and 2000, alpha = 1 %):
+
+- independent sensors, seeds the choice had not seen: F 0.000-0.005 (no cap 0.005-0.013),
+  Z 0.000-0.003 (no cap 0.003-0.016, scaled chi2 0.008-0.013); at 5 % F 0.013-0.047,
+  Z 0.021-0.031. The cap makes the test conservative there;
+- one shared sensor: F 0.000-0.005 (no cap 0.000-0.023), Z 0.013-0.018 (no cap 0.021-0.026,
+  scaled chi2 0.029-0.049). Only the cap keeps Z near its level there.
+
+A level-alpha test that is conservative where the chi2 form holds is the price of one that
+does not over-fire where it fails; ``fused_null = "chi2"`` is the better choice for target Z
+when the filters are known to have their own sensors.
 
 The p-value is reported through the chi2(dof) value that has it
 (:meth:`LearnedNull.chi2_equivalent`), so threshold and p-value keep their chi2 form.
