@@ -451,7 +451,7 @@ def _document_errors(app: FastAPI, *, protect_reads: bool) -> None:
 def _updated(cfg: MonitorConfig, body: ConfigUpdate) -> MonitorConfig:
     """``cfg`` with the options of ``body``; 422 naming the field when they do not fit."""
     ch: dict[str, Any] = {}
-    for name in ("alpha", "window", "target", "fused_alarm"):
+    for name in ("alpha", "window", "target", "fused_alarm", "fused_null", "fused_null_dof"):
         v = getattr(body, name)
         if v is not None:
             ch[name] = v

@@ -729,6 +729,12 @@ class ConfigUpdate(BaseModel):
     )
     lag_depth: int | None = Field(None, ge=0, le=1000, description="I of Eq. 10.199")
     fused_alarm: bool | None = None
+    fused_null: Literal["chi2", "empirical"] | None = Field(
+        None, description="Null of the fused global test: scaled chi2 or learned (empirical)"
+    )
+    fused_null_dof: float | None = Field(
+        None, ge=1, le=1e6, description="Cap on the empirical null's Student-t dof [-]"
+    )
 
     @model_validator(mode="after")
     def _consistent(self) -> ConfigUpdate:

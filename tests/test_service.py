@@ -209,11 +209,17 @@ def test_config_and_calibrate_need_the_token_and_validate(run: FaultyRun) -> Non
     bad({"target": "X"}, "target")
     bad({"window": 10}, "window")
     bad({"colour": "red"}, "colour")
+    bad({"fused_null": "bootstrap"}, "fused_null")
+    bad({"fused_null_dof": 0.5}, "fused_null_dof")
 
     r = svc.send("PUT", "/fleets/default/config", **body)
     assert r.status_code == 200 and r.json()["config"]["alpha"] == 0.02
     assert r.json()["recalibrating"] is False
     assert svc.get("/fleets/default/config").json()["config"]["alpha"] == 0.02
+    # the fused null changes without a recalibration (it uses the learned windows' sums)
+    r = svc.send("PUT", "/fleets/default/config", json={"fused_null": "chi2", "fused_null_dof": 9})
+    assert r.status_code == 200 and r.json()["recalibrating"] is False
+    assert r.json()["config"]["fused_null"] == "chi2" and r.json()["config"]["fused_null_dof"] == 9
     with sqlite3.connect(svc.db) as db:
         assert '"alpha": 0.02' in db.execute("SELECT body FROM config").fetchone()[0]
 
