@@ -19,7 +19,7 @@ lambda = sum_k de_k^T S_k^-1 de_k, de = the faulty variant's innovations minus t
 filter's on the same data, and P1 = P(chi2_1(lambda) > chi2_1,1-alpha/L).
 
     python -m benchmarks.detection --quick   # CI (< 2 min): calibration, d11 and d33 at 1 %
-    python -m benchmarks.detection           # the full study (about 28 min on 2 cores)
+    python -m benchmarks.detection           # the full study (17-28 min on 2 cores, by load)
 
 Runs are windows: the windows of one realisation share its reference (their test
 statistics are correlated through it), so the binomial intervals printed are a little too

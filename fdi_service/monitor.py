@@ -240,9 +240,9 @@ class MonitorConfig:
         ``fused_validation_steps`` = 0, which learns nothing: "chi2"). Why: with
         target F, t / dof varies from window to window about twice as much as chi2(dof)
         says (core.null), and the factor alone left 9-10 % false alarms at alpha = 1 %;
-        with target Z and a shared sensor 3-4 % (12 circle realisations, 288 windows), the
-        empirical null 0.7-1.0 %. The sensitivity and min-max tests keep the chi2 form with
-        the factor (they only rank rules).
+        with target Z and a shared sensor 2.9-4.9 %, the empirical null 1.3-1.8 % (384
+        windows per cell, core.null). The sensitivity and min-max tests keep the chi2 form
+        with the factor (they only rank rules).
     fused_null_dof : cap on the dof of the empirical null's Student t (core.null: the
         windows' heavier-than-normal tails and drift, which the learned windows do not show).
         With 6, at alpha = 1 % on 384 windows per cell: F 0.000-0.005 in every setting, Z
