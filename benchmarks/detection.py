@@ -6,7 +6,7 @@ figure-eight, with independent or shared sensors, monitored from its first step 
 steps, a reference of 1500 steps, alpha = 1 %): one with residual target Z, the
 own-measurement bank and the physical-parameter test, one with target F and the own-output
 bank. When both are calibrated, a filter is drawn at random and *forked*
-(:meth:`vessel_sim.filters.kalman.GridKalmanFilters.fork`): one copy per fault variant
+(:meth:`fdi_service.models.kalman.GridKalmanFilters.fork`): one copy per fault variant
 (parameter m11, d11, d22 or d33 off by delta), run on that filter's own measurements.
 Every variant's primary residuals go through the monitor's calibrated models and its
 decision code (:meth:`FleetMonitor.diagnose`), with the other filters' sums shared.
@@ -49,6 +49,7 @@ from scipy import stats
 from fdi_service.core.consistency import WHITENESS_LAGS, ConsistencySums
 from fdi_service.core.null import LearnedNull
 from fdi_service.core.surrogate import HISTORY, body_regressors, fused_rows
+from fdi_service.models.kalman import GridKalmanFilters
 from fdi_service.monitor import (
     FleetMonitor,
     MonitorConfig,
@@ -58,7 +59,6 @@ from fdi_service.monitor import (
     validation_ratio,
 )
 from fdi_service.schema import PHYSICAL_PARAMETERS, Diagnosis, FilterTestResult
-from vessel_sim.filters.kalman import GridKalmanFilters
 from vessel_sim.fleet import Fleet, FleetConfig
 
 Array = npt.NDArray[np.float64]

@@ -5,7 +5,7 @@ One *update* is one (cell, ship) track's full EKF cycle of Eqs. 10.161-10.162 fo
 gain, Joseph-form measurement update, RK4 time update with the exact Jacobian, and
 P = F P F^T + Q. Measured, in one process with BLAS pinned to one thread:
 
-- ``compiled``: :class:`~vessel_sim.filters.kalman.GridKalmanFilters` as the simulator runs it
+- ``compiled``: :class:`~fdi_service.models.kalman.GridKalmanFilters` as the simulator runs it
   (Numba kernel over every slot), at several bank sizes (cells x ships);
 - ``numpy``: the same class with ``engine="numpy"`` (stacked arrays, batched solves);
 - the baseline: one FilterPy ``KalmanFilter`` (dim_x = 6, dim_z = 3) per track, ``predict()``
@@ -39,9 +39,9 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from vessel_sim.filters.kalman import GridKalmanFilters
+from fdi_service.models.kalman import GridKalmanFilters
+from fdi_service.models.ship import SUPPLY_VESSEL, rk4_step
 from vessel_sim.fleet import FleetConfig
-from vessel_sim.models.ship import SUPPLY_VESSEL, rk4_step
 
 RESULTS = Path(__file__).parent / "results"
 Array = npt.NDArray[np.float64]

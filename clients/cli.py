@@ -21,7 +21,13 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from fdi_service.schema import PHYSICAL_PARAMETERS, Diagnosis, FaultCommand, FilterHealth
+from fdi_service.schema import (
+    PHYSICAL_PARAMETERS,
+    Diagnosis,
+    FaultCommand,
+    FilterHealth,
+    parse_change,
+)
 from fdi_service.zenoh_config import (
     DEFAULT_ENDPOINT,
     add_zenoh_arguments,
@@ -422,7 +428,6 @@ def cmd_reports(a: argparse.Namespace, c: FdiClient) -> int:
 
 
 def _fault(a: argparse.Namespace, filter_id: int, param: str, change: str) -> FaultCommand:
-    from vessel_sim.faults import parse_change
 
     return FaultCommand(
         fleet=a.fleet,

@@ -67,7 +67,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-from fdi_service.schema import Diagnosis, FaultCommand, ParameterName
+from fdi_service.schema import Diagnosis, FaultCommand, ParameterName, parse_change
 from fdi_service.zenoh_config import zenoh_config
 
 from .api_client import FdiClient, FdiError, read_token
@@ -100,7 +100,6 @@ class FaultSpec(_Strict):
 
     @property
     def relative(self) -> float:
-        from vessel_sim.faults import parse_change
 
         return self.change if isinstance(self.change, float) else parse_change(self.change)
 

@@ -19,7 +19,7 @@ Tests per window (alpha = family-wise significance):
     increment (core.surrogate.body_regressors) and the *marginal* chi-square test of the
     primary residual's six own-increment components, chi2(6) (core.lsa, module docstring:
     the sensitivity test on the full 84-dim S over-rejects);
-  * with ``physical``, the physical-parameter test (fdi_service.twins): per filter and
+  * with ``physical``, the physical-parameter test (fdi_service.models.twins): per filter and
     parameter the marginal 1-dof score test -- against the same parameter's scores of the
     filters that share its ships (core.contrast), isolated step-down -- with the estimated
     change and the smallest change the window detects with probability 0.9, at weighted
@@ -101,7 +101,10 @@ from .core.surrogate import (
     fused_rows,
     rotate_to_body,
 )
+from .models.kinds import model_kind
+from .models.twins import TwinBank, score
 from .schema import (
+    PHYSICAL_PARAMETERS,
     ArmaxCheck,
     CalibrationInfo,
     ConsistencyReport,
@@ -115,7 +118,6 @@ from .schema import (
     StatusChange,
     TestResult,
 )
-from .twins import TwinBank, linearised_model, score
 
 log = logging.getLogger(__name__)
 _G = TypeVar("_G", bound=np.generic)
@@ -195,8 +197,8 @@ class MonitorConfig:
     stride : samples between the ends of consecutive windows; None = N (tumbling windows),
         a divisor of N for sliding windows (e.g. N = 2000, stride = 500: a report every 500
         samples on the last 2000).
-    physical : run the physical-parameter test (fdi_service.twins): per filter and parameter a
-        1-dof test, the estimated relative change and the smallest detectable change; it joins
+    physical : run the physical-parameter test (fdi_service.models.twins): per filter and parameter
+        a 1-dof test, the estimated relative change and the smallest detectable change; it joins
         the alarm family (then the bank and it get alpha / 2 each). It doubles the cost.
     physical_levels : how the physical family's alpha is split over its L x 9 tests:
         "power" (default) spends it where the window can see a change of ``physical_design``
@@ -1029,7 +1031,7 @@ class FleetMonitor:
             if b.ship_ids.size == 0:
                 continue
             idx = self._slots(b.ship_ids)
-            if self.cfg.physical and self.descriptors[l].model_kind == "ship3dof":
+            if self.cfg.physical:
                 phys_rows = self._twin_step(l, b, idx, ns)
                 if phys_rows is not None:
                     phys[l] = phys_rows
@@ -1050,7 +1052,11 @@ class FleetMonitor:
         """Step filter l's twins; the score rows (H, sum G^T S^-1 G, ship slots) or None."""
         twins = self.twins.get(l)
         if twins is None:
-            twins = self.twins[l] = TwinBank(self.descriptors[l])
+            d = self.descriptors[l]
+            twins = model_kind(d.model_kind).twin_bank(d, PHYSICAL_PARAMETERS)
+            if twins is None:  # a kind without twins: no physical test of this filter
+                return None
+            self.twins[l] = twins
         ok, g, age = twins.step(idx, b.z, b.u, n_slots)
         ok &= (age >= self.cfg.warmup) & (b.track_age >= self.cfg.warmup)
         self.last_twin[l] = (idx[ok], g[ok])
@@ -1426,14 +1432,17 @@ class FleetMonitor:
     def _armax_check(self, l: int) -> ArmaxCheck | None:
         """Filter l's exact ARMAX form (descriptor) beside its fitted bank model."""
         d = self.descriptors.get(l)
-        if d is None or d.model_kind != "ship3dof" or self.bch != [0, 1, 2]:
+        if d is None or self.bch != [0, 1, 2]:
             return None
         st = self.ref_bank[l]
         phi = st.get("phi")
         u0 = float(np.median(phi[:, 0, 0])) / d.ts
         try:
-            a, b, c, q, r = linearised_model(d, u0)
-            form = exact_armax(a, b, c, steady_state_gain(a, c, q, r))
+            lin = model_kind(d.model_kind).linearised(d, u0)
+            if lin is None:
+                return None
+            gain = steady_state_gain(lin.a, lin.c, lin.q, lin.r)
+            form = exact_armax(lin.a, lin.b, lin.c, gain)
             # the own-output model: noise-free targets identify the Markov parameters
             theta = fit_local(phi, st.get("base"), st.get("own")).theta
         except (ValueError, np.linalg.LinAlgError, CalibrationError) as exc:

@@ -19,6 +19,7 @@ Zenoh key space (version 1, see the README):
 
 from __future__ import annotations
 
+import math
 import re
 import struct
 from dataclasses import dataclass
@@ -45,6 +46,15 @@ ParameterName = Literal["m11", "m22", "m23", "m33", "d11", "d22", "d23", "d32", 
 FilterStatus = Literal["calibrating", "healthy", "faulty"]
 
 _NAME_RE = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
+
+
+def parse_change(text: str) -> float:
+    """'0.5%' -> 0.005, '-1%' -> -0.01, '0.002' -> 0.002."""
+    t = text.strip()
+    value = float(t[:-1]) / 100.0 if t.endswith("%") else float(t)
+    if not math.isfinite(value) or abs(value) >= 0.5:
+        raise ValueError(f"change {text!r} must be a finite relative change below 50 %")
+    return value
 
 
 def check_fleet_name(name: str) -> str:

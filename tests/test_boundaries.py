@@ -1,6 +1,9 @@
-"""Layering, checked on the source: the numerical core is pure, the wire contract stands alone."""
+"""Layering, checked on the source: the numerical core is pure (numpy, scipy and the standard
+library, which import-linter's forbidden contracts cannot say), and the import-linter contracts
+of pyproject.toml hold."""
 
 import ast
+import subprocess
 import sys
 from pathlib import Path
 
@@ -31,15 +34,10 @@ def test_core_is_pure(path):
         ), f"{path.name} imports {name}"
 
 
-def test_schema_imports_nothing_of_ours():
-    for name in _imports(ROOT / "fdi_service" / "schema.py"):
-        assert not name.startswith((".", "fdi_service", "vessel_sim", "clients")), name
-
-
-@pytest.mark.parametrize("package", ["vessel_sim", "clients"])
-def test_simulator_and_clients_use_only_the_contract(package):
-    allowed = {"fdi_service.schema", "fdi_service.zenoh_config"}
-    for path in (ROOT / package).rglob("*.py"):
-        for name in _imports(path):
-            if name.startswith("fdi_service"):
-                assert name in allowed, f"{path} imports {name}"
+def test_layer_contracts_hold():
+    """The import-linter contracts of pyproject.toml (the layers between core, contract,
+    model kinds, service, simulator and clients), run as ``make lint`` runs them."""
+    exe = Path(sys.executable).with_name("lint-imports")
+    out = subprocess.run([str(exe)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-2000:]
+    assert "0 broken" in out.stdout

@@ -15,10 +15,10 @@ import sys
 import threading
 from collections.abc import Sequence
 
-from fdi_service.schema import FaultCommand
+from fdi_service.schema import FaultCommand, parse_change
 from fdi_service.zenoh_config import add_zenoh_arguments, default_endpoints, zenoh_config
 
-from .faults import parse_change, parse_fault_spec
+from .faults import parse_fault_spec
 from .fleet import Fleet, FleetConfig
 from .mixed import MixedConfig, MixedFleet
 from .references import PATHS

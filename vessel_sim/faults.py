@@ -7,13 +7,11 @@ they compose multiplicatively on the same filter.
 
 from __future__ import annotations
 
-import math
 import re
 from dataclasses import dataclass
 
+from fdi_service.models.ship import ShipParameters
 from fdi_service.schema import PHYSICAL_PARAMETERS
-
-from .models.ship import ShipParameters
 
 
 @dataclass(frozen=True)
@@ -55,15 +53,6 @@ class FaultSchedule:
     def changed_at(self, step: int) -> set[int]:
         """Filters whose model changes at ``step`` (a fault starts or ends)."""
         return {f.filter_id for f in self.faults if step in (f.start_step, f.end_step)}
-
-
-def parse_change(text: str) -> float:
-    """'0.5%' -> 0.005, '-1%' -> -0.01, '0.002' -> 0.002."""
-    t = text.strip()
-    value = float(t[:-1]) / 100.0 if t.endswith("%") else float(t)
-    if not math.isfinite(value) or abs(value) >= 0.5:
-        raise ValueError(f"change {text!r} must be a finite relative change below 50 %")
-    return value
 
 
 _SPEC = re.compile(r"^\s*(\w+)\s*=\s*([^,]+?)\s*$")

@@ -24,6 +24,15 @@ from typing import Literal
 import numpy as np
 import numpy.typing as npt
 
+from fdi_service.models.kalman import FilterOutput, GridKalmanFilters
+from fdi_service.models.ship import (
+    CYBERSHIP_II,
+    SUPPLY_VESSEL,
+    ShipParameters,
+    rk4_step,
+    rotation,
+    wrap_angle,
+)
 from fdi_service.schema import (
     SCHEMA_VERSION,
     EstimateArrays,
@@ -37,17 +46,8 @@ from .control.feedback_linearization import FeedbackLinearizingController
 from .faults import Fault, FaultSchedule
 from .filters import LocalFilterBank
 from .filters.grid_pf import GridParticleFilters
-from .filters.kalman import FilterOutput, GridKalmanFilters
 from .grid import Grid
 from .models.actuators import ActuatorModel
-from .models.ship import (
-    CYBERSHIP_II,
-    SUPPLY_VESSEL,
-    ShipParameters,
-    rk4_step,
-    rotation,
-    wrap_angle,
-)
 from .references import make_paths
 
 Array = npt.NDArray[np.float64]

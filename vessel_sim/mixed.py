@@ -16,7 +16,7 @@ Composition, on the grid of C cells of the fleet's :class:`~vessel_sim.fleet.Fle
 
 Each cell runs one local filter per vessel class, as a tracker runs one motion model per
 target class: the ships' filters the ship model, the hovercraft's an EKF of the USV model
-(:class:`~vessel_sim.filters.kalman.GridKalmanFilters` with ``model="usv"``, its one
+(:class:`~fdi_service.models.kalman.GridKalmanFilters` with ``model="usv"``, its one
 parameter beta = d22 / m22), the USVs' an H-infinity Kalman filter of that model
 (Eqs. 10.158-10.159, ``theta`` = ``hinf_theta``). Every filter publishes the same
 EstimateBatch, the USVs' input as [tau_u, 0, tau_r] [m/s^2, -, rad/s^2]; the monitor sees 3C
@@ -42,12 +42,14 @@ from typing import Literal
 import numpy as np
 import numpy.typing as npt
 
+from fdi_service.models.kalman import FilterOutput, GridKalmanFilters
+from fdi_service.models.ship import wrap_angle
+from fdi_service.models.usv import flat_reference, usv_jacobians, usv_parameters, usv_rk4
 from fdi_service.schema import FaultAck, FaultCommand, FilterDescriptor
 
 from .control.flatness import FlatnessController
 from .control.hinf import HInfinityController, RiccatiInfeasible, smallest_rho
 from .faults import FaultSchedule
-from .filters.kalman import FilterOutput, GridKalmanFilters
 from .fleet import (
     Fleet,
     FleetConfig,
@@ -56,8 +58,6 @@ from .fleet import (
     estimate_batches,
     schedule_fault,
 )
-from .models.ship import wrap_angle
-from .models.usv import flat_reference, usv_jacobians, usv_parameters, usv_rk4
 from .references import make_paths
 
 log = logging.getLogger(__name__)

@@ -17,10 +17,11 @@ from typing import Literal
 import numpy as np
 import numpy.typing as npt
 
+from fdi_service.models.ship import SUPPLY_VESSEL, ShipParameters, rk4_step, rotation, wrap_angle
+
 from .control.feedback_linearization import FeedbackLinearizingController
 from .filters.joint import JointEKF, ParticleFilter
 from .models.augmented import N_AUG, CoastalRadar
-from .models.ship import SUPPLY_VESSEL, ShipParameters, rk4_step, rotation, wrap_angle
 from .references import make_paths
 
 Array = npt.NDArray[np.float64]

@@ -13,9 +13,10 @@ import numpy as np
 import numpy.typing as npt
 from scipy import linalg
 
+from fdi_service.models.hinf_kf import HInfinityKalmanFilter
+from fdi_service.models.usv import flat_reference, usv_jacobians, usv_rk4
+
 from .control.hinf import HInfinityController
-from .filters.hinf_kf import HInfinityKalmanFilter
-from .models.usv import flat_reference, usv_jacobians, usv_rk4
 from .references import FlatPath
 
 Array = npt.NDArray[np.float64]

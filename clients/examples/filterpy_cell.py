@@ -26,10 +26,10 @@ from typing import Any
 
 import numpy as np
 
+from fdi_service.models.ship import ShipParameters, rk4_step, wrap_angle
+from fdi_service.schema import parse_change
 from fdi_service.zenoh_config import DEFAULT_ENDPOINT, zenoh_config
-from vessel_sim.faults import parse_change
 from vessel_sim.fleet import Fleet, FleetConfig
-from vessel_sim.models.ship import ShipParameters, rk4_step, wrap_angle
 
 from ..reporter import Reporter
 

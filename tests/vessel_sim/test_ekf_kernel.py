@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from vessel_sim.filters.kalman import GridKalmanFilters
+from fdi_service.models.kalman import GridKalmanFilters
+from fdi_service.models.ship import SUPPLY_VESSEL
 from vessel_sim.fleet import FleetConfig
-from vessel_sim.models.ship import SUPPLY_VESSEL
 
 
 def _banks(n_ships):

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
+from fdi_service.models.usv import BETA_CYBERSHIP, flat_reference, usv_dynamics, usv_rk4
 from vessel_sim.control.flatness import FlatnessController, SingularControl, fourth_derivative_map
-from vessel_sim.models.usv import BETA_CYBERSHIP, flat_reference, usv_dynamics, usv_rk4
 
 
 def _harmonic(amp, om, shift):

@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from fdi_service.schema import FaultCommand
-from vessel_sim.faults import parse_change, parse_fault_spec
+from fdi_service.schema import FaultCommand, parse_change
+from vessel_sim.faults import parse_fault_spec
 from vessel_sim.fleet import Fleet, FleetConfig
 from vessel_sim.grid import Grid
 

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
+from fdi_service.models.ship import SUPPLY_VESSEL
 from vessel_sim.filters.joint import ParticleFilter
 from vessel_sim.models.augmented import (
     CoastalRadar,
@@ -11,7 +12,6 @@ from vessel_sim.models.augmented import (
     augmented_jacobian,
     augmented_rk4,
 )
-from vessel_sim.models.ship import SUPPLY_VESSEL
 from vessel_sim.positioning import PositioningConfig, simulate
 
 

@@ -4,12 +4,12 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
+from fdi_service.models.hinf_kf import HInfinityFilterError
+from fdi_service.models.kalman import GridKalmanFilters
+from fdi_service.models.usv import usv_dynamics, usv_parameters, usv_rk4_step
 from fdi_service.schema import FaultCommand
-from vessel_sim.filters.hinf_kf import HInfinityFilterError
-from vessel_sim.filters.kalman import GridKalmanFilters
 from vessel_sim.fleet import FleetConfig
 from vessel_sim.mixed import MixedConfig, MixedFleet
-from vessel_sim.models.usv import usv_dynamics, usv_parameters, usv_rk4_step
 
 
 def test_usv_step_jacobian_against_finite_differences(rng):

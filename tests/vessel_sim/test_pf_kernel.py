@@ -3,10 +3,10 @@
 import numpy as np
 from numpy.testing import assert_allclose, assert_array_equal
 
+from fdi_service.models.ship import SUPPLY_VESSEL, rk4_step, wrap_angle
 from vessel_sim.filters.grid_pf import resample
 from vessel_sim.filters.joint import ParticleFilter
 from vessel_sim.models.augmented import CoastalRadar
-from vessel_sim.models.ship import SUPPLY_VESSEL, rk4_step, wrap_angle
 from vessel_sim.positioning import PositioningConfig
 
 

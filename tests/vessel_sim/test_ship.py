@@ -2,8 +2,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from vessel_sim.control.feedback_linearization import FeedbackLinearizingController
-from vessel_sim.models.ship import (
+from fdi_service.models.ship import (
     CYBERSHIP_II,
     SUPPLY_VESSEL,
     dynamics,
@@ -11,6 +10,7 @@ from vessel_sim.models.ship import (
     rk4_step,
     rotation,
 )
+from vessel_sim.control.feedback_linearization import FeedbackLinearizingController
 from vessel_sim.references import make_paths
 
 

@@ -5,19 +5,19 @@ import pytest
 from numpy.testing import assert_allclose
 from scipy import linalg
 
-from vessel_sim.control.hinf import (
-    HInfinityController,
-    RiccatiInfeasible,
-    hinf_riccati,
-    smallest_rho,
-)
-from vessel_sim.filters.hinf_kf import HInfinityFilterError, HInfinityKalmanFilter
-from vessel_sim.models.usv import (
+from fdi_service.models.hinf_kf import HInfinityFilterError, HInfinityKalmanFilter
+from fdi_service.models.usv import (
     BETA_CYBERSHIP,
     flat_reference,
     usv_dynamics,
     usv_jacobians,
     usv_rk4,
+)
+from vessel_sim.control.hinf import (
+    HInfinityController,
+    RiccatiInfeasible,
+    hinf_riccati,
+    smallest_rho,
 )
 
 

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from ..models.ship import dynamics, rotation, wrap_angle
+from fdi_service.models.ship import dynamics, rotation, wrap_angle
 
 Array = npt.NDArray[np.float64]
 

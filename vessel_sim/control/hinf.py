@@ -21,7 +21,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy import linalg
 
-from ..models.usv import usv_jacobians
+from fdi_service.models.usv import usv_jacobians
 
 Array = npt.NDArray[np.float64]
 

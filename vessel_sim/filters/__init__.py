@@ -7,8 +7,8 @@ from typing import Protocol
 import numpy as np
 import numpy.typing as npt
 
-from ..models.ship import ShipParameters
-from .kalman import FilterOutput
+from fdi_service.models.kalman import FilterOutput
+from fdi_service.models.ship import ShipParameters
 
 
 class LocalFilterBank(Protocol):

@@ -12,7 +12,7 @@ the order the numpy form drew them), so a seeded filter gives the same particles
   sorted them in with ``searchsorted``), then the regularisation jitter shaped by each set's
   weighted covariance (a 6x6 Cholesky factor written out, Musso, Oudjane & Le Gland 2001);
 - :func:`predict_rows`: the time update of Eq. 10.38, the ship's classical RK4 step of every
-  particle (:func:`vessel_sim.models.ship.rk4_step`'s arithmetic, no Jacobian) plus the
+  particle (:func:`fdi_service.models.ship.rk4_step`'s arithmetic, no Jacobian) plus the
   process noise L_Q n, in one pass. The stages are written out rather than taken from the
   EKF kernel's Jacobian RK4 with the Jacobian switched off: through that routine's scratch
   views the 1,000-particle step took twice as long.
@@ -29,7 +29,7 @@ import math
 import numpy as np
 from numba import njit
 
-from ._ekf_kernel import _FAST, _deriv_trig, _wrap
+from fdi_service.models._ekf_kernel import _FAST, _deriv_trig, _wrap
 
 Array = np.ndarray
 

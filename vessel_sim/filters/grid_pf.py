@@ -32,8 +32,8 @@ from typing import Literal
 import numpy as np
 import numpy.typing as npt
 
-from ..models.ship import ShipParameters, wrap_angle
-from .kalman import FilterOutput
+from fdi_service.models.kalman import FilterOutput
+from fdi_service.models.ship import ShipParameters, wrap_angle
 
 Array = npt.NDArray[np.float64]
 

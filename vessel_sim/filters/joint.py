@@ -31,8 +31,9 @@ from typing import Literal
 import numpy as np
 import numpy.typing as npt
 
+from fdi_service.models.ship import ShipParameters, rk4_step, wrap_angle
+
 from ..models.augmented import N_AUG, CoastalRadar, augmented_rk4
-from ..models.ship import ShipParameters, rk4_step, wrap_angle
 from .grid_pf import resample
 
 Array = npt.NDArray[np.float64]

@@ -7,7 +7,7 @@ State (12,), the chapter's order: x = [eta (3), d (3), eta_dot (3), d_dot (3)] w
     \\dot\\eta = \\dot\\eta, \\quad \\dot d = \\dot d, \\quad
     \\ddot\\eta = a(\\eta, \\dot\\eta, \\tau + d), \\quad \\ddot d = 0 \\;(+\\text{noise}),
 
-a the earth-frame acceleration of :func:`vessel_sim.models.ship.dynamics` (10.13-10.17 with
+a the earth-frame acceleration of :func:`fdi_service.models.ship.dynamics` (10.13-10.17 with
 DESIGN §4's J, C, F) and d an earth-frame force [N, N, N m]. Integrated by RK4 over one
 sample with the exact Jacobian of that step (chain rule through the stages).
 
@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from .ship import dynamics, jacobian, rk4, rotation
+from fdi_service.models.ship import dynamics, jacobian, rk4, rotation
 
 Array = npt.NDArray[np.float64]
 N_AUG = 12
@@ -69,7 +69,7 @@ def augmented_jacobian(x: Array, u: Array, m_inv: Array, d_mat: Array) -> Array:
 def augmented_rk4(
     x: Array, u: Array, m_inv: Array, d_mat: Array, dt: float, *, with_jacobian: bool = False
 ) -> tuple[Array, Array | None]:
-    """One RK4 step of the 12-state model (:func:`vessel_sim.models.ship.rk4`); the exact
+    """One RK4 step of the 12-state model (:func:`fdi_service.models.ship.rk4`); the exact
     Jacobian of the step if asked."""
     return rk4(
         lambda y: augmented_dynamics(y, u, m_inv, d_mat),

@@ -1,4 +1,4 @@
-"""Compiled step of the grid's EKF bank (:class:`~vessel_sim.filters.kalman.GridKalmanFilters`);
+"""Compiled step of the grid's EKF bank (:class:`~fdi_service.models.kalman.GridKalmanFilters`);
 its ship derivative also serves the particle filters' time update (:mod:`._pf_kernel`).
 
 One loop over every (filter, ship) slot, compiled by Numba, doing per slot what the stacked
@@ -8,7 +8,7 @@ numpy form does for all of them at once -- the same formulas in the same order:
   (no inverse), K = P C^T S^-1, x += K eps, Joseph-form P = (I - K C) P (I - K C)^T + K R K^T;
 - time update (Eq. 10.162): classical RK4 of the ship model (Eqs. 10.12-10.17) over Ts with
   the exact Jacobian of the discrete map, F = I + h/6 (J1 + 2 J2 + 2 J3 + J4), Jk the stage
-  Jacobians chained as in :func:`vessel_sim.models.ship.rk4`, and P = F P F^T + Q.
+  Jacobians chained as in :func:`fdi_service.models.ship.rk4`, and P = F P F^T + Q.
 
 The stage Jacobian A = d f / d x has the block form [[0, I], [a_psi e_3^T, A_v]] (only the
 heading column and the velocity block are nonzero in its lower half), so A @ B costs 72

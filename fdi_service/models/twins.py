@@ -22,8 +22,8 @@ and the smallest change detected with probability 0.9,
 ships, each filter's score is first contrasted with the same parameter's scores of the others
 (:mod:`fdi_service.core.contrast`), which removes the ships' common random motion.
 
-The twins implement the descriptor's model kind ``ship3dof`` with the simulator's filter code
-(:mod:`vessel_sim.filters.kalman`, pure numpy): a user's own filter of the same model kind
+The twins of the model kind ``ship3dof`` (:mod:`fdi_service.models.kinds`) run the filter code
+(:mod:`fdi_service.models.kalman`, pure numpy): a user's own filter of the same model kind
 differs in details (initialisation, integration), which changes the twins' innovations a
 little but hardly their sensitivities, and the score uses the filter's own innovations.
 """
@@ -33,27 +33,37 @@ from __future__ import annotations
 import numpy as np
 import numpy.typing as npt
 
-from vessel_sim.filters.kalman import GridKalmanFilters
-from vessel_sim.models.ship import ShipParameters
-
-from .schema import PHYSICAL_PARAMETERS, FilterDescriptor
+from .kalman import GridKalmanFilters
+from .ship import ShipParameters
 
 Array = npt.NDArray[np.float64]
 STEP = 1e-3  # relative perturbation of the finite-difference twins
 
 
 class TwinBank:
-    """The nominal twin and one perturbed twin per parameter of one local filter."""
+    """The nominal twin and one perturbed twin per parameter of one local filter.
 
-    def __init__(self, d: FilterDescriptor, params: tuple[str, ...] = PHYSICAL_PARAMETERS):
-        if d.model_kind != "ship3dof":
-            raise ValueError(f"no twin for model kind {d.model_kind!r}")
+    Parameters
+    ----------
+    nominal : ShipParameters
+        The filter's nominal model (its descriptor's parameters).
+    params : tuple of str
+        The parameters perturbed by ``STEP`` (one twin each).
+    q : (6, 6) array
+        The filter's process noise covariance per step (SI units).
+    r : (3, 3) array
+        The filter's measurement noise covariance [m^2, m^2, rad^2].
+    ts : float
+        Sampling period [s].
+    """
+
+    def __init__(
+        self, nominal: ShipParameters, params: tuple[str, ...], q: Array, r: Array, ts: float
+    ) -> None:
         self.params = params
-        nominal = ShipParameters(**{p: d.parameters[p] for p in PHYSICAL_PARAMETERS})
         models = [nominal] + [nominal.changed(p, STEP) for p in params]
-        self.kf = GridKalmanFilters(
-            models, 0, np.asarray(d.process_noise), np.asarray(d.measurement_noise), d.ts
-        )
+        #: the twins: a grid of Kalman filters, one "filter" per model
+        self.filters = GridKalmanFilters(models, 0, q, r, ts)
 
     @property
     def p(self) -> int:
@@ -67,16 +77,16 @@ class TwinBank:
         Returns which of the n ships have twin outputs this step, the sensitivities
         G (n, 3, P) per unit relative change, and the twins' track ages (n,).
         """
-        if n_slots > self.kf.n_ships:
-            self.kf.resize(max(n_slots, 2 * self.kf.n_ships))
-        nt, cap = self.kf.n_filters, self.kf.n_ships
+        if n_slots > self.filters.n_ships:
+            self.filters.resize(max(n_slots, 2 * self.filters.n_ships))
+        nt, cap = self.filters.n_filters, self.filters.n_ships
         zz = np.zeros((nt, cap, 3))
         zz[:, slots] = z
         uu = np.zeros((cap, 3))
         uu[slots] = u
         cover = np.zeros((nt, cap), bool)
         cover[:, slots] = True
-        out = self.kf.step(zz, uu, cover)
+        out = self.filters.step(zz, uu, cover)
         eps = out.innovation[:, slots]
         g = np.moveaxis((eps[1:] - eps[0]) / STEP, 0, -1)
         return out.tracked[0, slots], g, out.track_age[0, slots]
@@ -87,31 +97,3 @@ def score(g: Array, innovation: Array, cov: Array) -> tuple[Array, Array]:
     s_inv_eps = np.linalg.solve(cov, innovation[..., None])[..., 0]
     s_inv_g = np.linalg.solve(cov, g)
     return np.einsum("nip,ni->np", g, s_inv_eps), np.einsum("nip,niq->pq", g, s_inv_g)
-
-
-def linearised_model(
-    d: FilterDescriptor, surge_speed: float
-) -> tuple[Array, Array, Array, Array, Array]:
-    """The descriptor's discrete model linearised at a straight cruise, heading 0.
-
-    Operating point: surge ``surge_speed`` [m/s], no sway or yaw rate, the input that holds
-    it (u = D nu). Returns A (6, 6), the exact Jacobian of the filter's RK4 step, B (6, 3) by
-    central differences, C = [I 0] (3, 6), and the descriptor's Q (6, 6) and R (3, 3).
-    """
-    from vessel_sim.models.ship import rk4_step
-
-    p = ShipParameters(**{q: d.parameters[q] for q in PHYSICAL_PARAMETERS})
-    m_inv, dmp = p.model_matrices()
-    x0 = np.array([0.0, 0.0, 0.0, surge_speed, 0.0, 0.0])
-    u0 = dmp @ x0[3:]
-    _, a = rk4_step(x0, u0, m_inv, dmp, d.ts, with_jacobian=True)
-    assert a is not None
-    b = np.zeros((6, 3))
-    for j, du in enumerate(1e-3 * np.maximum(np.abs(np.diag(p.mass_matrix())), 1.0)):
-        e = np.zeros(3)
-        e[j] = du
-        hi, _ = rk4_step(x0, u0 + e, m_inv, dmp, d.ts)
-        lo, _ = rk4_step(x0, u0 - e, m_inv, dmp, d.ts)
-        b[:, j] = (hi - lo) / (2 * du)
-    c = np.hstack([np.eye(3), np.zeros((3, 3))])
-    return a, b, c, np.asarray(d.process_noise), np.asarray(d.measurement_noise)

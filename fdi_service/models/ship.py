@@ -24,7 +24,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import numpy.typing as npt
 
-from fdi_service.schema import PHYSICAL_PARAMETERS
+from ..schema import PHYSICAL_PARAMETERS
 
 Array = npt.NDArray[np.float64]
 

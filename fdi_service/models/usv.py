@@ -62,7 +62,7 @@ def usv_jacobians(x: Array, beta: float | Array) -> tuple[Array, Array]:
 
 
 def usv_rk4(x: Array, tau: Array, beta: float, dt: float) -> Array:
-    """One RK4 step with zero-order-held input (:func:`vessel_sim.models.ship.rk4`)."""
+    """One RK4 step with zero-order-held input (:func:`fdi_service.models.ship.rk4`)."""
     return rk4(lambda y: usv_dynamics(y, tau, beta), x, dt)[0]
 
 

@@ -25,9 +25,9 @@ from typing import Literal
 import numpy as np
 import numpy.typing as npt
 
-from ..models.ship import ShipParameters, rk4_step, wrap_angle
-from ..models.usv import usv_rk4_step
 from .hinf_kf import HInfinityFilterError
+from .ship import ShipParameters, rk4_step, wrap_angle
+from .usv import usv_rk4_step
 
 Array = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
@@ -62,17 +62,17 @@ class GridKalmanFilters:
         Initial velocity variance of a new track [m^2/s^2].
     engine : {"compiled", "numpy"}
         ``compiled`` (default): one Numba loop over the (filter, ship) slots
-        (:mod:`vessel_sim.filters._ekf_kernel`, ~1 M updates/s on one core); ``numpy``: the
+        (:mod:`fdi_service.models._ekf_kernel`, ~1 M updates/s on one core); ``numpy``: the
         stacked-array form below, kept as the reference the tests compare the kernel with.
     model : {"ship", "usv"}
         ``ship`` (default): the 3-DOF ship of Eqs. 10.12-10.17, state [eta, eta_dot], input
         the earth-frame force; ``usv``: the underactuated vessel of Eq. 10.119 (hovercraft or
         H-infinity-controlled USV), state [x, y, psi, u, v, r], input [tau_u, 0, tau_r] (body
         accelerations [m/s^2, -, rad/s^2]), its parameter beta = d22 / m22 of
-        :func:`vessel_sim.models.usv.usv_parameters`; numpy engine only.
+        :func:`fdi_service.models.usv.usv_parameters`; numpy engine only.
     theta : float
         0 (default): Kalman filters; > 0: H-infinity Kalman filters (Eqs. 10.158-10.159,
-        :mod:`vessel_sim.filters.hinf_kf`, W = I) with robustness level theta, numpy engine
+        :mod:`fdi_service.models.hinf_kf`, W = I) with robustness level theta, numpy engine
         only; what they publish is the same (S = C P^- C^T + R).
     """
 

@@ -1,0 +1,119 @@
+"""The model kinds a filter descriptor may name (``FilterDescriptor.model_kind``), one class each.
+
+A model kind says what the monitor can do with a filter beyond its innovations:
+
+- ``parameters``: the physical parameters its descriptor carries (SI units);
+- ``twin_bank``: the filter step that the physical-parameter test runs as twins of the filter
+  (:mod:`fdi_service.models.twins`), or None where the kind has no such test;
+- ``linearised``: its discrete model linearised at a straight cruise, from which the exact
+  ARMAX form of the filter is derived (:mod:`fdi_service.core.armax`), or None.
+
+:data:`MODEL_KINDS` is the registry; :func:`model_kind` looks a name up. A new kind (a
+kinematic tracker, a user's linear-Gaussian filter) is a new class here and a new literal in
+the schema's ``model_kind``; the monitor asks the kind, never compares names.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import ClassVar, Protocol
+
+import numpy as np
+import numpy.typing as npt
+
+from ..schema import PHYSICAL_PARAMETERS, FilterDescriptor
+from .ship import ShipParameters, rk4_step
+from .twins import TwinBank
+
+Array = npt.NDArray[np.float64]
+
+__all__ = ["MODEL_KINDS", "LinearModel", "ModelKind", "Ship3Dof", "Usv", "model_kind"]
+
+
+@dataclass(frozen=True)
+class LinearModel:
+    """x(k+1) = A x(k) + B u(k) + w, y = C x + v; Cov(w) = Q, Cov(v) = R (one step Ts)."""
+
+    a: Array
+    b: Array
+    c: Array
+    q: Array
+    r: Array
+
+
+class ModelKind(Protocol):
+    """What the monitor needs of a descriptor's model kind (module docstring)."""
+
+    name: ClassVar[str]
+    parameters: ClassVar[tuple[str, ...]]
+
+    def twin_bank(self, d: FilterDescriptor, params: tuple[str, ...]) -> TwinBank | None: ...
+
+    def linearised(self, d: FilterDescriptor, surge_speed: float) -> LinearModel | None: ...
+
+
+class Ship3Dof:
+    """The 3-DOF ship of Eqs. 10.12-10.17 (:mod:`fdi_service.models.ship`); input: the
+    earth-frame force [N, N, N m]; parameters m11 ... d33."""
+
+    name: ClassVar[str] = "ship3dof"
+    parameters: ClassVar[tuple[str, ...]] = PHYSICAL_PARAMETERS
+
+    def twin_bank(self, d: FilterDescriptor, params: tuple[str, ...]) -> TwinBank:
+        """The nominal twin and one per parameter in ``params`` (a relative step each)."""
+        return TwinBank(
+            _ship(d), params, np.asarray(d.process_noise), np.asarray(d.measurement_noise), d.ts
+        )
+
+    def linearised(self, d: FilterDescriptor, surge_speed: float) -> LinearModel:
+        """The discrete model at a straight cruise, heading 0.
+
+        Operating point: surge ``surge_speed`` [m/s], no sway or yaw rate, the input that
+        holds it (u = D nu). A (6, 6) is the exact Jacobian of the filter's RK4 step, B (6, 3)
+        central differences, C = [I 0] (3, 6); Q (6, 6) and R (3, 3) the descriptor's.
+        """
+        p = _ship(d)
+        m_inv, dmp = p.model_matrices()
+        x0 = np.array([0.0, 0.0, 0.0, surge_speed, 0.0, 0.0])
+        u0 = dmp @ x0[3:]
+        _, a = rk4_step(x0, u0, m_inv, dmp, d.ts, with_jacobian=True)
+        assert a is not None
+        b = np.zeros((6, 3))
+        for j, du in enumerate(1e-3 * np.maximum(np.abs(np.diag(p.mass_matrix())), 1.0)):
+            e = np.zeros(3)
+            e[j] = du
+            hi, _ = rk4_step(x0, u0 + e, m_inv, dmp, d.ts)
+            lo, _ = rk4_step(x0, u0 - e, m_inv, dmp, d.ts)
+            b[:, j] = (hi - lo) / (2 * du)
+        c = np.hstack([np.eye(3), np.zeros((3, 3))])
+        return LinearModel(a, b, c, np.asarray(d.process_noise), np.asarray(d.measurement_noise))
+
+
+class Usv:
+    """The underactuated vessel of Eq. 10.119 (:mod:`fdi_service.models.usv`); input
+    [tau_u, 0, tau_r] [m/s^2, -, rad/s^2]. No twins and no ARMAX cross-check yet: its filters
+    are monitored by the bank and the consistency tests."""
+
+    name: ClassVar[str] = "usv"
+    parameters: ClassVar[tuple[str, ...]] = PHYSICAL_PARAMETERS
+
+    def twin_bank(self, d: FilterDescriptor, params: tuple[str, ...]) -> None:
+        return None
+
+    def linearised(self, d: FilterDescriptor, surge_speed: float) -> None:
+        return None
+
+
+def _ship(d: FilterDescriptor) -> ShipParameters:
+    return ShipParameters(**{q: d.parameters[q] for q in PHYSICAL_PARAMETERS})
+
+
+MODEL_KINDS: dict[str, ModelKind] = {k.name: k for k in (Ship3Dof(), Usv())}
+
+
+def model_kind(name: str) -> ModelKind:
+    """The registered kind ``name`` (KeyError names the known ones)."""
+    try:
+        return MODEL_KINDS[name]
+    except KeyError:
+        raise KeyError(f"unknown model kind {name!r}; known: {sorted(MODEL_KINDS)}") from None
