@@ -48,7 +48,7 @@ from scipy import stats
 
 from fdi_service.core.consistency import WHITENESS_LAGS, ConsistencySums
 from fdi_service.core.null import LearnedNull
-from fdi_service.core.surrogate import HISTORY, body_regressors, fused_rows
+from fdi_service.core.surrogate import HISTORY, body_regressors
 from fdi_service.models.kalman import GridKalmanFilters
 from fdi_service.monitor import (
     FleetMonitor,
@@ -58,6 +58,7 @@ from fdi_service.monitor import (
     learning_ratio,
     validation_ratio,
 )
+from fdi_service.monitor.rows import StepRows
 from fdi_service.schema import PHYSICAL_PARAMETERS, Diagnosis, FilterTestResult
 from vessel_sim.fleet import Fleet, FleetConfig
 
@@ -264,7 +265,7 @@ def run(job: Job) -> list[Record]:
         for m in mons.values():
             for e in res.estimates:
                 m.ingest(e)
-        if all(m.state == "monitoring" for m in mons.values()):
+        if all(m.phase == "monitoring" for m in mons.values()):
             break
     else:
         raise RuntimeError("the monitors never calibrated")
@@ -284,7 +285,7 @@ def run(job: Job) -> list[Record]:
     while len(lam_blocks) < job.blocks:
         res = fleet.step()
         k = res.step
-        before = {w: m.window for w, m in mons.items()}
+        before = {w: m.windows.open for w, m in mons.items()}
         for m in mons.values():
             for e in res.estimates:
                 m.ingest(e)
@@ -314,12 +315,15 @@ def run(job: Job) -> list[Record]:
         ships = np.nonzero(valid.any(axis=0))[0]
         if ships.size:
             _accumulate(mons, acc, vr, z_var, s_var, valid, ships, faulty, lags)
-        if mz.window is not before["Z"]:
+        if mz.windows.open is not before["Z"]:
             for w, m in mons.items():
-                if m.window is before[w]:
+                if m.windows.open is before[w]:
                     raise RuntimeError("the two monitors closed blocks at different steps")
                 blocks[w].append(
-                    (m.blocks[-1], _variant_blocks(m.blocks[-1], acc[w], faulty, w == "Z"))
+                    (
+                        m.windows.blocks[-1],
+                        _variant_blocks(m.windows.blocks[-1], acc[w], faulty, w == "Z"),
+                    )
                 )
             lam_blocks.append(acc["Z"].lam)
             acc = {w: _VariantSums(nv) for w in mons}
@@ -344,8 +348,8 @@ def run(job: Job) -> list[Record]:
                 sums = [WindowSums.merged([b[0] for b in part], start)]
                 sums += [WindowSums.merged([b[1][v] for b in part], start) for v in range(nv)]
                 for i, win in enumerate(sums):
-                    m.fused_validation = learned[w][i]
-                    m.fused_scale = learned[w][i].factor
+                    m.fused.learned = learned[w][i]
+                    m.fused.scale = learned[w][i].factor
                     d = m.diagnose(win)
                     _record(d, recs[i], w, learned[w][i])
                     learned[w][i] = _learn(m, d, learned[w][i])
@@ -366,23 +370,23 @@ def _validate(fleet: Fleet, mons: dict[str, FleetMonitor]) -> dict[str, dict[int
     that N measures it."""
     blocks: dict[str, list[WindowSums]] = {w: [] for w in mons}
     for _ in range(100_000):
-        if all(m.fused_scale is not None for m in mons.values()):
+        if all(m.fused.validated for m in mons.values()):
             break
         res = fleet.step()
-        before = {w: m.window for w, m in mons.items()}
+        before = {w: m.windows.open for w, m in mons.items()}
         for m in mons.values():
             for e in res.estimates:
                 m.ingest(e)
         for w, m in mons.items():
-            if m.window is not before[w]:
-                blocks[w].append(m.blocks[-1])
+            if m.windows.open is not before[w]:
+                blocks[w].append(m.windows.blocks[-1])
     else:
         raise RuntimeError("the monitors never validated")
     out: dict[str, dict[int, LearnedNull]] = {}
     for w, m in mons.items():
         out[w] = {}
         for n_blocks in (1, 4):
-            m.fused_scale = None
+            m.fused.scale = None
             learned = LearnedNull()
             for start in range(0, len(blocks[w]) - n_blocks + 1, n_blocks):
                 d = m.diagnose(WindowSums.merged(blocks[w][start : start + n_blocks], start))
@@ -419,35 +423,24 @@ def _accumulate(
     fsel = ships[valid[faulty, ships]]
     for w, mon in mons.items():
         a = acc[w]
-        assert mon.fused is not None
-        rows = fused_rows(
-            hy,
-            he,
-            hu,
-            z,
-            v_t,
-            mon.centres,
-            mon.spread,
-            target=mon.cfg.target,
-            frame=mon.cfg.frame,
-            basis=mon.cfg.ar_basis,
-            channels=mon.ch,
-        )
-        yts, g = mon.fused.gradient(rows.phi, rows.base, rows.w, rows.pos)
+        # the product's own TS-ARMAX rows (FusedFamily.rows), on the tiled variants
+        rows = mon.fused.rows(StepRows(0, 0.0, ships, v_t, hy, he, hu, z))
+        assert mon.fused.model is not None
+        yts, g = mon.fused.model.gradient(rows.phi, rows.base, rows.w, rows.pos)
         p = g.shape[-1]
         hrow = np.einsum("nc,ncp->np", yts - rows.target, g).reshape(nv, m, p)
         h = hrow.sum(axis=1)
         gg = g.reshape(nv, -1, p)
         a.fused_sum = _add(a.fused_sum, h)
         a.fused_gram = _add(a.fused_gram, np.swapaxes(gg, 1, 2) @ gg)
-        if mon.fused_own_s:
+        if mon.fused.own_s:
             a.fused_outer = _add(a.fused_outer, np.swapaxes(hrow, 1, 2) @ hrow)
         a.fused_n += m
-        if fsel.size and faulty in mon.bank:
-            sur = mon.bank[faulty]
+        if fsel.size and faulty in mon.bank.models:
+            sur = mon.bank.models[faulty]
             zt = None if mon.cfg.bank_target == "output" else z_var[:, fsel]
             phi_b, tgt_b = body_regressors(vr.hy[:, fsel], vr.he[:, fsel], vr.hu[:, fsel], zt)
-            phi_b, tgt_b = phi_b[:, :, mon.bch], tgt_b[:, :, mon.bch]
+            phi_b, tgt_b = phi_b[:, :, mon.bank.channels], tgt_b[:, :, mon.bank.channels]
             flat = phi_b.reshape(-1, *phi_b.shape[2:])
             hb = sur.primary(flat, np.zeros(flat.shape[:2]), tgt_b.reshape(-1, tgt_b.shape[-1]))
             a.bank_sum = _add(a.bank_sum, hb.reshape(nv, fsel.size, -1).sum(axis=1))
@@ -465,8 +458,8 @@ def _accumulate(
         a.cons[v].add(eps[v], hv[:, _WLAG], hv[:, _WLAG - lags], lag_ok[v])
     de = eps - r.he[faulty, fsel, HISTORY][None]
     a.lam = a.lam + np.einsum("vni,vni->v", de, np.linalg.solve(s, de[..., None])[..., 0])
-    if faulty in mz.phys_cal and faulty in mz.last_twin:
-        slots, g_t = mz.last_twin[faulty]
+    if faulty in mz.physical.cals and faulty in mz.physical.last_twin:
+        slots, g_t = mz.physical.last_twin[faulty]
         if slots.size:
             e_t, s_t = vr.he[:, slots, HISTORY], s_var[:, slots]
             sie = np.linalg.solve(s_t, e_t[..., None])[..., 0]

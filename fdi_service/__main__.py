@@ -17,12 +17,13 @@ import sys
 from collections.abc import AsyncIterator, Sequence
 
 from fastapi import FastAPI
+from pydantic import ValidationError
 
 from .api import create_app
 from .bus import ServiceBus
-from .core.surrogate import channel_indices
-from .monitor import Monitor
-from .settings import Settings
+from .monitor import Monitor, MonitorConfig
+from .options import ServiceOptions, add_arguments
+from .settings import Settings, SettingsBase
 from .store import ReportStore
 from .zenoh_config import add_zenoh_arguments, default_endpoints, zenoh_config
 
@@ -37,217 +38,48 @@ def split_hostport(text: str) -> tuple[str, int]:
     return host, int(port)
 
 
-def _channels(text: str) -> tuple[str, ...]:
-    names = tuple(c.strip() for c in text.split(",") if c.strip())
-    try:
-        channel_indices(names)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-    return names
-
-
 def parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="fdi-service", description=__doc__)
-    p.add_argument("--fleet", default="default", help="fleet to monitor ('*' = all)")
+    """The flags: Zenoh endpoints, ``--http``, and one per option of ServiceOptions and
+    MonitorConfig (:func:`fdi_service.options.add_arguments`, grouped by family)."""
+    p = argparse.ArgumentParser(
+        prog="fdi-service",
+        description=__doc__,
+        epilog="Every option also reads an FDI_<NAME> environment variable (e.g. FDI_ALPHA, "
+        "FDI_HTTP_PORT, FDI_API_TOKEN); a flag given here wins over it.",
+    )
     add_zenoh_arguments(p, role="service")
     p.add_argument(
         "--http",
         type=split_hostport,
-        default=("127.0.0.1", 8000),
+        default=argparse.SUPPRESS,
         metavar="HOST:PORT",
         help="HTTP bind address (default 127.0.0.1:8000)",
     )
-    p.add_argument("--db", default="data/fdi.sqlite", help="SQLite file of the reports")
-    p.add_argument("--alpha", type=float, default=0.01, help="family-wise significance")
-    p.add_argument("--window", type=int, default=2000, help="samples N per test window")
-    p.add_argument(
-        "--calibration-steps",
-        type=int,
-        default=1500,
-        help="length of the healthy reference period [steps]",
-    )
-    p.add_argument(
-        "--calibration-start",
-        type=int,
-        default=None,
-        help="first step of the reference period (default: first usable)",
-    )
-    p.add_argument(
-        "--warmup", type=int, default=300, help="track age before its samples count [steps]"
-    )
-    p.add_argument(
-        "--target", choices=["F", "Z"], default="Z", help="residual target of the fused test"
-    )
-    p.add_argument(
-        "--frame",
-        choices=["body", "earth"],
-        default="body",
-        help="frame of the fused TS-ARMAX model",
-    )
-    p.add_argument(
-        "--stride",
-        type=int,
-        default=None,
-        help="samples between window ends (a divisor of --window; default: tumbling)",
-    )
-    p.add_argument(
-        "--channels",
-        type=_channels,
-        default=("x", "y", "psi"),
-        help="output channels of the fused test, e.g. x,y (default x,y,psi)",
-    )
-    p.add_argument(
-        "--bank-channels",
-        type=_channels,
-        default=("x", "y", "psi"),
-        help="outputs (surge, sway, yaw as x, y, psi) of the bank tests",
-    )
-    p.add_argument(
-        "--bank-target",
-        choices=["measurement", "output"],
-        default="measurement",
-        help="bank residual target: own next measurement or own next output",
-    )
-    p.add_argument(
-        "--ar-basis",
-        choices=["increments", "levels"],
-        default="increments",
-        help="AR basis of the fused model (levels only with --frame earth)",
-    )
-    p.add_argument(
-        "--physical",
-        action="store_true",
-        help="run the physical-parameter test (twins of every filter; joins the alarm family)",
-    )
-    p.add_argument(
-        "--physical-levels",
-        choices=["power", "uniform"],
-        default="power",
-        help="split of the physical test's alpha: 'power' spends it where the window can see "
-        "a change of --physical-design (weighted Bonferroni), 'uniform' equally",
-    )
-    p.add_argument(
-        "--physical-design",
-        type=float,
-        default=0.005,
-        help="relative parameter change the 'power' levels are tuned for (default 0.005)",
-    )
-    p.add_argument(
-        "--no-physical-contrast",
-        dest="physical_contrast",
-        action="store_false",
-        help="test each filter's physical score on its own, not against the same parameter's "
-        "scores of the filters that share its ships (cross-filter contrasts)",
-    )
-    p.add_argument(
-        "--fused-alarm",
-        action="store_true",
-        help="let the fused global test raise alarms (off: it is reported only)",
-    )
-    p.add_argument(
-        "--fused-validation-steps",
-        type=int,
-        default=2000,
-        help="steps after the reference whose fault-free windows measure the fused test's "
-        "out-of-sample variance factor (0: none; the fused test raises no alarm until then)",
-    )
-    p.add_argument(
-        "--fused-learning-steps",
-        type=int,
-        default=8000,
-        help="steps after the reference whose alarm-free windows keep refining the fused "
-        "test's variance factor after the validation (then it stays fixed)",
-    )
-    p.add_argument(
-        "--fused-min-rule-share",
-        type=float,
-        default=0.1,
-        help="the fused tests of a window cover the rules (cells) whose consequents it "
-        "informs at least this share of the reference's rate (0: every rule)",
-    )
-    p.add_argument(
-        "--fused-null",
-        choices=["chi2", "empirical"],
-        default="empirical",
-        help="null of the fused global test once validated: 'chi2' (t / variance factor as "
-        "chi2(dof)) or 'empirical' (default: the p-value of t / dof under the validation and "
-        "learning windows' learned null)",
-    )
-    p.add_argument(
-        "--fused-null-dof",
-        type=float,
-        default=6.0,
-        help="cap on the dof of the empirical null's Student t (heavier tails than the "
-        "learned windows show; default 6)",
-    )
-    p.add_argument(
-        "--no-fused-test",
-        dest="fused_test",
-        action="store_false",
-        help="skip the fused TS-ARMAX model and its tests: for large grids, where its "
-        "L (C q + 2) parameters cost O(L^2) per sample (the bank and physical tests remain)",
-    )
-    p.add_argument(
-        "--reference-samples",
-        type=int,
-        default=40_000,
-        help="most fused samples the reference keeps (a larger fleet keeps a fixed subset "
-        "of its ships' tracks)",
-    )
-    p.add_argument("--lag-depth", type=int, default=None, help="fixed I (default: from data)")
-    p.add_argument("--queue-size", type=int, default=10_000, help="ingest queue bound [messages]")
-    p.add_argument(
-        "--queue-mb",
-        type=float,
-        default=64.0,
-        help="ingest queue bound [MiB of payload]; beyond either bound the publisher is held "
-        "back, then messages are dropped (counted as overload)",
-    )
-    p.add_argument(
-        "--queue-wait",
-        type=float,
-        default=5.0,
-        help="seconds a message may wait for room in a full queue before it is dropped",
-    )
-    p.add_argument("--log-level", default="INFO")
-    p.add_argument(
-        "--log-format",
-        choices=["text", "json"],
-        default="text",
-        help="json: one JSON object per log record (structured logs)",
-    )
-    p.add_argument(
-        "--protect-reads",
-        action="store_true",
-        help="require the bearer token for reads too (mutations always need it)",
-    )
-    p.add_argument(
-        "--token-file",
-        default=None,
-        help="file of the API token (default: api-token beside --db; generated if missing; "
-        "FDI_API_TOKEN overrides)",
-    )
-    p.add_argument(
-        "--durable",
-        action="store_true",
-        help="SQLite synchronous=FULL: reports survive power loss, not only kill -9",
-    )
+    add_arguments(p, ServiceOptions)
+    add_arguments(p, MonitorConfig)
     return p
 
 
-def settings_from_args(argv: Sequence[str] | None = None) -> Settings:
-    a = vars(parser().parse_args(argv))
-    host, port = a.pop("http")
-    ns = argparse.Namespace(**a)
-    a["zenoh_listen"], a["zenoh_connect"], _ = default_endpoints(ns, role="service")
-    if a["ar_basis"] == "levels" and a["frame"] != "earth":
-        parser().error("--ar-basis levels needs --frame earth")
-    if a["stride"] is not None and a["window"] % a["stride"]:
-        parser().error(f"--stride {a['stride']} must divide --window {a['window']}")
-    return Settings(http_host=host, http_port=port, **a)
+def settings_from_args(argv: Sequence[str] | None = None) -> SettingsBase:
+    """Settings from the flags given, else the ``FDI_*`` environment, else the defaults."""
+    p = parser()
+    a = vars(p.parse_args(argv))
+    if "http" in a:
+        a["http_host"], a["http_port"] = a.pop("http")
+    names = ("zenoh_listen", "zenoh_connect", "zenoh_config")
+    zenoh = argparse.Namespace(**{k: a.pop(k) for k in names})
+    if zenoh.zenoh_listen or zenoh.zenoh_connect or zenoh.zenoh_config:
+        listen, connect, conf = default_endpoints(zenoh, role="service")
+        a.update(zenoh_listen=listen, zenoh_connect=connect, zenoh_config=conf)
+    try:
+        settings = Settings(**a)
+        settings.monitor_config()
+    except (ValidationError, ValueError) as exc:
+        p.error(str(exc))
+    return settings
 
 
-def api_token(settings: Settings) -> str:
+def api_token(settings: SettingsBase) -> str:
     """The bearer token: FDI_API_TOKEN, else the token file, else a new one saved there.
 
     A generated token is printed once (to stderr) and kept in the file (mode 600), so that
@@ -255,7 +87,8 @@ def api_token(settings: Settings) -> str:
     """
     if settings.api_token is not None:
         return settings.api_token.get_secret_value()
-    path = settings.token_file or settings.db.parent / "api-token"
+    svc = settings.service_options()
+    path = svc.token_file or svc.db.parent / "api-token"
     if path.exists():
         token = path.read_text().strip()
         if token:
@@ -284,10 +117,11 @@ class JsonFormatter(logging.Formatter):
         return json.dumps(out)
 
 
-def build(settings: Settings) -> FastAPI:
+def build(settings: SettingsBase) -> FastAPI:
     """Wire monitor, store, Zenoh bus and HTTP app; the bus runs in the app's lifespan."""
+    svc = settings.service_options()
     token = api_token(settings)
-    store = ReportStore(settings.db, durable=settings.durable)
+    store = ReportStore(svc.db, durable=svc.durable)
     monitor = Monitor(settings.monitor_config())
     conf = zenoh_config(
         listen=settings.zenoh_listen,
@@ -297,12 +131,12 @@ def build(settings: Settings) -> FastAPI:
     )
     bus = ServiceBus(
         conf,
-        settings.fleet,
+        svc.fleet,
         monitor,
         store,
-        queue_size=settings.queue_size,
-        queue_bytes=int(settings.queue_mb * (1 << 20)),
-        put_timeout=settings.queue_wait,
+        queue_size=svc.queue_size,
+        queue_bytes=int(svc.queue_mb * (1 << 20)),
+        put_timeout=svc.queue_wait,
     )
 
     @contextlib.asynccontextmanager
@@ -314,15 +148,14 @@ def build(settings: Settings) -> FastAPI:
             bus.stop()
             store.close()
 
-    return create_app(
-        bus, store, token=token, protect_reads=settings.protect_reads, lifespan=lifespan
-    )
+    return create_app(bus, store, token=token, protect_reads=svc.protect_reads, lifespan=lifespan)
 
 
 def main(argv: Sequence[str] | None = None) -> None:
     import uvicorn
 
     settings = settings_from_args(argv)
+    svc = settings.service_options()
     # the ingest worker and the HTTP server share the GIL: hand it over every 1 ms instead
     # of 5 ms. Measured with benchmarks/api_load.py (100 ships, wrk -c32): the same request
     # latency, but with 5 ms the worker fell behind (queue 208 deep, 2,680 samples/s against
@@ -331,19 +164,19 @@ def main(argv: Sequence[str] | None = None) -> None:
     handler = logging.StreamHandler()
     handler.setFormatter(
         JsonFormatter()
-        if settings.log_format == "json"
+        if svc.log_format == "json"
         else logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s")
     )
-    logging.basicConfig(level=settings.log_level.upper(), handlers=[handler])
+    logging.basicConfig(level=svc.log_level.upper(), handlers=[handler])
     app = build(settings)
     logging.getLogger(__name__).info(
         "fdi-service: fleet %s, zenoh listen %s connect %s, http %s:%d, db %s",
-        settings.fleet,
+        svc.fleet,
         settings.zenoh_listen,
         settings.zenoh_connect,
         settings.http_host,
         settings.http_port,
-        settings.db,
+        svc.db,
     )
     uvicorn.run(
         app,

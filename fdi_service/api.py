@@ -173,7 +173,7 @@ def create_app(
                     n_filters=fm.n_filters,
                     grid=next(iter(fm.descriptors.values())).grid,
                     cell_spread=fm.spread,
-                    state=fm.state,
+                    state=fm.phase,
                     samples_seen=fm.samples_seen,
                     windows=fm.windows_done,
                     restarts=fm.restarts,
@@ -277,7 +277,7 @@ def create_app(
             if fm.latest is None:
                 raise HTTPException(
                     404,
-                    f"fleet {fleet!r} has no tested window yet (state: {fm.state}, "
+                    f"fleet {fleet!r} has no tested window yet (state: {fm.phase}, "
                     f"{fm.samples_seen} samples seen)",
                 )
             return fm.latest
@@ -313,7 +313,7 @@ def create_app(
             return period
 
         start, steps = bus.mutate(apply)
-        return CalibrateAccepted(fleet=fleet, state=fm.state, start_step=start, steps=steps)
+        return CalibrateAccepted(fleet=fleet, state=fm.phase, start_step=start, steps=steps)
 
     def config_view(fm: FleetMonitor, recalibrating: bool = False) -> ConfigView:
         return ConfigView(

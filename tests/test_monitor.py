@@ -8,14 +8,9 @@ from scipy import stats
 
 from clients.cli import print_diagnosis
 from fdi_service.core.null import MIN_WINDOWS, LearnedNull
-from fdi_service.monitor import (
-    CONFIRM_STEPS,
-    FleetMonitor,
-    Monitor,
-    MonitorConfig,
-    Rejected,
-    kept_ships,
-)
+from fdi_service.monitor import FleetMonitor, Monitor, MonitorConfig, Rejected
+from fdi_service.monitor.alignment import CONFIRM_STEPS
+from fdi_service.monitor.reference import kept_ships
 from fdi_service.schema import FaultCommand
 from vessel_sim.fleet import Fleet, FleetConfig
 
@@ -72,7 +67,7 @@ def test_missing_filter_does_not_stall(small):
             if e.filter_id != 3:  # filter 3 is silent
                 mon.ingest(e)
     assert fm.last_processed >= 10 - 1 - fm.cfg.max_delay_steps
-    assert fm.state == "calibrating"
+    assert fm.phase == "calibrating"
 
 
 def test_calibrates_and_tests_out_of_order_batches(small):
@@ -179,19 +174,19 @@ def test_physical_parameter_test_names_the_parameter():
     # uniform levels, on the same sums: alpha / 72 each, and the fault still named
     fm = mon.fleets["default"]
     fm.cfg = dataclasses.replace(fm.cfg, physical_levels="uniform")
-    d = fm.diagnose(fm.blocks[-1])
+    d = fm.diagnose(fm.windows.blocks[-1])
     assert [p.alpha for p in d.physical] == pytest.approx([0.01 / 72] * 36)
     assert d.isolated == [1] and "filter 1: d11 off by +" in d.summary
     # each filter on its own score: wider intervals, the same decision
     with_contrast = {(p.filter_id, p.param): p.delta_ci for p in d.physical}
     fm.cfg = dataclasses.replace(fm.cfg, physical_contrast=False)
-    d = fm.diagnose(fm.blocks[-1])
+    d = fm.diagnose(fm.windows.blocks[-1])
     assert all(p.controls == [] for p in d.physical) and d.isolated == [1]
     own = {(p.filter_id, p.param): p.delta_ci for p in d.physical}
     # narrower with the contrasts; only by 6 % with this short reference (800 steps x 6
     # ships), whose contrasts keep at least half their lag-0 variance (core.lsa floor)
     assert own[1, "d11"] > with_contrast[1, "d11"]
-    assert fm.phys_contrast[1, None].cal.floor == pytest.approx(0.50, abs=0.01)
+    assert fm.physical.contrasts[1, None].cal.floor == pytest.approx(0.50, abs=0.01)
     # detectability: a d11 change of 2 % is well above what these windows resolve; the
     # windows before the onset say what they could have seen
     assert all(
@@ -211,7 +206,7 @@ def test_physical_test_without_contrasts_where_filters_copy_each_other():
     for d in fleet.descriptors():
         mon.add_descriptor(d)
     diags = _run(fleet, mon, 1300)
-    assert diags and mon.fleets["default"].phys_contrast == {}
+    assert diags and mon.fleets["default"].physical.contrasts == {}
     assert all(p.controls == [] for d in diags for p in d.physical)
 
 
@@ -345,13 +340,13 @@ def test_fused_test_is_validated_before_it_may_raise_alarms():
     assert validated[-1].step_end - end > cfg.fused_learning_steps
     assert validated[-1].fused_scale == validated[-2].fused_scale
     # target Z: each window's own S
-    assert fm.fused_own_s
+    assert fm.fused.own_s
     # the factor and the learned null are part of the saved calibration
     again = FleetMonitor("default", cfg, fleet.descriptors())
     assert again.restore_state(fm.export_state())
-    assert again.fused_scale == fm.fused_scale
-    assert again.fused_validation == fm.fused_validation
-    learned = fm.fused_validation
+    assert again.fused.scale == fm.fused.scale
+    assert again.fused.learned == fm.fused.learned
+    learned = fm.fused.learned
     assert learned.count == len(ratios) and learned.total == pytest.approx(sum(ratios))
     assert learned.log_sum == pytest.approx(np.log(ratios).sum())
 
@@ -387,16 +382,16 @@ def test_target_f_takes_its_p_value_from_the_learned_null(capsys):
             assert d.fused_null == "chi2"
         if not d.alarm and d.step_end - end <= cfg.fused_learning_steps:
             learned = learned.add(d.fused_ratio)
-    assert empirical >= 2 and fm.fused_validation == learned
+    assert empirical >= 2 and fm.fused.learned == learned
     print_diagnosis(diags[-1])
     line = next(x for x in capsys.readouterr().out.splitlines() if "fused global" in x)
     assert f"empirical null (t/dof {diags[-1].fused_ratio:.2f})" in line
     # the same windows under the scaled chi2 null
-    last = fm.blocks[-1]
+    last = fm.windows.blocks[-1]
     fm.cfg = MonitorConfig(**kw, fused_null="chi2")
     d = fm.diagnose(last)
     assert d.fused_null == "chi2" and d.global_ is not None
-    assert d.global_.statistic == pytest.approx(d.fused_ratio * d.global_.dof / fm.fused_scale)
+    assert d.global_.statistic == pytest.approx(d.fused_ratio * d.global_.dof / fm.fused.scale)
 
 
 @pytest.mark.parametrize(("field", "value"), [("fused_null", "bootstrap"), ("fused_null_dof", 0.5)])
@@ -409,14 +404,14 @@ def test_fused_tests_leave_out_the_rules_a_window_barely_visits(capsys):
     cfg = MonitorConfig(window=1200, calibration_steps=800, warmup=300, fused_validation_steps=0)
     _, mon, diags = _eight(cfg, 1700)
     fm = mon.fleets["default"]
-    assert diags and fm.fused is not None and fm.blocks
-    d = fm.diagnose(fm.blocks[-1])
+    assert diags and fm.fused.model is not None and fm.windows.blocks
+    d = fm.diagnose(fm.windows.blocks[-1])
     assert d.global_ is not None and d.fused_rules == [0, 1, 2, 3] and d.global_.dof == 92
     # the same window as if its traffic reached cell 2 at a hundredth of its rate: rule 2's
     # samples (and so its rows of J and H) scaled by 0.1
-    win = fm.blocks[-1]
-    scale = np.ones(fm.fused.p)
-    scale[fm.fused.consequent_columns(2)] = 0.1
+    win = fm.windows.blocks[-1]
+    scale = np.ones(fm.fused.model.p)
+    scale[fm.fused.model.consequent_columns(2)] = 0.1
     assert win.fused_sum is not None and win.fused_gram is not None
     assert win.fused_outer is not None
     starved = dataclasses.replace(
@@ -427,7 +422,7 @@ def test_fused_tests_leave_out_the_rules_a_window_barely_visits(capsys):
     )
     d = fm.diagnose(starved)
     assert d.fused_rules == [0, 1, 3]
-    assert d.global_ is not None and d.global_.dof == 92 - fm.fused.rule_columns(2).size
+    assert d.global_ is not None and d.global_.dof == 92 - fm.fused.model.rule_columns(2).size
     assert [r.filter_id for r in d.sensitivity] == [r.filter_id for r in d.minmax] == [0, 1, 3]
     assert "2" in d.status  # still reported on by the bank and the other tests
     print_diagnosis(d)

@@ -1,7 +1,7 @@
 """Zenoh over TLS with access control, on loopback: a Python router (``fdi-router``) with
 mutual TLS and an ACL that lets only the simulator's and the service's certificates use the
-``fleet/**`` and ``fdi/**`` keys; service and simulator run as processes with the README's
-client configurations. Certificates are made here with openssl (a throw-away CA)."""
+``fleet/**`` and ``fdi/**`` keys; service and simulator run as processes with the client
+configurations of docs/operations.md. Certificates are made here with openssl (a throw-away CA)."""
 
 from __future__ import annotations
 
@@ -66,7 +66,8 @@ def tls(d: Path, name: str, *, listen: bool) -> dict[str, Any]:
 
 
 def router_config(d: Path, port: int) -> dict[str, Any]:
-    """The README's router configuration: mTLS, deny by default, members on the fleet keys."""
+    """The router configuration of docs/operations.md: mTLS, deny by default, members on the
+    fleet keys."""
     return {
         "mode": "router",
         "listen": {"endpoints": [f"tls/localhost:{port}"]},
@@ -91,7 +92,7 @@ def router_config(d: Path, port: int) -> dict[str, Any]:
 
 
 def client_config(d: Path, name: str, port: int) -> Path:
-    """The README's client configuration for one certificate; written as a file."""
+    """The client configuration of docs/operations.md for one certificate; written as a file."""
     conf = {
         "mode": "client",
         "connect": {"endpoints": [f"tls/localhost:{port}"]},

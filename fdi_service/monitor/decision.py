@@ -1,0 +1,141 @@
+"""The decision of one window: family-wise levels, evidence ranking, isolation, status, summary.
+
+The alarm families share alpha (Bonferroni across and within them): the bank, the
+physical-parameter test when on, the fused global test when it joins (``fused_alarm``, once
+validated). Isolated filters are those with a fired test of the alarm families, ranked by
+their most significant test's Bonferroni-adjusted p-value; ``raised_by`` lists the fired
+tests (``bank:2``, ``physical:2:d11``, ``global``). If only the fused test fired, the rules
+whose min-max (else sensitivity) test fired are isolated. Without an alarm the summary says
+which parameter changes the window could have revealed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..schema import FilterStatus, FilterTestResult, PhysicalTestResult
+from .config import MonitorConfig
+from .families.fused import FusedOutcome
+from .results import log_pvalue
+
+__all__ = ["BLIND_CHANGE", "Decision", "Levels", "decide", "levels"]
+
+#: a parameter whose smallest detectable change exceeds this is reported as not revealed
+BLIND_CHANGE = 0.05
+
+
+@dataclass(frozen=True)
+class Levels:
+    """The window's levels: per alarm family (``family``), per filter's detection test
+    (``detection``) and per rule's isolation test (``isolation``) [-]."""
+
+    family: float
+    detection: float
+    isolation: float
+
+
+def levels(cfg: MonitorConfig, n_filters: int) -> Levels:
+    """The Bonferroni levels of the alarm families (module docstring)."""
+    n_fam = 1 + int(cfg.physical) + int(cfg.fused_alarm)
+    a_fam = cfg.alpha / n_fam
+    return Levels(a_fam, a_fam / n_filters, cfg.alpha / n_filters)
+
+
+@dataclass(frozen=True)
+class Decision:
+    """Whether the window alarms, the isolated filters (ranked), the fired tests, every
+    filter's new status and the one-line summary."""
+
+    alarm: bool
+    isolated: list[int]
+    raised_by: list[str]
+    status: dict[int, FilterStatus]
+    summary: str
+
+
+def decide(
+    cfg: MonitorConfig,
+    n_filters: int,
+    bank: list[FilterTestResult],
+    physical: list[PhysicalTestResult],
+    fused: FusedOutcome,
+    fused_joins: bool,
+) -> Decision:
+    """The decision from the window's tests (module docstring); ``fused_joins``: whether the
+    fused global test is part of the alarm family in this window."""
+    # evidence: every fired test of the alarm families, ranked by its Bonferroni-adjusted
+    # p-value p alpha / alpha_test (log, so that p-values that underflow still rank)
+    evidence: list[tuple[float, int, str]] = [
+        (log_pvalue(r) - np.log(r.alpha / cfg.alpha), r.filter_id, f"bank:{r.filter_id}")
+        for r in bank
+        if r.exceeded
+    ]
+    if cfg.physical:
+        evidence += [
+            (
+                log_pvalue(r) - np.log(r.alpha / cfg.alpha),
+                r.filter_id,
+                f"physical:{r.filter_id}:{r.param}",
+            )
+            for r in physical
+            if r.exceeded
+        ]
+    evidence.sort()
+    isolated = list(dict.fromkeys(l for _, l, _ in evidence))
+    g = fused.global_
+    fused_raised = g is not None and g.exceeded and fused_joins
+    raised = (["global"] if fused_raised else []) + [e for *_, e in evidence]
+    alarm = bool(raised)
+    if alarm and not isolated:
+        for family, results in (("minmax", fused.minmax), ("sensitivity", fused.sensitivity)):
+            fired = sorted((r for r in results if r.exceeded), key=log_pvalue)
+            isolated = [r.filter_id for r in fired]
+            if isolated:
+                raised += [f"{family}:{l}" for l in isolated]
+                break
+    status: dict[int, FilterStatus] = {
+        l: ("faulty" if l in isolated else "healthy") for l in range(n_filters)
+    }
+    return Decision(alarm, isolated, raised, status, summary(alarm, isolated, raised, physical))
+
+
+def summary(
+    alarm: bool, isolated: list[int], raised: list[str], physical: list[PhysicalTestResult]
+) -> str:
+    """The window's one-line summary: what fired and what was isolated, each isolated
+    filter's estimated parameter change, or what the window could have revealed."""
+    if not alarm:
+        return "no fault detected" + detectability(physical)
+    if isolated:
+        text = f"fault detected by {', '.join(raised)}; isolated filter(s) " + ", ".join(
+            map(str, isolated)
+        )
+    else:
+        text = "fault detected by the fused global test; no filter isolated"
+    for l in isolated:
+        fired_p = [p for p in physical if p.filter_id == l and p.exceeded]
+        if fired_p:
+            best = max(fired_p, key=lambda p: p.statistic)
+            text += (
+                f"; filter {l}: {best.param} off by {100 * best.delta:+.2f} % "
+                f"(±{100 * best.delta_ci:.2f} %)"
+            )
+    return text
+
+
+def detectability(physical: list[PhysicalTestResult]) -> str:
+    """What this window could have revealed: per parameter the smallest change (best filter)."""
+    best: dict[str, float] = {}
+    for p in physical:
+        best[p.param] = min(best.get(p.param, np.inf), p.detectable)
+    if not best:
+        return ""
+    ranked = sorted(best.items(), key=lambda kv: kv[1])
+    seen = ", ".join(f"{k} {100 * v:.2g} %" for k, v in ranked if v <= BLIND_CHANGE)
+    blind = [k for k, v in best.items() if v > BLIND_CHANGE]
+    text = f"; this window detects (90 %) changes of at least {seen}" if seen else ""
+    if blind:
+        text += f"; this traffic cannot reveal changes of {', '.join(sorted(blind))} under 5 %"
+    return text

@@ -1,0 +1,194 @@
+"""The bank: each local filter's own body-frame surrogate of its next measured increment.
+
+Per filter (core.surrogate.body_regressors), the *marginal* chi-square test of the primary
+residual's own-increment components (two per output channel) joins the alarm
+family, and the global test over all its parameters is reported (the sensitivity test on the full S
+over-rejects: core.lsa). The reference S comes from cross-fitted residuals
+(core.surrogate.cross_fitted_primary). At the calibration each filter's exact ARMAX form is
+derived from its model kind (core.armax) and compared with the fitted own-output model.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from ...core.armax import exact_armax, steady_state_gain
+from ...core.errors import CalibrationError
+from ...core.lsa import Calibration, LocalTests, calibrate
+from ...core.surrogate import (
+    HISTORY,
+    N_BODY,
+    LocalSurrogate,
+    channel_indices,
+    cross_fitted_primary,
+    fit_local,
+    rotate_to_body,
+)
+from ...models.kinds import model_kind
+from ...schema import ArmaxCheck, FilterDescriptor, FilterTestResult
+from ..config import MonitorConfig
+from ..reference import ReferenceBuffer
+from ..results import filter_result
+from ..rows import StepRows
+from ..sums import WindowSums
+from . import CalibrationContext
+
+__all__ = ["ARMAX_TOLERANCE", "BANK_FOLDS", "BankFamily"]
+
+log = logging.getLogger(__name__)
+#: largest relative difference of the innovation gains for "descriptor agrees" (fault-free
+#: runs stay well inside it; a descriptor with m11 or d11 off by tens of percent exceeds it)
+ARMAX_TOLERANCE = 0.03
+#: folds of the bank's cross-fitted reference residuals (core.surrogate.cross_fitted_primary)
+BANK_FOLDS = 5
+
+
+class BankFamily:
+    """The bank tests of one fleet's filters (module docstring)."""
+
+    def __init__(self, cfg: MonitorConfig, n_filters: int) -> None:
+        self.n_filters = n_filters
+        self.configure(cfg)
+        self.clear()
+
+    def configure(self, cfg: MonitorConfig) -> None:
+        """Take new options (a new calibration is the caller's call: CALIBRATION_FIELDS)."""
+        self.cfg = cfg
+        self.channels = channel_indices(cfg.bank_channels)
+        #: the detection directions: each output's coefficients on its own two past
+        #: increments (body-frame velocity and its change)
+        self.columns = np.array(
+            [i * N_BODY + j for i, c in enumerate(self.channels) for j in (c, 3 + c)], np.intp
+        )
+
+    def clear(self) -> None:
+        self.models: dict[int, LocalSurrogate] = {}
+        self.cals: dict[int, Calibration] = {}
+
+    @property
+    def p(self) -> int:
+        return N_BODY * len(self.channels)
+
+    def add_reference(self, r: StepRows, keep: npt.NDArray[np.bool_], ref: ReferenceBuffer) -> None:
+        # the filter's own next output increment (body frame), for the ARMAX cross-check
+        hy = r.hy
+        own = rotate_to_body(hy[:, :, HISTORY - 1, 2], hy[:, :, HISTORY] - hy[:, :, HISTORY - 1])
+        for l, (ph, ba, tg, tr) in r.bank.items():
+            sel = np.nonzero(r.valid[l])[0]
+            kb = np.nonzero(keep[sel])[0]
+            ref.bank[l].add(
+                phi=ph[kb],
+                base=ba[kb],
+                target=tg[kb],
+                own=own[l, sel[kb]][:, self.channels],
+                track=tr[kb],
+                step=np.full(kb.size, r.k, np.int64),
+            )
+
+    def calibrate(self, ctx: CalibrationContext) -> tuple[list[int], list[str]]:
+        """Fit and calibrate each filter's model; its lag depths (-1: none) and reasons."""
+        ref = ctx.reference
+        lags: list[int] = []
+        reasons: list[str] = []
+        for l, st in ref.bank.items():
+            if st.n == 0:
+                lags.append(-1)
+                continue
+            ph, ba, tg, stp = st.get("phi"), st.get("base"), st.get("target"), st.get("step")
+            try:
+                sur = fit_local(ph, ba, tg)
+                # S from out-of-fold residuals (contiguous fifths of the reference), centred
+                # on the full fit's in-sample mean (core.surrogate.cross_fitted_primary)
+                fold = ((stp - ref.steps[0]) * BANK_FOLDS // ref.n_steps).astype(np.intp)
+                cal = calibrate(
+                    cross_fitted_primary(sur, ph, ba, tg, fold),
+                    sur.gram(ph),
+                    st.get("track"),
+                    stp,
+                    focus=self.columns,
+                    samples_per_step=st.n / ref.n_steps,
+                    centre=sur.primary(ph, ba, tg).mean(axis=0),
+                    **ctx.lag_options,
+                )
+            except CalibrationError as exc:
+                log.warning("fleet %s filter %d: bank not calibrated: %s", ctx.fleet, l, exc)
+                lags.append(-1)
+                continue
+            self.models[l] = sur
+            self.cals[l] = cal
+            lags.append(cal.lag_depth)
+            reasons.append(f"filter {l}: {cal.lag_reason}")
+        return lags, reasons
+
+    def armax_check(
+        self, fleet: str, l: int, d: FilterDescriptor | None, ref: ReferenceBuffer
+    ) -> ArmaxCheck | None:
+        """Filter l's exact ARMAX form (from its model kind) beside its fitted bank model."""
+        if d is None or l not in self.models or self.channels != [0, 1, 2]:
+            return None
+        st = ref.bank[l]
+        phi = st.get("phi")
+        u0 = float(np.median(phi[:, 0, 0])) / d.ts
+        try:
+            lin = model_kind(d.model_kind).linearised(d, u0)
+            if lin is None:
+                return None
+            gain = steady_state_gain(lin.a, lin.c, lin.q, lin.r)
+            form = exact_armax(lin.a, lin.b, lin.c, gain)
+            # the own-output model: noise-free targets identify the Markov parameters
+            theta = fit_local(phi, st.get("base"), st.get("own")).theta
+        except (ValueError, np.linalg.LinAlgError, CalibrationError) as exc:
+            log.warning("fleet %s filter %d: no ARMAX cross-check: %s", fleet, l, exc)
+            return None
+        # theta (3, 28): rows the outputs; columns 6:9 multiply u(k-1), 12:15 eps(k-1)
+        exact_u, fit_u = np.diag(form.input_gain), np.diag(theta[:, 6:9])
+        exact_e, fit_e = np.diag(form.innovation_gain), np.diag(theta[:, 12:15])
+        # the flag uses the innovation gains: the input gains are poorly identified (inputs
+        # vary slowly, u(k-1) and u(k-2) are nearly collinear) and are only reported
+        dis = float(np.max(np.abs(fit_e - exact_e) / np.abs(exact_e)))
+        return ArmaxCheck(
+            filter_id=l,
+            surge_speed=u0,
+            denominator=form.den.tolist(),
+            exact_input_gain=exact_u.tolist(),
+            fitted_input_gain=fit_u.tolist(),
+            exact_innovation_gain=exact_e.tolist(),
+            fitted_innovation_gain=fit_e.tolist(),
+            disagreement=dis,
+            agrees=dis <= ARMAX_TOLERANCE,
+        )
+
+    def accumulate(self, r: StepRows, win: WindowSums) -> None:
+        for l, (ph, ba, tg, _tr) in r.bank.items():
+            if l in self.models:
+                sur = self.models[l]
+                hb = sur.primary(ph, ba, tg).sum(axis=0)
+                gb = sur.gram(ph)
+                win.bank_sum[l] = hb + win.bank_sum[l] if l in win.bank_sum else hb
+                win.bank_gram[l] = gb + win.bank_gram[l] if l in win.bank_gram else gb
+                win.bank_n[l] = win.bank_n.get(l, 0) + ph.shape[0]
+
+    def test(
+        self, win: WindowSums, alpha: float
+    ) -> tuple[list[FilterTestResult], list[FilterTestResult]]:
+        """Each filter's marginal (alarm) and global (reported) tests at level ``alpha``."""
+        bank: list[FilterTestResult] = []
+        bank_global: list[FilterTestResult] = []
+        for l in range(self.n_filters):
+            if l in self.cals and win.bank_n.get(l, 0) > 0:
+                xb, bt = LocalTests.for_window(
+                    self.cals[l], win.bank_sum[l], win.bank_gram[l], win.bank_n[l]
+                )
+                bank.append(filter_result(bt.marginal_test(xb, self.columns, alpha), l))
+                bank_global.append(filter_result(bt.global_test(xb, alpha), l))
+        return bank, bank_global
+
+    def export(self) -> dict[str, Any]:
+        return {"bank": self.models, "bank_cal": self.cals}
+
+    def restore(self, st: dict[str, Any]) -> None:
+        self.models, self.cals = st["bank"], st["bank_cal"]

@@ -1,0 +1,74 @@
+"""The classical consistency tests of section 10.5.4, per local filter: time-averaged NIS
+(Eq. 10.190), whiteness (10.191-10.192), normalised mean error (10.188-10.189) and the MSE
+baseline (Table 10.5), against the reference's sums. Reported, not part of the alarm."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from ...core.consistency import WHITENESS_LAGS, ConsistencySums, consistency_tests
+from ...core.lsa import chi2_result
+from ...core.surrogate import HISTORY
+from ...schema import ConsistencyReport
+from ..results import result
+from ..rows import StepRows
+from ..tracks import WLAG, TrackRings
+
+__all__ = ["ConsistencyFamily"]
+
+_LAGS = np.array(WHITENESS_LAGS)
+
+
+class ConsistencyFamily:
+    """The consistency sums of the reference and the tests of a window."""
+
+    def __init__(self) -> None:
+        self.reference: dict[int, ConsistencySums] = {}
+
+    def clear(self) -> None:
+        self.reference = {}
+
+    def accumulate(self, r: StepRows, rings: TrackRings, sums: dict[int, ConsistencySums]) -> None:
+        """Add step ``r``'s innovations to ``sums`` (the reference's or a window's)."""
+        run = rings.run[:, r.ships]
+        for l in range(r.valid.shape[0]):
+            sel = np.nonzero(r.valid[l])[0]
+            if sel.size:
+                hw = rings.hw[l, r.ships[sel]]
+                sums.setdefault(l, ConsistencySums()).add(
+                    r.he[l, sel, HISTORY],
+                    hw[:, WLAG],
+                    hw[:, WLAG - _LAGS],
+                    run[l, sel, None] > _LAGS,
+                )
+
+    def test(self, sums: dict[int, ConsistencySums], alpha: float) -> list[ConsistencyReport]:
+        out = []
+        for l, s in sorted(sums.items()):
+            r = consistency_tests(s, alpha, self.reference.get(l))
+            out.append(
+                ConsistencyReport(
+                    filter_id=l,
+                    n_samples=s.n,
+                    nis_mean=r.nis_mean,
+                    nis_bounds=r.nis_bounds,
+                    nis_p_value=r.nis_pvalue,
+                    whiteness=result(chi2_result(r.whiteness, r.whiteness_dof, alpha)),
+                    nme=result(chi2_result(r.nme, 3, alpha)),
+                    mse=r.mse,
+                    mse_reference=r.mse_reference,
+                    mse_ratio=r.mse_ratio,
+                    mse_threshold=r.mse_threshold,
+                    mse_p_value=r.mse_pvalue,
+                    failed=r.failed,
+                )
+            )
+        return out
+
+    def export(self) -> dict[str, Any]:
+        return {"ref_consistency": self.reference}
+
+    def restore(self, st: dict[str, Any]) -> None:
+        self.reference = st["ref_consistency"]

@@ -1,0 +1,521 @@
+"""One fleet's monitor: messages -> arrays -> the test families -> reports. No I/O of its own.
+
+:class:`FleetMonitor` orchestrates the rooms of :mod:`fdi_service.monitor`: it aligns the
+estimate batches of every local filter per step (:mod:`.alignment`), keeps the ship slots and
+track rings (:mod:`.tracks`), builds each step's rows (:mod:`.rows`), keeps them through the
+reference period (:mod:`.reference`), calibrates the test families (:mod:`.families`) at its
+end, then adds every step to the window's sums (:mod:`.sums`) and, per window of N samples
+pooled over ships, runs the families' tests and the decision (:mod:`.decision`), returning a
+:class:`~fdi_service.schema.Diagnosis`. Its calibration is saved and restored by :mod:`.state`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from typing import Any, Literal
+
+import numpy as np
+import numpy.typing as npt
+
+from ..core.surrogate import HISTORY
+from ..schema import (
+    CalibrationInfo,
+    Diagnosis,
+    EstimateArrays,
+    FilterDescriptor,
+    FilterHealth,
+    FilterStatus,
+    FilterTestResult,
+    StatusChange,
+)
+from . import state as saved
+from .alignment import Rejected, StepAligner
+from .config import MonitorConfig
+from .decision import decide, levels
+from .families import CalibrationContext
+from .families.bank import BankFamily
+from .families.consistency import ConsistencyFamily
+from .families.fused import FusedFamily
+from .families.physical import PhysicalFamily
+from .reference import ReferenceBuffer, kept_ships
+from .results import result
+from .rows import PhysicalRows, StepRows, step_rows
+from .sums import WindowRing, WindowSums
+from .tracks import TRACK_EVERY, FusedTrackLog, ShipSlots, TrackRings
+
+__all__ = ["FleetMonitor", "Phase"]
+
+log = logging.getLogger(__name__)
+Array = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+#: a fleet's phase: collecting its reference, or testing windows
+Phase = Literal["calibrating", "monitoring"]
+
+
+class FleetMonitor:
+    """Monitoring state of one fleet (module docstring).
+
+    Parameters
+    ----------
+    fleet : str
+        The fleet's name.
+    cfg : MonitorConfig
+        The method's options.
+    descriptors : list of FilterDescriptor
+        At least one; the grid's size comes from the first.
+    """
+
+    def __init__(self, fleet: str, cfg: MonitorConfig, descriptors: list[FilterDescriptor]):
+        self.fleet = fleet
+        self._cfg = cfg
+        self.n_filters = nl = descriptors[0].n_filters
+        self.centres = np.zeros((nl, 2))
+        self.spread = float(descriptors[0].cell_spread)
+        self.descriptors: dict[int, FilterDescriptor] = {}
+        self.aligner = StepAligner(fleet, nl, cfg.max_delay_steps)
+        self.rings = TrackRings(nl)
+        self.slots = ShipSlots(self.rings)
+        self.track_log = FusedTrackLog()
+        # the last processed step's sample mask (L, ships) and measurements (L, ships, 3)
+        self.last_valid = np.zeros((nl, 0), bool)
+        self.last_z = np.zeros((nl, 0, 3))
+        self.phase: Phase = "calibrating"
+        self.reference = ReferenceBuffer(nl)
+        self.fused = FusedFamily(cfg, self.centres, self.spread)
+        self.bank = BankFamily(cfg, nl)
+        self.physical = PhysicalFamily(cfg, nl)
+        self.consistency = ConsistencyFamily()
+        self.calibration: CalibrationInfo | None = None
+        self.windows = WindowRing(cfg.window, cfg.stride)
+        self.status: dict[int, FilterStatus] = dict.fromkeys(range(nl), "calibrating")
+        self.latest: Diagnosis | None = None
+        self.samples_seen = 0
+        self.restarts = 0
+        #: status changes not yet taken by the caller (see take_events)
+        self.events: list[StatusChange] = []
+        #: descriptors a restored calibration was made for (a different one voids it)
+        self._calibrated_for: dict[int, dict[str, Any]] = {}
+        for d in descriptors:
+            self.add_descriptor(d)
+
+    # ---------------------------------------------------------------- read-only views
+    @property
+    def cfg(self) -> MonitorConfig:
+        return self._cfg
+
+    @cfg.setter
+    def cfg(self, cfg: MonitorConfig) -> None:
+        """New options for every family (a new calibration is :meth:`reconfigure`'s call)."""
+        self._cfg = cfg
+        self.aligner.max_delay_steps = cfg.max_delay_steps
+        for family in (self.fused, self.bank):
+            family.configure(cfg)
+        self.physical.cfg = cfg
+
+    @property
+    def ship_ids(self) -> IntArray:
+        """The ids of the ship slots (sorted)."""
+        return self.slots.ship_ids
+
+    @property
+    def last_processed(self) -> int:
+        return self.aligner.last_processed
+
+    @property
+    def windows_done(self) -> int:
+        return self.windows.windows_done
+
+    @property
+    def ref_steps(self) -> tuple[int, int]:
+        """First and last step of the completed reference period."""
+        return self.reference.steps
+
+    def fused_tracks(self, ship: int | None = None) -> dict[int, Array]:
+        """Recent fused positions per ship: (n, 4) rows of time [s], x [m], y [m], psi [rad]."""
+        return self.track_log.tracks(ship)
+
+    def health(self, l: int) -> FilterHealth:
+        """Filter l's status and its statistics in the latest window."""
+        d = self.latest
+
+        def pick(results: list[FilterTestResult]) -> FilterTestResult | None:
+            return next((r for r in results if r.filter_id == l), None)
+
+        return FilterHealth(
+            fleet=self.fleet,
+            filter_id=l,
+            status=self.status[l],
+            cell_centre=(float(self.centres[l, 0]), float(self.centres[l, 1])),
+            window_index=None if d is None else d.window_index,
+            window_end=None if d is None else d.window_end,
+            bank=None if d is None else pick(d.bank),
+            bank_global=None if d is None else pick(d.bank_global),
+            sensitivity=None if d is None else pick(d.sensitivity),
+            minmax=None if d is None else pick(d.minmax),
+            physical=[] if d is None else [p for p in d.physical if p.filter_id == l],
+        )
+
+    # ---------------------------------------------------------------- life cycle
+    def add_descriptor(self, d: FilterDescriptor) -> None:
+        if d.n_filters != self.n_filters or not 0 <= d.filter_id < self.n_filters:
+            raise ValueError(f"descriptor of filter {d.filter_id} disagrees with the grid")
+        self.centres[d.filter_id] = d.cell_centre
+        self.descriptors[d.filter_id] = d
+        known = self._calibrated_for.get(d.filter_id)
+        if known is not None and known != saved.descriptor_key(d):
+            log.warning(
+                "fleet %s filter %d: descriptor differs from the one of the saved "
+                "calibration; calibrating anew",
+                self.fleet,
+                d.filter_id,
+            )
+            self.recalibrate()
+
+    def take_events(self) -> list[StatusChange]:
+        """The status changes since the last call (the caller publishes and stores them)."""
+        out, self.events = self.events, []
+        return out
+
+    def _set_status(
+        self, new: dict[int, FilterStatus], d: Diagnosis | None = None, summary: str = ""
+    ) -> None:
+        for l, st in new.items():
+            old = self.status.get(l, "calibrating")
+            if st != old:
+                self.events.append(
+                    StatusChange(
+                        fleet=self.fleet,
+                        filter_id=l,
+                        previous=old,
+                        status=st,
+                        window_index=None if d is None else d.window_index,
+                        window_end=None if d is None else d.window_end,
+                        raised_by=[]
+                        if d is None
+                        else [r for r in d.raised_by if r.split(":")[1:2] == [str(l)]],
+                        summary=summary if d is None else d.summary,
+                    )
+                )
+        self.status = dict(new)
+
+    def recalibrate(
+        self, *, start_step: int | None = None, steps: int | None = None
+    ) -> tuple[int, int]:
+        """Drop the calibration and calibrate anew on a coming reference period.
+
+        The monitor keeps no raw samples (memory does not grow with N), so the period starts
+        at ``start_step`` if given (it must not be in the past) or at the next usable step.
+
+        Parameters
+        ----------
+        start_step : int, optional
+            First step of the reference period [steps].
+        steps : int, optional
+            Its length [steps]; default: the configured calibration_steps.
+
+        Returns
+        -------
+        (int, int)
+            The first step and the length of the reference period [steps].
+
+        Raises
+        ------
+        ValueError
+            If ``start_step`` lies before the next step to be processed.
+        """
+        nxt = self.last_processed + 1
+        if start_step is not None and start_step < nxt:
+            raise ValueError(
+                f"start_step {start_step} is in the past: the service keeps no raw samples; "
+                f"the next step to be processed is {nxt}"
+            )
+        self.cfg = dataclasses.replace(
+            self.cfg,
+            calibration_start=start_step,
+            calibration_steps=steps or self.cfg.calibration_steps,
+        )
+        self.phase = "calibrating"
+        self.reference.first = None
+        self.reference.clear()
+        self.consistency.clear()
+        self.physical.clear()
+        self.bank.clear()
+        self.fused.clear()
+        self.calibration = None
+        self.windows = self.windows.restarted(self.cfg.window, self.cfg.stride)
+        self._calibrated_for = {}
+        self._set_status(
+            dict.fromkeys(range(self.n_filters), "calibrating"), summary="recalibration started"
+        )
+        return (start_step if start_step is not None else nxt, self.cfg.calibration_steps)
+
+    def reconfigure(self, cfg: MonitorConfig) -> bool:
+        """Use new options; returns whether they need (and so started) a new calibration.
+
+        alpha and fused_alarm act from the next window; a change of stride restarts the
+        window under way; any option of CALIBRATION_FIELDS starts a recalibration.
+        """
+        old, self.cfg = self.cfg, cfg
+        if old.calibration_key() != cfg.calibration_key():
+            self.recalibrate(start_step=None, steps=cfg.calibration_steps)
+            return True
+        if old.stride != cfg.stride:
+            self.windows = self.windows.restarted(cfg.window, cfg.stride)
+        return False
+
+    def export_state(self) -> bytes:
+        """The calibrated models and reference figures, for :meth:`restore_state`."""
+        if self.phase != "monitoring":
+            raise RuntimeError(f"fleet {self.fleet} is not calibrated")
+        return saved.pack(
+            self.cfg.calibration_key(),
+            self.descriptors,
+            **self.fused.export(),
+            **self.bank.export(),
+            **self.physical.export(),
+            **self.consistency.export(),
+            ref_steps=self.reference.steps,
+            calibration=self.calibration,
+        )
+
+    def restore_state(self, blob: bytes, status: dict[str, FilterStatus] | None = None) -> bool:
+        """Monitor with a calibration saved by :meth:`export_state`.
+
+        ``status`` (a saved report's) gives the filters' statuses; default healthy. Returns
+        False (and changes nothing) if the state was made with other options or in another
+        format; a descriptor that later differs from the saved one starts a recalibration.
+        """
+        st = saved.unpack(blob, self.cfg.calibration_key())
+        if st is None:
+            return False
+        for family in (self.fused, self.bank, self.physical, self.consistency):
+            family.restore(st)
+        self.reference.steps = st["ref_steps"]
+        self.calibration = st["calibration"]
+        self._calibrated_for = dict(st["descriptors"])
+        self.phase = "monitoring"
+        self.reference.clear()
+        restored: dict[int, FilterStatus] = dict.fromkeys(range(self.n_filters), "healthy")
+        restored.update({int(k): v for k, v in (status or {}).items() if int(k) in restored})
+        self._set_status(restored, summary="calibration restored after a restart")
+        for l, d in self.descriptors.items():
+            key = saved.descriptor_key(d)
+            if self._calibrated_for.get(l, key) != key:
+                self.recalibrate()
+                return False
+        return True
+
+    def resume(self, latest: Diagnosis) -> None:
+        """Continue the window count of a report saved before a restart; it is the latest."""
+        self.windows.windows_done = latest.window_index + 1
+        self.latest = latest
+
+    # ---------------------------------------------------------------- ingest
+    def ingest(self, b: EstimateArrays) -> list[Diagnosis]:
+        """Take one batch; return the diagnoses of the windows it closed (see Monitor.ingest)."""
+        self._accept(b)
+        return self._flush()
+
+    def ingest_many(
+        self, batches: list[EstimateArrays]
+    ) -> tuple[list[Diagnosis], list[tuple[EstimateArrays, Rejected]]]:
+        """Take several batches (a replay) before processing any step.
+
+        Returns the diagnoses and the rejected batches with their reasons: a replay of
+        batches that overtook their descriptors fills its steps first, so that none of them
+        is late because another filter's batches of the same step were processed already.
+        """
+        rejected = []
+        for b in batches:
+            try:
+                self._accept(b)
+            except Rejected as r:
+                rejected.append((b, r))
+        return self._flush(), rejected
+
+    def _accept(self, b: EstimateArrays) -> None:
+        if b.filter_id not in self.descriptors:
+            raise Rejected("unknown_filter", f"no descriptor of {self.fleet}/{b.filter_id} yet")
+        if self.aligner.accept(b):
+            # the source restarted its step count (a simulator or fusion centre came back):
+            # tracks start anew (their warm-up applies again); the calibration, the window
+            # under way and the history are kept
+            self.rings.reset()
+            self.restarts += 1
+
+    def _flush(self) -> list[Diagnosis]:
+        out: list[Diagnosis] = []
+        for k, batches in self.aligner.ready(len(self.descriptors) == self.n_filters):
+            out.extend(self._process(k, batches))
+        return out
+
+    # ---------------------------------------------------------------- one step
+    def _process(self, k: int, batches: dict[int, EstimateArrays]) -> list[Diagnosis]:
+        nl = self.n_filters
+        all_ids = np.unique(np.concatenate([b.ship_ids for b in batches.values()] + [[]]))
+        self.slots.slots(all_ids.astype(np.int64))
+        ns = self.ship_ids.size
+        valid = np.zeros((nl, ns), bool)
+        z_cur = np.zeros((nl, ns, 3))
+        phys: dict[int, PhysicalRows] = {}
+        t = None
+        for l, b in batches.items():
+            t = b.time
+            if b.ship_ids.size == 0:
+                continue
+            idx = self.slots.slots(b.ship_ids)
+            if self.cfg.physical:
+                twin_rows = self.physical.step(l, self.descriptors[l], b, idx, ns)
+                if twin_rows is not None:
+                    phys[l] = twin_rows
+            z_cur[l, idx] = self.rings.push(
+                l, idx, k, b.y_pred, b.innovation, b.innovation_cov, b.u
+            )
+            valid[l, idx] = (self.rings.run[l, idx] > HISTORY) & (b.track_age >= self.cfg.warmup)
+        self.last_valid, self.last_z = valid, z_cur
+        if k % TRACK_EVERY == 0 and t is not None:
+            self.track_log.log(float(t), k, self.rings, self.ship_ids, self.centres, self.spread)
+        if not valid.any() or t is None:
+            return []
+        cfg = self.cfg
+        rows = step_rows(
+            k,
+            float(t),
+            self.rings,
+            valid,
+            z_cur,
+            bank_channels=self.bank.channels,
+            own_output=cfg.bank_target == "output",
+            phys=phys,
+        )
+        self.samples_seen += int(rows.valid.sum())
+        if self.phase == "calibrating":
+            self._add_reference(rows)
+            return []
+        win = self.windows.touch(rows.t, k)
+        self.consistency.accumulate(rows, self.rings, win.consistency)
+        if cfg.fused_test:
+            self.fused.accumulate(rows, win)
+        else:
+            win.fused_n += rows.ships.size
+        self.bank.accumulate(rows, win)
+        self.physical.accumulate(rows, win)
+        merged = self.windows.close_if_full()
+        if merged is None:
+            return []
+        d = self.diagnose(merged)
+        self.fused.learn(self.fleet, d, self.reference.steps[1])
+        return [d]
+
+    def _add_reference(self, rows: StepRows) -> None:
+        """Keep step ``rows`` (of a fixed subset of the ships, by ``reference_samples``) for
+        the calibration; calibrate once the reference period is complete."""
+        cfg, ref = self.cfg, self.reference
+        if ref.first is None:
+            if cfg.calibration_start is not None and rows.k < cfg.calibration_start:
+                return
+            ref.start(rows.k, rows.ships.size, cfg.calibration_steps, cfg.reference_samples)
+        ref.seen += rows.ships.size
+        keep = kept_ships(self.ship_ids[rows.ships], ref.keep_share)  # (m,)
+        self.consistency.accumulate(rows, self.rings, self.consistency.reference)
+        if cfg.fused_test:
+            self.fused.add_reference(rows, keep, ref)
+        self.bank.add_reference(rows, keep, ref)
+        self.physical.add_reference(rows, keep, ref)
+        assert ref.first is not None
+        if rows.k - ref.first + 1 >= cfg.calibration_steps:
+            ref.steps = (ref.first, rows.k)
+            self._calibrate()
+
+    # ---------------------------------------------------------------- calibration
+    def _calibrate(self) -> None:
+        cfg, ref = self.cfg, self.reference
+        # T: the steps a window of N fused samples spans, at the reference's ships per step
+        # (all of them: ref.seen counts the samples of the ships the reference left out too)
+        t_win = cfg.window / max(ref.seen / ref.n_steps, 1e-9)
+        ctx = CalibrationContext(
+            self.fleet,
+            ref,
+            dict(lag_depth=cfg.lag_depth, max_lag=cfg.max_lag, window_steps=t_win),
+        )
+        n_ref = self.fused.calibrate(ctx) if cfg.fused_test else ref.seen
+        cal_f = self.fused.cal
+        self.fused.reset_learning()
+        lags, reasons = self.bank.calibrate(ctx)
+        armax = [
+            a
+            for l in sorted(self.bank.models)
+            if (a := self.bank.armax_check(self.fleet, l, self.descriptors.get(l), ref)) is not None
+        ]
+        phys_lags = self.physical.calibrate(ctx)
+        self.calibration = CalibrationInfo(
+            reference_steps=ref.steps,
+            n_samples=int(n_ref),
+            p_fused=0 if cal_f is None else cal_f.p,
+            p_bank=self.bank.p,
+            lag_depth_fused=-1 if cal_f is None else cal_f.lag_depth,
+            lag_depth_bank=lags,
+            lag_depth_physical=phys_lags,
+            lag_reason="fused test off" if cal_f is None else cal_f.lag_reason,
+            lag_reason_bank=reasons,
+            window_steps=float(t_win),
+            armax=armax,
+            target=cfg.target,
+            channels=list(cfg.channels),
+            ar_basis=cfg.ar_basis,
+        )
+        ref.clear()
+        self.phase = "monitoring"
+        self._calibrated_for = {l: saved.descriptor_key(d) for l, d in self.descriptors.items()}
+        self._set_status(
+            dict.fromkeys(range(self.n_filters), "healthy"),
+            summary=f"calibrated on steps {ref.steps[0]}-{ref.steps[1]}",
+        )
+        log.info(
+            "fleet %s calibrated on steps %s: fused p=%d, I=%d (%s)",
+            self.fleet,
+            ref.steps,
+            self.calibration.p_fused,
+            self.calibration.lag_depth_fused,
+            self.calibration.lag_reason,
+        )
+
+    # ---------------------------------------------------------------- a window's tests
+    def diagnose(self, win: WindowSums) -> Diagnosis:
+        """The tests and the decision of one window's sums (also the latest diagnosis)."""
+        cfg = self.cfg
+        lv = levels(cfg, self.n_filters)
+        fused_joins = cfg.fused_alarm and self.fused.validated
+        fused = self.fused.test(win, lv.family if cfg.fused_alarm else lv.detection, lv.isolation)
+        bank, bank_global = self.bank.test(win, lv.detection)
+        physical = self.physical.test(win, lv.family)
+        dec = decide(cfg, self.n_filters, bank, physical, fused, fused_joins)
+        g = fused.global_
+        d = Diagnosis(
+            fleet=self.fleet,
+            window_index=win.index,
+            window_start=float(win.t_start or 0.0),
+            window_end=float(win.t_end),
+            step_end=int(win.step_end),
+            n_samples=int(win.fused_n),
+            alarm=dec.alarm,
+            global_=None if g is None else result(g),
+            fused_scale=self.fused.scale if g is not None else None,
+            fused_ratio=fused.ratio,
+            fused_null=fused.null,
+            fused_rules=fused.rules,
+            isolated=dec.isolated,
+            raised_by=dec.raised_by,
+            bank=bank,
+            bank_global=bank_global,
+            sensitivity=fused.sensitivity,
+            minmax=fused.minmax,
+            consistency=self.consistency.test(win.consistency, cfg.alpha),
+            physical=physical,
+            status={str(k): v for k, v in dec.status.items()},
+            summary=dec.summary,
+        )
+        self._set_status(dec.status, d)
+        self.latest = d
+        return d

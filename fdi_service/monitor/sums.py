@@ -1,0 +1,124 @@
+"""Running sums of the primary residuals: one block of samples, merged into windows.
+
+Every sum adds (:meth:`WindowSums.merged`), so blocks make sliding windows, and disjoint
+ship sets (shards) make one window. :class:`WindowRing` is the block being filled and the
+ring of full blocks that make up a window.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from ..core.consistency import ConsistencySums
+
+__all__ = ["WindowRing", "WindowSums"]
+
+Array = npt.NDArray[np.float64]
+
+
+def _total(arrays: list[Array | None]) -> Array | None:
+    present = [a for a in arrays if a is not None]
+    return np.sum(present, axis=0) if present else None
+
+
+@dataclass
+class WindowSums:
+    """Running sums of one block of samples (or of a window: merged blocks); all add."""
+
+    index: int = 0
+    fused_sum: Array | None = None
+    fused_gram: Array | None = None
+    fused_outer: Array | None = None  # sum_k H_k H_k^T (core.lsa.window_own_covariance)
+    fused_n: int = 0
+    bank_sum: dict[int, Array] = field(default_factory=dict)
+    bank_gram: dict[int, Array] = field(default_factory=dict)
+    bank_n: dict[int, int] = field(default_factory=dict)
+    consistency: dict[int, ConsistencySums] = field(default_factory=dict)
+    phys_sum: dict[int, Array] = field(default_factory=dict)
+    phys_gram: dict[int, Array] = field(default_factory=dict)
+    phys_n: dict[int, int] = field(default_factory=dict)
+    t_start: float | None = None
+    t_end: float = 0.0
+    step_end: int = 0
+
+    @classmethod
+    def merged(cls, blocks: list[WindowSums], index: int) -> WindowSums:
+        """The sums of consecutive blocks (a sliding window); all sums add."""
+
+        def add(dicts: list[dict[int, Any]]) -> dict[int, Any]:
+            out: dict[int, Any] = {}
+            for d in dicts:
+                for k, v in d.items():
+                    out[k] = v if k not in out else out[k] + v
+            return out
+
+        return cls(
+            index=index,
+            fused_sum=_total([b.fused_sum for b in blocks]),
+            fused_gram=_total([b.fused_gram for b in blocks]),
+            fused_outer=_total([b.fused_outer for b in blocks]),
+            fused_n=sum(b.fused_n for b in blocks),
+            bank_sum=add([b.bank_sum for b in blocks]),
+            bank_gram=add([b.bank_gram for b in blocks]),
+            bank_n=add([b.bank_n for b in blocks]),
+            consistency=add([b.consistency for b in blocks]),
+            phys_sum=add([b.phys_sum for b in blocks]),
+            phys_gram=add([b.phys_gram for b in blocks]),
+            phys_n=add([b.phys_n for b in blocks]),
+            t_start=blocks[0].t_start,
+            t_end=blocks[-1].t_end,
+            step_end=blocks[-1].step_end,
+        )
+
+
+class WindowRing:
+    """The block being filled, the full blocks of the window under way, and the count of
+    windows closed.
+
+    Parameters
+    ----------
+    window : int
+        N, samples per window [samples].
+    stride : int or None
+        Samples per block (between window ends); None = N (tumbling windows) [samples].
+    """
+
+    def __init__(self, window: int, stride: int | None) -> None:
+        self.stride = stride or window
+        if self.stride <= 0 or window % self.stride:
+            raise ValueError(f"stride {self.stride} must divide the window N = {window}")
+        self.open = WindowSums()
+        self.blocks: deque[WindowSums] = deque(maxlen=window // self.stride)
+        self.windows_done = 0
+
+    def restarted(self, window: int, stride: int | None) -> WindowRing:
+        """An empty ring of another shape that goes on counting this one's windows."""
+        ring = WindowRing(window, stride)
+        ring.windows_done = self.windows_done
+        return ring
+
+    def touch(self, t: float, k: int) -> WindowSums:
+        """The open block, with step k at time t [s] as its latest sample."""
+        win = self.open
+        if win.t_start is None:
+            win.t_start = t
+        win.t_end, win.step_end = t, k
+        return win
+
+    def close_if_full(self) -> WindowSums | None:
+        """Close the open block once it holds a stride of samples; the merged window's sums
+        once the ring holds a window of blocks, else None."""
+        if self.open.fused_n < self.stride:
+            return None
+        self.blocks.append(self.open)
+        self.open = WindowSums()
+        if len(self.blocks) < (self.blocks.maxlen or 1):
+            return None
+        merged = WindowSums.merged(list(self.blocks), self.windows_done)
+        self.windows_done += 1
+        return merged

@@ -1,0 +1,197 @@
+"""Per-ship state of one fleet: ship slots, the track rings every test reads, the fused-track log.
+
+Ships are kept in slots sorted by id (:class:`ShipSlots`); :class:`TrackRings` holds the last
+steps of every (filter, ship) track; :class:`FusedTrackLog` keeps every ship's fused position
+every ``TRACK_EVERY`` steps for the API's tracks and the dashboard.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from typing import TypeVar
+
+import numpy as np
+import numpy.typing as npt
+
+from ..core.consistency import WHITENESS_LAGS, whiten
+from ..core.fusion import weights, wrap_angle
+from ..core.surrogate import HISTORY
+
+__all__ = ["TRACK_EVERY", "TRACK_STEPS", "WLAG", "FusedTrackLog", "ShipSlots", "TrackRings"]
+
+_G = TypeVar("_G", bound=np.generic)
+Array = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+#: the whitened-innovation ring's depth: the largest whiteness lag
+WLAG = max(WHITENESS_LAGS)
+#: the fused track of every ship is kept every TRACK_EVERY steps, TRACK_STEPS records
+TRACK_EVERY = 5
+TRACK_STEPS = 240
+
+
+def _as_slice(idx: npt.NDArray[np.intp]) -> slice | npt.NDArray[np.intp]:
+    """``idx`` as a slice when it is a run of consecutive slots (the usual batch: every ship
+    of a cell in slot order), so that the rings are shifted in place instead of gathered and
+    scattered (a third of the ring cost at 1,000 ships)."""
+    n = idx.size
+    if n and idx[-1] - idx[0] == n - 1 and (n < 2 or bool(np.all(np.diff(idx) == 1))):
+        return slice(int(idx[0]), int(idx[-1]) + 1)
+    return idx
+
+
+class TrackRings:
+    """The last steps of every (row, ship) track: outputs, innovations, inputs, whitened
+    innovations, and how many contiguous steps each track has.
+
+    A row is a local filter of :class:`~fdi_service.monitor.FleetMonitor` (or a what-if
+    variant of one: :meth:`replicate`).
+    Index ``HISTORY`` of ``hy``/``he``/``hu`` (``WLAG`` of ``hw``) is the current step.
+    """
+
+    def __init__(self, n_rows: int) -> None:
+        self.hy = np.zeros((n_rows, 0, HISTORY + 1, 3))  # heading unwrapped along the track
+        self.he = np.zeros((n_rows, 0, HISTORY + 1, 3))
+        self.hu = np.zeros((n_rows, 0, HISTORY + 1, 3))
+        self.hw = np.zeros((n_rows, 0, WLAG + 1, 3))
+        self.last_step = np.zeros((n_rows, 0), np.int64)
+        self.run = np.zeros((n_rows, 0), np.int64)
+
+    def grow(self, n_new: int, order: npt.NDArray[np.intp]) -> None:
+        """Add ``n_new`` ship slots, then reorder the slots by ``order``."""
+
+        def grow(a: npt.NDArray[_G], fill: float) -> npt.NDArray[_G]:
+            extra = np.full((a.shape[0], n_new, *a.shape[2:]), fill, a.dtype)
+            return np.concatenate([a, extra], axis=1)[:, order]
+
+        self.hy = grow(self.hy, 0.0)
+        self.he = grow(self.he, 0.0)
+        self.hu = grow(self.hu, 0.0)
+        self.hw = grow(self.hw, 0.0)
+        self.last_step = grow(self.last_step, -2)
+        self.run = grow(self.run, 0)
+
+    def replicate(self, row: int, n: int) -> TrackRings:
+        """``n`` copies of row ``row`` (what-if variants of one filter start from its past)."""
+        out = TrackRings(n)
+        for name in ("hy", "he", "hu", "hw", "last_step", "run"):
+            setattr(out, name, np.repeat(getattr(self, name)[row : row + 1], n, axis=0))
+        return out
+
+    def reset(self) -> None:
+        """Every track starts anew at its next step."""
+        self.last_step[:] = -2
+        self.run[:] = 0
+
+    def push(
+        self,
+        row: int,
+        idx: npt.NDArray[np.intp],
+        k: int,
+        y_pred: Array,
+        innovation: Array,
+        innovation_cov: Array,
+        u: Array,
+    ) -> Array:
+        """Append step ``k`` of row ``row`` for the ships in slots ``idx`` (n,).
+
+        Returns the measurements z = y_pred + innovation (n, 3), heading unwrapped like the
+        outputs.
+        """
+        sel = _as_slice(idx)
+        contig = self.last_step[row, sel] == k - 1
+        self.run[row, sel] = np.where(contig, self.run[row, sel] + 1, 1)
+        self.last_step[row, sel] = k
+        for ring in (self.hy, self.he, self.hu, self.hw):
+            if isinstance(sel, slice):  # a view: shift in place (numpy buffers the overlap)
+                ring[row, sel, :-1] = ring[row, sel, 1:]
+            else:
+                r = ring[row, idx]
+                r[:, :-1] = r[:, 1:]
+                ring[row, idx] = r
+        y = y_pred.copy()
+        prev_psi = self.hy[row, sel, HISTORY - 1, 2]
+        y[:, 2] = np.where(contig, prev_psi + wrap_angle(y[:, 2] - prev_psi), y[:, 2])
+        self.hy[row, sel, HISTORY] = y
+        self.he[row, sel, HISTORY] = innovation
+        self.hu[row, sel, HISTORY] = u
+        self.hw[row, sel, WLAG] = whiten(innovation, innovation_cov)
+        return y + innovation
+
+
+class ShipSlots:
+    """The ship ids of a fleet in sorted slots; new ids grow the rings of ``rings``."""
+
+    def __init__(self, rings: TrackRings) -> None:
+        self.rings = rings
+        self.ship_ids = np.zeros(0, np.int64)
+
+    def slots(self, ids: IntArray) -> npt.NDArray[np.intp]:
+        """The slots of ``ids``, adding the ids not seen before."""
+        pos = np.searchsorted(self.ship_ids, ids)
+        pos_c = np.minimum(pos, max(self.ship_ids.size - 1, 0))
+        new = ids[self.ship_ids[pos_c] != ids] if self.ship_ids.size else ids
+        if new.size:
+            self._grow(np.unique(new))
+            pos = np.searchsorted(self.ship_ids, ids)
+        return pos.astype(np.intp)
+
+    def _grow(self, new: IntArray) -> None:
+        ids = np.concatenate([self.ship_ids, new])
+        order = np.argsort(ids, kind="stable").astype(np.intp)
+        self.rings.grow(new.size, order)
+        self.ship_ids = ids[order]
+
+
+class FusedTrackLog:
+    """Every ship's fused position every TRACK_EVERY steps, the last TRACK_STEPS records."""
+
+    def __init__(self) -> None:
+        #: (step, time, ship ids, (n, 3) x, y, psi) records
+        self.records: deque[tuple[int, float, IntArray, Array]] = deque(maxlen=TRACK_STEPS)
+
+    def log(
+        self,
+        t: float,
+        k: int,
+        rings: TrackRings,
+        ship_ids: IntArray,
+        centres: Array,
+        spread: float,
+    ) -> None:
+        """The fused estimate of every ship some filter reported at step k (from the rings:
+        their current outputs, heading unwrapped, which is all one to sin and cos)."""
+        have = (rings.last_step == k).T  # (ns, L)
+        y = rings.hy[:, :, HISTORY]  # (L, ns, 3)
+        ships = np.nonzero(have.any(axis=1))[0]
+        if not ships.size:
+            return
+        h = have[ships]
+        pos = np.einsum("ml,lmc->mc", h, y[:, ships, :2]) / h.sum(axis=1, keepdims=True)
+        w = weights(pos, centres, spread, h)  # (m, L)
+        xy = np.einsum("ml,lmc->mc", w, y[:, ships, :2])
+        # heading: the weighted mean direction (headings wrap)
+        psi = np.arctan2(
+            np.einsum("ml,lm->m", w, np.sin(y[:, ships, 2])),
+            np.einsum("ml,lm->m", w, np.cos(y[:, ships, 2])),
+        )
+        self.records.append((k, t, ship_ids[ships].copy(), np.column_stack([xy, psi])))
+
+    def tracks(self, ship: int | None = None) -> dict[int, Array]:
+        """Recent fused positions per ship: (n, 4) rows of time [s], x [m], y [m], psi [rad]."""
+        if not self.records:
+            return {}
+        ids = np.concatenate([r[2] for r in self.records])
+        rows = np.concatenate(
+            [np.column_stack([np.full(r[2].size, r[1]), r[3]]) for r in self.records]
+        )
+        if ship is not None:
+            keep = ids == ship
+            ids, rows = ids[keep], rows[keep]
+        order = np.argsort(ids, kind="stable")  # by ship, oldest first within each
+        ids, rows = ids[order], rows[order]
+        cuts = np.flatnonzero(np.diff(ids)) + 1
+        return (
+            {int(g[0]): r for g, r in zip(np.split(ids, cuts), np.split(rows, cuts), strict=True)}
+            if ids.size
+            else {}
+        )
