@@ -466,12 +466,17 @@ def _updated(cfg: MonitorConfig, body: ConfigUpdate) -> MonitorConfig:
         ch["lag_depth"] = None
     elif body.lag_depth is not None:
         ch["lag_depth"] = body.lag_depth
-    new = dataclasses.replace(cfg, **ch)
-    if new.stride is not None and new.window % new.stride:
-        raise _unprocessable("stride", f"stride {new.stride} must divide window {new.window}")
-    if new.stride is not None and new.stride > new.window:
+    stride = ch.get("stride", cfg.stride)
+    window = ch.get("window", cfg.window)
+    if stride is not None and window % stride:
+        raise _unprocessable("stride", f"stride {stride} must divide window {window}")
+    if stride is not None and stride > window:
         raise _unprocessable("stride", "stride must not exceed window")
-    return new
+    try:
+        return dataclasses.replace(cfg, **ch)
+    except ValueError as exc:  # MonitorConfig names the option first: "name: why" / "name must"
+        field = str(exc).split(":")[0].split(" ")[0]
+        raise _unprocessable(field, str(exc)) from None
 
 
 def _filter_window(report: dict[str, Any], l: int) -> FilterWindow:
