@@ -14,7 +14,7 @@ So each realisation gives, per window, one fault-free run and one faulty run per
 (parameter, delta) on common random numbers; windows are tumbling groups of four blocks of
 500 samples (N = 2000) and the first block of each group (N = 500).
 
-For every faulty window it also computes the detectability bound of DESIGN §3:
+For every faulty window it also computes the detectability bound of docs/corrections.md:
 lambda = sum_k de_k^T S_k^-1 de_k, de = the faulty variant's innovations minus the nominal
 filter's on the same data, and P1 = P(chi2_1(lambda) > chi2_1,1-alpha/L).
 

@@ -20,9 +20,10 @@ from fastapi import FastAPI
 from pydantic import ValidationError
 
 from .api import create_app
-from .bus import ServiceBus
+from .bus import ZenohBus
 from .monitor import Monitor, MonitorConfig
 from .options import ServiceOptions, add_arguments
+from .runtime import ServiceRuntime
 from .settings import Settings, SettingsBase
 from .store import ReportStore
 from .zenoh_config import add_zenoh_arguments, default_endpoints, zenoh_config
@@ -118,7 +119,8 @@ class JsonFormatter(logging.Formatter):
 
 
 def build(settings: SettingsBase) -> FastAPI:
-    """Wire monitor, store, Zenoh bus and HTTP app; the bus runs in the app's lifespan."""
+    """Wire monitor, store, runtime, Zenoh bus and HTTP app; the bus (and with it the
+    runtime's worker) runs in the app's lifespan."""
     svc = settings.service_options()
     token = api_token(settings)
     store = ReportStore(svc.db, durable=svc.durable)
@@ -129,15 +131,14 @@ def build(settings: SettingsBase) -> FastAPI:
         file=settings.zenoh_config,
         mode=None if settings.zenoh_config is not None else "peer",
     )
-    bus = ServiceBus(
-        conf,
-        svc.fleet,
+    runtime = ServiceRuntime(
         monitor,
         store,
         queue_size=svc.queue_size,
         queue_bytes=int(svc.queue_mb * (1 << 20)),
         put_timeout=svc.queue_wait,
     )
+    bus = ZenohBus(conf, svc.fleet, runtime)
 
     @contextlib.asynccontextmanager
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
@@ -148,7 +149,9 @@ def build(settings: SettingsBase) -> FastAPI:
             bus.stop()
             store.close()
 
-    return create_app(bus, store, token=token, protect_reads=svc.protect_reads, lifespan=lifespan)
+    return create_app(
+        runtime, store, token=token, protect_reads=svc.protect_reads, lifespan=lifespan
+    )
 
 
 def main(argv: Sequence[str] | None = None) -> None:

@@ -27,7 +27,7 @@ from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 SCHEMA_VERSION = 1
 
@@ -707,52 +707,6 @@ class CalibrateAccepted(BaseModel):
     state: str
     start_step: int = Field(description="[steps]")
     steps: int = Field(description="[steps]")
-
-
-class ConfigUpdate(BaseModel):
-    """Options to change; those left out keep their values."""
-
-    model_config = ConfigDict(
-        extra="forbid",
-        json_schema_extra={
-            "examples": [
-                {"alpha": 0.005},
-                {"window": 1000, "stride": 250, "target": "Z", "lag_policy": "data"},
-                {"lag_policy": "fixed", "lag_depth": 30},
-            ]
-        },
-    )
-
-    alpha: float | None = Field(None, gt=0, lt=0.5, description="Family-wise significance")
-    window: int | None = Field(None, ge=50, le=1_000_000, description="N [samples]")
-    stride: int | None = Field(
-        None,
-        ge=0,
-        le=1_000_000,
-        description="Samples between window ends; a divisor of N (0: tumbling)",
-    )
-    target: Literal["F", "Z"] | None = None
-    channels: list[Literal["x", "y", "psi"]] | None = Field(None, min_length=1)
-    bank_channels: list[Literal["x", "y", "psi"]] | None = Field(None, min_length=1)
-    lag_policy: Literal["data", "fixed"] | None = Field(
-        None, description="data: choose I from the reference; fixed: use lag_depth"
-    )
-    lag_depth: int | None = Field(None, ge=0, le=1000, description="I of Eq. 10.199")
-    fused_alarm: bool | None = None
-    fused_null: Literal["chi2", "empirical"] | None = Field(
-        None, description="Null of the fused global test: scaled chi2 or learned (empirical)"
-    )
-    fused_null_dof: float | None = Field(
-        None, ge=1, le=1e6, description="Cap on the empirical null's Student-t dof [-]"
-    )
-
-    @model_validator(mode="after")
-    def _consistent(self) -> ConfigUpdate:
-        if self.lag_policy == "fixed" and self.lag_depth is None:
-            raise ValueError("lag_depth: lag_policy 'fixed' needs a lag_depth")
-        if self.lag_policy == "data" and self.lag_depth is not None:
-            raise ValueError("lag_depth: lag_policy 'data' chooses it; leave lag_depth out")
-        return self
 
 
 class ConfigView(BaseModel):

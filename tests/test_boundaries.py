@@ -3,6 +3,7 @@ library, which import-linter's forbidden contracts cannot say), and the import-l
 of pyproject.toml hold."""
 
 import ast
+import importlib
 import subprocess
 import sys
 from pathlib import Path
@@ -41,3 +42,22 @@ def test_layer_contracts_hold():
     out = subprocess.run([str(exe)], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-2000:]
     assert "0 broken" in out.stdout
+
+
+@pytest.mark.parametrize("package", ["fdi_service", "vessel_sim", "clients"])
+def test_public_surface_resolves(package):
+    """Every name of a package's ``__all__`` is there (imported on first use)."""
+    mod = importlib.import_module(package)
+    for name in mod.__all__:
+        assert getattr(mod, name) is not None, name
+
+
+def test_the_contract_does_not_pull_the_service():
+    """A client's ``import fdi_service.schema`` loads neither the monitor nor FastAPI."""
+    code = (
+        "import sys, fdi_service.schema; "
+        "bad = [m for m in ('fdi_service.monitor', 'fastapi', 'scipy') if m in sys.modules]; "
+        "print(bad); sys.exit(1 if bad else 0)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stdout + out.stderr

@@ -7,7 +7,7 @@ Per step k (t = k Ts):
 
 1. each cell's own sensor measures every ship: z_l = eta + v_l, v_l ~ N(0, R) independent per
    filter and ship, heading wrapped; with ``shared_sensors`` one sensor feeds every filter
-   (z_l = z, the chapter's setting, DESIGN §3);
+   (z_l = z, the chapter's setting, docs/corrections.md);
 2. the local filters update with z_l and predict with the earth-frame input u*(k) = tau*(k) +
    d_hat(k), the force the ship reports (control plus its own bias estimate);
 3. the real ship moves over [k, k+1) under tau*(k) + d(k) + w(k): bias d is a slowly varying

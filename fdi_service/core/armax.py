@@ -1,4 +1,4 @@
-"""The exact ARMAX form of a local Kalman filter, derived numerically (DESIGN §3.4).
+"""The exact ARMAX form of a local Kalman filter, derived numerically (corrections §4).
 
 A local filter in predictor form (Eqs. 10.161-10.168),
 
@@ -11,7 +11,7 @@ is, from the inputs (u, eps) to the output y_hat, the transfer function
 C (zI - A)^-1 [B, AK] = N(z) / D(z): an ARMAX model whose AR part is the characteristic
 polynomial D of A (order 6 for the ship) and whose exogenous and moving-average parts are the
 numerators (``scipy.signal.ss2tf``). It is not usable as theta0 (truncating D to three lags
-gives a divergent predictor, DESIGN §3.4); it serves as a cross-check: the leading numerator
+gives a divergent predictor, corrections §4); it serves as a cross-check: the leading numerator
 coefficients are the first Markov parameters, C B (the input's effect on the next output)
 and C A K (the innovation's), which any ARMAX fitted to the filter's outputs must reproduce
 whatever its AR order, because the AR part only involves past outputs.

@@ -20,7 +20,7 @@ sums (:class:`ConsistencySums`, mergeable with ``+``):
   the old threshold fired in 0.03-0.08 of fault-free windows at alpha = 1 % (family of 4).
 
 NIS needs honest innovation covariances; on manoeuvres a filter that is over-confident fails
-it while the LSA estimates its S from data (DESIGN §3.10).
+it while the LSA estimates its S from data (corrections §10).
 """
 
 from __future__ import annotations

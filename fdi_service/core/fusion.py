@@ -88,7 +88,7 @@ def output_centre_gradient(pos: Array, centres: Array, spread: float, w: Array) 
         w_l \\frac{2 (p_d - c_{d,l})}{v^2} (\\bar y_l - \\hat y),
 
     derived from the normalised weights. The chapter's Eq. 10.217 drops the cross terms of the
-    normalisation and divides by v instead of v^2 (DESIGN §3.5); this form is checked against
+    normalisation and divides by v instead of v^2 (corrections §5); this form is checked against
     finite differences in the tests.
 
     Parameters

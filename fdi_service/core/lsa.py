@@ -1,6 +1,6 @@
 """The local statistical approach: calibration and the chi-square tests (Section 10.5.5).
 
-Notation (DESIGN §3): primary residuals H_k (p,), reference mean h_bar, the monitored
+Notation (docs/corrections.md): primary residuals H_k (p,), reference mean h_bar, the monitored
 normalised residual
 
 .. math::  X = N^{-1/2} \\sum_k (H_k - \\bar h),

@@ -15,7 +15,7 @@ Two bases for the autoregressive block are offered:
 
 ``levels``
     The chapter's AR(3) on the outputs, in the well-conditioned basis
-    :math:`[y(k-1), \\Delta y(k-1), \\Delta^2 y(k-1)]` (DESIGN §3.2).
+    :math:`[y(k-1), \\Delta y(k-1), \\Delta^2 y(k-1)]` (corrections §2).
 ``increments`` (default)
     AR(3) on the increments :math:`\\Delta y`, predicting :math:`y(k) - y(k-1)` from
     :math:`[\\Delta y(k-1), \\Delta y(k-2), \\Delta y(k-3)]`. This is the levels model of order 4
@@ -298,7 +298,7 @@ class FusedSurrogate:
 def fit_fused(
     phi: Array, base: Array, w: Array, pos: Array, target: Array, centres: Array, spread: float
 ) -> FusedSurrogate:
-    """Least-squares consequents of the TS model with the centres kept nominal (DESIGN §3.4).
+    """Least-squares consequents of the TS model with the centres kept nominal (corrections §4).
 
     Parameters
     ----------
@@ -477,7 +477,7 @@ def fused_rows(
     centres : (L, 2) array
         Rule centres [m]; ``spread`` the membership width v [m].
     target : {"F", "Z"}
-        Residual target (DESIGN §3.3): the fused output at k, or the measurement at k with
+        Residual target (corrections §3): the fused output at k, or the measurement at k with
         the weights at the previous position (causal).
     frame : {"body", "earth"}
         Frame of regressors and target (:func:`rotate_to_body`).

@@ -10,7 +10,8 @@ Contract, per step k, for each tracked ship:
 - measurement update ``x(k|k) = x(k|k-1) + K eps``, ``K = P C^T S^-1``, Joseph-form P;
 - time update with the earth-frame input u*(k): the filter's *own* ship model (Eq. 10.162,
   integrated by RK4 over Ts, which propagates with the yaw rate along the interval rather than
-  freezing it, DESIGN §3) and P(k+1|k) = F P F^T + Q with F the exact Jacobian of that step.
+  freezing it, docs/corrections.md)
+  and P(k+1|k) = F P F^T + Q with F the exact Jacobian of that step.
 
 A new track starts at the first measurement inside the coverage (position and heading from
 the measurement, zero velocity, large velocity variance); ``track_age`` counts steps since.

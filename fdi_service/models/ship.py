@@ -9,7 +9,8 @@ With nu = R^T eta_dot the body velocity, the model M nu_dot + D nu = R^T u (Eq. 
     \\ddot\\eta = R M^{-1} (R^T u - D R^T \\dot\\eta) + \\dot\\psi (-\\dot y, \\dot x, 0)^T,
 
 which is J eta_ddot + (C + F) eta_dot = u with J = R M R^T, C = R M dR^T/dt, F = R D R^T
-(Eq. 10.14; DESIGN §4 lists the corrected entries of J, C, F, e.g. C22's sign). M and D are
+(Eq. 10.14; docs/corrections.md lists the corrected entries of J, C, F, e.g. C22's sign).
+M and D are
 as in Fossen's 3-DOF model: M = [[m11,0,0],[0,m22,m23],[0,m23,m33]],
 D = [[d11,0,0],[0,d22,d23],[0,d32,d33]]; D need not be symmetric.
 

@@ -10,7 +10,8 @@ velocities [m/s], yaw rate [rad/s]); inputs [tau_u, tau_r] (surge and yaw accele
     \\dot\\psi = r,\\quad \\dot u = v r + \\tau_u,\\quad \\dot v = -u r - \\beta v,\\quad
     \\dot r = \\tau_r.
 
-beta = d22 / m22 [1/s] (DESIGN §4; the chapter's beta = 15 is a tuning value). The chapter's
+beta = d22 / m22 [1/s] (docs/corrections.md; the chapter's beta = 15 is a tuning value).
+The chapter's
 drift vector in 10.117 has a spurious extra row (an "r" listed twice): 10.119 is the right one.
 Reference states from the flat outputs (x, y) (Section 10.3): psi = atan2(y'' + beta y',
 x'' + beta x'), valid while tau_u + beta u > 0.

@@ -100,7 +100,7 @@ def test_minmax_and_sensitivity_identities(rng):
 
 def test_threshold_is_quantile_not_mean():
     r = chi2_result(50.0, 40, 0.05)
-    assert_allclose(r.threshold, 55.758, atol=1e-3)  # DESIGN §3.7: not "threshold = p"
+    assert_allclose(r.threshold, 55.758, atol=1e-3)  # corrections §7: not "threshold = p"
     assert not r.exceeded
 
 

@@ -63,7 +63,7 @@ def test_rk4_jacobian_against_finite_differences(rng, vessel):
 
 
 def test_earth_frame_model_matches_design_matrices(rng, vessel):
-    """J eta_ddot + (C + F) eta_dot = u with J, C, F of DESIGN §4 (C22 sign corrected)."""
+    """J eta_ddot + (C + F) eta_dot = u with J, C, F of docs/corrections.md (C22 sign)."""
     p, m_inv, d = vessel
     x = _states(rng, 1)[0]
     u = rng.normal(size=3) * np.array([p.m11, p.m22, p.m33]) * 1e-3

@@ -79,7 +79,7 @@ def test_riccati_solution_and_smallest_rho():
     residual = a.T @ p + p @ a + q - p @ (b @ b.T - l @ l.T / 25.0) @ p
     assert np.abs(residual).max() < 1e-8 * np.abs(p).max()
     rho = smallest_rho(a, b, l, q, 1.0)
-    assert rho == pytest.approx(2.37, rel=0.01)  # DESIGN §4 (python-control hinfsyn agrees)
+    assert rho == pytest.approx(2.37, rel=0.01)  # docs/corrections.md (hinfsyn agrees)
     with pytest.raises(RiccatiInfeasible):
         hinf_riccati(a, b, l, q, 1.0, 0.9 * rho)
     a0, b0 = usv_jacobians(np.zeros(6), 15.0)

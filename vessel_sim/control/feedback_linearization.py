@@ -8,7 +8,7 @@
 so that the tracking error obeys e_ddot + K_D e_dot + K_P e = 0 (Eq. 10.20) up to the
 disturbance estimation error. (C + F) eta_dot is taken from the model itself
 (J eta_ddot = u - (C + F) eta_dot for every u) so controller and plant agree exactly. Heading
-errors are wrapped to (-pi, pi] (DESIGN §4).
+errors are wrapped to (-pi, pi] (docs/corrections.md).
 """
 
 from __future__ import annotations

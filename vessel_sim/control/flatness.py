@@ -12,7 +12,7 @@ the extended state z = [x, y, psi, u, v, r, z1, z2]:
 (c = cos psi, s = sin psi), and the fourth derivatives are affine in the new inputs
 [tau_u'', tau_r]: [x^(4); y^(4)] = f~(z) + M~(z) [tau_u''; tau_r] (Eq. 10.103). f~ and M~ are
 obtained here by the chain rule from the gradients of x^(3), y^(3) written out below (the
-entries of M~ equal DESIGN §4's L_g L_f^3 terms; DESIGN notes the chapter's sign slips in the
+entries of M~ equal the corrections' L_g L_f^3 terms; which notes the chapter's sign slips in the
 y channel). det M~ = tau_u + beta u: the control is singular where it vanishes, so the
 controller keeps S = z1 + beta u above ``s_min`` and starts from the tau_u that makes
 S(0) = |p_d'' + beta p_d'| > 0 (Eq. 10.82).

@@ -1,12 +1,12 @@
 """Nonlinear H-infinity control of the underactuated vessel (Section 10.4, Eqs. 10.117-10.146).
 
 At every control step the model is linearised at (x(t), u(t - Ts)) (Eqs. 10.121-10.123), the
-H-infinity algebraic Riccati equation (DESIGN §4, the corrected 10.138 / 10.145)
+H-infinity algebraic Riccati equation (docs/corrections.md, the corrected 10.138 / 10.145)
 
 .. math::  A^T P + P A + Q - P\\left(\\frac1r B B^T - \\frac1{\\rho^2} L L^T\\right) P = 0
 
 is solved as a standard CARE with B_eff = [B L], R_eff = diag(r I, -rho^2 I)
-(``scipy.linalg.solve_continuous_are``), and u = -(1/r) B^T P (x - x_d) (DESIGN §4: the
+(``scipy.linalg.solve_continuous_are``), and u = -(1/r) B^T P (x - x_d) (docs/corrections.md: the
 chapter's K = -(1/r) B^T P with u = -K x makes the loop unstable). A solution must be
 symmetric positive definite; where none exists -- rho below the smallest feasible value, or a
 linearisation that is not stabilisable, as at zero speed, where the sway position cannot be

@@ -2,7 +2,7 @@
 
 After the flatness-based linearisation (:mod:`vessel_sim.control.flatness`) the hovercraft is,
 in the flat coordinates, two chains of four integrators driven by the new inputs nu and by
-unknown disturbances; modelling each disturbance by two more integrators (DESIGN §4):
+unknown disturbances; modelling each disturbance by two more integrators (docs/corrections.md):
 
 .. math::
 
@@ -13,7 +13,7 @@ and the same for y with z_{d,3}, z_{d,4}: a linear model of 12 states (x, x', x'
 ..., y''', z_d1 ... z_d4), measured through C = [e1; e5] (the positions; the chapter's 10.111
 needs 12 columns). The filter is the standard KF on its exact discretisation (A_d = expm(A Ts),
 B_d by the augmented exponential) -- no Jacobians, hence "derivative-free" -- with the update
-of DESIGN §4: K = P^- C^T (C P^- C^T + R)^-1, z = z^- + K (y - C z^-), P = P^- - K C P^-,
+of docs/corrections.md: K = P^- C^T (C P^- C^T + R)^-1, z = z^- + K (y - C z^-), P = P^- - K C P^-,
 P^-(k+1) = A_d P A_d^T + Q. The controller compensates with the estimates z_d1, z_d3.
 """
 

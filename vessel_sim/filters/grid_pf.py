@@ -8,7 +8,7 @@ One particle filter per (cell, ship), all stepped together: particles (L, n, N, 
   innovation eps = z - y_pred (heading wrapped) and its covariance S = the weighted particle
   covariance of the pose + R -- what a Kalman filter would publish, so the monitor treats
   both alike;
-- weights w proportional to w p(z | particle) (Section 10.2.7, DESIGN §4), systematic
+- weights w proportional to w p(z | particle) (Section 10.2.7, docs/corrections.md), systematic
   resampling of the tracks whose effective size fell below half the particles (one
   compiled pass over all of them, :mod:`._pf_kernel`), then a regularisation jitter shaped
   by each track's covariance (see :mod:`vessel_sim.filters.joint`);

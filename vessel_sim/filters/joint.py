@@ -9,20 +9,19 @@ EKF (Section 10.2.6): measurement update with the Jacobian of gamma (10.28, corr
 Joseph-form covariance; time update by RK4 over Ts with the exact Jacobian of the step.
 
 PF (Section 10.2.7, Eqs. 10.29-10.38): particles propagated through the same RK4 step plus
-process noise drawn from Q; weights w_k^i proportional to w_{k-1}^i p(z_k | xi^i) (DESIGN §4:
-the chapter's 10.36-10.37 carry typos) kept as logarithms, so that a sharp likelihood does
-not underflow; systematic resampling (one uniform draw, N equally spaced positions on the
-cumulative weights) when the effective sample size drops below half the particles, followed by a
-regularisation jitter shaped by the particles' covariance: the ship's process noise is far
-smaller than the estimation error, and without it the resampled copies collapse onto a few
-states and the filter diverges (measured: position errors of km within 1500 steps). With
-bandwidth 0.7 x Silverman's the position error stayed at 0.32-0.40 m over six seeds (EKF:
-0.2-0.25 m; 0.5 x diverged in 2 of 6, 0.25 x in 6 of 6). The chapter averages a position
-weight and a radar weight; the product used here is the likelihood of the joint measurement,
-which is what Bayes' rule asks for. The cycle of the 6-state model runs compiled, one
-pass over the particles each for the weights, the resampling and the time update
-(:mod:`._pf_kernel`); the 12-state model's time update stays one stacked RK4 call.
-"""
+process noise drawn from Q; weights w_k^i proportional to w_{k-1}^i p(z_k | xi^i)
+(docs/corrections.md: the chapter's 10.36-10.37 carry typos) kept as logarithms, so that a
+sharp likelihood does not underflow; systematic resampling (one uniform draw, N equally spaced
+positions on the cumulative weights) when the effective sample size drops below half the
+particles, followed by a regularisation jitter shaped by the particles' covariance: the ship's
+process noise is far smaller than the estimation error, and without it the resampled copies
+collapse onto a few states and the filter diverges (measured: position errors of km within 1500
+steps). With bandwidth 0.7 x Silverman's the position error stayed at 0.32-0.40 m over six
+seeds (EKF: 0.2-0.25 m; 0.5 x diverged in 2 of 6, 0.25 x in 6 of 6). The chapter averages a
+position weight and a radar weight; the product used here is the likelihood of the joint
+measurement, which is what Bayes' rule asks for. The cycle of the 6-state model runs compiled,
+one pass over the particles each for the weights, the resampling and the time update
+(:mod:`._pf_kernel`); the 12-state model's time update stays one stacked RK4 call."""
 
 from __future__ import annotations
 

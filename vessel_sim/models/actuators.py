@@ -7,7 +7,7 @@ coefficients; the rudders' lift grows with the square of the speed through the w
 [m/s] (plus the propeller wash, a constant share), so at low speed they do little. The
 chapter gives T in R^{3x6} and K in R^{6x6} for five actuators and no coefficient values;
 the layout and numbers here are a supply-vessel-sized example (Fossen 2011, Ch. 12), with
-the surge thrust limit of about 1.6 MN of DESIGN §4.
+the surge thrust limit of about 1.6 MN of docs/corrections.md.
 
 Allocation: weighted least squares, u = W^-1 B^T (B W^-1 B^T)^-1 tau with B = T K(U) (the
 pseudo-inverse when W = I), then saturation of every actuator to its limits; the force

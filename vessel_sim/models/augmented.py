@@ -8,7 +8,7 @@ State (12,), the chapter's order: x = [eta (3), d (3), eta_dot (3), d_dot (3)] w
     \\ddot\\eta = a(\\eta, \\dot\\eta, \\tau + d), \\quad \\ddot d = 0 \\;(+\\text{noise}),
 
 a the earth-frame acceleration of :func:`fdi_service.models.ship.dynamics` (10.13-10.17 with
-DESIGN §4's J, C, F) and d an earth-frame force [N, N, N m]. Integrated by RK4 over one
+the corrections' J, C, F) and d an earth-frame force [N, N, N m]. Integrated by RK4 over one
 sample with the exact Jacobian of that step (chain rule through the stages).
 
 Measurements (10.24-10.28): position and heading, and the distance of the ship's reference
@@ -21,7 +21,7 @@ normal angle P_n):
     y_i = y - x'_i \\cos\\psi + y'_i \\sin\\psi, \\quad
     d^1 = P_r - x_i \\cos P_n - y_i \\sin P_n,
 
-whose heading derivative is -[x'_i cos(psi - P_n) - y'_i sin(psi - P_n)] (DESIGN §4; the
+whose heading derivative is -[x'_i cos(psi - P_n) - y'_i sin(psi - P_n)] (docs/corrections.md; the
 chapter's alpha_43 lacks the minus sign and mixes psi_n into the sine).
 """
 
