@@ -50,6 +50,7 @@ from fdi_service.core.consistency import WHITENESS_LAGS, ConsistencySums
 from fdi_service.core.null import LearnedNull
 from fdi_service.core.surrogate import HISTORY, body_regressors
 from fdi_service.models.kalman import GridKalmanFilters
+from fdi_service.models.twins import score
 from fdi_service.monitor import (
     FleetMonitor,
     MonitorConfig,
@@ -168,29 +169,16 @@ def _record(d: Diagnosis, rec: Record, which: str, learned: LearnedNull) -> None
 
 @dataclass
 class _VariantSums:
-    """Per-variant sums of one block of the faulty filter (and of the fused model)."""
+    """One block of every variant: its own WindowSums (the fused sums and the faulty filter's
+    entries, filled by the monitor's own families' ``add_rows``) and the bound's lambda."""
 
     v: int
-    fused_sum: Array | None = None
-    fused_gram: Array | None = None
-    fused_outer: Array | None = None
-    fused_n: int = 0
-    bank_sum: Array | None = None
-    bank_gram: Array | None = None
-    bank_n: int = 0
-    cons: list[ConsistencySums] = field(init=False)
-    phys_sum: Array | None = None
-    phys_gram: Array | None = None
-    phys_n: int = 0
+    sums: list[WindowSums] = field(init=False)
     lam: Array = field(init=False)  # the bound's lambda per variant
 
     def __post_init__(self) -> None:
-        self.cons = [ConsistencySums() for _ in range(self.v)]
+        self.sums = [WindowSums() for _ in range(self.v)]
         self.lam = np.zeros(self.v)
-
-
-def _add(a: Array | None, b: Array) -> Array:
-    return b if a is None else a + b
 
 
 def _variant_blocks(
@@ -199,30 +187,27 @@ def _variant_blocks(
     """Per variant, the nominal block with the faulty filter's (and the fused) sums swapped
     for the variant's; ``with_rest`` also swaps its consistency and physical sums."""
     out = []
-    for v in range(acc.v):
+    for var in acc.sums:
         blk = replace(
             nominal,
-            fused_sum=None if acc.fused_sum is None else acc.fused_sum[v],
-            fused_gram=None if acc.fused_gram is None else acc.fused_gram[v],
-            fused_outer=None if acc.fused_outer is None else acc.fused_outer[v],
-            fused_n=acc.fused_n,
-            bank_sum=dict(nominal.bank_sum),
-            bank_gram=dict(nominal.bank_gram),
-            bank_n=dict(nominal.bank_n),
+            fused_sum=var.fused_sum,
+            fused_gram=var.fused_gram,
+            fused_outer=var.fused_outer,
+            fused_n=var.fused_n,
+            bank_sum={**nominal.bank_sum, **var.bank_sum},
+            bank_gram={**nominal.bank_gram, **var.bank_gram},
+            bank_n={**nominal.bank_n, **var.bank_n},
             consistency=dict(nominal.consistency),
             phys_sum=dict(nominal.phys_sum),
             phys_gram=dict(nominal.phys_gram),
             phys_n=dict(nominal.phys_n),
         )
-        if acc.bank_sum is not None and acc.bank_gram is not None:
-            blk.bank_sum[faulty], blk.bank_gram[faulty] = acc.bank_sum[v], acc.bank_gram[v]
-            blk.bank_n[faulty] = acc.bank_n
         if with_rest:
-            if acc.cons[v].n:
-                blk.consistency[faulty] = acc.cons[v]
-            if acc.phys_sum is not None and acc.phys_gram is not None:
-                blk.phys_sum[faulty], blk.phys_gram[faulty] = acc.phys_sum[v], acc.phys_gram[v]
-                blk.phys_n[faulty] = acc.phys_n
+            if faulty in var.consistency and var.consistency[faulty].n:
+                blk.consistency[faulty] = var.consistency[faulty]
+            blk.phys_sum.update(var.phys_sum)
+            blk.phys_gram.update(var.phys_gram)
+            blk.phys_n.update(var.phys_n)
         out.append(blk)
     return out
 
@@ -407,7 +392,9 @@ def _accumulate(
     faulty: int,
     lags: npt.NDArray[np.int64],
 ) -> None:
-    """Add this step's samples of every variant to the block sums."""
+    """Add this step's samples of every variant to its block sums, through the monitor's
+    own families (FusedFamily.rows and add_rows, BankFamily.add_rows, PhysicalFamily.add_rows,
+    the core's ConsistencySums and twin score)."""
     nv, m = z_var.shape[0], ships.size
     mz = mons["Z"]
     r = mz.rings
@@ -422,30 +409,16 @@ def _accumulate(
     v_t = np.tile(valid[:, ships], (1, nv))
     fsel = ships[valid[faulty, ships]]
     for w, mon in mons.items():
-        a = acc[w]
-        # the product's own TS-ARMAX rows (FusedFamily.rows), on the tiled variants
-        rows = mon.fused.rows(StepRows(0, 0.0, ships, v_t, hy, he, hu, z))
-        assert mon.fused.model is not None
-        yts, g = mon.fused.model.gradient(rows.phi, rows.base, rows.w, rows.pos)
-        p = g.shape[-1]
-        hrow = np.einsum("nc,ncp->np", yts - rows.target, g).reshape(nv, m, p)
-        h = hrow.sum(axis=1)
-        gg = g.reshape(nv, -1, p)
-        a.fused_sum = _add(a.fused_sum, h)
-        a.fused_gram = _add(a.fused_gram, np.swapaxes(gg, 1, 2) @ gg)
-        if mon.fused.own_s:
-            a.fused_outer = _add(a.fused_outer, np.swapaxes(hrow, 1, 2) @ hrow)
-        a.fused_n += m
-        if fsel.size and faulty in mon.bank.models:
-            sur = mon.bank.models[faulty]
+        sums = acc[w].sums
+        # every variant's ships in one set of rows, one group of m ships per variant
+        mon.fused.add_rows(mon.fused.rows(StepRows(0, 0.0, ships, v_t, hy, he, hu, z)), sums)
+        if fsel.size:
             zt = None if mon.cfg.bank_target == "output" else z_var[:, fsel]
             phi_b, tgt_b = body_regressors(vr.hy[:, fsel], vr.he[:, fsel], vr.hu[:, fsel], zt)
-            phi_b, tgt_b = phi_b[:, :, mon.bank.channels], tgt_b[:, :, mon.bank.channels]
-            flat = phi_b.reshape(-1, *phi_b.shape[2:])
-            hb = sur.primary(flat, np.zeros(flat.shape[:2]), tgt_b.reshape(-1, tgt_b.shape[-1]))
-            a.bank_sum = _add(a.bank_sum, hb.reshape(nv, fsel.size, -1).sum(axis=1))
-            a.bank_gram = _add(a.bank_gram, np.stack([sur.gram(phi_b[v]) for v in range(nv)]))
-            a.bank_n += fsel.size
+            ch = mon.bank.channels
+            for v in range(nv):
+                ph, tg = phi_b[v][:, ch], tgt_b[v][:, ch]
+                mon.bank.add_rows(faulty, ph, np.zeros(tg.shape), tg, sums[v])
     a = acc["Z"]
     if not fsel.size:
         return
@@ -455,18 +428,16 @@ def _accumulate(
     lag_ok = vr.run[:, fsel, None] > lags
     for v in range(nv):
         hv = hw[v]
-        a.cons[v].add(eps[v], hv[:, _WLAG], hv[:, _WLAG - lags], lag_ok[v])
+        cons = a.sums[v].consistency.setdefault(faulty, ConsistencySums())
+        cons.add(eps[v], hv[:, _WLAG], hv[:, _WLAG - lags], lag_ok[v])
     de = eps - r.he[faulty, fsel, HISTORY][None]
     a.lam = a.lam + np.einsum("vni,vni->v", de, np.linalg.solve(s, de[..., None])[..., 0])
-    if faulty in mz.physical.cals and faulty in mz.physical.last_twin:
-        slots, g_t = mz.physical.last_twin[faulty]
-        if slots.size:
-            e_t, s_t = vr.he[:, slots, HISTORY], s_var[:, slots]
-            sie = np.linalg.solve(s_t, e_t[..., None])[..., 0]
-            sig = np.linalg.solve(s_t, np.broadcast_to(g_t, (nv, *g_t.shape)))
-            a.phys_sum = _add(a.phys_sum, np.einsum("nip,vni->vp", g_t, sie))
-            a.phys_gram = _add(a.phys_gram, np.einsum("nip,vniq->vpq", g_t, sig))
-            a.phys_n += slots.size
+    twin = mz.physical.last_twin.get(faulty)
+    if twin is not None and twin[0].size:
+        slots, g_t = twin
+        for v in range(nv):
+            h, gram = score(g_t, vr.he[v, slots, HISTORY], s_var[v, slots])
+            mz.physical.add_rows(faulty, h, gram, a.sums[v])
 
 
 # ---------------------------------------------------------------------------- analysis

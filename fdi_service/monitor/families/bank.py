@@ -164,13 +164,25 @@ class BankFamily:
 
     def accumulate(self, r: StepRows, win: WindowSums) -> None:
         for l, (ph, ba, tg, _tr) in r.bank.items():
-            if l in self.models:
-                sur = self.models[l]
-                hb = sur.primary(ph, ba, tg).sum(axis=0)
-                gb = sur.gram(ph)
-                win.bank_sum[l] = hb + win.bank_sum[l] if l in win.bank_sum else hb
-                win.bank_gram[l] = gb + win.bank_gram[l] if l in win.bank_gram else gb
-                win.bank_n[l] = win.bank_n.get(l, 0) + ph.shape[0]
+            self.add_rows(l, ph, ba, tg, win)
+
+    def add_rows(
+        self,
+        l: int,
+        phi: npt.NDArray[np.float64],
+        base: npt.NDArray[np.float64],
+        target: npt.NDArray[np.float64],
+        win: WindowSums,
+    ) -> None:
+        """Add filter l's bank rows (regressors, base, target) to ``win`` (if calibrated)."""
+        if l not in self.models:
+            return
+        sur = self.models[l]
+        hb = sur.primary(phi, base, target).sum(axis=0)
+        gb = sur.gram(phi)
+        win.bank_sum[l] = hb + win.bank_sum[l] if l in win.bank_sum else hb
+        win.bank_gram[l] = gb + win.bank_gram[l] if l in win.bank_gram else gb
+        win.bank_n[l] = win.bank_n.get(l, 0) + phi.shape[0]
 
     def test(
         self, win: WindowSums, alpha: float

@@ -158,21 +158,30 @@ class FusedFamily:
 
     # ---------------------------------------------------------------- a step
     def accumulate(self, r: StepRows, win: WindowSums) -> None:
-        rows = self.rows(r)
+        self.add_rows(self.rows(r), [win])
+
+    def add_rows(self, rows: FusedRows, wins: list[WindowSums]) -> None:
+        """Add fused rows to windows: the rows are ``len(wins)`` equal consecutive groups
+        of ships, the g-th group's sums go to ``wins[g]`` (one group: a step of the fleet;
+        several: what-if variants of it, as the detection benchmark runs them)."""
         assert self.model is not None
-        yts, g = self.model.gradient(rows.phi, rows.base, rows.w, rows.pos)
-        g2 = g.reshape(-1, g.shape[2])  # (n C, p): the sums as BLAS products
-        gf = g2.T @ g2
-        if self.own_s:
-            hrow = np.matmul((yts - rows.target)[:, None, :], g)[:, 0]  # (m, p)
-            hf = hrow.sum(axis=0)
-            of = hrow.T @ hrow
-            win.fused_outer = of if win.fused_outer is None else win.fused_outer + of
-        else:
-            hf = (yts - rows.target).reshape(-1) @ g2
-        win.fused_sum = hf if win.fused_sum is None else win.fused_sum + hf
-        win.fused_gram = gf if win.fused_gram is None else win.fused_gram + gf
-        win.fused_n += g.shape[0]
+        yts, g_all = self.model.gradient(rows.phi, rows.base, rows.w, rows.pos)
+        res_all = yts - rows.target
+        m = g_all.shape[0] // len(wins)
+        for i, win in enumerate(wins):
+            g, res = g_all[i * m : (i + 1) * m], res_all[i * m : (i + 1) * m]
+            g2 = g.reshape(-1, g.shape[2])  # (n C, p): the sums as BLAS products
+            gf = g2.T @ g2
+            if self.own_s:
+                hrow = np.matmul(res[:, None, :], g)[:, 0]  # (m, p)
+                hf = hrow.sum(axis=0)
+                of = hrow.T @ hrow
+                win.fused_outer = of if win.fused_outer is None else win.fused_outer + of
+            else:
+                hf = res.reshape(-1) @ g2
+            win.fused_sum = hf if win.fused_sum is None else win.fused_sum + hf
+            win.fused_gram = gf if win.fused_gram is None else win.fused_gram + gf
+            win.fused_n += g.shape[0]
 
     # ---------------------------------------------------------------- a window
     def test(self, win: WindowSums, alpha_global: float, alpha_iso: float) -> FusedOutcome:

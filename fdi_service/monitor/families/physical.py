@@ -180,11 +180,16 @@ class PhysicalFamily:
 
     def accumulate(self, r: StepRows, win: WindowSums) -> None:
         for l, (h, gram, _slots) in r.phys.items():
-            if l in self.cals:
-                hs = h.sum(axis=0)
-                win.phys_sum[l] = hs + win.phys_sum[l] if l in win.phys_sum else hs
-                win.phys_gram[l] = gram + win.phys_gram[l] if l in win.phys_gram else gram
-                win.phys_n[l] = win.phys_n.get(l, 0) + h.shape[0]
+            self.add_rows(l, h, gram, win)
+
+    def add_rows(self, l: int, h: Array, gram: Array, win: WindowSums) -> None:
+        """Add filter l's scores H (n, P) and their summed G^T S^-1 G (P, P) to ``win``."""
+        if l not in self.cals:
+            return
+        hs = h.sum(axis=0)
+        win.phys_sum[l] = hs + win.phys_sum[l] if l in win.phys_sum else hs
+        win.phys_gram[l] = gram + win.phys_gram[l] if l in win.phys_gram else gram
+        win.phys_n[l] = win.phys_n.get(l, 0) + h.shape[0]
 
     def test(self, win: WindowSums, a_fam: float) -> list[PhysicalTestResult]:
         """Per (filter, parameter) 1-dof tests, their levels, estimates and detectability.
