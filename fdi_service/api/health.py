@@ -49,6 +49,11 @@ def router(auth: Auth) -> APIRouter:
 
 def metrics_text(rt: ServiceRuntime, uptime: float) -> str:
     """The Prometheus text exposition of the runtime's counters and the filters' status."""
+    return "\n".join(_ingest_metrics(rt, uptime) + _fleet_metrics(rt)) + "\n"
+
+
+def _ingest_metrics(rt: ServiceRuntime, uptime: float) -> list[str]:
+    """Uptime, ingest counters, queue and batch timing."""
     snap = rt.counters.snapshot()
     lines: list[str] = []
     lines += family(
@@ -115,6 +120,12 @@ def metrics_text(rt: ServiceRuntime, uptime: float) -> str:
         rt.step_seconds.lines("fdi_batch_seconds", label(phase="step"))
         + rt.window_seconds.lines("fdi_batch_seconds", label(phase="window")),
     )
+    return lines
+
+
+def _fleet_metrics(rt: ServiceRuntime) -> list[str]:
+    """Windows, alarms and status per fleet and filter; open event streams."""
+    lines: list[str] = []
     views = rt.views()
     fleets = [v.info.fleet for v in views]
     status = [(v.info.fleet, l, s) for v in views for l, s in sorted(v.status.items())]
@@ -146,4 +157,4 @@ def metrics_text(rt: ServiceRuntime, uptime: float) -> str:
         "Open event streams.",
         [f"fdi_sse_clients {rt.hub.n_subscribers}"],
     )
-    return "\n".join(lines) + "\n"
+    return lines
