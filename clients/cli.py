@@ -1,6 +1,6 @@
 """``fdi``: command-line client of fleet-fdi, and ``fdi demo``, the main job in one command.
 
-Commands (README "Clients"): ``health``, ``filters``, ``history``, ``diagnosis``, ``reports``,
+Commands (docs/clients.md): ``health``, ``filters``, ``history``, ``diagnosis``, ``reports``,
 ``alarms``, ``calibrate``, ``config``, ``inject``, ``watch`` (live table from the event
 stream), ``listen`` (Zenoh only), ``scenario run``, ``demo``.
 Common flags: ``--fleet``, ``--api``, ``--token``, ``--token-file``, ``--zenoh-connect``,

@@ -1,7 +1,7 @@
 """``fdi-router``: a Zenoh router in a Python process (no ``zenohd`` binary is needed).
 
 Routers carry the traffic between hosts and are where TLS and access control are enforced
-(README "Zenoh over TLS, with access control"):
+(docs/operations.md "Zenoh over TLS, with access control"):
 
     fdi-router --zenoh-config router.json5
     fdi-router --zenoh-listen tcp/0.0.0.0:7447

@@ -7,7 +7,7 @@ the pydantic models below.
 
 This module is imported by ``vessel_sim`` and ``clients``; it imports nothing of theirs.
 
-Zenoh key space (version 1, see the README):
+Zenoh key space (version 1, see docs/api.md):
 
 - ``fleet/{fleet}/filters/{filter}/descriptor``  -- :class:`FilterDescriptor` (JSON; queryable)
 - ``fleet/{fleet}/filters/{filter}/estimates``   -- estimate batch (binary)

@@ -28,7 +28,7 @@ def zenoh_config(
     mode : {"peer", "client", "router"} or None
         None keeps the file's mode.
     file : path, optional
-        A Zenoh JSON5 configuration (TLS, access control, ...: README "Zenoh over TLS");
+        A Zenoh JSON5 configuration (TLS, access control, ...: docs/operations.md "Zenoh over TLS");
         ``listen``, ``connect`` and ``mode`` override its values.
     """
     import zenoh
