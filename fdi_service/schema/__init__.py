@@ -1,0 +1,128 @@
+"""The wire contract of fleet-fdi: what simulator, service and clients say to each other.
+
+Every message carries ``schema_version``; a reader rejects a version it does not know.
+Estimate batches (the hot path, one per local filter per step) travel in a compact binary
+encoding (:func:`encode_estimates` / :func:`decode_estimates`); everything else is JSON from
+the pydantic models of its modules: :mod:`.base` (versions, names, key
+space), :mod:`.messages` (descriptors, truth, faults), :mod:`.estimates` (batches and their
+codec), :mod:`.reports` (results, diagnosis, health), :mod:`.api` (HTTP bodies).
+
+This package is imported by ``vessel_sim`` and ``clients``; it imports nothing of theirs.
+
+Zenoh key space (version 1, see docs/api.md):
+
+- ``fleet/{fleet}/filters/{filter}/descriptor``  -- :class:`FilterDescriptor` (JSON; queryable)
+- ``fleet/{fleet}/filters/{filter}/estimates``   -- estimate batch (binary)
+- ``fleet/{fleet}/ships/{ship}/truth``            -- :class:`ShipTruth` (JSON, evaluation only)
+- ``fleet/{fleet}/control/faults``               -- :class:`FaultCommand` (JSON; queryable
+  replying :class:`FaultAck`)
+- ``fdi/{fleet}/alarms/{filter}``                -- :class:`AlarmEvent` (JSON)
+"""
+
+from __future__ import annotations
+
+from .api import (
+    CalibrateAccepted,
+    CalibrateRequest,
+    ConfigView,
+    FilterHistory,
+    FilterWindow,
+    FleetInfo,
+    Health,
+    IngestInfo,
+    ShipTrack,
+    Tracks,
+    Transition,
+)
+from .base import (
+    PHYSICAL_PARAMETERS,
+    SCHEMA_VERSION,
+    FilterStatus,
+    ParameterName,
+    alarms_key,
+    check_fleet_name,
+    descriptor_key,
+    estimates_key,
+    faults_key,
+    health_key,
+    liveliness_key,
+    parse_change,
+    truth_key,
+)
+from .estimates import (
+    MAX_SHIPS_PER_BATCH,
+    DecodeError,
+    EstimateArrays,
+    EstimateBatch,
+    ShipEstimate,
+    decode_estimates,
+    encode_estimates,
+)
+from .messages import (
+    FaultAck,
+    FaultCommand,
+    FilterDescriptor,
+    Grid,
+    ShipTruth,
+)
+from .reports import (
+    AlarmEvent,
+    ArmaxCheck,
+    CalibrationInfo,
+    ConsistencyReport,
+    Diagnosis,
+    FilterHealth,
+    FilterTestResult,
+    PhysicalTestResult,
+    StatusChange,
+    TestResult,
+)
+
+__all__ = [
+    "AlarmEvent",
+    "ArmaxCheck",
+    "CalibrateAccepted",
+    "CalibrateRequest",
+    "CalibrationInfo",
+    "ConfigView",
+    "ConsistencyReport",
+    "DecodeError",
+    "Diagnosis",
+    "EstimateArrays",
+    "EstimateBatch",
+    "FaultAck",
+    "FaultCommand",
+    "FilterDescriptor",
+    "FilterHealth",
+    "FilterHistory",
+    "FilterStatus",
+    "FilterTestResult",
+    "FilterWindow",
+    "FleetInfo",
+    "Grid",
+    "Health",
+    "IngestInfo",
+    "MAX_SHIPS_PER_BATCH",
+    "PHYSICAL_PARAMETERS",
+    "ParameterName",
+    "PhysicalTestResult",
+    "SCHEMA_VERSION",
+    "ShipEstimate",
+    "ShipTrack",
+    "ShipTruth",
+    "StatusChange",
+    "TestResult",
+    "Tracks",
+    "Transition",
+    "alarms_key",
+    "check_fleet_name",
+    "decode_estimates",
+    "descriptor_key",
+    "encode_estimates",
+    "estimates_key",
+    "faults_key",
+    "health_key",
+    "liveliness_key",
+    "parse_change",
+    "truth_key",
+]

@@ -1,0 +1,142 @@
+"""Bodies of the HTTP API that are not messages of their own."""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from .base import FilterStatus
+from .messages import Grid
+
+__all__ = [
+    "IngestInfo",
+    "Health",
+    "FleetInfo",
+    "FilterWindow",
+    "FilterHistory",
+    "ShipTrack",
+    "Tracks",
+    "CalibrateRequest",
+    "CalibrateAccepted",
+    "ConfigView",
+    "Transition",
+]
+
+
+# ---------------------------------------------------------------- REST API bodies
+class IngestInfo(BaseModel):
+    received: int
+    processed: int
+    dropped: dict[str, int] = Field(description="Dropped messages by reason")
+    dropped_total: int
+    queue_depth: int
+    queue_capacity: int
+    queue_bytes: int = Field(0, description="Payload bytes waiting in the ingest queue [B]")
+    queue_bytes_capacity: int = Field(0, description="Byte bound of the ingest queue [B]")
+    samples_per_s: float = Field(description="(filter, ship) samples ingested, last 10 s [1/s]")
+    samples_total: int = Field(0, description="(filter, ship) samples ingested since start")
+
+
+class Health(BaseModel):
+    status: str = "ok"
+    version: str
+    instance: str = Field(description="This instance's id (its Zenoh liveliness token)")
+    uptime_s: float = Field(description="Seconds since the service started [s]")
+    ingest: IngestInfo
+    fleets: list[str]
+
+
+class FleetInfo(BaseModel):
+    fleet: str
+    n_filters: int
+    grid: Grid
+    cell_spread: float = Field(description="Membership spread v [m]")
+    state: str = Field(description="calibrating | monitoring")
+    samples_seen: int
+    windows: int
+    restarts: int = Field(description="Times the source's step count restarted")
+    last_step: int = Field(description="Newest step processed (-1: none since start) [steps]")
+
+
+class FilterWindow(BaseModel):
+    """One filter's statistics in one window (an item of its history)."""
+
+    window_index: int
+    window_start: float = Field(description="[s]")
+    window_end: float = Field(description="[s]")
+    status: FilterStatus
+    bank: dict[str, Any] | None
+    bank_global: dict[str, Any] | None
+    sensitivity: dict[str, Any] | None
+    minmax: dict[str, Any] | None
+    physical: list[dict[str, Any]]
+    consistency: dict[str, Any] | None
+
+
+class FilterHistory(BaseModel):
+    fleet: str
+    filter_id: int
+    items: list[FilterWindow] = Field(description="Newest first")
+    next_before: int | None = Field(
+        description="Pass as ?before= for the next (older) page; null on the last page"
+    )
+
+
+class ShipTrack(BaseModel):
+    ship_id: int
+    points: list[tuple[float, float, float, float]] = Field(
+        description="Fused estimate: time [s], x [m], y [m], heading [rad], oldest first"
+    )
+
+
+class Tracks(BaseModel):
+    fleet: str
+    every_steps: int = Field(description="Steps between kept points [steps]")
+    ships: list[ShipTrack]
+
+
+class CalibrateRequest(BaseModel):
+    """Recalibrate on a reference period that starts at or after the next step."""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={"examples": [{"start_step": 5000, "steps": 1500}, {}]},
+    )
+
+    start_step: int | None = Field(
+        None,
+        ge=0,
+        le=2**62,
+        description="First step of the period (default: the next step) [steps]",
+    )
+    steps: int | None = Field(
+        None, ge=50, le=10**9, description="Its length (default: as configured)"
+    )
+
+
+class CalibrateAccepted(BaseModel):
+    fleet: str
+    state: str
+    start_step: int = Field(description="[steps]")
+    steps: int = Field(description="[steps]")
+
+
+class ConfigView(BaseModel):
+    fleet: str
+    config: dict[str, Any] = Field(description="All method options in force")
+    lag_policy: Literal["data", "fixed"]
+    recalibrating: bool = Field(False, description="Whether this change started one")
+
+
+class Transition(BaseModel):
+    """A stored status transition (REST ``.../alarms``)."""
+
+    filter_id: int
+    window_index: int | None
+    window_end: float | None = Field(description="[s]")
+    previous: FilterStatus
+    status: FilterStatus
+    raised_by: list[str]
+    summary: str
+    created_at: str = Field(description="Wall-clock time it was stored (ISO 8601, UTC)")

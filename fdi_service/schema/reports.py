@@ -1,0 +1,236 @@
+"""What the monitor reports: test results, consistency, calibration, the diagnosis of a
+window, alarms, status changes and filter health."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from .base import SCHEMA_VERSION, FilterStatus, _Message
+
+__all__ = [
+    "TestResult",
+    "FilterTestResult",
+    "PhysicalTestResult",
+    "ConsistencyReport",
+    "ArmaxCheck",
+    "CalibrationInfo",
+    "Diagnosis",
+    "AlarmEvent",
+    "StatusChange",
+    "FilterHealth",
+]
+
+
+# ---------------------------------------------------------------- diagnosis
+class TestResult(BaseModel):
+    """A chi-square test: statistic, degrees of freedom, threshold at the test's alpha, p-value."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    statistic: float
+    dof: int
+    threshold: float
+    p_value: float
+    alpha: float
+    exceeded: bool
+
+
+class FilterTestResult(TestResult):
+    filter_id: int
+
+
+class PhysicalTestResult(FilterTestResult):
+    """1-dof local test of one physical parameter of one filter, with the estimated change."""
+
+    param: str
+    delta: float = Field(description="Estimated relative change of the parameter [-]")
+    delta_ci: float = Field(description="Half-width of its 95 % interval [-]")
+    detectable: float = Field(
+        description="Smallest relative change this window detects with probability 0.9 [-]"
+    )
+    controls: list[int] = Field(
+        default_factory=list,
+        description="Filters whose scores of the same parameter served as control variates "
+        "(a cross-filter contrast); empty: the filter's own score",
+    )
+
+
+class ConsistencyReport(BaseModel):
+    """Classical consistency tests of one local filter over a window (Section 10.5.4)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    filter_id: int
+    n_samples: int
+    nis_mean: float = Field(description="Time-averaged NIS (Eq. 10.190); m = 3 expected")
+    nis_bounds: tuple[float, float] = Field(description="[zeta1, zeta2] of Eq. 10.185")
+    nis_p_value: float
+    whiteness: TestResult = Field(description="Portmanteau over lags 1, 2, 5, 10 (10.191)")
+    nme: TestResult = Field(description="Normalised mean error, chi2(3) (Eq. 10.189)")
+    mse: float = Field(description="Mean squared innovation [m^2 + rad^2]")
+    mse_reference: float
+    mse_ratio: float
+    mse_threshold: float = Field(description="Ratio above which the MSE test flags")
+    mse_p_value: float = Field(
+        description="One-sided p-value of the MSE ratio (sd from the reference's kurtosis)"
+    )
+    failed: list[str] = Field(description="Which of nis, whiteness, nme, mse failed")
+
+
+class ArmaxCheck(BaseModel):
+    """A filter's exact ARMAX form from its descriptor beside the fitted model (theta0).
+
+    Exact: the descriptor's model linearised at a straight cruise at the reference's median
+    surge speed, its steady-state Kalman gain, ``scipy.signal.ss2tf`` (core.armax). Fitted:
+    the own-output body-frame model on the reference. Compared: the first Markov parameters,
+    which a fitted ARMAX must reproduce whatever its AR order -- the innovation gain C A K
+    (flag) and the input gain C B (reported; poorly identified from slowly varying inputs).
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    filter_id: int
+    surge_speed: float = Field(description="Operating point of the linearisation [m/s]")
+    denominator: list[float] = Field(description="D(z) of the exact form, powers of z^-1")
+    exact_input_gain: list[float] = Field(description="diag C B [m/N, m/N, rad/(N m)]")
+    fitted_input_gain: list[float]
+    exact_innovation_gain: list[float] = Field(description="diag C A K [-]")
+    fitted_innovation_gain: list[float]
+    disagreement: float = Field(
+        description="Largest relative difference of the innovation gains [-]"
+    )
+    agrees: bool = Field(description="disagreement <= the tolerance: descriptor matches")
+
+
+class CalibrationInfo(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    reference_steps: tuple[int, int] = Field(description="First and last step of the reference")
+    n_samples: int
+    p_fused: int
+    p_bank: int
+    lag_depth_fused: int = Field(description="I of Eq. 10.199 for the fused test [steps]")
+    lag_depth_bank: list[int] = Field(description="I per bank filter (-1: not calibrated)")
+    lag_depth_physical: list[int] = Field(
+        default_factory=list, description="I per filter of the physical test (-1: none)"
+    )
+    lag_reason: str = Field(description="Why the fused test's I (Eq. 10.199)")
+    lag_reason_bank: list[str] = Field(default_factory=list)
+    window_steps: float = Field(
+        0.0, description="T: steps one window spans per track; lags weighted 1 - m/T [steps]"
+    )
+    armax: list[ArmaxCheck] = Field(default_factory=list)
+    target: Literal["F", "Z"]
+    channels: list[str]
+    ar_basis: Literal["increments", "levels"]
+
+
+class Diagnosis(BaseModel):
+    """The report of one test window for a fleet."""
+
+    model_config = ConfigDict(extra="forbid", populate_by_name=True)
+
+    schema_version: int = SCHEMA_VERSION
+    fleet: str
+    window_index: int
+    window_start: float = Field(description="Simulated time of the window's first sample [s]")
+    window_end: float = Field(description="Simulated time of the window's last sample [s]")
+    step_end: int
+    n_samples: int
+    alarm: bool
+    global_: TestResult | None = Field(
+        alias="global",
+        description="The fused global chi-square test (Eq. 10.200); null when the service runs "
+        "with the fused test off (--no-fused-test)",
+    )
+    fused_scale: float | None = Field(
+        None,
+        description="Variance factor of the fused tests, measured on the fault-free windows "
+        "of the validation period after the reference and refined in the learning period "
+        "(>= 1); their statistics are divided by it; null while validating (the fused test "
+        "then raises no alarm) or with the fused test off",
+    )
+    fused_ratio: float | None = Field(
+        None,
+        description="The window's unscaled fused global statistic over its dof, t / dof "
+        "(what the validation and learning periods learn from); null with the fused test off",
+    )
+    fused_null: Literal["chi2", "empirical"] | None = Field(
+        None,
+        description="Null distribution behind the fused global test's p-value: 'chi2' "
+        "(t / fused_scale as chi2(dof)) or 'empirical' (the predictive null of the learned "
+        "windows' log t / dof; the reported statistic is the chi2(dof) value with that "
+        "p-value); null with the fused test off",
+    )
+    fused_rules: list[int] = Field(
+        default_factory=list,
+        description="Filters (rules) the fused tests covered in this window: those whose "
+        "consequents it informs at >= fused_min_rule_share of the reference's rate; "
+        "sensitivity and minmax hold these filters only",
+    )
+    isolated: list[int] = Field(description="Filter ids judged faulty, most significant first")
+    raised_by: list[str] = Field(description="Tests over threshold, e.g. 'bank:2', 'global'")
+    bank: list[FilterTestResult] = Field(
+        description="Per-filter detection test (own-measurement model, own-increment directions)"
+    )
+    bank_global: list[FilterTestResult] = Field(
+        default_factory=list, description="Per-filter global test over all its consequents"
+    )
+    sensitivity: list[FilterTestResult]
+    minmax: list[FilterTestResult]
+    physical: list[PhysicalTestResult] = Field(
+        default_factory=list, description="Physical-parameter tests (with --physical)"
+    )
+    consistency: list[ConsistencyReport] = Field(
+        default_factory=list, description="NIS, whiteness, NME and MSE per filter (baselines)"
+    )
+    status: dict[str, FilterStatus]
+    summary: str
+
+
+class AlarmEvent(_Message):
+    fleet: str
+    filter_id: int
+    window_index: int
+    window_end: float
+    status: FilterStatus
+    raised_by: list[str]
+    summary: str
+
+
+class StatusChange(_Message):
+    """A filter's status changed: stored (REST ``.../alarms``), sent on the event stream
+    (SSE ``status``) and reflected in ``fdi/{fleet}/health/{filter}`` on Zenoh.
+
+    ``previous`` -> ``status``: calibrating -> healthy when the reference period ends,
+    healthy -> faulty when a window isolates the filter, faulty -> healthy when a window no
+    longer does, anything -> calibrating when a recalibration starts.
+    """
+
+    fleet: str
+    filter_id: int
+    previous: FilterStatus
+    status: FilterStatus
+    window_index: int | None = Field(None, description="Window that decided it (None: none)")
+    window_end: float | None = Field(None, description="End of that window [s]")
+    raised_by: list[str] = Field(default_factory=list)
+    summary: str = ""
+
+
+class FilterHealth(BaseModel):
+    """One local filter's health and latest statistics (REST ``.../filters`` and Zenoh
+    ``fdi/{fleet}/health/{filter}``)."""
+
+    fleet: str
+    filter_id: int
+    status: FilterStatus
+    cell_centre: tuple[float, float] = Field(description="Centre of the filter's cell [m]")
+    window_index: int | None = Field(None, description="Window of the latest statistics")
+    window_end: float | None = Field(None, description="End of that window [s]")
+    bank: FilterTestResult | None = None
+    bank_global: FilterTestResult | None = None
+    sensitivity: FilterTestResult | None = None
+    minmax: FilterTestResult | None = None
+    physical: list[PhysicalTestResult] = Field(default_factory=list)
