@@ -40,7 +40,7 @@ import numpy as np
 import numpy.typing as npt
 
 from .errors import CalibrationError
-from .lsa import lagged_covariance
+from .lags import lagged_covariance
 
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]

@@ -10,18 +10,20 @@ import pytest
 from numpy.testing import assert_allclose
 from scipy import stats
 
-from fdi_service.core.lsa import (
-    LocalTests,
+from fdi_service.core.lags import (
     autocorrelation,
-    calibrate,
-    calibrate_window_lags,
-    chi2_result,
     choose_lag_depth,
-    hotelling_equivalent,
-    information_shares,
     lag_products,
     lagged_covariance,
     window_covariance,
+)
+from fdi_service.core.lsa import (
+    LocalTests,
+    calibrate,
+    calibrate_window_lags,
+    chi2_result,
+    hotelling_equivalent,
+    information_shares,
     window_own_covariance,
     window_statistics,
 )
