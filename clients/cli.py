@@ -13,8 +13,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
 import sys
 import time
 from collections.abc import Sequence
@@ -23,10 +21,7 @@ from typing import Any
 
 from fdi_service.schema import (
     PHYSICAL_PARAMETERS,
-    Diagnosis,
-    FaultCommand,
     FilterHealth,
-    parse_change,
 )
 from fdi_service.zenoh_config import (
     DEFAULT_ENDPOINT,
@@ -35,6 +30,7 @@ from fdi_service.zenoh_config import (
     zenoh_config,
 )
 
+from . import demo
 from .api_client import (
     DEFAULT_API,
     FdiClient,
@@ -43,7 +39,8 @@ from .api_client import (
     ServiceEvent,
     read_token,
 )
-from .faults import NoSimulator, inject
+from .display import fmt_test, print_diagnosis, print_json
+from .faults import NoSimulator, fault_command, inject
 
 
 def _common() -> argparse.ArgumentParser:
@@ -119,88 +116,15 @@ def parser() -> argparse.ArgumentParser:
     i.add_argument("--at", type=float, default=None, help="start [simulated s] (default now)")
     i.add_argument("--end", type=float, default=None, help="repair time [simulated s]")
     i.add_argument("--timeout", type=float, default=5.0)
-    d = sub.add_parser("demo", parents=[common], help="service + simulator + a fault, end to end")
-    d.add_argument("--ships", type=int, default=8)
-    d.add_argument(
-        "--vessels",
-        choices=["ships", "mixed"],
-        default="ships",
-        help="fleet composition preset: ships only, or mixed: the ships plus 4 hovercraft "
-        "(flatness control) and 4 USVs (H-infinity control), 12 local filters "
-        "(--fleet stays the fleet id)",
-    )
-    d.add_argument("--path", default="eight", choices=["circle", "eight", "complex"])
-    d.add_argument("--seed", type=int, default=0)
-    d.add_argument("--http", default="127.0.0.1:8000", metavar="HOST:PORT")
-    d.add_argument("--db", default="data/demo.sqlite")
-    d.add_argument("--fault-filter", type=int, default=2)
-    d.add_argument("--fault-param", choices=PHYSICAL_PARAMETERS, default="d11")
-    d.add_argument("--fault-change", default="1%")
-    d.add_argument("--speed", type=float, default=0.0, help="simulator real-time factor")
-    d.add_argument(
-        "--no-physical",
-        action="store_true",
-        help="do not run the physical-parameter test in the service",
-    )
-    d.add_argument("--deadline", type=float, default=170.0, help="give up after [s] wall time")
-    d.add_argument(
-        "--exit-after-diagnosis",
-        action="store_true",
-        help="exit 0 once the injected filter is isolated (1 at the deadline)",
-    )
+    demo.add_parser(sub, common)
     return p
-
-
-def _print_json(obj: Any) -> None:
-    print(json.dumps(obj, indent=2, default=str))
-
-
-def _fmt_test(t: dict[str, Any] | None) -> str:
-    if not t:
-        return "-"
-    mark = "!" if t["exceeded"] else " "
-    return f"{t['statistic']:8.1f}/{t['threshold']:6.1f}{mark}"
-
-
-def print_diagnosis(d: Diagnosis) -> None:
-    g = d.global_
-    print(
-        f"fleet {d.fleet}  window {d.window_index}  [{d.window_start:.0f} s, "
-        f"{d.window_end:.0f} s]  N={d.n_samples}  alarm={'YES' if d.alarm else 'no'}"
-    )
-    if g is None:
-        print("  fused test off")
-    else:
-        scale = "validating" if d.fused_scale is None else f"variance factor {d.fused_scale:.2f}"
-        if d.fused_null == "empirical":
-            scale += f", empirical null (t/dof {d.fused_ratio:.2f})"
-        if d.fused_rules and len(d.fused_rules) < len(d.status):
-            scale += "; rules " + ", ".join(map(str, d.fused_rules))
-        print(
-            f"  fused global chi2: {g.statistic:.1f} (dof {g.dof}, threshold {g.threshold:.1f}, "
-            f"p={g.p_value:.3g}; {scale})"
-        )
-    print(f"  {d.summary}")
-    for p in sorted((p for p in d.physical if p.exceeded), key=lambda p: -p.statistic)[:5]:
-        print(
-            f"  physical: filter {p.filter_id} {p.param} {100 * p.delta:+.2f} % "
-            f"(±{100 * p.delta_ci:.2f} %), t = {p.statistic:.1f} > {p.threshold:.1f}"
-        )
-    print(f"  {'filter':>6} {'status':>11} {'bank':>16} {'sensitivity':>16} {'min-max':>16}")
-    for l_str, status in d.status.items():
-        l = int(l_str)
-        row = [
-            next((r.model_dump() for r in res if r.filter_id == l), None)
-            for res in (d.bank, d.sensitivity, d.minmax)
-        ]
-        print(f"  {l:>6} {status:>11} " + " ".join(f"{_fmt_test(t):>16}" for t in row))
 
 
 # ------------------------------------------------------------------ commands
 def cmd_health(a: argparse.Namespace, c: FdiClient) -> int:
     h = c.health()
     if a.json:
-        _print_json(h.model_dump())
+        print_json(h.model_dump())
     else:
         ing = h.ingest
         print(f"status {h.status}  uptime {h.uptime_s:.0f} s  fleets {h.fleets}")
@@ -215,7 +139,7 @@ def _filter_table(rows: list[FilterHealth]) -> list[str]:
     out = [f"{'filter':>6} {'status':>11} {'centre [m]':>20} {'bank':>16} {'window':>7}"]
     for r in rows:
         centre = f"({r.cell_centre[0]:.0f}, {r.cell_centre[1]:.0f})"
-        bank = _fmt_test(None if r.bank is None else r.bank.model_dump())
+        bank = fmt_test(None if r.bank is None else r.bank.model_dump())
         win = "-" if r.window_index is None else str(r.window_index)
         out.append(f"{r.filter_id:>6} {r.status:>11} {centre:>20} {bank:>16} {win:>7}")
     return out
@@ -224,7 +148,7 @@ def _filter_table(rows: list[FilterHealth]) -> list[str]:
 def cmd_filters(a: argparse.Namespace, c: FdiClient) -> int:
     rows = c.filters(a.fleet, status=a.status)
     if a.json:
-        _print_json([r.model_dump() for r in rows])
+        print_json([r.model_dump() for r in rows])
     else:
         print("\n".join(_filter_table(rows)))
     return 1 if a.check and any(r.status == "faulty" for r in rows) else 0
@@ -233,12 +157,12 @@ def cmd_filters(a: argparse.Namespace, c: FdiClient) -> int:
 def cmd_history(a: argparse.Namespace, c: FdiClient) -> int:
     h = c.history(a.fleet, a.filter_id, since=a.since, until=a.until, limit=a.limit)
     if a.json:
-        _print_json(h.model_dump())
+        print_json(h.model_dump())
         return 0
     for w in reversed(h.items):
         print(
             f"window {w.window_index:>4} [{w.window_start:>7.0f}, {w.window_end:>7.0f}] s  "
-            f"{w.status:>11}  bank {_fmt_test(w.bank)}  min-max {_fmt_test(w.minmax)}"
+            f"{w.status:>11}  bank {fmt_test(w.bank)}  min-max {fmt_test(w.minmax)}"
         )
     return 0
 
@@ -246,7 +170,7 @@ def cmd_history(a: argparse.Namespace, c: FdiClient) -> int:
 def cmd_alarms(a: argparse.Namespace, c: FdiClient) -> int:
     rows = c.alarms(a.fleet, filter_id=a.filter_id, limit=a.limit)
     if a.json:
-        _print_json([r.model_dump() for r in rows])
+        print_json([r.model_dump() for r in rows])
         return 0
     for t in reversed(rows):
         w = "" if t.window_index is None else f" window {t.window_index}"
@@ -258,7 +182,7 @@ def cmd_alarms(a: argparse.Namespace, c: FdiClient) -> int:
 def cmd_calibrate(a: argparse.Namespace, c: FdiClient) -> int:
     r = c.calibrate(a.fleet, start_step=a.start_step, steps=a.steps)
     if a.json:
-        _print_json(r.model_dump())
+        print_json(r.model_dump())
     else:
         print(
             f"fleet {r.fleet} {r.state}: reference steps "
@@ -290,7 +214,7 @@ def cmd_config(a: argparse.Namespace, c: FdiClient) -> int:
         changes[key.strip()] = _config_value(key.strip(), value.strip())
     view = c.set_config(a.fleet, **changes) if changes else c.config(a.fleet)
     if a.json:
-        _print_json(view.model_dump())
+        print_json(view.model_dump())
     else:
         for k, v in view.config.items():
             print(f"{k:>18} = {v}")
@@ -407,7 +331,7 @@ def cmd_scenario(a: argparse.Namespace) -> int:
 def cmd_diagnosis(a: argparse.Namespace, c: FdiClient) -> int:
     d = c.diagnosis(a.fleet)
     if a.json:
-        _print_json(d.model_dump(by_alias=True))
+        print_json(d.model_dump(by_alias=True))
     else:
         print_diagnosis(d)
     return 0
@@ -416,7 +340,7 @@ def cmd_diagnosis(a: argparse.Namespace, c: FdiClient) -> int:
 def cmd_reports(a: argparse.Namespace, c: FdiClient) -> int:
     rows = c.reports(a.fleet, limit=a.limit, since=a.since, alarm=a.alarm)
     if a.json:
-        _print_json([r.model_dump(by_alias=True) for r in rows])
+        print_json([r.model_dump(by_alias=True) for r in rows])
     else:
         for d in reversed(rows):
             print(
@@ -425,18 +349,6 @@ def cmd_reports(a: argparse.Namespace, c: FdiClient) -> int:
                 f"raised_by={d.raised_by}"
             )
     return 0
-
-
-def _fault(a: argparse.Namespace, filter_id: int, param: str, change: str) -> FaultCommand:
-
-    return FaultCommand(
-        fleet=a.fleet,
-        filter_id=filter_id,
-        param=param,
-        change=parse_change(change),
-        at=getattr(a, "at", None),
-        end=getattr(a, "end", None),
-    )
 
 
 def _session(a: argparse.Namespace) -> Any:
@@ -452,7 +364,7 @@ def _session(a: argparse.Namespace) -> Any:
 
 def cmd_inject(a: argparse.Namespace) -> int:
     try:
-        cmd = _fault(a, a.filter, a.param, a.change)
+        cmd = fault_command(a.fleet, a.filter, a.param, a.change, a.at, a.end)
     except ValueError as exc:
         print(f"fdi inject: {exc}", file=sys.stderr)
         return 2
@@ -463,163 +375,10 @@ def cmd_inject(a: argparse.Namespace) -> int:
             print(f"fdi inject: {exc}", file=sys.stderr)
             return 1
     if a.json:
-        _print_json(ack.model_dump())
+        print_json(ack.model_dump())
     else:
         print(("accepted: " if ack.accepted else "rejected: ") + ack.message)
     return 0 if ack.accepted else 1
-
-
-# ------------------------------------------------------------------ demo
-def cmd_demo(a: argparse.Namespace) -> int:
-    """Start service and simulator, inject a fault after calibration, wait for isolation."""
-    t_start = time.monotonic()
-    host, _, port = a.http.rpartition(":")
-    api = f"http://{host}:{port}"
-    endpoint = a.zenoh_listen[0] if a.zenoh_listen else DEFAULT_ENDPOINT
-    db = Path(a.db)
-    db.parent.mkdir(parents=True, exist_ok=True)
-    for suffix in ("", "-wal", "-shm"):
-        Path(str(db) + suffix).unlink(missing_ok=True)
-    logs = db.parent
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    svc_cmd = [
-        sys.executable,
-        "-m",
-        "fdi_service",
-        "--fleet",
-        a.fleet,
-        "--db",
-        str(db),
-        "--http",
-        a.http,
-        "--zenoh-listen",
-        endpoint,
-    ]
-    if not a.no_physical:
-        svc_cmd.append("--physical")
-    sim_cmd = [
-        sys.executable,
-        "-m",
-        "vessel_sim",
-        "run",
-        "--fleet",
-        a.fleet,
-        "--ships",
-        str(a.ships),
-        "--path",
-        a.path,
-        "--seed",
-        str(a.seed),
-        "--speed",
-        str(a.speed),
-        "--steps",
-        "100000",
-        "--zenoh-connect",
-        endpoint,
-        "--vessels",
-        a.vessels,
-    ]
-    if a.vessels == "mixed":
-        print(
-            f"fleet-fdi demo: {a.ships} ships, 4 hovercraft and 4 USVs on a {a.path}, 2x2 grid"
-            " of local Kalman filters per vessel class (12 filters)"
-        )
-    else:
-        print(f"fleet-fdi demo: {a.ships} ships on a {a.path}, 2x2 grid of local Kalman filters")
-    print(f"  service : {' '.join(svc_cmd[1:])}  (log {logs / 'demo-service.log'})")
-    with open(logs / "demo-service.log", "w") as svc_log:
-        svc = subprocess.Popen(svc_cmd, stdout=svc_log, stderr=subprocess.STDOUT, env=env)
-    sim: subprocess.Popen[bytes] | None = None
-    try:
-        with FdiClient(api, timeout=2.0) as c:
-            while True:
-                try:
-                    c.health()
-                    break
-                except FdiError:
-                    if svc.poll() is not None or time.monotonic() - t_start > 30:
-                        print("the service did not start; see its log", file=sys.stderr)
-                        return 1
-                    time.sleep(0.2)
-            print(f"  API     : {api}/api/v1/health  (docs {api}/docs)")
-            print(f"  simulator: {' '.join(sim_cmd[1:])}")
-            with open(logs / "demo-sim.log", "w") as sim_log:
-                sim = subprocess.Popen(sim_cmd, stdout=sim_log, stderr=subprocess.STDOUT, env=env)
-            return _demo_loop(a, c, api, t_start, endpoint)
-    finally:
-        for proc in (sim, svc):
-            if proc is not None and proc.poll() is None:
-                proc.terminate()
-                try:
-                    proc.wait(timeout=10)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-
-
-def _demo_loop(a: argparse.Namespace, c: FdiClient, api: str, t_start: float, endpoint: str) -> int:
-    import zenoh
-
-    injected_at: float | None = None
-    last_state, last_window = "", -1
-    with zenoh.open(zenoh_config(connect=[endpoint])) as session:
-        while time.monotonic() - t_start < a.deadline:
-            time.sleep(0.25)
-            try:
-                info = next((f for f in c.fleets() if f.fleet == a.fleet), None)
-            except FdiError:
-                continue
-            if info is None:
-                continue
-            if info.state != last_state:
-                last_state = info.state
-                print(f"[{time.monotonic() - t_start:5.1f} s] fleet {a.fleet}: {last_state}")
-            if last_state != "monitoring":
-                continue
-            if injected_at is None:
-                cal = c.calibration(a.fleet)
-                print(
-                    f"  calibrated on steps {list(cal.reference_steps)}: fused p={cal.p_fused}, "
-                    f"lag depth {cal.lag_depth_fused}; bank p={cal.p_bank}"
-                )
-                try:
-                    ack = inject(session, _fault(a, a.fault_filter, a.fault_param, a.fault_change))
-                except NoSimulator as exc:
-                    print(f"  {exc}")
-                    continue
-                print(f"  injected: {ack.message}")
-                if not ack.accepted:
-                    return 1
-                injected_at = float(ack.start_step or 0)
-            try:
-                d = c.diagnosis(a.fleet)
-            except FdiError:
-                continue
-            if d.window_index == last_window:
-                continue
-            last_window = d.window_index
-            print(
-                f"[{time.monotonic() - t_start:5.1f} s] window {d.window_index} "
-                f"[{d.window_start:.0f}-{d.window_end:.0f} s]: {d.summary}"
-            )
-            if d.window_start >= injected_at and a.fault_filter in d.isolated[:1]:
-                print()
-                print_diagnosis(d)
-                print(
-                    f"\nfilter {a.fault_filter} isolated "
-                    f"{d.window_end - injected_at:.0f} simulated s after the fault; "
-                    f"API at {api}/api/v1/fleets/{a.fleet}/diagnosis"
-                )
-                if a.exit_after_diagnosis:
-                    return 0
-                print("running on; Ctrl-C to stop")
-                a.exit_after_diagnosis = False
-                a.deadline = float("inf")
-                injected_at = float("inf")
-    print(
-        f"deadline of {a.deadline:.0f} s passed before filter {a.fault_filter} was isolated",
-        file=sys.stderr,
-    )
-    return 1
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -628,7 +387,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if a.command == "inject":
             return cmd_inject(a)
         if a.command == "demo":
-            return cmd_demo(a)
+            return demo.cmd_demo(a)
         if a.command == "listen":
             return cmd_listen(a)
         if a.command == "scenario":

@@ -5,7 +5,7 @@ from __future__ import annotations
 import time
 from typing import Any
 
-from fdi_service.schema import FaultAck, FaultCommand, faults_key
+from fdi_service.schema import FaultAck, FaultCommand, faults_key, parse_change
 
 
 class NoSimulator(RuntimeError):
@@ -36,3 +36,24 @@ def inject(session: Any, cmd: FaultCommand, *, timeout: float = 5.0) -> FaultAck
     finally:
         querier.undeclare()
     raise NoSimulator(f"no simulator answered on {key} within {timeout} s")
+
+
+def fault_command(
+    fleet: str,
+    filter_id: int,
+    param: str,
+    change: str,
+    at: float | None = None,
+    end: float | None = None,
+) -> FaultCommand:
+    """The command that changes ``param`` of ``filter_id``'s model by ``change`` ("0.5%" or
+    "0.005") from simulated time ``at`` [s] (default now) until ``end`` [s]; ValueError for a
+    change that is not a finite relative change below 50 %."""
+    return FaultCommand(
+        fleet=fleet,
+        filter_id=filter_id,
+        param=param,
+        change=parse_change(change),
+        at=at,
+        end=end,
+    )

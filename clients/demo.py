@@ -1,0 +1,215 @@
+"""``fdi demo``: the main job in one command -- service and simulator as processes on loopback,
+a fault injected over Zenoh once the fleet is calibrated, and the diagnosis that isolates it."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from fdi_service.schema import PHYSICAL_PARAMETERS
+from fdi_service.zenoh_config import DEFAULT_ENDPOINT, zenoh_config
+
+from .api_client import FdiClient, FdiError
+from .display import print_diagnosis
+from .faults import NoSimulator, fault_command, inject
+
+__all__ = ["add_parser", "cmd_demo"]
+
+
+def add_parser(sub: Any, common: argparse.ArgumentParser) -> None:
+    """The ``demo`` subcommand and its flags."""
+    d = sub.add_parser("demo", parents=[common], help="service + simulator + a fault, end to end")
+    d.add_argument("--ships", type=int, default=8)
+    d.add_argument(
+        "--vessels",
+        choices=["ships", "mixed"],
+        default="ships",
+        help="fleet composition preset: ships only, or mixed: the ships plus 4 hovercraft "
+        "(flatness control) and 4 USVs (H-infinity control), 12 local filters "
+        "(--fleet stays the fleet id)",
+    )
+    d.add_argument("--path", default="eight", choices=["circle", "eight", "complex"])
+    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--http", default="127.0.0.1:8000", metavar="HOST:PORT")
+    d.add_argument("--db", default="data/demo.sqlite")
+    d.add_argument("--fault-filter", type=int, default=2)
+    d.add_argument("--fault-param", choices=PHYSICAL_PARAMETERS, default="d11")
+    d.add_argument("--fault-change", default="1%")
+    d.add_argument("--speed", type=float, default=0.0, help="simulator real-time factor")
+    d.add_argument(
+        "--no-physical",
+        action="store_true",
+        help="do not run the physical-parameter test in the service",
+    )
+    d.add_argument("--deadline", type=float, default=170.0, help="give up after [s] wall time")
+    d.add_argument(
+        "--exit-after-diagnosis",
+        action="store_true",
+        help="exit 0 once the injected filter is isolated (1 at the deadline)",
+    )
+
+
+def _commands(a: argparse.Namespace, endpoint: str, db: Path) -> tuple[list[str], list[str]]:
+    """The service's and the simulator's command lines."""
+    svc_cmd = [
+        sys.executable,
+        "-m",
+        "fdi_service",
+        "--fleet",
+        a.fleet,
+        "--db",
+        str(db),
+        "--http",
+        a.http,
+        "--zenoh-listen",
+        endpoint,
+    ]
+    if not a.no_physical:
+        svc_cmd.append("--physical")
+    sim_cmd = [
+        sys.executable,
+        "-m",
+        "vessel_sim",
+        "run",
+        "--fleet",
+        a.fleet,
+        "--ships",
+        str(a.ships),
+        "--path",
+        a.path,
+        "--seed",
+        str(a.seed),
+        "--speed",
+        str(a.speed),
+        "--steps",
+        "100000",
+        "--zenoh-connect",
+        endpoint,
+        "--vessels",
+        a.vessels,
+    ]
+    return svc_cmd, sim_cmd
+
+
+def cmd_demo(a: argparse.Namespace) -> int:
+    """Start service and simulator, inject a fault after calibration, wait for isolation."""
+    t_start = time.monotonic()
+    host, _, port = a.http.rpartition(":")
+    api = f"http://{host}:{port}"
+    endpoint = a.zenoh_listen[0] if a.zenoh_listen else DEFAULT_ENDPOINT
+    db = Path(a.db)
+    db.parent.mkdir(parents=True, exist_ok=True)
+    for suffix in ("", "-wal", "-shm"):
+        Path(str(db) + suffix).unlink(missing_ok=True)
+    logs = db.parent
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    svc_cmd, sim_cmd = _commands(a, endpoint, db)
+    if a.vessels == "mixed":
+        print(
+            f"fleet-fdi demo: {a.ships} ships, 4 hovercraft and 4 USVs on a {a.path}, 2x2 grid"
+            " of local Kalman filters per vessel class (12 filters)"
+        )
+    else:
+        print(f"fleet-fdi demo: {a.ships} ships on a {a.path}, 2x2 grid of local Kalman filters")
+    print(f"  service : {' '.join(svc_cmd[1:])}  (log {logs / 'demo-service.log'})")
+    with open(logs / "demo-service.log", "w") as svc_log:
+        svc = subprocess.Popen(svc_cmd, stdout=svc_log, stderr=subprocess.STDOUT, env=env)
+    sim: subprocess.Popen[bytes] | None = None
+    try:
+        with FdiClient(api, timeout=2.0) as c:
+            while True:
+                try:
+                    c.health()
+                    break
+                except FdiError:
+                    if svc.poll() is not None or time.monotonic() - t_start > 30:
+                        print("the service did not start; see its log", file=sys.stderr)
+                        return 1
+                    time.sleep(0.2)
+            print(f"  API     : {api}/api/v1/health  (docs {api}/docs)")
+            print(f"  simulator: {' '.join(sim_cmd[1:])}")
+            with open(logs / "demo-sim.log", "w") as sim_log:
+                sim = subprocess.Popen(sim_cmd, stdout=sim_log, stderr=subprocess.STDOUT, env=env)
+            return _demo_loop(a, c, api, t_start, endpoint)
+    finally:
+        for proc in (sim, svc):
+            if proc is not None and proc.poll() is None:
+                proc.terminate()
+                try:
+                    proc.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+
+
+def _demo_loop(a: argparse.Namespace, c: FdiClient, api: str, t_start: float, endpoint: str) -> int:
+    import zenoh
+
+    injected_at: float | None = None
+    last_state, last_window = "", -1
+    with zenoh.open(zenoh_config(connect=[endpoint])) as session:
+        while time.monotonic() - t_start < a.deadline:
+            time.sleep(0.25)
+            try:
+                info = next((f for f in c.fleets() if f.fleet == a.fleet), None)
+            except FdiError:
+                continue
+            if info is None:
+                continue
+            if info.state != last_state:
+                last_state = info.state
+                print(f"[{time.monotonic() - t_start:5.1f} s] fleet {a.fleet}: {last_state}")
+            if last_state != "monitoring":
+                continue
+            if injected_at is None:
+                cal = c.calibration(a.fleet)
+                print(
+                    f"  calibrated on steps {list(cal.reference_steps)}: fused p={cal.p_fused}, "
+                    f"lag depth {cal.lag_depth_fused}; bank p={cal.p_bank}"
+                )
+                try:
+                    ack = inject(
+                        session,
+                        fault_command(a.fleet, a.fault_filter, a.fault_param, a.fault_change),
+                    )
+                except NoSimulator as exc:
+                    print(f"  {exc}")
+                    continue
+                print(f"  injected: {ack.message}")
+                if not ack.accepted:
+                    return 1
+                injected_at = float(ack.start_step or 0)
+            try:
+                d = c.diagnosis(a.fleet)
+            except FdiError:
+                continue
+            if d.window_index == last_window:
+                continue
+            last_window = d.window_index
+            print(
+                f"[{time.monotonic() - t_start:5.1f} s] window {d.window_index} "
+                f"[{d.window_start:.0f}-{d.window_end:.0f} s]: {d.summary}"
+            )
+            if d.window_start >= injected_at and a.fault_filter in d.isolated[:1]:
+                print()
+                print_diagnosis(d)
+                print(
+                    f"\nfilter {a.fault_filter} isolated "
+                    f"{d.window_end - injected_at:.0f} simulated s after the fault; "
+                    f"API at {api}/api/v1/fleets/{a.fleet}/diagnosis"
+                )
+                if a.exit_after_diagnosis:
+                    return 0
+                print("running on; Ctrl-C to stop")
+                a.exit_after_diagnosis = False
+                a.deadline = float("inf")
+                injected_at = float("inf")
+    print(
+        f"deadline of {a.deadline:.0f} s passed before filter {a.fault_filter} was isolated",
+        file=sys.stderr,
+    )
+    return 1
