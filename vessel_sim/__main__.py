@@ -14,6 +14,7 @@ import signal
 import sys
 import threading
 from collections.abc import Sequence
+from typing import Any
 
 from fdi_service.schema import FaultCommand, parse_change
 from fdi_service.zenoh_config import add_zenoh_arguments, default_endpoints, zenoh_config
@@ -53,6 +54,14 @@ def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="fleet-sim", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
     r = sub.add_parser("run", help="simulate a fleet and publish it on Zenoh")
+    _fleet_arguments(r)
+    _run_arguments(r)
+    _plot_parser(sub)
+    return p
+
+
+def _fleet_arguments(r: argparse.ArgumentParser) -> None:
+    """What fleet ``run`` simulates: ships, grid, path, vessel, filters, sensors."""
     r.add_argument("--fleet", default="default", help="fleet id")
     r.add_argument("--ships", type=int, default=8, help="number of ships")
     r.add_argument(
@@ -102,6 +111,10 @@ def parser() -> argparse.ArgumentParser:
         help="one sensor feeds every local filter (the chapter's setting); default: each "
         "cell has its own",
     )
+
+
+def _run_arguments(r: argparse.ArgumentParser) -> None:
+    """How ``run`` runs: pace, length, faults, Zenoh, truth, start and end."""
     r.add_argument(
         "--speed", type=float, default=1.0, help="real-time factor; 0 = as fast as possible"
     )
@@ -132,6 +145,10 @@ def parser() -> argparse.ArgumentParser:
         "closing session drops what a slower subscriber has not taken yet (default 3)",
     )
     r.add_argument("--log-level", default="INFO")
+
+
+def _plot_parser(sub: Any) -> None:
+    """The ``plot`` subcommand."""
     from .plots import SYSTEMS
 
     pl = sub.add_parser("plot", help="write PNG figures like Figs. 10.4-10.51 (needs matplotlib)")
@@ -145,7 +162,6 @@ def parser() -> argparse.ArgumentParser:
     pl.add_argument("--steps", type=int, default=None, help="samples (default per system)")
     pl.add_argument("--seed", type=int, default=0)
     pl.add_argument("--out", default="plots", help="output folder")
-    return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
