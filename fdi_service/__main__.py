@@ -160,9 +160,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     settings = settings_from_args(argv)
     svc = settings.service_options()
     # the ingest worker and the HTTP server share the GIL: hand it over every 1 ms instead
-    # of 5 ms. Measured with benchmarks/api_load.py (100 ships, wrk -c32): the same request
-    # latency, but with 5 ms the worker fell behind (queue 208 deep, 2,680 samples/s against
-    # 3,610 with 1 ms)
+    # of 5 ms: the same request latency under load, but with 5 ms the worker fell behind
+    # (benchmarks/api_load.py, docs/benchmarks.md "Load")
     sys.setswitchinterval(SWITCH_INTERVAL)
     handler = logging.StreamHandler()
     handler.setFormatter(

@@ -21,10 +21,10 @@ from typing import Any
 __all__ = ["TRIM_SECONDS", "IngestCounters", "IngestQueue", "release_memory"]
 
 log = logging.getLogger(__name__)
-#: how often the worker hands freed heap back to the OS (release_memory) [s]. Measured at
-#: 1,000 ships x 16 filters: without it the resident set grew by ~130 MB of freed per-step
-#: temporaries (glibc's mmap threshold adapts upwards, so large arrays come from the heap);
-#: one trim costs 5-12 ms, so once a second is ~1 % of the worker's time.
+#: how often the worker hands freed heap back to the OS (release_memory) [s]: without it
+#: the resident set grows by the freed per-step temporaries (glibc's mmap threshold adapts
+#: upwards, so large arrays come from the heap); a trim costs milliseconds, so once a second
+#: is about 1 % of the worker's time (docs/benchmarks.md, "Fleet scale")
 TRIM_SECONDS = 1.0
 
 
@@ -79,8 +79,8 @@ def release_memory() -> None:
 
     A calibration holds the whole reference period at once (hundreds of MB at 1,000 ships),
     and a drained ingest backlog up to ``queue_bytes``; glibc keeps most of such a heap
-    mapped, so the resident set would stay at the peak (seen: 367 MB steady at 200 ships,
-    190 MB after the trim). Called after each calibration and every TRIM_SECONDS.
+    mapped, so the resident set would stay at the peak (about twice the steady one).
+    Called after each calibration and every TRIM_SECONDS.
     """
     libc = _libc()
     if libc is not None and hasattr(libc, "malloc_trim"):
