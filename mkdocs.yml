@@ -22,6 +22,7 @@ nav:
   - Corrections of the chapter: corrections.md
   - The simulator: simulator.md
   - Benchmarks: benchmarks.md
+  - Results of the latest runs: results.md
   - Development: development.md
 validation:
   omitted_files: warn

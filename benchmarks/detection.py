@@ -762,6 +762,8 @@ def main(argv: list[str] | None = None) -> int:
     if a.records:
         doc["records"] = [asdict(r) for r in records]
     (a.out / f"{name}.json").write_text(json.dumps(doc, indent=1))
+    if not a.quick:  # the text the results page shows (python -m benchmarks.results_page)
+        (a.out / "detection.txt").write_text(text.rstrip() + "\n")
     for png in _plots(summary, a.out) if not a.quick else []:
         print(f"wrote {png}")
     if a.quick:
