@@ -310,7 +310,9 @@ def test_kill_9_loses_no_report_and_monitoring_resumes(tmp_path: Path) -> None:
 
 def test_kill_9_mid_run_while_the_simulator_keeps_publishing(tmp_path: Path) -> None:
     svc = start_service(tmp_path)
-    sim = subprocess.Popen(_sim(svc, steps=6000, speed=300.0), env=ENV, stdout=subprocess.DEVNULL)
+    # the simulator runs until the test stops it: it must still be publishing when the
+    # restarted service comes back, however slowly this machine starts it
+    sim = subprocess.Popen(_sim(svc, steps=60_000, speed=300.0), env=ENV, stdout=subprocess.DEVNULL)
     try:
         svc.wait_window_end(2049, timeout=60)  # calibrated, the first windows tested
         returned = {r["window_index"]: r for r in svc.get("/fleets/default/reports").json()}
