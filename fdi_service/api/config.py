@@ -116,12 +116,6 @@ def updated(cfg: MonitorConfig, body: BaseModel) -> MonitorConfig:
         ch["lag_depth"] = None
     elif getattr(body, "lag_depth", None) is not None:
         ch["lag_depth"] = body.lag_depth  # type: ignore[attr-defined]
-    stride = ch.get("stride", cfg.stride)
-    window = ch.get("window", cfg.window)
-    if stride is not None and window % stride:
-        raise unprocessable("stride", f"stride {stride} must divide window {window}")
-    if stride is not None and stride > window:
-        raise unprocessable("stride", "stride must not exceed window")
     try:
         return dataclasses.replace(cfg, **ch)
     except ValueError as exc:  # MonitorConfig names the option first: "name: why" / "name must"

@@ -68,6 +68,8 @@ class PhysicalFamily:
         self.cfg = cfg
         self.n_filters = n_filters
         self.twins: dict[int, TwinBank] = {}
+        #: filters whose model kind has no twins (asked once, not every step)
+        self.untwinned: set[int] = set()
         #: per filter, the last step's twin sensitivities: ship slots (n,) and G (n, 3, P)
         self.last_twin: dict[int, tuple[npt.NDArray[np.intp], Array]] = {}
         self.clear()
@@ -86,10 +88,13 @@ class PhysicalFamily:
     ) -> PhysicalRows | None:
         """Step filter l's twins (descriptor ``d``) with its batch ``b`` of the ships in slots
         ``idx``; the score rows (H, sum G^T S^-1 G, ship slots) or None."""
+        if l in self.untwinned:
+            return None
         twins = self.twins.get(l)
         if twins is None:
             twins = model_kind(d.model_kind).twin_bank(d, PHYSICAL_PARAMETERS)
             if twins is None:  # a kind without twins: no physical test of this filter
+                self.untwinned.add(l)
                 return None
             self.twins[l] = twins
         ok, g, age = twins.step(idx, b.z, b.u, n_slots)
