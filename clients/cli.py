@@ -6,7 +6,7 @@ stream), ``listen`` (Zenoh only), ``scenario run``, ``demo``.
 Common flags: ``--fleet``, ``--api``, ``--token``, ``--token-file``, ``--zenoh-connect``,
 ``--zenoh-listen``, ``--zenoh-config``, ``--json``.
 Exit codes: 0 success; 1 an error, a rejected request, a failed scenario or (``filters
---check``) a faulty filter; 2 bad usage; 130 interrupted.
+--check``) a faulty or unmonitored filter; 2 bad usage; 130 interrupted.
 """
 
 from __future__ import annotations
@@ -64,8 +64,14 @@ def parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
     sub.add_parser("health", parents=[common], help="service status and ingest counters")
     f = sub.add_parser("filters", parents=[common], help="filter health")
-    f.add_argument("--check", action="store_true", help="exit 1 if any filter is faulty")
-    f.add_argument("--status", choices=["calibrating", "healthy", "faulty"], default=None)
+    f.add_argument(
+        "--check",
+        action="store_true",
+        help="exit 1 if any filter is faulty or unmonitored (no test covers it)",
+    )
+    f.add_argument(
+        "--status", choices=["calibrating", "healthy", "faulty", "unmonitored"], default=None
+    )
     h = sub.add_parser("history", parents=[common], help="one filter's statistics per window")
     h.add_argument("filter_id", type=int)
     h.add_argument("--limit", type=int, default=20)
@@ -151,7 +157,7 @@ def cmd_filters(a: argparse.Namespace, c: FdiClient) -> int:
         print_json([r.model_dump() for r in rows])
     else:
         print("\n".join(_filter_table(rows)))
-    return 1 if a.check and any(r.status == "faulty" for r in rows) else 0
+    return 1 if a.check and any(r.status in ("faulty", "unmonitored") for r in rows) else 0
 
 
 def cmd_history(a: argparse.Namespace, c: FdiClient) -> int:

@@ -192,6 +192,21 @@ class ServiceRuntime:
                 return True
         return fleet in self.store.fleets()
 
+    def problems(self) -> list[str]:
+        """What makes the service's health degraded: fleets whose calibration failed, and
+        filters no test covers (one line each)."""
+        out: list[str] = []
+        with self._lock:
+            for name, fm in sorted(self.monitor.fleets.items()):
+                if fm.phase == "calibration_failed":
+                    out.append(f"fleet {name}: calibration failed: {fm.calibration_error}")
+                elif fm.unmonitored:
+                    out.extend(
+                        f"fleet {name} filter {l}: unmonitored: {why}"
+                        for l, why in sorted(fm.unmonitored.items())
+                    )
+        return out
+
     def views(self) -> list[FleetView]:
         """Every fleet's view, by name."""
         with self._lock:
@@ -429,7 +444,7 @@ class ServiceRuntime:
             lists: dict[tuple[str, str | None], bytes] = {
                 (fleet, st): b"[" + b",".join(b for h, b in zip(models, bodies, strict=True)
                                               if st is None or h.status == st) + b"]"
-                for st in (None, "calibrating", "healthy", "faulty")
+                for st in (None, "calibrating", "healthy", "faulty", "unmonitored")
             }  # fmt: skip
             with self._health_lock:
                 self._health_lists.update(lists)
@@ -493,6 +508,9 @@ def _view(fm: FleetMonitor) -> FleetView:
             grid=next(iter(fm.descriptors.values())).grid,
             cell_spread=fm.spread,
             state=fm.phase,
+            unmonitored={str(l): r for l, r in sorted(fm.unmonitored.items())},
+            calibration_error=fm.calibration_error,
+            calibration_failures=fm.calibration_failures,
             samples_seen=fm.samples_seen,
             windows=fm.windows_done,
             restarts=fm.restarts,

@@ -5,9 +5,12 @@ import pytest
 from numpy.testing import assert_array_equal
 
 from fdi_service.schema import (
+    PHYSICAL_PARAMETERS,
     DecodeError,
     EstimateArrays,
     FaultCommand,
+    FilterDescriptor,
+    Grid,
     decode_estimates,
     encode_estimates,
 )
@@ -37,7 +40,69 @@ def test_binary_roundtrip(rng):
         assert_array_equal(getattr(out, name), getattr(b, name))
     np.testing.assert_allclose(out.innovation_cov, b.innovation_cov, rtol=0, atol=1e-15)
     assert (out.fleet, out.filter_id, out.step, out.time) == ("north-sea_1", 3, 42, 42.0)
-    assert len(encode_estimates(b)) == 34 + len("north-sea_1") + 4 * (16 + 144)
+    # version 2: header, 2 dimension bytes, fleet, ids and ages, 1 flag byte and 18 floats
+    assert len(encode_estimates(b)) == 34 + 2 + len("north-sea_1") + 4 * (16 + 1 + 144)
+
+
+def _encode_v1(b: EstimateArrays) -> bytes:
+    """The version-1 layout (no dimension bytes, no flags, 3 outputs and 3 inputs), written
+    from its documentation: what a publisher of version 1 sends."""
+    fleet = b.fleet.encode()
+    n = b.ship_ids.size
+    tri = np.triu_indices(3)
+    rows = np.concatenate(
+        [b.y_pred, b.innovation, b.innovation_cov[:, tri[0], tri[1]], b.u, b.z], axis=1
+    )
+    head = struct.pack("<4sHHIqdIH", b"FDIE", 1, 0, b.filter_id, b.step, b.time, n, len(fleet))
+    return (
+        head
+        + fleet
+        + b.ship_ids.astype("<i8").tobytes()
+        + b.track_age.astype("<i8").tobytes()
+        + rows.astype("<f8").tobytes()
+    )
+
+
+def test_version_1_payload_still_read(rng):
+    b = _batch(rng)
+    out = decode_estimates(_encode_v1(b))
+    for name in ("ship_ids", "track_age", "y_pred", "innovation", "u", "z"):
+        assert_array_equal(getattr(out, name), getattr(b, name))
+    assert out.measured is None and out.measured_mask.all()
+
+
+def test_kinematic_batch_roundtrip(rng):
+    """Two outputs, no input, a predict-only ship: the version-2 layout."""
+    n = 3
+    a = rng.normal(size=(n, 2, 2))
+    b = EstimateArrays(
+        fleet="solent",
+        filter_id=1,
+        step=7,
+        time=70.0,
+        ship_ids=np.array([3, 5, 9]),
+        track_age=np.array([1, 2, 3]),
+        y_pred=rng.normal(size=(n, 2)),
+        innovation=np.array([[0.1, 0.2], [0.0, 0.0], [0.3, -0.1]]),
+        innovation_cov=a @ np.swapaxes(a, 1, 2) + np.eye(2),
+        u=np.zeros((n, 0)),
+        z=rng.normal(size=(n, 2)),
+        measured=np.array([True, False, True]),
+    )
+    p = encode_estimates(b)
+    assert len(p) == 34 + 2 + len("solent") + n * (16 + 1 + 8 * (2 + 2 + 3 + 0 + 2))
+    out = decode_estimates(p)
+    assert out.u.shape == (3, 0) and out.innovation_cov.shape == (3, 2, 2)
+    assert_array_equal(out.measured, b.measured)
+    assert_array_equal(out.innovation_cov, b.innovation_cov)
+    back = EstimateArrays.from_model(out.to_model())
+    assert_array_equal(back.measured, b.measured)
+    assert back.u.shape == (3, 0)
+    bad = bytearray(p)
+    bad[34] = 5  # five outputs
+    with pytest.raises(DecodeError) as e:
+        decode_estimates(bytes(bad))
+    assert e.value.reason == "bad_dims"
 
 
 def test_json_model_roundtrip(rng):
@@ -89,4 +154,96 @@ def test_fault_command_validation():
     with pytest.raises(ValueError, match="param"):
         FaultCommand(filter_id=1, param="x11", change=0.01)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="schema_version"):
-        FaultCommand(schema_version=2, filter_id=1, param="d11", change=0.01)
+        FaultCommand(schema_version=3, filter_id=1, param="d11", change=0.01)
+    assert FaultCommand(schema_version=1, filter_id=1, param="d11", change=0.01).filter_id == 1
+
+
+# ---------------------------------------------------------------- descriptors, version 2
+def _descriptor(**kw):
+    base = dict(
+        fleet="solent",
+        filter_id=0,
+        n_filters=4,
+        grid=Grid(rows=2, cols=2, cell_size=6000.0, origin=(-6000.0, -6000.0)),
+        cell_centre=(-3000.0, -3000.0),
+        cell_spread=3000.0,
+        coverage=(-6000.0, 0.0, -6000.0, 0.0),
+        model_kind="cv",
+        filter_kind="kf-cv",
+        parameters={"accel_psd": 0.05},
+        ts=10.0,
+        process_noise=(0.05 * np.eye(4)).tolist(),
+        measurement_noise=(100.0 * np.eye(2)).tolist(),
+    )
+    base.update(kw)
+    return FilterDescriptor(**base)
+
+
+def test_descriptor_kinds_and_their_dimensions():
+    d = _descriptor()
+    assert d.output_channels == ("x", "y") and d.input_channels == ()
+    assert _descriptor(outputs=("x", "y", "course"), measurement_noise=np.eye(3).tolist())
+    ct = _descriptor(
+        model_kind="ct",
+        parameters={"accel_psd": 0.05, "turn_psd": 1e-6},
+        process_noise=np.eye(5).tolist(),
+    )
+    assert ct.output_channels == ("x", "y")
+    f = np.eye(4)
+    f[0, 2] = f[1, 3] = 10.0
+    lin = _descriptor(
+        model_kind="linear",
+        parameters={},
+        linear={"f": f.tolist(), "h": np.eye(2, 4).tolist()},
+    )
+    assert lin.linear is not None
+    # version 1 (ship3dof with its nine parameters) stays readable
+    ship = _descriptor(
+        schema_version=1,
+        model_kind="ship3dof",
+        parameters=dict.fromkeys(PHYSICAL_PARAMETERS, 1.0),
+        process_noise=np.eye(6).tolist(),
+        measurement_noise=np.eye(3).tolist(),
+    )
+    assert ship.output_channels == ("x", "y", "psi") and len(ship.input_channels) == 3
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (dict(process_noise=np.eye(6).tolist()), "process_noise must be 4x4"),
+        (dict(measurement_noise=np.eye(3).tolist()), "measurement_noise must be 2x2"),
+        (dict(process_noise=[[1, 2, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]), "symmetric"),
+        (dict(process_noise=(-np.eye(4)).tolist()), "positive semi-definite"),
+        (dict(measurement_noise=[[float("nan"), 0], [0, 1]]), "NaN"),
+        (dict(parameters={}), "lack \\['accel_psd'\\]"),
+        (dict(parameters={"accel_psd": float("inf")}), "not finite"),
+        (dict(outputs=("y", "x")), "must be x, y"),
+        (dict(outputs=("x", "y", "speed")), "unknown outputs"),
+        (dict(model_kind="linear", parameters={}), "needs `linear`"),
+        (dict(linear={"f": np.eye(4).tolist(), "h": np.eye(2, 4).tolist()}), "is for model_kind"),
+        (dict(ts=float("inf")), "ts"),
+    ],
+)
+def test_descriptor_validation(change, message):
+    with pytest.raises(ValueError, match=message):
+        _descriptor(**change)
+
+
+def test_linear_descriptor_dimensions():
+    f = np.eye(3).tolist()
+    with pytest.raises(ValueError, match="linear.h must be 2x3"):
+        _descriptor(
+            model_kind="linear",
+            parameters={},
+            linear={"f": f, "h": np.eye(2, 4).tolist()},
+            process_noise=np.eye(3).tolist(),
+        )
+    with pytest.raises(ValueError, match="no linear.b"):
+        _descriptor(
+            model_kind="linear",
+            parameters={},
+            inputs=("ax",),
+            linear={"f": f, "h": np.eye(2, 3).tolist()},
+            process_noise=np.eye(3).tolist(),
+        )

@@ -21,7 +21,10 @@ def router(auth: Auth) -> APIRouter:
 
     @r.get("/api/v1/health", response_model=Health)
     def health(rt: Runtime, request: Request) -> Health:
+        problems = rt.problems()
         return Health(
+            status="degraded" if problems else "ok",
+            problems=problems,
             version=__version__,
             instance=rt.instance,
             uptime_s=time.monotonic() - request.app.state.started,
@@ -148,7 +151,7 @@ def _fleet_metrics(rt: ServiceRuntime) -> list[str]:
         [
             f"fdi_filter_status{{{label(fleet=f, filter=l, status=st)}}} {int(s == st)}"
             for f, l, s in status
-            for st in ("calibrating", "healthy", "faulty")
+            for st in ("calibrating", "healthy", "faulty", "unmonitored")
         ],
     )
     lines += family(

@@ -129,20 +129,79 @@ def _lstsq(a: Array, b: Array) -> Array:
     return np.asarray(sol)
 
 
+def identifiable(a: Array) -> npt.NDArray[np.bool_]:
+    """Which columns of the (scaled) regressor matrix ``a`` (n, q) the data identify.
+
+    A column that is zero on all rows (an input a filter does not have, the heading terms of a
+    filter that measures none) or a linear combination of the others cannot be fitted; it is
+    dropped, and the test runs on the remaining parameters. Column-pivoted QR, with the rank
+    rule of ``numpy.linalg.lstsq`` (|r_jj| > |r_11| max(n, q) eps): the columns pivoted to
+    the front up to the rank are kept.
+    """
+    import scipy.linalg as sla
+
+    n, q = a.shape
+    keep = np.zeros(q, bool)
+    if n == 0 or not np.any(a):
+        return keep
+    r, piv = sla.qr(a, mode="r", pivoting=True)
+    d = np.abs(np.diag(r))
+    rank = int(np.sum(d > d[0] * max(n, q) * np.finfo(float).eps))
+    keep[piv[:rank]] = True
+    return keep
+
+
+def _fit_kept(
+    a: Array, b: Array, keep: npt.NDArray[np.bool_] | None
+) -> tuple[Array, npt.NDArray[np.bool_]]:
+    """Least squares on the identifiable columns of ``a``; (solution with zeros at the
+    dropped columns, keep mask)."""
+    if keep is None:
+        keep = identifiable(a)
+    sol = np.zeros(a.shape[1])
+    if keep.all():
+        sol = _lstsq(a, b)
+    elif keep.any():
+        sol[keep] = _lstsq(a[:, keep], b)
+    else:
+        raise CalibrationError("no regressor is identifiable on the reference")
+    return sol, keep
+
+
 # ------------------------------------------------------------------ one filter (the bank)
 @dataclass(frozen=True)
 class LocalSurrogate:
-    """One local filter's own ARMAX model: all tested channels, 7 consequents each.
+    """One local filter's own ARMAX model: all tested channels, q consequents each.
 
-    ``theta`` and ``scale`` have shape (C, 7); the scaled parameter is ``theta * scale``.
+    ``theta`` and ``scale`` have shape (C, q); the scaled parameter is ``theta * scale``.
+    ``keep`` (C, q) marks the consequents the reference identified (:func:`identifiable`);
+    the dropped ones stay 0 and are not tested: p counts the kept ones, and H, J and the
+    Gram matrix have one column per kept consequent (channel-major).
     """
 
     theta: Array
     scale: Array
+    keep: npt.NDArray[np.bool_] | None = None
+
+    @property
+    def kept(self) -> npt.NDArray[np.intp] | None:
+        """Flat indices (into C q) of the tested consequents; None: all of them."""
+        if self.keep is None or self.keep.all():
+            return None
+        return np.flatnonzero(self.keep)
 
     @property
     def p(self) -> int:
-        return int(self.theta.size)
+        return int(self.theta.size if self.keep is None else self.keep.sum())
+
+    def reduced(self, columns: npt.ArrayLike) -> npt.NDArray[np.intp]:
+        """Positions among the tested parameters of the flat indices ``columns`` (those
+        dropped are left out)."""
+        cols = np.asarray(columns, np.intp)
+        kept = self.kept
+        if kept is None:
+            return cols
+        return np.searchsorted(kept, cols[np.isin(cols, kept)]).astype(np.intp)
 
     def residual(self, phi: Array, base: Array, target: Array) -> Array:
         """e = prediction - target, shape (n, C) [m or rad]."""
@@ -154,7 +213,9 @@ class LocalSurrogate:
         g = np.zeros((n, c, c, q))
         idx = np.arange(c)
         g[:, idx, idx, :] = phi / self.scale
-        return g.reshape(n, c, c * q)
+        out = g.reshape(n, c, c * q)
+        kept = self.kept
+        return out if kept is None else out[:, :, kept]
 
     def gram(self, phi: Array) -> Array:
         """sum_k J_k^T J_k over the samples (block-diagonal), (p, p)."""
@@ -163,22 +224,37 @@ class LocalSurrogate:
         out = np.zeros((c, q, c, q))
         for i in range(c):
             out[i, :, i, :] = ps[:, i, :].T @ ps[:, i, :]
-        return out.reshape(c * q, c * q)
+        g = out.reshape(c * q, c * q)
+        kept = self.kept
+        return g if kept is None else g[np.ix_(kept, kept)]
 
     def primary(self, phi: Array, base: Array, target: Array) -> Array:
         """Primary residual H = sum_i e_i d(y_i)/d(theta) (Eq. 10.193), shape (n, p)."""
         e = self.residual(phi, base, target)
-        return (e[..., None] * phi / self.scale).reshape(phi.shape[0], -1)
+        h = (e[..., None] * phi / self.scale).reshape(phi.shape[0], -1)
+        kept = self.kept
+        return h if kept is None else h[:, kept]
 
 
-def fit_local(phi: Array, base: Array, target: Array) -> LocalSurrogate:
-    """Least-squares consequents per channel on reference data (the chapter's theta*)."""
+def fit_local(
+    phi: Array, base: Array, target: Array, keep: npt.NDArray[np.bool_] | None = None
+) -> LocalSurrogate:
+    """Least-squares consequents per channel on reference data (the chapter's theta*).
+
+    The consequents the reference does not identify are dropped (:func:`identifiable`), or
+    those of ``keep`` (C, q) are fitted if given (a cross-fit keeps the full fit's).
+    """
     n, c, q = phi.shape
     scale = np.stack([_rms_scale(phi[:, i, :]) for i in range(c)])
-    theta = np.stack(
-        [_lstsq(phi[:, i, :] / scale[i], target[:, i] - base[:, i]) / scale[i] for i in range(c)]
-    )
-    return LocalSurrogate(theta=theta, scale=scale)
+    thetas, keeps = [], []
+    for i in range(c):
+        sol, k = _fit_kept(
+            phi[:, i, :] / scale[i], target[:, i] - base[:, i], None if keep is None else keep[i]
+        )
+        thetas.append(sol / scale[i])
+        keeps.append(k)
+    kept = np.stack(keeps)
+    return LocalSurrogate(theta=np.stack(thetas), scale=scale, keep=None if kept.all() else kept)
 
 
 def cross_fitted_primary(
@@ -210,10 +286,11 @@ def cross_fitted_primary(
         leave their neighbours, correlated with them, in the fit).
     """
     h = np.empty((phi.shape[0], sur.p))
+    keep = sur.keep if sur.keep is not None else np.ones(sur.theta.shape, bool)
     for k in np.unique(fold):
         out = fold == k
-        fit = fit_local(phi[~out], base[~out], target[~out])
-        h[out] = LocalSurrogate(theta=fit.theta, scale=sur.scale).primary(
+        fit = fit_local(phi[~out], base[~out], target[~out], keep)
+        h[out] = LocalSurrogate(theta=fit.theta, scale=sur.scale, keep=keep).primary(
             phi[out], base[out], target[out]
         )
     return h
@@ -225,32 +302,52 @@ class FusedSurrogate:
     """The fuzzy-weighted ARMAX model of the whole fuzzy KF (Eq. 10.214).
 
     theta = consequents (C, L, 7) followed by the rule centres (L, 2): p = 7 C L + 2 L.
-    ``scale`` holds the RMS scale of each parameter's gradient (p,).
+    ``scale`` holds the RMS scale of each parameter's gradient (7 C L + 2 L,). ``keep``
+    (C, L, 7) marks the consequents the reference identified (:func:`identifiable`; None:
+    all): the dropped ones stay 0 and are not tested, so p counts the kept consequents and
+    the centres, and the gradient has one column per tested parameter.
     """
 
     theta: Array  # (C, L, q)
     centres: Array  # (L, 2) [m]
     spread: float  # [m]
-    scale: Array  # (p,)
+    scale: Array  # (7 C L + 2 L,)
+    keep: npt.NDArray[np.bool_] | None = None
 
     @property
     def n_rules(self) -> int:
         return int(self.centres.shape[0])
 
     @property
+    def kept(self) -> npt.NDArray[np.intp] | None:
+        """Flat indices of the tested parameters (consequents, then centres); None: all."""
+        if self.keep is None or self.keep.all():
+            return None
+        return np.concatenate(
+            [np.flatnonzero(self.keep), self.theta.size + np.arange(self.centres.size)]
+        )
+
+    @property
     def p(self) -> int:
-        return int(self.theta.size + self.centres.size)
+        kept = self.kept
+        return int(self.theta.size + self.centres.size if kept is None else kept.size)
+
+    def _reduced(self, cols: npt.NDArray[np.intp]) -> npt.NDArray[np.intp]:
+        kept = self.kept
+        if kept is None:
+            return cols
+        return np.searchsorted(kept, cols[np.isin(cols, kept)]).astype(np.intp)
 
     def consequent_columns(self, l: int) -> npt.NDArray[np.intp]:
-        """Indices in theta of rule ``l``'s consequents."""
+        """Columns (among the tested parameters) of rule ``l``'s consequents."""
         c, nl, q = self.theta.shape
-        return np.arange(c * nl * q).reshape(c, nl, q)[:, l, :].ravel()
+        return self._reduced(np.arange(c * nl * q).reshape(c, nl, q)[:, l, :].ravel())
 
     def rule_columns(self, l: int) -> npt.NDArray[np.intp]:
-        """Indices in theta of rule ``l``'s parameters (its consequents and its centre)."""
+        """Columns of rule ``l``'s parameters (its consequents and its centre)."""
         nl = self.n_rules
         cen = self.theta.size + np.arange(2 * nl).reshape(nl, 2)[l]
-        return np.concatenate([self.consequent_columns(l), cen])
+        return np.concatenate([self.consequent_columns(l), self._reduced(cen)])
 
     def evaluate(self, phi: Array, base: Array, w: Array) -> tuple[Array, Array]:
         """Rule outputs (n, L, C) and TS output (n, C); phi is (n, L, C, q), base (n, L, C)."""
@@ -267,7 +364,10 @@ class FusedSurrogate:
         gc = output_centre_gradient(pos, self.centres, self.spread, w)  # (n, L, 2)
         g_cen = gc[:, None, :, :] * (ybar - yts[:, None, :]).transpose(0, 2, 1)[..., None]
         g = np.concatenate([g_cons.reshape(n, c, -1), g_cen.reshape(n, c, -1)], axis=2)
-        return yts, g / self.scale
+        kept = self.kept
+        if kept is None:
+            return yts, g / self.scale
+        return yts, g[:, :, kept] / self.scale[kept]
 
     def primary(self, phi: Array, base: Array, w: Array, pos: Array, target: Array) -> Array:
         """Primary residual H (n, p) of Eq. 10.193 with e = y_TS - target."""
@@ -283,7 +383,7 @@ class FusedSurrogate:
         for all n reference samples at once (16 filters, n = 100,000) they took 1.7 GB.
         """
         n = phi.shape[0]
-        p = self.scale.size
+        p = self.p
         h = np.empty((n, p))
         gram = np.zeros((p, p))
         for a in range(0, n, _chunk_rows(phi)):
@@ -318,12 +418,15 @@ def fit_fused(
         Membership spread [m].
     """
     n, nl, c, q = phi.shape
-    thetas = []
+    thetas, keeps = [], []
     for i in range(c):
         a = (w[:, :, None] * phi[:, :, i, :]).reshape(n, nl * q)
         s = _rms_scale(a)
         b = target[:, i] - np.einsum("nl,nl->n", w, base[:, :, i])
-        thetas.append((_lstsq(a / s, b) / s).reshape(nl, q))
+        sol, k = _fit_kept(a / s, b, None)
+        thetas.append((sol / s).reshape(nl, q))
+        keeps.append(k.reshape(nl, q))
+    keep = np.stack(keeps)
     provisional = FusedSurrogate(
         theta=np.stack(thetas),
         centres=np.asarray(centres, float),
@@ -342,11 +445,33 @@ def fit_fused(
         centres=provisional.centres,
         spread=provisional.spread,
         scale=scale,
+        keep=None if keep.all() else keep,
     )
 
 
 # ------------------------------------------------------------------ body-frame bank model
 N_BODY = 28
+#: the names of the body-frame bank model's regressors (body_regressors): increments beta,
+#: inputs u and innovations e at k-1, k-2 (surge, sway, yaw), then the turning-frame terms
+BODY_REGRESSORS: tuple[str, ...] = (
+    *(
+        f"{v}_{a}"
+        for v in ("beta1", "beta2", "u1", "u2", "e1", "e2")
+        for a in ("surge", "sway", "yaw")
+    ),
+    "yaw1*sway1",
+    "-yaw1*surge1",
+    "surge1*e1_yaw",
+    "sway1*e1_yaw",
+    "surge1*e2_yaw",
+    "sway1*e2_yaw",
+    "yaw1*u1_surge",
+    "yaw1*u1_sway",
+    "yaw1*e1_surge",
+    "yaw1*e1_sway",
+)
+#: the names of the fused model's consequents per rule and channel (regressors)
+CONSEQUENTS: tuple[str, ...] = ("ar1", "ar2", "ar3", "u_1", "u_2", "u_3", "eps")
 
 
 def rotate_to_body(psi: Array, v: Array) -> Array:

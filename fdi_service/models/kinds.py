@@ -8,9 +8,11 @@ A model kind says what the monitor can do with a filter beyond its innovations:
 - ``linearised``: its discrete model linearised at a straight cruise, from which the exact
   ARMAX form of the filter is derived (:mod:`fdi_service.core.armax`), or None.
 
-:data:`MODEL_KINDS` is the registry; :func:`model_kind` looks a name up. A new kind (a
-kinematic tracker, a user's linear-Gaussian filter) is a new class here and a new literal in
-the schema's ``model_kind``; the monitor asks the kind, never compares names.
+:data:`MODEL_KINDS` is the registry; :func:`model_kind` looks a name up. A new kind is a
+new class here and a new entry of the schema's ``KIND_SPECS`` and ``model_kind``; the monitor
+asks the kind, never compares names. The kinematic kinds (``cv``, ``ct``) and ``linear`` have
+neither twins nor an ARMAX cross-check: their filters are monitored by the bank and
+consistency tests on the outputs they declare.
 """
 
 from __future__ import annotations
@@ -21,13 +23,23 @@ from typing import ClassVar, Protocol
 import numpy as np
 import numpy.typing as npt
 
-from ..schema import PHYSICAL_PARAMETERS, FilterDescriptor
+from ..schema import KIND_SPECS, PHYSICAL_PARAMETERS, FilterDescriptor
 from .ship import ShipParameters, rk4_step
 from .twins import TwinBank
 
 Array = npt.NDArray[np.float64]
 
-__all__ = ["MODEL_KINDS", "LinearModel", "ModelKind", "Ship3Dof", "Usv", "model_kind"]
+__all__ = [
+    "MODEL_KINDS",
+    "Ct",
+    "Cv",
+    "Linear",
+    "LinearModel",
+    "ModelKind",
+    "Ship3Dof",
+    "Usv",
+    "model_kind",
+]
 
 
 @dataclass(frozen=True)
@@ -104,11 +116,47 @@ class Usv:
         return None
 
 
+class _Kinematic:
+    """A filter with no ship model: its bank and consistency tests run on its innovations;
+    no twins and no ARMAX cross-check."""
+
+    name: ClassVar[str] = ""
+    parameters: ClassVar[tuple[str, ...]] = ()
+
+    def twin_bank(self, d: FilterDescriptor, params: tuple[str, ...]) -> None:
+        return None
+
+    def linearised(self, d: FilterDescriptor, surge_speed: float) -> None:
+        return None
+
+
+class Cv(_Kinematic):
+    """Nearly constant velocity (:mod:`fdi_service.models.kinematic`); no input; parameter
+    accel_psd, the white-acceleration intensity [m^2/s^3]."""
+
+    name: ClassVar[str] = "cv"
+    parameters: ClassVar[tuple[str, ...]] = KIND_SPECS["cv"].parameters
+
+
+class Ct(_Kinematic):
+    """Coordinated turn (:mod:`fdi_service.models.kinematic`); no input; parameters
+    accel_psd [m^2/s^3] and turn_psd [rad^2/s^3]."""
+
+    name: ClassVar[str] = "ct"
+    parameters: ClassVar[tuple[str, ...]] = KIND_SPECS["ct"].parameters
+
+
+class Linear(_Kinematic):
+    """Any linear-Gaussian filter, its F, H, B in the descriptor's ``linear``."""
+
+    name: ClassVar[str] = "linear"
+
+
 def _ship(d: FilterDescriptor) -> ShipParameters:
     return ShipParameters(**{q: d.parameters[q] for q in PHYSICAL_PARAMETERS})
 
 
-MODEL_KINDS: dict[str, ModelKind] = {k.name: k for k in (Ship3Dof(), Usv())}
+MODEL_KINDS: dict[str, ModelKind] = {k.name: k for k in (Ship3Dof(), Usv(), Cv(), Ct(), Linear())}
 
 
 def model_kind(name: str) -> ModelKind:

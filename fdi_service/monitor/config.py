@@ -14,7 +14,7 @@ from typing import Any, Literal
 from ..core.surrogate import channel_indices
 from ..options import check_bounds, option
 
-__all__ = ["CALIBRATION_FIELDS", "MonitorConfig", "parse_channels"]
+__all__ = ["CALIBRATION_FIELDS", "CYCLE_SCALED", "MonitorConfig", "parse_channels"]
 
 
 def parse_channels(text: str) -> tuple[str, ...]:
@@ -41,6 +41,16 @@ CALIBRATION_FIELDS = (
     "fused_learning_steps",
     "fused_min_rule_share",
 )
+
+
+#: step-valued options whose defaults follow a filter's cycle (MonitorConfig.for_cycle), with
+#: their floors [steps]
+CYCLE_SCALED = {
+    "warmup": 10,
+    "calibration_steps": 100,
+    "fused_validation_steps": 100,
+    "fused_learning_steps": 400,
+}
 
 
 @dataclass(frozen=True)
@@ -85,7 +95,11 @@ class MonitorConfig:
         live=True,
     )
     calibration_steps: int = option(
-        1500, "length of the fault-free reference period", unit="steps", ge=50, family="window"
+        1500,
+        "length of the fault-free reference period (at a 1 s cycle; follows longer cycles)",
+        unit="steps",
+        ge=50,
+        family="window",
     )
     calibration_start: int | None = option(
         None,
@@ -95,7 +109,11 @@ class MonitorConfig:
         family="window",
     )
     warmup: int = option(
-        300, "track age before a track's samples count", unit="steps", ge=0, family="window"
+        300,
+        "track age before a track's samples count (at a 1 s cycle; follows longer cycles)",
+        unit="steps",
+        ge=0,
+        family="window",
     )
     lag_depth: int | None = option(
         None,
@@ -266,6 +284,26 @@ class MonitorConfig:
             raise ValueError(f"unknown monitor options: {sorted(extra)}")
         args: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in body.items()}
         return cls(**args)
+
+    def for_cycle(self, ts: float) -> MonitorConfig:
+        """The options for filters of cycle ``ts`` [s] (CYCLE_SCALED).
+
+        The step-valued defaults were chosen at the simulator's 1 s cycle. At a longer cycle a
+        value left at its default is scaled to the same time span, with a floor in steps
+        (warm-up 10 cycles: a Kalman gain settles in some updates; reference 100 cycles;
+        validation 100 and learning 400): at an AIS tracker's 10 s cycle the warm-up is 30
+        cycles (5 min) and the reference 150 (25 min), at 60 s 10 and 100. A value set to
+        anything else is kept as given; at a cycle of 1 s or less nothing changes.
+        """
+        if not ts > 1.0:
+            return self
+        defaults: dict[str, Any] = {f.name: f.default for f in dataclasses.fields(self)}
+        changes: dict[str, Any] = {
+            name: max(floor, round(int(defaults[name]) / ts))
+            for name, floor in CYCLE_SCALED.items()
+            if getattr(self, name) == defaults[name]
+        }
+        return dataclasses.replace(self, **changes) if changes else self
 
     def calibration_key(self) -> dict[str, Any]:
         """The options a calibration depends on (CALIBRATION_FIELDS)."""

@@ -18,7 +18,8 @@ from typing import Any, Literal
 import numpy as np
 import numpy.typing as npt
 
-from ..core.surrogate import HISTORY
+from ..core.errors import CalibrationError
+from ..core.surrogate import CHANNELS, HISTORY
 from ..schema import (
     CalibrationInfo,
     Diagnosis,
@@ -31,6 +32,7 @@ from ..schema import (
 )
 from . import state as saved
 from .alignment import Rejected, StepAligner
+from .channels import present_slots, to_slots
 from .config import MonitorConfig
 from .decision import decide, levels
 from .families import CalibrationContext
@@ -50,7 +52,8 @@ log = logging.getLogger(__name__)
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 #: a fleet's phase: collecting its reference, or testing windows
-Phase = Literal["calibrating", "monitoring"]
+#: calibration_failed: no filter could be calibrated; a new reference period is under way
+Phase = Literal["calibrating", "monitoring", "calibration_failed"]
 
 
 class FleetMonitor:
@@ -68,6 +71,9 @@ class FleetMonitor:
 
     def __init__(self, fleet: str, cfg: MonitorConfig, descriptors: list[FilterDescriptor]):
         self.fleet = fleet
+        #: the filters' cycle [s]: step-valued defaults follow it (MonitorConfig.for_cycle)
+        self.ts = float(descriptors[0].ts)
+        cfg = cfg.for_cycle(self.ts)
         self._cfg = cfg
         self.n_filters = nl = descriptors[0].n_filters
         self.centres = np.zeros((nl, 2))
@@ -92,6 +98,11 @@ class FleetMonitor:
         self.latest: Diagnosis | None = None
         self.samples_seen = 0
         self.restarts = 0
+        #: filters no test covers, with the reason (status unmonitored)
+        self.unmonitored: dict[int, str] = {}
+        #: why the last calibration failed (None: it did not)
+        self.calibration_error: str | None = None
+        self.calibration_failures = 0
         #: status changes not yet taken by the caller (see take_events)
         self.events: list[StatusChange] = []
         #: descriptors a restored calibration was made for (a different one voids it)
@@ -107,6 +118,7 @@ class FleetMonitor:
     @cfg.setter
     def cfg(self, cfg: MonitorConfig) -> None:
         """New options for every family (a new calibration is :meth:`reconfigure`'s call)."""
+        cfg = cfg.for_cycle(self.ts)
         self._cfg = cfg
         self.aligner.max_delay_steps = cfg.max_delay_steps
         for family in (self.fused, self.bank):
@@ -162,6 +174,13 @@ class FleetMonitor:
             raise ValueError(f"descriptor of filter {d.filter_id} disagrees with the grid")
         self.centres[d.filter_id] = d.cell_centre
         self.descriptors[d.filter_id] = d
+        avail = sorted(
+            set.intersection(*(set(present_slots(x)) for x in self.descriptors.values()))
+        )
+        for family in (self.fused, self.bank):
+            if family.available != avail:
+                family.available = avail
+                family.configure(self.cfg)
         known = self._calibrated_for.get(d.filter_id)
         if known is not None and known != saved.descriptor_key(d):
             log.warning(
@@ -257,6 +276,7 @@ class FleetMonitor:
         window under way; any option of CALIBRATION_FIELDS starts a recalibration.
         """
         old, self.cfg = self.cfg, cfg
+        cfg = self.cfg
         if old.calibration_key() != cfg.calibration_key():
             self.recalibrate(start_step=None, steps=cfg.calibration_steps)
             return True
@@ -296,8 +316,14 @@ class FleetMonitor:
         self._calibrated_for = dict(st["descriptors"])
         self.phase = "monitoring"
         self.reference.clear()
+        self.unmonitored = (
+            {}
+            if self.calibration is None
+            else {int(k): v for k, v in self.calibration.unmonitored.items()}
+        )
         restored: dict[int, FilterStatus] = dict.fromkeys(range(self.n_filters), "healthy")
         restored.update({int(k): v for k, v in (status or {}).items() if int(k) in restored})
+        restored.update(dict.fromkeys(self.unmonitored, "unmonitored"))
         self._set_status(restored, summary="calibration restored after a restart")
         for l, d in self.descriptors.items():
             key = saved.descriptor_key(d)
@@ -335,8 +361,16 @@ class FleetMonitor:
         return self._flush(), rejected
 
     def _accept(self, b: EstimateArrays) -> None:
-        if b.filter_id not in self.descriptors:
+        d = self.descriptors.get(b.filter_id)
+        if d is None:
             raise Rejected("unknown_filter", f"no descriptor of {self.fleet}/{b.filter_id} yet")
+        if (b.n_outputs, b.n_inputs) != (len(d.output_channels), len(d.input_channels)):
+            raise Rejected(
+                "bad_channels",
+                f"{self.fleet}/{b.filter_id}: batch of {b.n_outputs} outputs and {b.n_inputs} "
+                f"inputs; the descriptor declares {list(d.output_channels)} and "
+                f"{list(d.input_channels)}",
+            )
         if self.aligner.accept(b):
             # the source restarted its step count (a simulator or fusion centre came back):
             # tracks start anew (their warm-up applies again); the calibration, the window
@@ -369,10 +403,13 @@ class FleetMonitor:
                 twin_rows = self.physical.step(l, self.descriptors[l], b, idx, ns)
                 if twin_rows is not None:
                     phys[l] = twin_rows
-            z_cur[l, idx] = self.rings.push(
-                l, idx, k, b.y_pred, b.innovation, b.innovation_cov, b.u
+            z_cur[l, idx] = self.rings.push(l, idx, k, *to_slots(b, self.descriptors[l]))
+            # a predict-only cycle keeps the track (its history) but is no sample
+            valid[l, idx] = (
+                (self.rings.run[l, idx] > HISTORY)
+                & (b.track_age >= self.cfg.warmup)
+                & b.measured_mask
             )
-            valid[l, idx] = (self.rings.run[l, idx] > HISTORY) & (b.track_age >= self.cfg.warmup)
         self.last_valid, self.last_z = valid, z_cur
         if k % TRACK_EVERY == 0 and t is not None:
             self.track_log.log(float(t), k, self.rings, self.ship_ids, self.centres, self.spread)
@@ -390,12 +427,12 @@ class FleetMonitor:
             phys=phys,
         )
         self.samples_seen += int(rows.valid.sum())
-        if self.phase == "calibrating":
+        if self.phase != "monitoring":
             self._add_reference(rows)
             return []
         win = self.windows.touch(rows.t, k)
         self.consistency.accumulate(rows, self.rings, win.consistency)
-        if cfg.fused_test:
+        if cfg.fused_test and self.fused.cal is not None:
             self.fused.accumulate(rows, win)
         else:
             win.fused_n += rows.ships.size
@@ -439,7 +476,14 @@ class FleetMonitor:
             ref,
             dict(lag_depth=cfg.lag_depth, max_lag=cfg.max_lag, window_steps=t_win),
         )
-        n_ref = self.fused.calibrate(ctx) if cfg.fused_test else ref.seen
+        n_ref, fused_error = ref.seen, None
+        if cfg.fused_test:
+            try:
+                n_ref = self.fused.calibrate(ctx)
+            except CalibrationError as exc:
+                fused_error = f"fused test not calibrated: {exc}"
+                log.warning("fleet %s: %s", self.fleet, fused_error)
+                self.fused.clear()
         cal_f = self.fused.cal
         self.fused.reset_learning()
         lags, reasons = self.bank.calibrate(ctx)
@@ -449,36 +493,76 @@ class FleetMonitor:
             if (a := self.bank.armax_check(self.fleet, l, self.descriptors.get(l), ref)) is not None
         ]
         phys_lags = self.physical.calibrate(ctx)
+        # a filter is monitored if an alarm-family test covers it: its bank model or its twins
+        unmonitored = {
+            l: self.bank.failures.get(l, "no samples in the reference period")
+            for l in range(self.n_filters)
+            if l not in self.bank.cals and l not in self.physical.cals
+        }
+        dropped = _grouped(self.fused.dropped, self.bank.dropped)
+        steps = ref.steps
+        ref.clear()
+        if len(unmonitored) == self.n_filters:
+            self._calibration_failed(unmonitored, fused_error)
+            return
         self.calibration = CalibrationInfo(
-            reference_steps=ref.steps,
+            reference_steps=steps,
             n_samples=int(n_ref),
             p_fused=0 if cal_f is None else cal_f.p,
             p_bank=self.bank.p,
             lag_depth_fused=-1 if cal_f is None else cal_f.lag_depth,
             lag_depth_bank=lags,
             lag_depth_physical=phys_lags,
-            lag_reason="fused test off" if cal_f is None else cal_f.lag_reason,
+            lag_reason=(fused_error or "fused test off") if cal_f is None else cal_f.lag_reason,
             lag_reason_bank=reasons,
             window_steps=float(t_win),
             armax=armax,
             target=cfg.target,
-            channels=list(cfg.channels),
+            channels=[CHANNELS[c] for c in self.fused.channels],
             ar_basis=cfg.ar_basis,
+            dropped=dropped,
+            unmonitored={str(l): r for l, r in unmonitored.items()},
         )
-        ref.clear()
         self.phase = "monitoring"
+        self.unmonitored, self.calibration_error = unmonitored, None
         self._calibrated_for = {l: saved.descriptor_key(d) for l, d in self.descriptors.items()}
-        self._set_status(
-            dict.fromkeys(range(self.n_filters), "healthy"),
-            summary=f"calibrated on steps {ref.steps[0]}-{ref.steps[1]}",
-        )
+        status: dict[int, FilterStatus] = {
+            l: "unmonitored" if l in unmonitored else "healthy" for l in range(self.n_filters)
+        }
+        self._set_status(status, summary=f"calibrated on steps {steps[0]}-{steps[1]}")
+        for l, why in sorted(unmonitored.items()):
+            log.warning("fleet %s filter %d: unmonitored: %s", self.fleet, l, why)
         log.info(
             "fleet %s calibrated on steps %s: fused p=%d, I=%d (%s)",
             self.fleet,
-            ref.steps,
+            steps,
             self.calibration.p_fused,
             self.calibration.lag_depth_fused,
             self.calibration.lag_reason,
+        )
+
+    def _calibration_failed(self, unmonitored: dict[int, str], fused_error: str | None) -> None:
+        """No filter could be calibrated: say so once, then collect a new reference period
+        (the next steps; the options are kept)."""
+        self.calibration_failures += 1
+        reasons = sorted(set(unmonitored.values()))
+        self.calibration_error = "; ".join(([fused_error] if fused_error else []) + reasons)
+        log.warning(
+            "fleet %s: calibration %d failed (%s); collecting a new reference period",
+            self.fleet,
+            self.calibration_failures,
+            self.calibration_error,
+        )
+        for family in (self.consistency, self.physical, self.bank, self.fused):
+            family.clear()
+        self.reference.first = None
+        self.calibration = None
+        self.unmonitored = unmonitored
+        self.phase = "calibration_failed"
+        self.cfg = dataclasses.replace(self.cfg, calibration_start=None)
+        self._set_status(
+            dict.fromkeys(range(self.n_filters), "unmonitored"),
+            summary=f"calibration failed: {self.calibration_error}",
         )
 
     # ---------------------------------------------------------------- a window's tests
@@ -491,6 +575,9 @@ class FleetMonitor:
         bank, bank_global = self.bank.test(win, lv.detection)
         physical = self.physical.test(win, lv.family)
         dec = decide(cfg, self.n_filters, bank, physical, fused, fused_joins)
+        status: dict[int, FilterStatus] = {
+            l: "unmonitored" if l in self.unmonitored else st for l, st in dec.status.items()
+        }
         g = fused.global_
         d = Diagnosis(
             fleet=self.fleet,
@@ -513,9 +600,21 @@ class FleetMonitor:
             minmax=fused.minmax,
             consistency=self.consistency.test(win.consistency, cfg.alpha),
             physical=physical,
-            status={str(k): v for k, v in dec.status.items()},
+            status={str(k): v for k, v in status.items()},
             summary=dec.summary,
         )
-        self._set_status(dec.status, d)
+        self._set_status(status, d)
         self.latest = d
         return d
+
+
+def _grouped(fused: list[str], bank: dict[int, list[str]]) -> list[str]:
+    """The dropped regressors as a few lines: the fused model's per rule, the bank's with the
+    filters that share the list ("bank filters 0, 1: x:u1_surge, ...")."""
+    out = [f"fused {x}" for x in fused]
+    by_list: dict[tuple[str, ...], list[int]] = {}
+    for l, xs in sorted(bank.items()):
+        by_list.setdefault(tuple(xs), []).append(l)
+    for names, ls in by_list.items():
+        out.append(f"bank filters {', '.join(map(str, ls))}: {', '.join(names)}")
+    return out

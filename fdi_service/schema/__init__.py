@@ -9,7 +9,7 @@ codec), :mod:`.reports` (results, diagnosis, health), :mod:`.api` (HTTP bodies).
 
 This package is imported by ``vessel_sim`` and ``clients``; it imports nothing of theirs.
 
-Zenoh key space (version 1, see docs/api.md):
+Zenoh key space (versions 1 and 2, see docs/api.md):
 
 - ``fleet/{fleet}/filters/{filter}/descriptor``  -- :class:`FilterDescriptor` (JSON; queryable)
 - ``fleet/{fleet}/filters/{filter}/estimates``   -- estimate batch (binary)
@@ -35,9 +35,13 @@ from .api import (
     Transition,
 )
 from .base import (
+    ACCEPTED_VERSIONS,
+    KIND_SPECS,
+    OUTPUT_NAMES,
     PHYSICAL_PARAMETERS,
     SCHEMA_VERSION,
     FilterStatus,
+    KindSpec,
     ParameterName,
     alarms_key,
     check_fleet_name,
@@ -62,7 +66,10 @@ from .messages import (
     FaultAck,
     FaultCommand,
     FilterDescriptor,
+    Geodetic,
     Grid,
+    LinearSpec,
+    ModelKindName,
     ShipTruth,
 )
 from .reports import (
@@ -107,6 +114,13 @@ __all__ = [
     "ParameterName",
     "PhysicalTestResult",
     "SCHEMA_VERSION",
+    "ACCEPTED_VERSIONS",
+    "KIND_SPECS",
+    "OUTPUT_NAMES",
+    "KindSpec",
+    "Geodetic",
+    "LinearSpec",
+    "ModelKindName",
     "ShipEstimate",
     "ShipTrack",
     "ShipTruth",

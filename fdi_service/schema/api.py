@@ -39,7 +39,12 @@ class IngestInfo(BaseModel):
 
 
 class Health(BaseModel):
-    status: str = "ok"
+    status: Literal["ok", "degraded"] = Field(
+        "ok", description="degraded: some fleet has filters no test covers (see problems)"
+    )
+    problems: list[str] = Field(
+        default_factory=list, description="Why the status is degraded, one line each"
+    )
     version: str
     instance: str = Field(description="This instance's id (its Zenoh liveliness token)")
     uptime_s: float = Field(description="Seconds since the service started [s]")
@@ -52,7 +57,12 @@ class FleetInfo(BaseModel):
     n_filters: int
     grid: Grid
     cell_spread: float = Field(description="Membership spread v [m]")
-    state: str = Field(description="calibrating | monitoring")
+    state: str = Field(description="calibrating | monitoring | calibration_failed")
+    unmonitored: dict[str, str] = Field(
+        default_factory=dict, description="Filters no test covers, with the reason"
+    )
+    calibration_error: str | None = Field(None, description="Why the last calibration failed")
+    calibration_failures: int = 0
     samples_seen: int
     windows: int
     restarts: int = Field(description="Times the source's step count restarted")

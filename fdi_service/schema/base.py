@@ -4,12 +4,17 @@ from __future__ import annotations
 
 import math
 import re
+from dataclasses import dataclass
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, field_validator
 
 __all__ = [
     "SCHEMA_VERSION",
+    "ACCEPTED_VERSIONS",
+    "OUTPUT_NAMES",
+    "KindSpec",
+    "KIND_SPECS",
     "PHYSICAL_PARAMETERS",
     "ParameterName",
     "FilterStatus",
@@ -24,7 +29,12 @@ __all__ = [
     "liveliness_key",
 ]
 
-SCHEMA_VERSION = 1
+#: the version this code writes: 2 added the kinematic and linear model kinds, declared
+#: outputs and inputs, the per-ship measured flag and the grid's geodetic reference
+SCHEMA_VERSION = 2
+#: the versions it reads (a version-1 message is a ship3dof/usv filter measuring x, y, psi
+#: with a 3-vector input every step)
+ACCEPTED_VERSIONS: tuple[int, ...] = (1, 2)
 
 PHYSICAL_PARAMETERS: tuple[str, ...] = (
     "m11",
@@ -38,7 +48,38 @@ PHYSICAL_PARAMETERS: tuple[str, ...] = (
     "d33",
 )
 ParameterName = Literal["m11", "m22", "m23", "m33", "d11", "d22", "d23", "d32", "d33"]
-FilterStatus = Literal["calibrating", "healthy", "faulty"]
+#: unmonitored: the filter could not be calibrated (too little or unidentifiable traffic);
+#: no test runs on it, and its reason is in /calibration and /fleets
+FilterStatus = Literal["calibrating", "healthy", "faulty", "unmonitored"]
+
+#: the output channels a filter may declare; the monitor keeps them in three slots: x, y and
+#: the heading-like angle (psi, the heading, or course, the course over ground) [m, m, rad]
+OUTPUT_NAMES: tuple[str, ...] = ("x", "y", "psi", "course")
+
+
+@dataclass(frozen=True)
+class KindSpec:
+    """What the contract knows of a model kind: its parameters and dimensions.
+
+    ``state_dim`` is the size of Q (None: from the descriptor's own F, kind ``linear``);
+    ``outputs`` and ``inputs`` the defaults of a descriptor that declares none.
+    """
+
+    parameters: tuple[str, ...]
+    state_dim: int | None
+    outputs: tuple[str, ...]
+    inputs: tuple[str, ...]
+
+
+KIND_SPECS: dict[str, KindSpec] = {
+    "ship3dof": KindSpec(PHYSICAL_PARAMETERS, 6, ("x", "y", "psi"), ("fx", "fy", "mz")),
+    "usv": KindSpec(PHYSICAL_PARAMETERS, 6, ("x", "y", "psi"), ("tau_u", "tau_v", "tau_r")),
+    # white-acceleration intensity q [m^2/s^3] of each plane axis; state x, y, vx, vy
+    "cv": KindSpec(("accel_psd",), 4, ("x", "y"), ()),
+    # plus the turn-rate intensity [rad^2/s^3]; state x, y, speed, course, turn rate
+    "ct": KindSpec(("accel_psd", "turn_psd"), 5, ("x", "y"), ()),
+    "linear": KindSpec((), None, ("x", "y"), ()),
+}
 
 _NAME_RE = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
 
@@ -97,6 +138,8 @@ class _Message(BaseModel):
     @field_validator("schema_version")
     @classmethod
     def _known_version(cls, v: int) -> int:
-        if v != SCHEMA_VERSION:
-            raise ValueError(f"unsupported schema_version {v} (this reader knows {SCHEMA_VERSION})")
+        if v not in ACCEPTED_VERSIONS:
+            raise ValueError(
+                f"unsupported schema_version {v} (this reader knows {list(ACCEPTED_VERSIONS)})"
+            )
         return v

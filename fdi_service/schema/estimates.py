@@ -10,7 +10,7 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from .base import SCHEMA_VERSION, _Message, check_fleet_name
+from .base import ACCEPTED_VERSIONS, SCHEMA_VERSION, _Message, check_fleet_name
 
 __all__ = [
     "ShipEstimate",
@@ -31,11 +31,16 @@ class ShipEstimate(BaseModel):
 
     ship_id: int = Field(ge=0, lt=2**62)
     track_age: int = Field(ge=0, description="Steps since the filter started this track")
-    y_pred: tuple[float, float, float] = Field(description="C x(k|k-1): x [m], y [m], psi [rad]")
-    innovation: tuple[float, float, float] = Field(description="z(k) - y_pred [m, m, rad]")
-    innovation_cov: list[list[float]] = Field(description="S(k), 3x3 [m^2, rad^2]")
-    u: tuple[float, float, float] = Field(description="Earth-frame input tau* [N, N, N m]")
-    z: tuple[float, float, float] = Field(description="Measurement [m, m, rad]")
+    measured: bool = Field(
+        True,
+        description="Whether a report updated the track this cycle; a predict-only cycle "
+        "carries a zero innovation and z = y_pred",
+    )
+    y_pred: list[float] = Field(description="C x(k|k-1), the declared outputs [m, m, rad]")
+    innovation: list[float] = Field(description="z(k) - y_pred [m, m, rad]")
+    innovation_cov: list[list[float]] = Field(description="S(k), outputs x outputs [m^2, rad^2]")
+    u: list[float] = Field(description="The declared inputs (none: [])")
+    z: list[float] = Field(description="Measurement, the declared outputs [m, m, rad]")
 
 
 class EstimateBatch(_Message):
@@ -57,8 +62,9 @@ class EstimateBatch(_Message):
 class EstimateArrays:
     """The array form of an :class:`EstimateBatch` (what the monitor works on).
 
-    Shapes: ``n`` ships; ``ship_ids (n,)``, ``track_age (n,)``, ``y_pred, innovation, u, z (n, 3)``,
-    ``innovation_cov (n, 3, 3)``.
+    Shapes: ``n`` ships, ``c`` declared outputs, ``q`` declared inputs; ``ship_ids (n,)``,
+    ``track_age (n,)``, ``measured (n,)`` bool, ``y_pred, innovation, z (n, c)``,
+    ``innovation_cov (n, c, c)``, ``u (n, q)`` (version-1 batches: c = q = 3, all measured).
     """
 
     fleet: str
@@ -72,17 +78,35 @@ class EstimateArrays:
     innovation_cov: npt.NDArray[np.float64]
     u: npt.NDArray[np.float64]
     z: npt.NDArray[np.float64]
+    measured: npt.NDArray[np.bool_] | None = None
+
+    @property
+    def n_outputs(self) -> int:
+        return int(self.y_pred.shape[1]) if self.y_pred.ndim == 2 else 3
+
+    @property
+    def n_inputs(self) -> int:
+        return int(self.u.shape[1]) if self.u.ndim == 2 else 3
+
+    @property
+    def measured_mask(self) -> npt.NDArray[np.bool_]:
+        """Which ships a report updated this cycle (all of them if not said)."""
+        if self.measured is None:
+            return np.ones(self.ship_ids.size, bool)
+        return self.measured
 
     def to_model(self) -> EstimateBatch:
+        meas = self.measured_mask
         ships = [
             ShipEstimate(
                 ship_id=int(self.ship_ids[i]),
                 track_age=int(self.track_age[i]),
-                y_pred=tuple(self.y_pred[i]),
-                innovation=tuple(self.innovation[i]),
+                measured=bool(meas[i]),
+                y_pred=self.y_pred[i].tolist(),
+                innovation=self.innovation[i].tolist(),
                 innovation_cov=self.innovation_cov[i].tolist(),
-                u=tuple(self.u[i]),
-                z=tuple(self.z[i]),
+                u=self.u[i].tolist(),
+                z=self.z[i].tolist(),
             )
             for i in range(self.ship_ids.size)
         ]
@@ -93,9 +117,16 @@ class EstimateArrays:
     @classmethod
     def from_model(cls, m: EstimateBatch) -> EstimateArrays:
         n = len(m.ships)
+        c = len(m.ships[0].y_pred) if n else 3
+        q = len(m.ships[0].u) if n else 3
+        for s in m.ships:
+            if (len(s.y_pred), len(s.innovation), len(s.z), len(s.u)) != (c, c, c, q) or (
+                np.shape(s.innovation_cov) != (c, c)
+            ):
+                raise ValueError(f"ship {s.ship_id}: channels differ from the batch's first ship")
 
-        def col(name: str) -> npt.NDArray[np.float64]:
-            return np.array([getattr(s, name) for s in m.ships], dtype=float).reshape(n, 3)
+        def col(name: str, width: int) -> npt.NDArray[np.float64]:
+            return np.array([getattr(s, name) for s in m.ships], dtype=float).reshape(n, width)
 
         return cls(
             fleet=m.fleet,
@@ -104,11 +135,12 @@ class EstimateArrays:
             time=m.time,
             ship_ids=np.array([s.ship_id for s in m.ships], dtype=np.int64),
             track_age=np.array([s.track_age for s in m.ships], dtype=np.int64),
-            y_pred=col("y_pred"),
-            innovation=col("innovation"),
-            innovation_cov=np.array([s.innovation_cov for s in m.ships], float).reshape(n, 3, 3),
-            u=col("u"),
-            z=col("z"),
+            y_pred=col("y_pred", c),
+            innovation=col("innovation", c),
+            innovation_cov=np.array([s.innovation_cov for s in m.ships], float).reshape(n, c, c),
+            u=col("u", q),
+            z=col("z", c),
+            measured=np.array([s.measured for s in m.ships], bool),
         )
 
 
@@ -122,28 +154,35 @@ class DecodeError(ValueError):
 
 _MAGIC = b"FDIE"
 _HEAD = struct.Struct("<4sHHIqdIH")  # magic, version, flags, filter, step, time, n, fleet len
-_TRIU = np.triu_indices(3)
-_FLOATS_PER_SHIP = 3 + 3 + 6 + 3 + 3
+_DIMS = struct.Struct("<BB")  # version 2: outputs c, inputs q
 MAX_SHIPS_PER_BATCH = 100_000
 
 
+def _floats_per_ship(c: int, q: int) -> int:
+    return 3 * c + c * (c + 1) // 2 + q
+
+
 def encode_estimates(b: EstimateArrays) -> bytes:
-    """Binary form of an estimate batch: a fixed header, then int64 ids/ages and float64 rows.
+    """Binary form (schema version 2) of an estimate batch.
 
     Layout (little-endian): ``<4sHHIqdIH`` header (magic ``FDIE``, schema version, flags,
-    filter id, step, time [s], n ships, fleet-name length), the UTF-8 fleet name, ``int64[n]``
-    ship ids, ``int64[n]`` track ages, then ``float64[n, 18]`` rows of y_pred (3), innovation (3),
-    the upper triangle of S (xx, xy, xpsi, yy, ypsi, psipsi), u (3) and z (3).
+    filter id, step, time [s], n ships, fleet-name length), ``<BB`` (c outputs, q inputs), the
+    UTF-8 fleet name, ``int64[n]`` ship ids, ``int64[n]`` track ages, ``uint8[n]`` measured
+    flags, then ``float64[n, 3c + c(c+1)/2 + q]`` rows of y_pred (c), innovation (c), the upper
+    triangle of S row-wise, u (q) and z (c). Version 1 (read by :func:`decode_estimates`) had
+    c = q = 3, no dimension bytes and no flags.
     """
     fleet = b.fleet.encode()
     n = int(b.ship_ids.size)
+    c, q = b.n_outputs, b.n_inputs
+    triu = np.triu_indices(c)
     rows = np.concatenate(
         [
-            b.y_pred.reshape(n, 3),
-            b.innovation.reshape(n, 3),
-            b.innovation_cov.reshape(n, 3, 3)[:, _TRIU[0], _TRIU[1]],
-            b.u.reshape(n, 3),
-            b.z.reshape(n, 3),
+            b.y_pred.reshape(n, c),
+            b.innovation.reshape(n, c),
+            b.innovation_cov.reshape(n, c, c)[:, triu[0], triu[1]],
+            b.u.reshape(n, q),
+            b.z.reshape(n, c),
         ],
         axis=1,
     )
@@ -151,36 +190,76 @@ def encode_estimates(b: EstimateArrays) -> bytes:
     return b"".join(
         [
             head,
+            _DIMS.pack(c, q),
             fleet,
             np.ascontiguousarray(b.ship_ids, dtype="<i8").tobytes(),
             np.ascontiguousarray(b.track_age, dtype="<i8").tobytes(),
+            np.ascontiguousarray(b.measured_mask, dtype=np.uint8).tobytes(),
             np.ascontiguousarray(rows, dtype="<f8").tobytes(),
         ]
     )
 
 
+def _positive_definite(cov: npt.NDArray[np.float64]) -> bool:
+    """Whether every matrix of the (n, c, c) stack is positive definite (c <= 3: Sylvester's
+    leading minors in closed form; larger: a Cholesky per stack)."""
+    c = cov.shape[1]
+    if c == 0:
+        return True
+    m1 = cov[:, 0, 0]
+    if c == 1:
+        return bool((m1 > 0).all())
+    m2 = m1 * cov[:, 1, 1] - cov[:, 0, 1] ** 2
+    if c == 2:
+        return bool((m1 > 0).all() and (m2 > 0).all())
+    if c == 3:
+        a, b, e = cov[:, 0, 0], cov[:, 0, 1], cov[:, 0, 2]
+        d, f, g = cov[:, 1, 1], cov[:, 1, 2], cov[:, 2, 2]
+        m3 = a * (d * g - f * f) - b * (b * g - f * e) + e * (b * f - d * e)
+        return bool((m1 > 0).all() and (m2 > 0).all() and (m3 > 0).all())
+    try:
+        np.linalg.cholesky(cov)
+    except np.linalg.LinAlgError:
+        return False
+    return True
+
+
 def decode_estimates(payload: bytes) -> EstimateArrays:
-    """Parse and validate a binary estimate batch.
+    """Parse and validate a binary estimate batch (schema version 1 or 2).
 
     Raises
     ------
     DecodeError
         With ``reason`` one of ``truncated``, ``bad_magic``, ``bad_version``, ``too_large``,
-        ``bad_length``, ``bad_fleet``, ``bad_ids``, ``non_finite``, ``bad_covariance``.
+        ``bad_length``, ``bad_fleet``, ``bad_ids``, ``bad_dims``, ``non_finite``,
+        ``bad_covariance``.
     """
     if len(payload) < _HEAD.size:
         raise DecodeError("truncated", f"{len(payload)} bytes is shorter than the header")
     magic, version, _flags, filter_id, step, time, n, flen = _HEAD.unpack_from(payload)
     if magic != _MAGIC:
         raise DecodeError("bad_magic", f"magic {magic!r} is not {_MAGIC!r}")
-    if version != SCHEMA_VERSION:
-        raise DecodeError("bad_version", f"schema version {version}, expected {SCHEMA_VERSION}")
+    if version not in ACCEPTED_VERSIONS:
+        raise DecodeError(
+            "bad_version", f"schema version {version}, this reader knows {list(ACCEPTED_VERSIONS)}"
+        )
     if n > MAX_SHIPS_PER_BATCH:
         raise DecodeError("too_large", f"{n} ships in one batch (max {MAX_SHIPS_PER_BATCH})")
-    expected = _HEAD.size + flen + 16 * n + 8 * _FLOATS_PER_SHIP * n
+    off = _HEAD.size
+    if version == 1:
+        c, q, flag_bytes = 3, 3, 0
+    else:
+        if len(payload) < off + _DIMS.size:
+            raise DecodeError("truncated", "no dimension bytes after the header")
+        c, q = _DIMS.unpack_from(payload, off)
+        off += _DIMS.size
+        flag_bytes = n
+        if not (1 <= c <= 3 and q <= 3):
+            raise DecodeError("bad_dims", f"{c} outputs and {q} inputs (1-3 and 0-3 allowed)")
+    width = _floats_per_ship(c, q)
+    expected = off + flen + 16 * n + flag_bytes + 8 * width * n
     if len(payload) != expected:
         raise DecodeError("bad_length", f"{len(payload)} bytes, header implies {expected}")
-    off = _HEAD.size
     try:
         fleet = check_fleet_name(payload[off : off + flen].decode())
     except (UnicodeDecodeError, ValueError) as exc:
@@ -190,7 +269,14 @@ def decode_estimates(payload: bytes) -> EstimateArrays:
     off += 8 * n
     age = np.frombuffer(payload, "<i8", n, off).astype(np.int64)
     off += 8 * n
-    rows = np.frombuffer(payload, "<f8", n * _FLOATS_PER_SHIP, off).reshape(n, _FLOATS_PER_SHIP)
+    measured = None
+    if flag_bytes:
+        flag = np.frombuffer(payload, np.uint8, n, off)
+        if flag.size and flag.max() > 1:
+            raise DecodeError("bad_ids", "a measured flag is neither 0 nor 1")
+        measured = flag.astype(bool)
+        off += n
+    rows = np.frombuffer(payload, "<f8", n * width, off).reshape(n, width)
     if step < 0 or (n and (ids.min() < 0 or age.min() < 0)):
         raise DecodeError("bad_ids", "negative step, ship id or track age")
     # publishers send ids in order; only an unordered batch needs the sort
@@ -198,17 +284,14 @@ def decode_estimates(payload: bytes) -> EstimateArrays:
         raise DecodeError("bad_ids", "duplicate ship id in one batch")
     if not (np.isfinite(rows).all() and np.isfinite(time)):
         raise DecodeError("non_finite", "NaN or inf in the batch")
-    cov = np.empty((n, 3, 3))
-    cov[:, _TRIU[0], _TRIU[1]] = rows[:, 6:12]
-    cov[:, _TRIU[1], _TRIU[0]] = rows[:, 6:12]
-    if n:
-        # Sylvester's criterion on the 3x3 stacks: leading minors all positive.
-        a, b, c, d, e, f = (rows[:, 6 + i] for i in range(6))  # upper triangle, row-wise
-        m1 = a
-        m2 = a * d - b * b
-        m3 = a * (d * f - e * e) - b * (b * f - e * c) + c * (b * e - d * c)
-        if not ((m1 > 0).all() and (m2 > 0).all() and (m3 > 0).all()):
-            raise DecodeError("bad_covariance", "innovation covariance not positive definite")
+    triu = np.triu_indices(c)
+    nt = triu[0].size
+    cov = np.empty((n, c, c))
+    cov[:, triu[0], triu[1]] = rows[:, 2 * c : 2 * c + nt]
+    cov[:, triu[1], triu[0]] = rows[:, 2 * c : 2 * c + nt]
+    if n and not _positive_definite(cov):
+        raise DecodeError("bad_covariance", "innovation covariance not positive definite")
+    a = 2 * c + nt
     return EstimateArrays(
         fleet=fleet,
         filter_id=int(filter_id),
@@ -216,9 +299,10 @@ def decode_estimates(payload: bytes) -> EstimateArrays:
         time=float(time),
         ship_ids=ids,
         track_age=age,
-        y_pred=rows[:, 0:3].copy(),
-        innovation=rows[:, 3:6].copy(),
+        y_pred=rows[:, 0:c].copy(),
+        innovation=rows[:, c : 2 * c].copy(),
         innovation_cov=cov,
-        u=rows[:, 12:15].copy(),
-        z=rows[:, 15:18].copy(),
+        u=rows[:, a : a + q].copy(),
+        z=rows[:, a + q : a + q + c].copy(),
+        measured=measured,
     )

@@ -2,14 +2,25 @@
 
 from __future__ import annotations
 
+import math
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from .base import PHYSICAL_PARAMETERS, ParameterName, _Message, check_fleet_name
+from .base import (
+    KIND_SPECS,
+    OUTPUT_NAMES,
+    ParameterName,
+    _Message,
+    check_fleet_name,
+)
 
 __all__ = [
+    "Geodetic",
     "Grid",
+    "LinearSpec",
+    "ModelKindName",
     "FilterDescriptor",
     "ShipTruth",
     "FaultCommand",
@@ -18,13 +29,67 @@ __all__ = [
 
 
 # ---------------------------------------------------------------- descriptors
+ModelKindName = Literal["ship3dof", "usv", "cv", "ct", "linear"]
+
+
+class Geodetic(BaseModel):
+    """Where the grid's plane coordinates lie on the chart (schema version 2).
+
+    Plane x [m] points east and y [m] north of the projection's origin; ``projection`` names
+    the map projection centred there: ``aeqd`` azimuthal equidistant (distances from the
+    origin exact; the replay's default) or ``tmerc`` transverse Mercator. On the WGS 84
+    ellipsoid; :mod:`fdi_service.geo` converts (pyproj).
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    origin_lat: float = Field(ge=-90, le=90, description="Latitude of the origin [deg]")
+    origin_lon: float = Field(ge=-180, le=180, description="Longitude of the origin [deg]")
+    projection: Literal["aeqd", "tmerc"] = "aeqd"
+
+
 class Grid(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     rows: int = Field(ge=1, le=64)
     cols: int = Field(ge=1, le=64)
-    cell_size: float = Field(gt=0, description="Side of a square cell [m]")
+    cell_size: float = Field(gt=0, allow_inf_nan=False, description="Side of a square cell [m]")
     origin: tuple[float, float] = Field(description="South-west corner of the area [m]")
+    geodetic: Geodetic | None = Field(
+        None, description="The chart the plane coordinates lie on (None: a local plane)"
+    )
+
+
+def _matrix(name: str, m: list[list[float]], shape: tuple[int, int] | None = None) -> np.ndarray:
+    a = np.asarray(m, dtype=float)
+    if a.ndim != 2 or 0 in a.shape:
+        raise ValueError(f"{name} must be a non-empty matrix, got shape {a.shape}")
+    if shape is not None and a.shape != shape:
+        raise ValueError(f"{name} must be {shape[0]}x{shape[1]}, got {a.shape[0]}x{a.shape[1]}")
+    if not np.isfinite(a).all():
+        raise ValueError(f"{name} has NaN or inf entries")
+    return a
+
+
+def _covariance(name: str, m: list[list[float]], n: int) -> None:
+    """Q or R: n x n, finite, symmetric positive semi-definite."""
+    a = _matrix(name, m, (n, n))
+    scale = max(float(np.abs(a).max()), 1e-300)
+    if not np.allclose(a, a.T, rtol=1e-9, atol=1e-12 * scale):
+        raise ValueError(f"{name} is not symmetric")
+    if float(np.linalg.eigvalsh(0.5 * (a + a.T)).min()) < -1e-9 * scale:
+        raise ValueError(f"{name} is not positive semi-definite")
+
+
+class LinearSpec(BaseModel):
+    """The model of a ``linear`` filter: x(k+1) = F x(k) + B u(k) + w, z = H x + v, one
+    cycle ``ts`` apart; Cov(w) = Q and Cov(v) = R are the descriptor's noise matrices."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    f: list[list[float]] = Field(description="State transition F (n x n) [-]")
+    h: list[list[float]] = Field(description="Measurement matrix H (outputs x n) [-]")
+    b: list[list[float]] | None = Field(None, description="Input matrix B (n x inputs)")
 
 
 class FilterDescriptor(_Message):
@@ -39,17 +104,32 @@ class FilterDescriptor(_Message):
     coverage: tuple[float, float, float, float] = Field(
         description="Area the filter tracks ships in: x_min, x_max, y_min, y_max [m]"
     )
-    model_kind: Literal["ship3dof", "usv"] = Field(
+    model_kind: ModelKindName = Field(
         "ship3dof",
         description="ship3dof: the 3-DOF ship of Eqs. 10.12-10.17 (input: earth-frame force "
         "[N, N, N m]); usv: the underactuated vessel of Eq. 10.119 (input [tau_u, 0, tau_r] "
-        "[m/s^2, -, rad/s^2]; parameters M = I, D = diag(0, beta, 0))",
+        "[m/s^2, -, rad/s^2]; parameters M = I, D = diag(0, beta, 0)); cv: nearly constant "
+        "velocity in the plane (parameter accel_psd, the white-acceleration intensity "
+        "[m^2/s^3]; state x, y, vx, vy); ct: coordinated turn (accel_psd and turn_psd "
+        "[rad^2/s^3]; state x, y, speed, course, turn rate); linear: any linear-Gaussian "
+        "filter, its F, H and B in `linear`",
     )
     filter_kind: str = "sdkf-ekf"
-    parameters: dict[str, float] = Field(description="Nominal model parameters (SI units)")
-    ts: float = Field(gt=0, description="Sampling period Ts [s]")
-    process_noise: list[list[float]] = Field(description="Q, 6x6 (SI units)")
-    measurement_noise: list[list[float]] = Field(description="R, 3x3 [m^2, rad^2]")
+    parameters: dict[str, float] = Field(
+        default_factory=dict, description="The model kind's parameters (SI units)"
+    )
+    outputs: tuple[str, ...] | None = Field(
+        None,
+        description="Measured channels, in the order of the batches' columns: x, y [m] and "
+        "at most one angle, psi (heading) or course (over ground) [rad] (default: the kind's)",
+    )
+    inputs: tuple[str, ...] | None = Field(
+        None, description="Names of the input channels, possibly none (default: the kind's)"
+    )
+    linear: LinearSpec | None = Field(None, description="F, H, B of a `linear` filter")
+    ts: float = Field(gt=0, allow_inf_nan=False, description="Cycle (sampling period) Ts [s]")
+    process_noise: list[list[float]] = Field(description="Q, in the kind's state (SI units)")
+    measurement_noise: list[list[float]] = Field(description="R, outputs x outputs [m^2, rad^2]")
 
     @field_validator("fleet")
     @classmethod
@@ -58,11 +138,67 @@ class FilterDescriptor(_Message):
 
     @field_validator("parameters")
     @classmethod
-    def _params(cls, v: dict[str, float]) -> dict[str, float]:
-        missing = [p for p in PHYSICAL_PARAMETERS if p not in v]
-        if missing:
-            raise ValueError(f"parameters lack {missing}")
+    def _finite(cls, v: dict[str, float]) -> dict[str, float]:
+        bad = [k for k, x in v.items() if not math.isfinite(x)]
+        if bad:
+            raise ValueError(f"parameters {bad} are not finite")
         return v
+
+    @field_validator("outputs")
+    @classmethod
+    def _outputs(cls, v: tuple[str, ...] | None) -> tuple[str, ...] | None:
+        if v is None:
+            return v
+        unknown = [c for c in v if c not in OUTPUT_NAMES]
+        if unknown:
+            raise ValueError(f"unknown outputs {unknown}; choose from {list(OUTPUT_NAMES)}")
+        if len(set(v)) != len(v) or v[:2] != ("x", "y") or len(v) > 3:
+            raise ValueError(
+                f"outputs {list(v)} must be x, y and at most one of psi, course, in that order"
+            )
+        return v
+
+    @field_validator("inputs")
+    @classmethod
+    def _inputs(cls, v: tuple[str, ...] | None) -> tuple[str, ...] | None:
+        if v is not None and (len(v) > 3 or len(set(v)) != len(v)):
+            raise ValueError(f"inputs {list(v)}: at most three distinct names")
+        return v
+
+    @model_validator(mode="after")
+    def _kind(self) -> FilterDescriptor:
+        spec = KIND_SPECS[self.model_kind]
+        missing = [p for p in spec.parameters if p not in self.parameters]
+        if missing:
+            raise ValueError(f"parameters of a {self.model_kind} filter lack {missing}")
+        n_out, n_in, n_x = len(self.output_channels), len(self.input_channels), spec.state_dim
+        if self.model_kind == "linear":
+            if self.linear is None:
+                raise ValueError("a linear filter's descriptor needs `linear` (F, H, B)")
+            f = _matrix("linear.f", self.linear.f)
+            n_x = f.shape[0]
+            _matrix("linear.f", self.linear.f, (n_x, n_x))
+            _matrix("linear.h", self.linear.h, (n_out, n_x))
+            if self.linear.b is not None or n_in:
+                if self.linear.b is None:
+                    raise ValueError(f"{n_in} inputs declared but no linear.b")
+                _matrix("linear.b", self.linear.b, (n_x, n_in))
+        elif self.linear is not None:
+            raise ValueError(f"`linear` is for model_kind linear, not {self.model_kind}")
+        assert n_x is not None
+        _covariance("process_noise", self.process_noise, n_x)
+        _covariance("measurement_noise", self.measurement_noise, n_out)
+        return self
+
+    @property
+    def output_channels(self) -> tuple[str, ...]:
+        """The declared outputs, or the kind's."""
+        return self.outputs if self.outputs is not None else KIND_SPECS[self.model_kind].outputs
+
+    @property
+    def input_channels(self) -> tuple[str, ...]:
+        """The declared inputs, or the kind's."""
+        return self.inputs if self.inputs is not None else KIND_SPECS[self.model_kind].inputs
 
 
 # ---------------------------------------------------------------- truth

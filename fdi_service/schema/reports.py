@@ -125,6 +125,14 @@ class CalibrationInfo(BaseModel):
     target: Literal["F", "Z"]
     channels: list[str]
     ar_basis: Literal["increments", "levels"]
+    dropped: list[str] = Field(
+        default_factory=list,
+        description="Regressors the reference did not identify (zero, e.g. the inputs of a "
+        "filter that has none, or collinear): dropped from the model and not tested",
+    )
+    unmonitored: dict[str, str] = Field(
+        default_factory=dict, description="Filters no test covers, with the reason"
+    )
 
 
 class Diagnosis(BaseModel):

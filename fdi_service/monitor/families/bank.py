@@ -20,6 +20,8 @@ from ...core.armax import exact_armax, steady_state_gain
 from ...core.errors import CalibrationError
 from ...core.lsa import Calibration, LocalTests, calibrate
 from ...core.surrogate import (
+    BODY_REGRESSORS,
+    CHANNELS,
     HISTORY,
     N_BODY,
     LocalSurrogate,
@@ -52,13 +54,15 @@ class BankFamily:
 
     def __init__(self, cfg: MonitorConfig, n_filters: int) -> None:
         self.n_filters = n_filters
+        #: the output slots every filter of the fleet measures (FleetMonitor sets them)
+        self.available = [0, 1, 2]
         self.configure(cfg)
         self.clear()
 
     def configure(self, cfg: MonitorConfig) -> None:
         """Take new options (a new calibration is the caller's call: CALIBRATION_FIELDS)."""
         self.cfg = cfg
-        self.channels = channel_indices(cfg.bank_channels)
+        self.channels = [c for c in channel_indices(cfg.bank_channels) if c in self.available]
         #: the detection directions: each output's coefficients on its own two past
         #: increments (body-frame velocity and its change)
         self.columns = np.array(
@@ -68,10 +72,15 @@ class BankFamily:
     def clear(self) -> None:
         self.models: dict[int, LocalSurrogate] = {}
         self.cals: dict[int, Calibration] = {}
+        #: why a filter's bank model is not calibrated
+        self.failures: dict[int, str] = {}
+        #: the regressors each filter's reference did not identify (dropped, not tested)
+        self.dropped: dict[int, list[str]] = {}
 
     @property
     def p(self) -> int:
-        return N_BODY * len(self.channels)
+        """The most parameters a filter's bank model tests (fewer where some are dropped)."""
+        return max((m.p for m in self.models.values()), default=N_BODY * len(self.channels))
 
     def add_reference(self, r: StepRows, keep: npt.NDArray[np.bool_], ref: ReferenceBuffer) -> None:
         # the filter's own next output increment (body frame), for the ARMAX cross-check
@@ -96,6 +105,7 @@ class BankFamily:
         reasons: list[str] = []
         for l, st in ref.bank.items():
             if st.n == 0:
+                self.failures[l] = "no samples in the reference period"
                 lags.append(-1)
                 continue
             ph, ba, tg, stp = st.get("phi"), st.get("base"), st.get("target"), st.get("step")
@@ -109,15 +119,22 @@ class BankFamily:
                     sur.gram(ph),
                     st.get("track"),
                     stp,
-                    focus=self.columns,
+                    focus=sur.reduced(self.columns),
                     samples_per_step=st.n / ref.n_steps,
                     centre=sur.primary(ph, ba, tg).mean(axis=0),
                     **ctx.lag_options,
                 )
             except CalibrationError as exc:
                 log.warning("fleet %s filter %d: bank not calibrated: %s", ctx.fleet, l, exc)
+                self.failures[l] = f"bank model not calibrated: {exc}"
                 lags.append(-1)
                 continue
+            if sur.keep is not None:
+                self.dropped[l] = [
+                    f"{CHANNELS[c]}:{BODY_REGRESSORS[j]}"
+                    for i, c in enumerate(self.channels)
+                    for j in np.flatnonzero(~sur.keep[i])
+                ]
             self.models[l] = sur
             self.cals[l] = cal
             lags.append(cal.lag_depth)
@@ -195,7 +212,8 @@ class BankFamily:
                 xb, bt = LocalTests.for_window(
                     self.cals[l], win.bank_sum[l], win.bank_gram[l], win.bank_n[l]
                 )
-                bank.append(filter_result(bt.marginal_test(xb, self.columns, alpha), l))
+                focus = self.models[l].reduced(self.columns)
+                bank.append(filter_result(bt.marginal_test(xb, focus, alpha), l))
                 bank_global.append(filter_result(bt.global_test(xb, alpha), l))
         return bank, bank_global
 

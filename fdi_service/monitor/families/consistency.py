@@ -26,6 +26,8 @@ class ConsistencyFamily:
 
     def __init__(self) -> None:
         self.reference: dict[int, ConsistencySums] = {}
+        #: each filter's number of outputs (FleetMonitor sets them; default 3)
+        self.dims: dict[int, int] = {}
 
     def clear(self) -> None:
         self.reference = {}
@@ -37,11 +39,12 @@ class ConsistencyFamily:
             sel = np.nonzero(r.valid[l])[0]
             if sel.size:
                 hw = rings.hw[l, r.ships[sel]]
-                sums.setdefault(l, ConsistencySums()).add(
-                    r.he[l, sel, HISTORY],
-                    hw[:, WLAG],
-                    hw[:, WLAG - _LAGS],
-                    run[l, sel, None] > _LAGS,
+                lagged = hw[:, WLAG - _LAGS]
+                # a lag counts where the track ran that long and was measured then (a
+                # predict-only cycle's whitened innovation is exactly zero)
+                ok = (run[l, sel, None] > _LAGS) & np.any(lagged != 0.0, axis=-1)
+                sums.setdefault(l, ConsistencySums(m=self.dims.get(l, 3))).add(
+                    r.he[l, sel, HISTORY], hw[:, WLAG], lagged, ok
                 )
 
     def test(self, sums: dict[int, ConsistencySums], alpha: float) -> list[ConsistencyReport]:
@@ -56,7 +59,7 @@ class ConsistencyFamily:
                     nis_bounds=r.nis_bounds,
                     nis_p_value=r.nis_pvalue,
                     whiteness=result(chi2_result(r.whiteness, r.whiteness_dof, alpha)),
-                    nme=result(chi2_result(r.nme, 3, alpha)),
+                    nme=result(chi2_result(r.nme, s.m, alpha)),
                     mse=r.mse,
                     mse_reference=r.mse_reference,
                     mse_ratio=r.mse_ratio,

@@ -29,7 +29,15 @@ from ...core.lsa import (
     window_own_covariance,
 )
 from ...core.null import LearnedNull
-from ...core.surrogate import FusedRows, FusedSurrogate, channel_indices, fit_fused, fused_rows
+from ...core.surrogate import (
+    CHANNELS,
+    CONSEQUENTS,
+    FusedRows,
+    FusedSurrogate,
+    channel_indices,
+    fit_fused,
+    fused_rows,
+)
 from ...schema import Diagnosis, FilterTestResult
 from ..config import MonitorConfig
 from ..reference import ReferenceBuffer
@@ -80,17 +88,21 @@ class FusedFamily:
     """The fused tests of one fleet (module docstring)."""
 
     def __init__(self, cfg: MonitorConfig, centres: Array, spread: float) -> None:
+        #: the output slots every filter of the fleet measures (FleetMonitor sets them)
+        self.available = [0, 1, 2]
         self.configure(cfg)
         self.centres = centres  # (L, 2), filled in as descriptors come
         self.spread = spread
         self.model: FusedSurrogate | None = None
         self.cal: Calibration | None = None
+        #: the consequents the reference did not identify (dropped, not tested)
+        self.dropped: list[str] = []
         self.clear_validation()
 
     def configure(self, cfg: MonitorConfig) -> None:
         """Take new options (a new calibration is the caller's call: CALIBRATION_FIELDS)."""
         self.cfg = cfg
-        self.channels = channel_indices(cfg.channels)
+        self.channels = [c for c in channel_indices(cfg.channels) if c in self.available]
 
     def clear_validation(self) -> None:
         """Forget the choice of S and the validation (a new calibration)."""
@@ -145,6 +157,16 @@ class FusedFamily:
         rf = ctx.reference.fused
         phi, base, w, pos, target = (rf.get(k) for k in ("phi", "base", "w", "pos", "target"))
         self.model = fit_fused(phi, base, w, pos, target, self.centres, self.spread)
+        keep = self.model.keep
+        self.dropped = []
+        if keep is not None:
+            for i, c in enumerate(self.channels):
+                for j, name in enumerate(CONSEQUENTS):
+                    rules = np.flatnonzero(~keep[i, :, j])
+                    if rules.size:
+                        self.dropped.append(
+                            f"{CHANNELS[c]}:{name} (rules {', '.join(map(str, rules))})"
+                        )
         h, gram = self.model.primary_and_gram(phi, base, w, pos, target)
         self.own_s = self.cfg.target == "Z"
         del phi, base, w, pos, target

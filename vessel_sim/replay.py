@@ -1,0 +1,402 @@
+"""Replay of recorded AIS traffic through a grid of kinematic trackers (``fleet-sim replay``).
+
+The reports of a file (:mod:`vessel_sim.ais`, cleaned) are projected to the plane with a
+geodetic reference at the traffic's centre (pyproj, azimuthal equidistant), a grid is laid
+over the traffic, and each cell runs a CV or CT tracker (:mod:`fdi_service.models.kinematic`)
+per ship at a fixed cycle T:
+
+- cycle k ends at t0 + k T (t0 the first report); a ship is *measured* in cycle k if a
+  report of it arrived in (t0 + (k-1) T, t0 + k T]; the latest one is used, moved to the
+  cycle's end along its reported speed and course (dead reckoning over less than T: the
+  scan-synchronous form of an asynchronous feed). A cycle without a report predicts only.
+- cell l tracks a ship while its latest report (at most ``max_coast`` old) lies in the cell's
+  coverage, the cell grown by ``overlap`` of its side on every edge: overlapping cells see the
+  same report. A track starts on a report, ends when the ship leaves or falls silent, and
+  starts anew (track age 0) when it comes back.
+- sensors: with ``radar_noise`` None every cell uses the AIS report itself (one shared
+  sensor); with a sigma [m] each cell has its own noisy plot of it (independent coastal
+  radars), R growing by sigma^2.
+- faults: a cell's tracker runs on a wrong model from ``at`` to ``end`` [s from the first
+  report]: its white-acceleration intensity (``accel_psd``), turn intensity (``turn_psd``) or
+  its cycle (``ts``, the filter's F and Q made for another T) off by a factor; the
+  descriptors keep the nominal values, as a mistuned tracker's would.
+
+It publishes what the simulator publishes (descriptors, binary estimate batches: schema
+version 2, outputs x, y, no input, measured flags). Vectorised over ships; one loop over
+cells per cycle.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from fdi_service.models.geo import to_plane
+from fdi_service.models.kinematic import KinematicTracker, ct_noise, cv_matrices
+from fdi_service.schema import (
+    EstimateArrays,
+    FaultAck,
+    FaultCommand,
+    FilterDescriptor,
+    Geodetic,
+    Grid,
+)
+
+from .ais import AisReports
+
+__all__ = ["Replay", "ReplayConfig", "ReplayFault", "ReplayStep", "parse_replay_fault"]
+
+log = logging.getLogger(__name__)
+Array = npt.NDArray[np.float64]
+#: AIS (GNSS) position error [m], one sigma per axis: what R assumes for a report
+AIS_SIGMA = 3.0
+FAULT_PARAMS = ("accel_psd", "turn_psd", "ts")
+
+
+@dataclass(frozen=True)
+class ReplayFault:
+    """Cell ``filter_id``'s tracker uses ``param`` x ``factor`` from ``at`` to ``end`` [s]."""
+
+    filter_id: int
+    param: str
+    factor: float
+    at: float = 0.0
+    end: float | None = None
+
+    def active(self, t: float) -> bool:
+        return t >= self.at and (self.end is None or t < self.end)
+
+
+def parse_replay_fault(spec: str) -> ReplayFault:
+    """``filter=2,param=accel_psd,change=x4,at=600[,end=1800]`` -> ReplayFault.
+
+    ``change`` is a factor (``x4``, ``x0.25``) or a relative change (``+30%``, ``-0.2``).
+    """
+    f: dict[str, str] = {}
+    for part in spec.split(","):
+        k, sep, v = part.partition("=")
+        if not sep:
+            raise ValueError(f"fault spec {spec!r}: {part!r} is not key=value")
+        f[k.strip()] = v.strip()
+    unknown = set(f) - {"filter", "param", "change", "at", "end"}
+    if unknown or not {"filter", "param", "change"} <= set(f):
+        raise ValueError(f"fault spec {spec!r}: needs filter, param, change (at, end optional)")
+    if f["param"] not in FAULT_PARAMS:
+        raise ValueError(f"a replay fault's param is one of {FAULT_PARAMS}, not {f['param']!r}")
+    c = f["change"]
+    factor = (
+        float(c[1:])
+        if c.lower().startswith("x")
+        else 1.0 + (float(c[:-1]) / 100 if c.endswith("%") else float(c))
+    )
+    at = float(f.get("at", 0.0))
+    end = float(f["end"]) if "end" in f else None
+    if not (math.isfinite(factor) and factor > 0 and math.isfinite(at) and at >= 0):
+        raise ValueError(f"fault spec {spec!r}: the factor must be > 0, at finite and >= 0")
+    if end is not None and not (math.isfinite(end) and end > at):
+        raise ValueError(f"fault spec {spec!r}: end must be finite and after at")
+    return ReplayFault(int(f["filter"]), f["param"], factor, at, end)
+
+
+@dataclass
+class ReplayConfig:
+    """How the recorded traffic is replayed (module docstring)."""
+
+    fleet: str = "replay"
+    grid: tuple[int, int] | None = None  # None: chosen from the traffic's extent
+    cycle: float = 10.0  # [s]
+    model: str = "cv"
+    radar_noise: float | None = None  # [m]
+    accel_psd: float = 0.01  # [m^2/s^3]
+    turn_psd: float = 1e-6  # [rad^2/s^3]
+    overlap: float = 0.25  # of a cell's side
+    max_coast: float = 180.0  # [s]
+    seed: int = 0
+    faults: list[ReplayFault] = field(default_factory=list)
+
+    @property
+    def ts(self) -> float:
+        return self.cycle
+
+
+@dataclass
+class ReplayStep:
+    """One cycle: its index, end time [s from the first report], the cells' batches."""
+
+    step: int
+    time: float
+    estimates: list[EstimateArrays]
+
+
+def _auto_grid(width: float, height: float) -> tuple[int, int]:
+    """Rows and columns for an area [m]: cells of about 20 km (a coastal radar's or a VTS
+    sector's reach), 1-4 per side."""
+    return (
+        int(np.clip(round(height / 20_000.0), 1, 4)),
+        int(np.clip(round(width / 20_000.0), 1, 4)),
+    )
+
+
+class Replay:
+    """Recorded reports -> per-cycle estimate batches of a grid of trackers (module docstring).
+
+    Parameters
+    ----------
+    reports : AisReports
+        Cleaned reports (:func:`vessel_sim.ais.clean`).
+    cfg : ReplayConfig
+        The replay's options.
+    """
+
+    def __init__(self, reports: AisReports, cfg: ReplayConfig) -> None:
+        if reports.n == 0:
+            raise ValueError("no report to replay")
+        if cfg.model not in ("cv", "ct"):
+            raise ValueError(f"model {cfg.model!r}: cv or ct")
+        if not (cfg.cycle > 0 and math.isfinite(cfg.cycle)):
+            raise ValueError("the cycle must be a positive number of seconds")
+        self.cfg = cfg
+        self.rng = np.random.default_rng(cfg.seed)
+        lat0 = round(float((reports.lat.min() + reports.lat.max()) / 2), 4)
+        lon0 = round(float((reports.lon.min() + reports.lon.max()) / 2), 4)
+        self.geodetic = Geodetic(origin_lat=lat0, origin_lon=lon0)
+        x, y = to_plane(self.geodetic, reports.lat, reports.lon)
+        self.t0 = float(reports.t.min())
+        self.ids, ship = np.unique(reports.mmsi, return_inverse=True)
+        self.n_vessels = 0  # no truth to publish
+        n = self.ids.size
+        # the reports by cycle: cycle k holds (t0 + (k-1) T, t0 + k T]
+        cyc = np.ceil((reports.t - self.t0) / cfg.cycle - 1e-9).astype(np.int64)
+        self.n_steps = int(cyc.max()) + 1
+        # dead reckoning to the cycle's end along the reported speed and course
+        lead = cyc * cfg.cycle - (reports.t - self.t0)
+        sog = np.nan_to_num(reports.sog)
+        cog = reports.cog
+        move = np.isfinite(cog)
+        x = x + np.where(move, sog * np.cos(np.nan_to_num(cog)) * lead, 0.0)
+        y = y + np.where(move, sog * np.sin(np.nan_to_num(cog)) * lead, 0.0)
+        order = np.lexsort((reports.t, ship, cyc))
+        self._cyc, self._ship = cyc[order], ship[order]
+        self._x, self._y = x[order], y[order]
+        self._sog, self._cog = sog[order], cog[order]
+        self._bounds = np.searchsorted(self._cyc, np.arange(self.n_steps + 1))
+        # the grid over the traffic
+        xmin, xmax, ymin, ymax = x.min(), x.max(), y.min(), y.max()
+        rows, cols = cfg.grid or _auto_grid(xmax - xmin, ymax - ymin)
+        side = float(max((xmax - xmin) / cols, (ymax - ymin) / rows, 100.0)) * 1.001
+        cx, cy = (xmin + xmax) / 2, (ymin + ymax) / 2
+        origin = (float(cx - side * cols / 2), float(cy - side * rows / 2))
+        self.grid = Grid(
+            rows=rows, cols=cols, cell_size=side, origin=origin, geodetic=self.geodetic
+        )
+        self.n_filters = nl = rows * cols
+        r_, c_ = np.divmod(np.arange(nl), cols)
+        self.centres = np.column_stack(
+            [origin[0] + (c_ + 0.5) * side, origin[1] + (r_ + 0.5) * side]
+        )
+        m = cfg.overlap * side
+        self.coverage = np.column_stack(
+            [
+                self.centres[:, 0] - side / 2 - m,
+                self.centres[:, 0] + side / 2 + m,
+                self.centres[:, 1] - side / 2 - m,
+                self.centres[:, 1] + side / 2 + m,
+            ]
+        )
+        sigma2 = AIS_SIGMA**2 + (cfg.radar_noise or 0.0) ** 2
+        self.r = sigma2 * np.eye(2)
+        self.q = self._q(cfg.cycle, cfg.accel_psd, cfg.turn_psd)
+        self.nominal = KinematicTracker(cfg.model, cfg.cycle, self.q, self.r)
+        nx = self.nominal.nx
+        # per (cell, ship): predicted state and covariance, track age, active, last report
+        self.x = np.zeros((nl, n, nx))
+        self.p = np.zeros((nl, n, nx, nx))
+        self.age = np.zeros((nl, n), np.int64)
+        self.active = np.zeros((nl, n), bool)
+        self.last_t = np.full(n, -np.inf)
+        self.last_xy = np.zeros((n, 2))
+        self.k = 0
+        self.reports = reports
+        log.info(
+            "replay: %d reports of %d vessels over %.0f s, %dx%d grid of %.0f m cells, "
+            "%s tracker at %g s (%d cycles), %s",
+            reports.n,
+            n,
+            self.n_steps * cfg.cycle,
+            rows,
+            cols,
+            side,
+            cfg.model,
+            cfg.cycle,
+            self.n_steps,
+            "shared AIS sensor"
+            if cfg.radar_noise is None
+            else f"independent radars (sigma {cfg.radar_noise:g} m)",
+        )
+
+    def _q(self, ts: float, accel: float, turn: float) -> Array:
+        if self.cfg.model == "cv":
+            return cv_matrices(ts, accel)[1]
+        return ct_noise(ts, accel, turn)
+
+    # ---------------------------------------------------------------- contract
+    def descriptors(self) -> list[FilterDescriptor]:
+        cfg = self.cfg
+        params = {"accel_psd": cfg.accel_psd}
+        if cfg.model == "ct":
+            params["turn_psd"] = cfg.turn_psd
+        side = self.grid.cell_size
+        return [
+            FilterDescriptor(
+                fleet=cfg.fleet,
+                filter_id=l,
+                n_filters=self.n_filters,
+                grid=self.grid,
+                cell_centre=(float(self.centres[l, 0]), float(self.centres[l, 1])),
+                cell_spread=side / 2,
+                coverage=tuple(float(v) for v in self.coverage[l]),
+                model_kind=cfg.model,
+                filter_kind=f"kf-{cfg.model}",
+                parameters=params,
+                outputs=("x", "y"),
+                inputs=(),
+                ts=cfg.cycle,
+                process_noise=self.q.tolist(),
+                measurement_noise=self.r.tolist(),
+            )
+            for l in range(self.n_filters)
+        ]
+
+    def inject(self, cmd: FaultCommand) -> FaultAck:
+        """Fault commands name ship-model parameters, which a kinematic tracker has not."""
+        return FaultAck(
+            accepted=False,
+            message=f"a replay's trackers have no {cmd.param}: use fleet-sim replay --fault "
+            f"filter=L,param={'|'.join(FAULT_PARAMS)},change=x4",
+            command=cmd,
+        )
+
+    def _tracker(self, l: int, t: float) -> KinematicTracker:
+        cfg = self.cfg
+        vals = {"accel_psd": cfg.accel_psd, "turn_psd": cfg.turn_psd, "ts": cfg.cycle}
+        hit = False
+        for f in cfg.faults:
+            if f.filter_id == l and f.active(t):
+                vals[f.param] *= f.factor
+                hit = True
+        if not hit:
+            return self.nominal
+        q = self._q(vals["ts"], vals["accel_psd"], vals["turn_psd"])
+        return KinematicTracker(cfg.model, vals["ts"], q, self.r)
+
+    # ---------------------------------------------------------------- a cycle
+    @property
+    def done(self) -> bool:
+        return self.k >= self.n_steps
+
+    def step(self) -> ReplayStep:
+        """The next cycle's batches (module docstring)."""
+        k = self.k
+        cfg = self.cfg
+        t = k * cfg.cycle
+        a, b = self._bounds[k], self._bounds[k + 1]
+        n = self.ids.size
+        measured = np.zeros(n, bool)
+        zxy = np.zeros((n, 2))
+        sog = np.zeros(n)
+        cog = np.zeros(n)
+        # the latest report of each ship in the cycle (rows sorted by ship, then time)
+        sh = self._ship[a:b]
+        if sh.size:
+            last = np.r_[sh[1:] != sh[:-1], True]
+            who = sh[last]
+            measured[who] = True
+            zxy[who, 0], zxy[who, 1] = self._x[a:b][last], self._y[a:b][last]
+            sog[who], cog[who] = self._sog[a:b][last], np.nan_to_num(self._cog[a:b][last])
+            self.last_t[who] = t
+            self.last_xy[who] = zxy[who]
+        recent = (t - self.last_t) <= cfg.max_coast
+        cv = self.coverage
+        lx, ly = self.last_xy[:, 0], self.last_xy[:, 1]
+        inside = (
+            recent[None, :]
+            & (lx[None, :] >= cv[:, 0:1])
+            & (lx[None, :] <= cv[:, 1:2])
+            & (ly[None, :] >= cv[:, 2:3])
+            & (ly[None, :] <= cv[:, 3:4])
+        )  # (L, n)
+        out: list[EstimateArrays] = []
+        for l in range(self.n_filters):
+            z = zxy
+            if cfg.radar_noise is not None:
+                z = zxy + self.rng.normal(0.0, cfg.radar_noise, size=zxy.shape)
+            trk = self._tracker(l, t)
+            cont = np.nonzero(self.active[l] & inside[l])[0]
+            self.active[l] &= inside[l]
+            if cont.size:
+                xn, pn, o = trk.step(self.x[l, cont], self.p[l, cont], z[cont], measured[cont])
+                self.x[l, cont], self.p[l, cont] = xn, pn
+                self.age[l, cont] += 1
+                out.append(
+                    EstimateArrays(
+                        fleet=cfg.fleet,
+                        filter_id=l,
+                        step=k,
+                        time=t,
+                        ship_ids=self.ids[cont].astype(np.int64),
+                        track_age=self.age[l, cont].copy(),
+                        y_pred=o.y_pred,
+                        innovation=o.innovation,
+                        innovation_cov=o.innovation_cov,
+                        u=np.zeros((cont.size, 0)),
+                        z=o.z,
+                        measured=measured[cont].copy(),
+                    )
+                )
+            else:
+                out.append(_empty(cfg.fleet, l, k, t))
+            new = np.nonzero(~self.active[l] & inside[l] & measured)[0]
+            if new.size:
+                x0, p0 = trk.initial(z[new], sog[new], cog[new])
+                xn, fj = trk.transition(x0)
+                self.x[l, new] = xn
+                self.p[l, new] = fj @ p0 @ np.swapaxes(fj, 1, 2) + trk.q
+                self.age[l, new] = 0
+                self.active[l, new] = True
+        self.k += 1
+        return ReplayStep(k, t, out)
+
+    def summary(self) -> dict[str, Any]:
+        """What the reader dropped, and the traffic's size."""
+        return {
+            "rows": self.reports.rows,
+            "reports": self.reports.n,
+            "vessels": int(self.ids.size),
+            "dropped": dict(self.reports.dropped),
+            "cycles": self.n_steps,
+            "grid": f"{self.grid.rows}x{self.grid.cols}",
+            "cell_size_m": round(self.grid.cell_size, 1),
+            "geodetic": self.geodetic.model_dump(),
+        }
+
+
+def _empty(fleet: str, l: int, k: int, t: float) -> EstimateArrays:
+    return EstimateArrays(
+        fleet=fleet,
+        filter_id=l,
+        step=k,
+        time=t,
+        ship_ids=np.zeros(0, np.int64),
+        track_age=np.zeros(0, np.int64),
+        y_pred=np.zeros((0, 2)),
+        innovation=np.zeros((0, 2)),
+        innovation_cov=np.zeros((0, 2, 2)),
+        u=np.zeros((0, 0)),
+        z=np.zeros((0, 2)),
+        measured=np.zeros(0, bool),
+    )
