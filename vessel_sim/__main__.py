@@ -56,8 +56,147 @@ def parser() -> argparse.ArgumentParser:
     r = sub.add_parser("run", help="simulate a fleet and publish it on Zenoh")
     _fleet_arguments(r)
     _run_arguments(r)
+    _replay_parser(sub)
     _plot_parser(sub)
     return p
+
+
+def _replay_parser(sub: Any) -> None:
+    """The ``replay`` subcommand: recorded AIS traffic through a grid of trackers."""
+    from .ais import FORMATS
+
+    rp = sub.add_parser(
+        "replay",
+        help="replay recorded AIS reports through a grid of CV/CT trackers and publish them",
+    )
+    rp.add_argument(
+        "file",
+        nargs="?",
+        default=None,
+        help="AIS file (CSV, .gz too); default: the packaged Solent sample (MIT, Dstl)",
+    )
+    rp.add_argument("--format", choices=FORMATS, default="auto")
+    rp.add_argument(
+        "--columns",
+        default=None,
+        metavar="MAP",
+        help="generic format: our name=your column, e.g. mmsi=id,time=ts,lat=y,lon=x",
+    )
+    rp.add_argument("--fleet", default="replay", help="fleet id")
+    g = rp.add_mutually_exclusive_group()
+    g.add_argument("--grid", type=parse_grid, default=None, metavar="RxC")
+    g.add_argument(
+        "--cells",
+        choices=["auto"],
+        default="auto",
+        help="auto: cells of about 20 km over the traffic, 1-4 per side (default)",
+    )
+    rp.add_argument("--cycle", type=float, default=10.0, help="tracker cycle [s] (default 10)")
+    rp.add_argument("--model", choices=["cv", "ct"], default="cv")
+    rp.add_argument(
+        "--accel-psd",
+        type=float,
+        default=0.01,
+        help="white-acceleration intensity q of the trackers [m^2/s^3] (default 0.01)",
+    )
+    rp.add_argument(
+        "--radar-noise",
+        type=float,
+        default=None,
+        metavar="SIGMA",
+        help="each cell sees its own noisy plot of each report (independent coastal radars, "
+        "sigma [m]); default: every cell uses the AIS report (one shared sensor)",
+    )
+    rp.add_argument("--seed", type=int, default=0, help="seed of the radar noise")
+    rp.add_argument(
+        "--speed", type=float, default=0.0, help="real-time factor; 0 = as fast as possible"
+    )
+    rp.add_argument(
+        "--fault",
+        action="append",
+        default=[],
+        metavar="SPEC",
+        help="filter=2,param=accel_psd|turn_psd|ts,change=x4|+30%%,at=S[,end=S] (times in "
+        "seconds from the first report; repeatable)",
+    )
+    add_zenoh_arguments(rp, role="client")
+    rp.add_argument("--wait-subscribers", type=float, default=10.0, metavar="SECONDS")
+    rp.add_argument("--linger", type=float, default=3.0, metavar="SECONDS")
+    rp.add_argument("--log-level", default="INFO")
+
+
+def _replay(a: argparse.Namespace) -> int:
+    """Run ``fleet-sim replay`` (module docstring of vessel_sim.replay)."""
+    from .ais import clean, read_reports
+    from .bus import SimulatorBus
+    from .replay import Replay, ReplayConfig, parse_replay_fault, sample_path
+
+    bad = [
+        f"{name} must be a positive number, got {v}"
+        for name, v in (("--cycle", a.cycle), ("--accel-psd", a.accel_psd))
+        if not (v > 0 and v < float("inf"))
+    ]
+    if a.radar_noise is not None and not (0 <= a.radar_noise < float("inf")):
+        bad.append(f"--radar-noise must be >= 0, got {a.radar_noise}")
+    if not (0 <= a.speed < float("inf")):
+        bad.append(f"--speed must be >= 0, got {a.speed}")
+    try:
+        faults = [parse_replay_fault(s) for s in a.fault]
+        columns = None
+        if a.columns:
+            columns = dict(kv.split("=", 1) for kv in a.columns.split(","))
+        path = a.file or sample_path()
+        reports = clean(read_reports(path, a.format, columns))
+    except (ValueError, OSError) as exc:
+        bad.append(str(exc))
+    if bad:
+        for b in bad:
+            print(f"fleet-sim replay: {b}", file=sys.stderr)
+        return 2
+    cfg = ReplayConfig(
+        fleet=a.fleet,
+        grid=a.grid,
+        cycle=a.cycle,
+        model=a.model,
+        radar_noise=a.radar_noise,
+        accel_psd=a.accel_psd,
+        seed=a.seed,
+        faults=faults,
+    )
+    try:
+        replay = Replay(reports, cfg)
+    except ValueError as exc:
+        print(f"fleet-sim replay: {exc}", file=sys.stderr)
+        return 2
+    if any(f.filter_id >= replay.n_filters for f in faults):
+        print(f"fleet-sim replay: a fault names a filter >= {replay.n_filters}", file=sys.stderr)
+        return 2
+    summary = replay.summary()
+    log.info(
+        "read %d rows of %s: %d reports of %d vessels kept, dropped %s",
+        summary["rows"],
+        path,
+        summary["reports"],
+        summary["vessels"],
+        summary["dropped"] or "none",
+    )
+    listen, connect, file = default_endpoints(a, role="client")
+    conf = zenoh_config(
+        listen=listen, connect=connect, file=file, mode=None if file is not None else "peer"
+    )
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    with SimulatorBus(conf, replay, publish_truth=False) as bus:
+        if not bus.wait_for_subscribers(a.wait_subscribers):
+            log.warning("no subscriber on every estimate key after %.0f s", a.wait_subscribers)
+        try:
+            n = bus.run(replay.n_steps, speed=a.speed, stop=stop)
+        except KeyboardInterrupt:
+            n = replay.k
+        log.info("replayed %d of %d cycles", n, replay.n_steps)
+        if not stop.is_set():
+            stop.wait(a.linger)
+    return 0
 
 
 def _fleet_arguments(r: argparse.ArgumentParser) -> None:
@@ -175,6 +314,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f)
         return 0
     logging.basicConfig(level=a.log_level.upper(), format="%(asctime)s %(name)s: %(message)s")
+    if a.command == "replay":
+        return _replay(a)
     from .bus import SimulatorBus
 
     if a.ships < 1:

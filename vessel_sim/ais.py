@@ -21,6 +21,7 @@ heading [rad] counter-clockwise from east (the plane's x axis), NaN where not av
 from __future__ import annotations
 
 import csv
+import gzip
 import io
 import math
 import re
@@ -170,8 +171,14 @@ def detect_format(header: str) -> str:
 def read_reports(
     path: str | Path, fmt: str = "auto", columns: dict[str, str] | None = None
 ) -> AisReports:
-    """Read the position reports of ``path`` (module docstring); bad rows counted."""
-    text = Path(path).read_text(encoding="utf-8", errors="replace")
+    """Read the position reports of ``path`` (module docstring; ``.gz`` files too); bad rows
+    are counted in ``dropped``."""
+    p = Path(path)
+    if p.suffix == ".gz":
+        with gzip.open(p, "rt", encoding="utf-8", errors="replace") as fh:
+            text = fh.read()
+    else:
+        text = p.read_text(encoding="utf-8", errors="replace")
     first = text.split("\n", 1)[0]
     if fmt == "auto":
         fmt = detect_format(first)

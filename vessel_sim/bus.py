@@ -31,6 +31,7 @@ from fdi_service.schema import (
 
 from .fleet import Fleet
 from .mixed import MixedFleet
+from .replay import Replay, ReplayStep
 
 log = logging.getLogger(__name__)
 
@@ -42,7 +43,7 @@ class SimulatorBus:
     def __init__(
         self,
         conf: Any,
-        fleet: Fleet | MixedFleet,
+        fleet: Fleet | MixedFleet | Replay,
         *,
         publish_truth: bool = True,
         descriptor_every: int = 200,
@@ -149,7 +150,7 @@ class SimulatorBus:
                 r = self.fleet.step()
             for est in r.estimates:
                 self._pubs[est.filter_id].put(encode_estimates(est))
-            if self.publish_truth:
+            if self.publish_truth and not isinstance(r, ReplayStep):
                 for s_id in range(self.fleet.n_vessels):
                     truth = ShipTruth(
                         fleet=cfg.fleet,

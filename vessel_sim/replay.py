@@ -31,6 +31,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -49,7 +50,14 @@ from fdi_service.schema import (
 
 from .ais import AisReports
 
-__all__ = ["Replay", "ReplayConfig", "ReplayFault", "ReplayStep", "parse_replay_fault"]
+__all__ = [
+    "Replay",
+    "ReplayConfig",
+    "ReplayFault",
+    "ReplayStep",
+    "parse_replay_fault",
+    "sample_path",
+]
 
 log = logging.getLogger(__name__)
 Array = npt.NDArray[np.float64]
@@ -131,6 +139,12 @@ class ReplayStep:
     step: int
     time: float
     estimates: list[EstimateArrays]
+
+
+def sample_path() -> Path:
+    """The packaged real AIS sample (Solent, 2016-01-12; MIT, Crown Copyright Dstl: see
+    ``vessel_sim/data/README.md`` and its licence)."""
+    return Path(__file__).parent / "data" / "SolentAIS_20160112_130211.csv.gz"
 
 
 def _auto_grid(width: float, height: float) -> tuple[int, int]:
