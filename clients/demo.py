@@ -48,6 +48,21 @@ def add_parser(sub: Any, common: argparse.ArgumentParser) -> None:
     )
     d.add_argument("--deadline", type=float, default=170.0, help="give up after [s] wall time")
     d.add_argument(
+        "--replay",
+        nargs="?",
+        const="",
+        default=None,
+        metavar="FILE",
+        help="run the chain on recorded AIS traffic instead of the simulator: FILE, or the "
+        "packaged Solent sample if none is given (fleet-sim replay; CV trackers, 10 s cycle)",
+    )
+    d.add_argument(
+        "--replay-fault",
+        default=None,
+        metavar="SPEC",
+        help="with --replay: a tracker fault, e.g. filter=2,param=accel_psd,change=x10,at=2400",
+    )
+    d.add_argument(
         "--exit-after-diagnosis",
         action="store_true",
         help="exit 0 once the injected filter is isolated (1 at the deadline)",
@@ -93,6 +108,11 @@ def _commands(a: argparse.Namespace, endpoint: str, db: Path) -> tuple[list[str]
         "--vessels",
         a.vessels,
     ]
+    if a.replay is not None:
+        sim_cmd = [sys.executable, "-m", "vessel_sim", "replay"]
+        sim_cmd += [a.replay] if a.replay else []
+        sim_cmd += ["--fleet", a.fleet, "--speed", str(a.speed), "--zenoh-connect", endpoint]
+        sim_cmd += ["--fault", a.replay_fault] if a.replay_fault else []
     return svc_cmd, sim_cmd
 
 
@@ -109,7 +129,12 @@ def cmd_demo(a: argparse.Namespace) -> int:
     logs = db.parent
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     svc_cmd, sim_cmd = _commands(a, endpoint, db)
-    if a.vessels == "mixed":
+    if a.replay is not None:
+        print(
+            f"fleet-fdi demo: recorded AIS traffic ({a.replay or 'the packaged Solent sample'}) "
+            "through a grid of CV trackers"
+        )
+    elif a.vessels == "mixed":
         print(
             f"fleet-fdi demo: {a.ships} ships, 4 hovercraft and 4 USVs on a {a.path}, 2x2 grid"
             " of local Kalman filters per vessel class (12 filters)"
@@ -135,6 +160,8 @@ def cmd_demo(a: argparse.Namespace) -> int:
             print(f"  simulator: {' '.join(sim_cmd[1:])}")
             with open(logs / "demo-sim.log", "w") as sim_log:
                 sim = subprocess.Popen(sim_cmd, stdout=sim_log, stderr=subprocess.STDOUT, env=env)
+            if a.replay is not None:
+                return _replay_loop(a, c, api, t_start, sim)
             return _demo_loop(a, c, api, t_start, endpoint)
     finally:
         for proc in (sim, svc):
@@ -144,6 +171,61 @@ def cmd_demo(a: argparse.Namespace) -> int:
                     proc.wait(timeout=10)
                 except subprocess.TimeoutExpired:
                     proc.kill()
+
+
+def _replay_loop(
+    a: argparse.Namespace, c: FdiClient, api: str, t_start: float, sim: subprocess.Popen[bytes]
+) -> int:
+    """Follow a replay: the fleet's state, then every window, until the replay has ended and
+    the service has tested what it sent. 0 if windows were tested (with --exit-after-diagnosis
+    and a --replay-fault: if the faulty filter was isolated), 1 otherwise."""
+    last_state, last_window, windows, quiet = "", -1, 0, 0
+    fault_filter = None
+    if a.replay_fault:
+        fault_filter = int(dict(kv.split("=", 1) for kv in a.replay_fault.split(","))["filter"])
+    isolated = False
+    while time.monotonic() - t_start < a.deadline:
+        time.sleep(0.25)
+        try:
+            info = next((f for f in c.fleets() if f.fleet == a.fleet), None)
+        except FdiError:
+            continue
+        if info is None:
+            continue
+        if info.state != last_state:
+            last_state = info.state
+            print(f"[{time.monotonic() - t_start:5.1f} s] fleet {a.fleet}: {last_state}")
+            if last_state == "monitoring":
+                cal = c.calibration(a.fleet)
+                print(f"  calibrated on cycles {list(cal.reference_steps)}: bank p={cal.p_bank}")
+                for line in cal.dropped:
+                    print(f"  not identifiable, dropped: {line}")
+                for l, why in cal.unmonitored.items():
+                    print(f"  filter {l} unmonitored: {why}")
+            elif last_state == "calibration_failed":
+                print(f"  {info.calibration_error}")
+        if info.windows > windows:
+            windows = info.windows
+            d = c.diagnosis(a.fleet)
+            if d.window_index != last_window:
+                last_window = d.window_index
+                print(
+                    f"[{time.monotonic() - t_start:5.1f} s] window {d.window_index} "
+                    f"[{d.window_start:.0f}-{d.window_end:.0f} s]: {d.summary}"
+                )
+                isolated |= fault_filter is not None and fault_filter in d.isolated[:1]
+        if sim.poll() is not None:
+            quiet += 1  # the replay has ended: let the service finish its queue
+            if quiet > 12:
+                break
+    print(
+        f"\nreplay done: {windows} windows tested; API at {api}/api/v1/fleets/{a.fleet}"
+        "/diagnosis. On real traffic the bank test's false-alarm rate is not yet within its "
+        "level (docs/results: real traffic)."
+    )
+    if a.exit_after_diagnosis and fault_filter is not None:
+        return 0 if isolated else 1
+    return 0 if windows > 0 else 1
 
 
 def _demo_loop(a: argparse.Namespace, c: FdiClient, api: str, t_start: float, endpoint: str) -> int:

@@ -18,15 +18,24 @@ drop there::
                 ...                                    # run the filter one step
                 rep.publish(k, k * ts, ship_ids, track_age, y_pred, innovation, S, u, z)
 
-Arrays per ship (n rows, SI units, angles in rad): ``y_pred`` the output prediction
-C x(k|k-1) (x, y, psi), ``innovation`` z - y_pred (heading wrapped), ``innovation_cov`` its
-(n, 3, 3) covariance, ``u`` the earth-frame input R(psi) tau [N, N, N m], ``z`` the measurement,
-``track_age`` the steps each ship has been tracked. ``clients/examples/filterpy_cell.py``
-wraps a FilterPy ``KalmanFilter`` this way.
+Arrays per ship (n rows, SI units, angles in rad), in the channels the descriptor declares
+(``outputs``: e.g. x, y or x, y, psi; ``inputs``: possibly none): ``y_pred`` the output
+prediction C x(k|k-1), ``innovation`` z - y_pred (angles wrapped), ``innovation_cov`` its
+(n, c, c) covariance, ``u`` the inputs (omit it for a filter without any), ``z`` the
+measurement, ``track_age`` the cycles each ship has been tracked, and ``measured`` which ships
+a report updated this cycle (default all; a predict-only ship has innovation 0 and z = y_pred).
+
+The service may be slower than a replay: :meth:`Reporter.wait_for_service` waits for its
+liveliness token, and :meth:`Reporter.publish` paces itself on the service's ingest queue
+(``fdi/services/*/ingest``), waiting while it is more than half full instead of overflowing
+it. ``clients/examples/filterpy_cell.py`` (a ship filter), ``filterpy_cv.py`` and
+``stonesoup_cv.py`` (CV trackers on recorded AIS traffic) use it.
 """
 
 from __future__ import annotations
 
+import json
+import time
 from typing import Any
 
 import numpy as np
@@ -64,6 +73,8 @@ class Reporter:
     descriptor_every : int
         Re-announce the descriptor every this many batches (a service that starts later
         also asks for it by a query) [batches].
+    pace_every : int
+        Ask the service's ingest queue every this many batches (0: never) [batches].
     """
 
     def __init__(
@@ -72,6 +83,7 @@ class Reporter:
         descriptor: FilterDescriptor | dict[str, Any],
         *,
         descriptor_every: int = 200,
+        pace_every: int = 50,
     ) -> None:
         try:
             self.descriptor = FilterDescriptor.model_validate(
@@ -83,7 +95,10 @@ class Reporter:
             raise ReportError("bad_descriptor", f"{where}: {first['msg']}") from None
         self.session = session
         self.descriptor_every = descriptor_every
+        self.pace_every = pace_every
         self.sent = 0
+        #: seconds spent waiting for the service's queue to drain
+        self.paused = 0.0
         self._body = self.descriptor.model_dump_json()
         self._pub: Any = None
         self._queryable: Any = None
@@ -131,6 +146,41 @@ class Reporter:
     def _on_query(self, query: Any) -> None:
         query.reply(descriptor_key(self.fleet, self.filter_id), self._body)
 
+    def wait_for_service(self, timeout: float = 30.0) -> bool:
+        """Wait until a fleet-fdi service is up (its liveliness token) [s]; whether one is."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            replies = list(self.session.liveliness().get("fdi/services/*", timeout=1.0))
+            if any(r.ok is not None for r in replies):
+                return True
+            time.sleep(0.2)
+        return False
+
+    def queue_fill(self) -> float | None:
+        """The fullest service ingest queue's fill, 0-1 (None: no service answered)."""
+        fills = []
+        for r in self.session.get("fdi/services/*/ingest", timeout=1.0):
+            if r.ok is None:
+                continue
+            try:
+                body = json.loads(r.ok.payload.to_bytes())
+                fills.append(body["queue_depth"] / max(body["queue_capacity"], 1))
+            except (ValueError, KeyError, TypeError):
+                continue
+        return max(fills) if fills else None
+
+    def pace(self, high: float = 0.5, low: float = 0.25, max_wait: float = 60.0) -> None:
+        """While the service's queue is fuller than ``high``, wait until it is below ``low``
+        (at most ``max_wait`` [s])."""
+        fill = self.queue_fill()
+        if fill is None or fill <= high:
+            return
+        t0 = time.monotonic()
+        while fill is not None and fill > low and time.monotonic() - t0 < max_wait:
+            time.sleep(0.05)
+            fill = self.queue_fill()
+        self.paused += time.monotonic() - t0
+
     def batch(
         self,
         step: int,
@@ -140,27 +190,40 @@ class Reporter:
         y_pred: npt.ArrayLike,
         innovation: npt.ArrayLike,
         innovation_cov: npt.ArrayLike,
-        u: npt.ArrayLike,
-        z: npt.ArrayLike,
+        u: npt.ArrayLike | None = None,
+        z: npt.ArrayLike | None = None,
+        measured: npt.ArrayLike | None = None,
     ) -> bytes:
         """The encoded batch, checked as the service checks it (ReportError if not)."""
+        c = len(self.descriptor.output_channels)
+        q = len(self.descriptor.input_channels)
+        ids = np.asarray(ship_ids, np.int64).reshape(-1)
         try:
+            y = np.asarray(y_pred, float).reshape(-1, c)
+            e = np.asarray(innovation, float).reshape(-1, c)
             arrays = EstimateArrays(
                 fleet=self.fleet,
                 filter_id=self.filter_id,
                 step=int(step),
                 time=float(time),
-                ship_ids=np.asarray(ship_ids, np.int64).reshape(-1),
+                ship_ids=ids,
                 track_age=np.asarray(track_age, np.int64).reshape(-1),
-                y_pred=np.asarray(y_pred, float).reshape(-1, 3),
-                innovation=np.asarray(innovation, float).reshape(-1, 3),
-                innovation_cov=np.asarray(innovation_cov, float).reshape(-1, 3, 3),
-                u=np.asarray(u, float).reshape(-1, 3),
-                z=np.asarray(z, float).reshape(-1, 3),
+                y_pred=y,
+                innovation=e,
+                innovation_cov=np.asarray(innovation_cov, float).reshape(-1, c, c),
+                u=np.zeros((ids.size, 0)) if u is None else np.asarray(u, float).reshape(-1, q),
+                z=y + e if z is None else np.asarray(z, float).reshape(-1, c),
+                measured=None if measured is None else np.asarray(measured, bool).reshape(-1),
             )
         except ValueError as exc:
-            raise ReportError("bad_shape", str(exc)) from None
+            raise ReportError(
+                "bad_shape", f"{exc} (the descriptor declares {c} outputs and {q} inputs)"
+            ) from None
+        if u is None and q:
+            raise ReportError("bad_shape", f"the descriptor declares {q} inputs; u is missing")
         n = arrays.ship_ids.size
+        if arrays.measured is not None and arrays.measured.size != n:
+            raise ReportError("bad_shape", f"measured has {arrays.measured.size} rows, ids {n}")
         for name in ("track_age", "y_pred", "innovation", "innovation_cov", "u", "z"):
             if getattr(arrays, name).shape[0] != n:
                 rows = getattr(arrays, name).shape[0]
@@ -178,7 +241,10 @@ class Reporter:
         """Check and send one step's batch (arguments as :meth:`batch`)."""
         if self._pub is None:
             raise RuntimeError("Reporter not started (use it as a context manager)")
-        self._pub.put(self.batch(step, time, *arrays, **named))
+        payload = self.batch(step, time, *arrays, **named)
+        if self.pace_every and self.sent % self.pace_every == 0 and self.sent:
+            self.pace()
+        self._pub.put(payload)
         self.sent += 1
         if self.sent % self.descriptor_every == 0:
             self.announce()

@@ -5,19 +5,22 @@ In: ``fleet/{fleet}/filters/*/estimates`` and ``.../descriptor`` (and the descri
 asked when estimates come without one). Out (:class:`~fdi_service.runtime.ServiceRuntime`
 decides what): ``fdi/{fleet}/alarms/{filter}``, ``fdi/{fleet}/health/{filter}``; a queryable on
 ``fdi/{fleet}/health/**`` answered from the published health; a liveliness token
-``fdi/services/{instance}`` while the service runs. Zenoh callbacks only copy the payload
-into the runtime's bounded queue (:meth:`ServiceRuntime.submit`).
+``fdi/services/{instance}`` while the service runs, and a queryable
+``fdi/services/{instance}/ingest`` with its queue's depth (publishers pace on it). Zenoh
+callbacks only copy the payload into the runtime's bounded queue
+(:meth:`ServiceRuntime.submit`).
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import threading
 import time
 from typing import Any
 
 from .runtime import ServiceRuntime
-from .schema import liveliness_key
+from .schema import ingest_key, liveliness_key
 
 __all__ = ["ZenohBus"]
 
@@ -61,6 +64,7 @@ class ZenohBus:
                 f"fleet/{f}/filters/*/descriptor", lambda s: self._submit("descriptor", s)
             ),
             self._session.declare_queryable(f"fdi/{f}/health/**", self._on_health_query),
+            self._session.declare_queryable(ingest_key(rt.instance), self._on_ingest_query),
             self._session.liveliness().declare_token(liveliness_key(rt.instance)),
         ]
         rt.outbox = self._session
@@ -96,6 +100,12 @@ class ZenohBus:
         for key, body in self.runtime.health_items():
             if zenoh.KeyExpr(key).intersects(query.key_expr):
                 query.reply(key, body)
+
+    def _on_ingest_query(self, query: Any) -> None:
+        """Answer ``fdi/services/{instance}/ingest``: the queue's depth and capacity."""
+        rt = self.runtime
+        body = json.dumps({"queue_depth": rt.queue_depth, "queue_capacity": rt.queue_size})
+        query.reply(ingest_key(rt.instance), body)
 
     def _ask_descriptor(self, selector: str) -> None:
         now = time.monotonic()

@@ -125,6 +125,9 @@ class ReplayConfig:
     overlap: float = 0.25  # of a cell's side
     max_coast: float = 180.0  # [s]
     seed: int = 0
+    #: where the cycles start: t0 - phase, 0 <= phase < cycle [s] (a Monte Carlo of one
+    #: file varies it: other cycles see other reports)
+    phase: float = 0.0
     faults: list[ReplayFault] = field(default_factory=list)
 
     @property
@@ -180,7 +183,7 @@ class Replay:
         lon0 = round(float((reports.lon.min() + reports.lon.max()) / 2), 4)
         self.geodetic = Geodetic(origin_lat=lat0, origin_lon=lon0)
         x, y = to_plane(self.geodetic, reports.lat, reports.lon)
-        self.t0 = float(reports.t.min())
+        self.t0 = float(reports.t.min()) - cfg.phase % cfg.cycle
         self.ids, ship = np.unique(reports.mmsi, return_inverse=True)
         self.n_vessels = 0  # no truth to publish
         n = self.ids.size

@@ -17,6 +17,9 @@ Zenoh key space (versions 1 and 2, see docs/api.md):
 - ``fleet/{fleet}/control/faults``               -- :class:`FaultCommand` (JSON; queryable
   replying :class:`FaultAck`)
 - ``fdi/{fleet}/alarms/{filter}``                -- :class:`AlarmEvent` (JSON)
+- ``fdi/services/{instance}``                    -- liveliness token of a running service
+- ``fdi/services/{instance}/ingest``             -- queryable: its ingest queue's depth and
+  capacity (JSON), on which a publisher paces itself
 """
 
 from __future__ import annotations
@@ -49,6 +52,7 @@ from .base import (
     estimates_key,
     faults_key,
     health_key,
+    ingest_key,
     liveliness_key,
     parse_change,
     truth_key,
@@ -137,6 +141,7 @@ __all__ = [
     "faults_key",
     "health_key",
     "liveliness_key",
+    "ingest_key",
     "parse_change",
     "truth_key",
 ]

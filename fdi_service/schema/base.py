@@ -27,6 +27,7 @@ __all__ = [
     "alarms_key",
     "health_key",
     "liveliness_key",
+    "ingest_key",
 ]
 
 #: the version this code writes: 2 added the kinematic and linear model kinds, declared
@@ -123,6 +124,12 @@ def alarms_key(fleet: str, filter_id: int | str) -> str:
 
 def health_key(fleet: str, filter_id: int | str) -> str:
     return f"fdi/{fleet}/health/{filter_id}"
+
+
+def ingest_key(instance: str) -> str:
+    """Queryable of one service instance's ingest queue: ``{"queue_depth": n,
+    "queue_capacity": m}`` (JSON); publishers pace themselves on it."""
+    return f"fdi/services/{instance}/ingest"
 
 
 def liveliness_key(instance: str) -> str:

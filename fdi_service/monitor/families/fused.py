@@ -158,15 +158,17 @@ class FusedFamily:
         phi, base, w, pos, target = (rf.get(k) for k in ("phi", "base", "w", "pos", "target"))
         self.model = fit_fused(phi, base, w, pos, target, self.centres, self.spread)
         keep = self.model.keep
-        self.dropped = []
+        by_rules: dict[tuple[int, ...], list[str]] = {}
         if keep is not None:
             for i, c in enumerate(self.channels):
                 for j, name in enumerate(CONSEQUENTS):
-                    rules = np.flatnonzero(~keep[i, :, j])
-                    if rules.size:
-                        self.dropped.append(
-                            f"{CHANNELS[c]}:{name} (rules {', '.join(map(str, rules))})"
-                        )
+                    rules = tuple(int(x) for x in np.flatnonzero(~keep[i, :, j]))
+                    if rules:
+                        by_rules.setdefault(rules, []).append(f"{CHANNELS[c]}:{name}")
+        self.dropped = [
+            f"{', '.join(names)} (rules {', '.join(map(str, rules))})"
+            for rules, names in by_rules.items()
+        ]
         h, gram = self.model.primary_and_gram(phi, base, w, pos, target)
         self.own_s = self.cfg.target == "Z"
         del phi, base, w, pos, target
