@@ -174,6 +174,7 @@ class FleetMonitor:
             raise ValueError(f"descriptor of filter {d.filter_id} disagrees with the grid")
         self.centres[d.filter_id] = d.cell_centre
         self.descriptors[d.filter_id] = d
+        self.consistency.dims[d.filter_id] = len(d.output_channels)
         avail = sorted(
             set.intersection(*(set(present_slots(x)) for x in self.descriptors.values()))
         )
