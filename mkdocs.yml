@@ -18,6 +18,7 @@ nav:
   - Zenoh and HTTP API: api.md
   - Operations: operations.md
   - Clients and scenarios: clients.md
+  - Your trackers and recorded traffic: real-traffic.md
   - The method: method.md
   - Corrections of the chapter: corrections.md
   - The simulator: simulator.md

@@ -182,6 +182,8 @@ class LocalSurrogate:
     theta: Array
     scale: Array
     keep: npt.NDArray[np.bool_] | None = None
+    #: bounded influence (:func:`clip_scores`): W (p, p) and the radius c; None: off
+    clip: tuple[Array, float] | None = None
 
     @property
     def kept(self) -> npt.NDArray[np.intp] | None:
@@ -233,7 +235,31 @@ class LocalSurrogate:
         e = self.residual(phi, base, target)
         h = (e[..., None] * phi / self.scale).reshape(phi.shape[0], -1)
         kept = self.kept
-        return h if kept is None else h[:, kept]
+        h = h if kept is None else h[:, kept]
+        return h if self.clip is None else clip_scores(h, *self.clip)
+
+
+def clip_radius(h: Array, quantile: float) -> tuple[Array, float]:
+    """W = (H^T H / n)^+ of reference scores H (n, p) and the ``quantile`` of their norms
+    sqrt(h W h^T): the radius beyond which :func:`clip_scores` shrinks a sample's score."""
+    w = np.linalg.pinv(h.T @ h / max(h.shape[0], 1))
+    d = np.sqrt(np.maximum(np.einsum("np,pq,nq->n", h, w, h), 0.0))
+    return np.asarray(w), float(np.quantile(d, quantile)) if d.size else 0.0
+
+
+def clip_scores(h: Array, w: Array, c: float) -> Array:
+    """Bounded-influence scores: h_k min(1, c / |h_k|_W) (Huber's psi on the score norm).
+
+    Why: on recorded traffic a few manoeuvring ships give scores far in the tail (the fourth
+    moment of |h|_W reached 30-90 times the Gaussian one on the Solent replay, against 2 for
+    the simulator's ships), so a window's sum follows whichever ships happen to turn in it,
+    and the bank fired in 20-33 % of fault-free windows at a level of 0.25 %. Shrinking the
+    outlying samples to the reference's 99th percentile keeps the bulk, where a mistuned
+    gain shows, and the test's covariance is calibrated on the same shrunk scores
+    (the local approach on a robust score; Huber, *Robust Statistics*, 1981, Ch. 4).
+    """
+    d = np.sqrt(np.maximum(np.einsum("np,pq,nq->n", h, w, h), 0.0))
+    return h * np.minimum(1.0, c / np.maximum(d, 1e-300))[:, None]
 
 
 def fit_local(
@@ -290,7 +316,7 @@ def cross_fitted_primary(
     for k in np.unique(fold):
         out = fold == k
         fit = fit_local(phi[~out], base[~out], target[~out], keep)
-        h[out] = LocalSurrogate(theta=fit.theta, scale=sur.scale, keep=keep).primary(
+        h[out] = LocalSurrogate(theta=fit.theta, scale=sur.scale, keep=keep, clip=sur.clip).primary(
             phi[out], base[out], target[out]
         )
     return h

@@ -58,6 +58,8 @@ class ModelKind(Protocol):
 
     name: ClassVar[str]
     parameters: ClassVar[tuple[str, ...]]
+    #: the bank's bounded-influence quantile when MonitorConfig.bank_clip is not set (1: off)
+    bank_clip: ClassVar[float]
 
     def twin_bank(self, d: FilterDescriptor, params: tuple[str, ...]) -> TwinBank | None: ...
 
@@ -70,6 +72,7 @@ class Ship3Dof:
 
     name: ClassVar[str] = "ship3dof"
     parameters: ClassVar[tuple[str, ...]] = PHYSICAL_PARAMETERS
+    bank_clip: ClassVar[float] = 1.0
 
     def twin_bank(self, d: FilterDescriptor, params: tuple[str, ...]) -> TwinBank:
         """The nominal twin and one per parameter in ``params`` (a relative step each)."""
@@ -108,6 +111,7 @@ class Usv:
 
     name: ClassVar[str] = "usv"
     parameters: ClassVar[tuple[str, ...]] = PHYSICAL_PARAMETERS
+    bank_clip: ClassVar[float] = 1.0
 
     def twin_bank(self, d: FilterDescriptor, params: tuple[str, ...]) -> None:
         return None
@@ -122,6 +126,8 @@ class _Kinematic:
 
     name: ClassVar[str] = ""
     parameters: ClassVar[tuple[str, ...]] = ()
+    #: recorded traffic is heavy-tailed: bounded influence (core.surrogate.clip_scores)
+    bank_clip: ClassVar[float] = 0.99
 
     def twin_bank(self, d: FilterDescriptor, params: tuple[str, ...]) -> None:
         return None

@@ -31,6 +31,7 @@ CALIBRATION_FIELDS = (
     "channels",
     "bank_target",
     "bank_channels",
+    "bank_clip",
     "ar_basis",
     "frame",
     "lag_depth",
@@ -233,6 +234,16 @@ class MonitorConfig:
         family="bank",
         live=True,
         parse=parse_channels,
+    )
+    bank_clip: float | None = option(
+        None,
+        "bounded influence: each sample's bank score is shrunk to this quantile of the "
+        "reference scores' norms (1: off; default 0.99 for kinematic and linear trackers, "
+        "whose real traffic is heavy-tailed, off for the ship models)",
+        unit="-",
+        gt=0.5,
+        le=1.0,
+        family="bank",
     )
     # ---- physical-parameter test
     physical: bool = option(

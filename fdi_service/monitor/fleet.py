@@ -20,6 +20,7 @@ import numpy.typing as npt
 
 from ..core.errors import CalibrationError
 from ..core.surrogate import CHANNELS, HISTORY
+from ..models.kinds import model_kind
 from ..schema import (
     CalibrationInfo,
     Diagnosis,
@@ -124,6 +125,8 @@ class FleetMonitor:
         for family in (self.fused, self.bank):
             family.configure(cfg)
         self.physical.cfg = cfg
+        for d in getattr(self, "descriptors", {}).values():
+            self._bank_clip(d)
 
     @property
     def ship_ids(self) -> IntArray:
@@ -175,6 +178,7 @@ class FleetMonitor:
         self.centres[d.filter_id] = d.cell_centre
         self.descriptors[d.filter_id] = d
         self.consistency.dims[d.filter_id] = len(d.output_channels)
+        self._bank_clip(d)
         avail = sorted(
             set.intersection(*(set(present_slots(x)) for x in self.descriptors.values()))
         )
@@ -191,6 +195,11 @@ class FleetMonitor:
                 d.filter_id,
             )
             self.recalibrate()
+
+    def _bank_clip(self, d: FilterDescriptor) -> None:
+        """Filter d's bounded-influence quantile: the option's, else its model kind's."""
+        q = self.cfg.bank_clip
+        self.bank.clip_of[d.filter_id] = model_kind(d.model_kind).bank_clip if q is None else q
 
     def take_events(self) -> list[StatusChange]:
         """The status changes since the last call (the caller publishes and stores them)."""

@@ -1,10 +1,15 @@
+import dataclasses
+
 import numpy as np
+import pytest
 from numpy.testing import assert_allclose
 
 from fdi_service.core.fusion import weights
 from fdi_service.core.surrogate import (
     FusedSurrogate,
     body_regressors,
+    clip_radius,
+    clip_scores,
     cross_fitted_primary,
     fit_fused,
     fit_local,
@@ -122,3 +127,32 @@ def test_body_regressors_invariant_to_rotating_the_sea(rng):
     phi2, t2 = body_regressors(turn(hy, True), turn(he, False), turn(hu, False), turn(z, True))
     assert_allclose(phi1, phi2, atol=1e-9)
     assert_allclose(t1, t2, atol=1e-9)
+
+
+def test_bounded_influence_keeps_the_bulk_and_shrinks_the_tail() -> None:
+    """clip_scores: samples inside the radius are unchanged, those beyond it are shrunk onto
+    it; a cross-fit keeps the full fit's radius; dropped columns stay out of H."""
+    rng = np.random.default_rng(0)
+    h = rng.normal(size=(2000, 4))
+    h[:10] *= 50.0  # a few manoeuvring ships
+    w, c = clip_radius(h, 0.99)
+    out = clip_scores(h, w, c)
+    d = np.sqrt(np.einsum("np,pq,nq->n", h, w, h))
+    inside = d <= c
+    np.testing.assert_array_equal(out[inside], h[inside])
+    d_out = np.sqrt(np.einsum("np,pq,nq->n", out, w, out))
+    np.testing.assert_allclose(d_out[~inside], c)
+    assert inside.mean() == pytest.approx(0.99, abs=0.001)
+    # in the bank model: zero columns dropped, the radius carried into the folds
+    n = 600
+    phi = np.concatenate([rng.normal(size=(n, 2, 3)), np.zeros((n, 2, 1))], axis=2)
+    target = phi[:, :, 0] + 0.1 * rng.normal(size=(n, 2))
+    sur = fit_local(phi, np.zeros((n, 2)), target)
+    assert sur.keep is not None and sur.p == 6
+    sur = dataclasses.replace(
+        sur, clip=clip_radius(sur.primary(phi, np.zeros((n, 2)), target), 0.9)
+    )
+    fold = np.repeat(np.arange(5), n // 5)
+    hc = cross_fitted_primary(sur, phi, np.zeros((n, 2)), target, fold)
+    assert hc.shape == (n, 6)
+    assert np.sqrt(np.einsum("np,pq,nq->n", hc, sur.clip[0], hc)).max() <= sur.clip[1] * (1 + 1e-9)

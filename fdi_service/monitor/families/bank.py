@@ -10,6 +10,7 @@ derived from its model kind (core.armax) and compared with the fitted own-output
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from typing import Any
 
@@ -26,6 +27,7 @@ from ...core.surrogate import (
     N_BODY,
     LocalSurrogate,
     channel_indices,
+    clip_radius,
     cross_fitted_primary,
     fit_local,
     rotate_to_body,
@@ -54,6 +56,9 @@ class BankFamily:
 
     def __init__(self, cfg: MonitorConfig, n_filters: int) -> None:
         self.n_filters = n_filters
+        #: each filter's bounded-influence quantile (MonitorConfig.bank_clip; 1: off),
+        #: set by FleetMonitor from the option or the filter's model kind
+        self.clip_of: dict[int, float] = {}
         #: the output slots every filter of the fleet measures (FleetMonitor sets them)
         self.available = [0, 1, 2]
         self.configure(cfg)
@@ -111,6 +116,9 @@ class BankFamily:
             ph, ba, tg, stp = st.get("phi"), st.get("base"), st.get("target"), st.get("step")
             try:
                 sur = fit_local(ph, ba, tg)
+                q = self.clip_of.get(l, 1.0)
+                if q < 1.0:
+                    sur = dataclasses.replace(sur, clip=clip_radius(sur.primary(ph, ba, tg), q))
                 # S from out-of-fold residuals (contiguous fifths of the reference), centred
                 # on the full fit's in-sample mean (core.surrogate.cross_fitted_primary)
                 fold = ((stp - ref.steps[0]) * BANK_FOLDS // ref.n_steps).astype(np.intp)

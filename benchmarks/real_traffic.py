@@ -1,0 +1,172 @@
+"""The monitor on recorded traffic: the packaged Solent AIS sample through CV trackers.
+
+Per sensor setting (one shared AIS feed; independent coastal radars of sigma 20 m) the file is
+replayed R times with the cycles' phase shifted by T / R (other cycles see other reports;
+with radars, other noise), at the default options (cycle 10 s: warm-up 30 cycles, reference
+150). Fault-free runs give every alarm-family test's false-alarm rate beside the binomial
+95 % interval of its level; runs with a tracker fault (filter 2's white-acceleration
+intensity x10 from t = 2400 s, after the reference) give the share of post-onset windows
+that alarm and isolate filter 2. Filters left unmonitored are counted.
+
+The 84-minute file holds four test windows (N = 2000); the R replays of one window see the
+same ships, so they are replicates, not independent draws: each test's rate is also given
+over the distinct windows (a window counts as fired if any replicate fired), which is what
+the binomial interval can honestly be laid against.
+
+    python -m benchmarks.real_traffic            # 12 runs per setting and case
+    python -m benchmarks.real_traffic --quick    # 2 (what CI runs)
+"""
+
+from __future__ import annotations
+
+import os
+
+# Small stacked matrices: BLAS threads only contend on a 2-core machine (STYLE: 3-30x slower).
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse
+import json
+import time
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+from scipy import stats
+
+from fdi_service.monitor import Monitor, MonitorConfig
+from fdi_service.schema import Diagnosis
+from vessel_sim.ais import clean, read_reports
+from vessel_sim.replay import Replay, ReplayConfig, parse_replay_fault, sample_path
+
+SETTINGS: dict[str, float | None] = {"shared AIS": None, "radars 20 m": 20.0}
+FAULT = "filter=2,param=accel_psd,change=x10,at=2400"
+ONSET = 2400.0
+
+
+def binomial_interval(n: int, p: float) -> tuple[float, float]:
+    """The central 95 % interval of the rate of n Bernoulli(p) trials."""
+    if n == 0:
+        return (0.0, 1.0)
+    return (float(stats.binom.ppf(0.025, n, p)) / n, float(stats.binom.ppf(0.975, n, p)) / n)
+
+
+def replay_run(radar: float | None, run: int, runs: int, fault: str | None) -> dict[str, Any]:
+    """One replay through a fresh monitor: its windows and unmonitored filters."""
+    cfg = ReplayConfig(
+        cycle=10.0,
+        radar_noise=radar,
+        seed=run,
+        phase=run * 10.0 / runs,
+        faults=[parse_replay_fault(fault)] if fault else [],
+    )
+    rp = Replay(clean(read_reports(sample_path())), cfg)
+    m = Monitor(MonitorConfig())
+    for d in rp.descriptors():
+        m.add_descriptor(d)
+    windows: list[Diagnosis] = []
+    while not rp.done:
+        for b in rp.step().estimates:
+            windows += m.ingest(b)
+    fm = m.fleets[cfg.fleet]
+    return {"windows": windows, "unmonitored": dict(fm.unmonitored), "phase": fm.phase}
+
+
+def summarise(runs: list[dict[str, Any]], faulty: bool) -> dict[str, Any]:
+    """Rates per test (fault-free) or the detect-and-isolate share (faulty)."""
+    fired: dict[str, int] = defaultdict(int)
+    tested: dict[str, int] = defaultdict(int)
+    level: dict[str, float] = {}
+    distinct: dict[str, dict[int, bool]] = defaultdict(dict)
+    n_win = alarms = hits = post = 0
+    for r in runs:
+        for d in r["windows"]:
+            n_win += 1
+            alarms += d.alarm
+            for b in d.bank:
+                key = f"bank:{b.filter_id}"
+                tested[key] += 1
+                fired[key] += b.exceeded
+                level[key] = b.alpha
+                w = distinct[key]
+                w[d.window_index] = w.get(d.window_index, False) or b.exceeded
+            if faulty and d.window_start >= ONSET:
+                post += 1
+                hits += d.alarm and d.isolated[:1] == [2]
+    out: dict[str, Any] = {
+        "runs": len(runs),
+        "windows": n_win,
+        "unmonitored": sum(len(r["unmonitored"]) for r in runs),
+        "alarm_rate": alarms / max(n_win, 1),
+        "alarm_interval": binomial_interval(n_win, 0.01),
+    }
+    if faulty:
+        out["post_onset_windows"] = post
+        out["detect_isolate"] = hits / max(post, 1)
+    else:
+        out["tests"] = {
+            k: {
+                "windows": tested[k],
+                "rate": fired[k] / tested[k],
+                "alpha": level[k],
+                "interval": binomial_interval(tested[k], level[k]),
+                "distinct_windows": len(distinct[k]),
+                "distinct_fired": sum(distinct[k].values()),
+            }
+            for k in sorted(tested)
+        }
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="2 runs per setting and case")
+    ap.add_argument("--runs", type=int, default=None)
+    ap.add_argument("--out", type=Path, default=Path("benchmarks/results"))
+    a = ap.parse_args(argv)
+    runs = a.runs or (2 if a.quick else 12)
+    t0 = time.perf_counter()
+    result: dict[str, Any] = {"runs": runs, "fault": FAULT, "settings": {}}
+    for name, radar in SETTINGS.items():
+        per: dict[str, Any] = {}
+        for case, fault in (("fault-free", None), ("faulty", FAULT)):
+            done = []
+            for i in range(runs):
+                done.append(replay_run(radar, i, runs, fault))
+                print(
+                    f"[{time.perf_counter() - t0:6.1f} s] {name}, {case}: run {i + 1}/{runs}, "
+                    f"{len(done[-1]['windows'])} windows",
+                    flush=True,
+                )
+            per[case] = summarise(done, fault is not None)
+        result["settings"][name] = per
+    result["wall_s"] = round(time.perf_counter() - t0, 1)
+    for name, per in result["settings"].items():
+        ff, fy = per["fault-free"], per["faulty"]
+        lo, hi = ff["alarm_interval"]
+        print(
+            f"\n{name}: {ff['windows']} fault-free windows, alarm rate {ff['alarm_rate']:.3f} "
+            f"(alpha 0.01: 95 % interval {lo:.3f}-{hi:.3f}); "
+            f"unmonitored filters {ff['unmonitored']}"
+        )
+        for k, t in ff["tests"].items():
+            inside = t["interval"][0] <= t["rate"] <= t["interval"][1]
+            print(
+                f"  {k}: {t['rate']:.3f} of {t['windows']} at level {t['alpha']:.4f} "
+                f"(interval {t['interval'][0]:.3f}-{t['interval'][1]:.3f}) "
+                f"{'inside' if inside else 'OUTSIDE'}; fired in {t['distinct_fired']} of "
+                f"{t['distinct_windows']} distinct windows"
+            )
+        print(
+            f"  {FAULT}: detected and isolated in {fy['detect_isolate']:.3f} of "
+            f"{fy['post_onset_windows']} post-onset windows"
+        )
+    a.out.mkdir(parents=True, exist_ok=True)
+    name = "real_traffic_quick.json" if a.quick else "real_traffic.json"
+    (a.out / name).write_text(json.dumps(result, indent=1) + "\n")
+    print(f"\nwrote {a.out / name} ({result['wall_s']} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
