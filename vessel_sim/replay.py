@@ -51,6 +51,7 @@ from fdi_service.schema import (
 from .ais import AisReports
 
 __all__ = [
+    "CycleReports",
     "Replay",
     "ReplayConfig",
     "ReplayFault",
@@ -133,6 +134,22 @@ class ReplayConfig:
     @property
     def ts(self) -> float:
         return self.cycle
+
+
+@dataclass
+class CycleReports:
+    """One cycle's reports: cycle ``k`` ending at ``t`` [s from the first report]; per ship
+    (n, the replay's ``ids``) whether it was ``measured``, its reported speed [m/s] and course
+    [rad]; per cell and ship (L, n) the plot ``z`` [m] (the report, or each radar's noisy
+    plot of it) and whether the cell sees the ship (``inside``)."""
+
+    k: int
+    t: float
+    measured: npt.NDArray[np.bool_]
+    z: Array
+    sog: Array
+    cog: Array
+    inside: npt.NDArray[np.bool_]
 
 
 @dataclass
@@ -316,8 +333,10 @@ class Replay:
     def done(self) -> bool:
         return self.k >= self.n_steps
 
-    def step(self) -> ReplayStep:
-        """The next cycle's batches (module docstring)."""
+    def next_reports(self) -> CycleReports:
+        """The next cycle's reports and which cells see which ships (and advance the cycle
+        count): what a user's own trackers take instead of :meth:`step`, as the examples in
+        ``clients/examples`` do."""
         k = self.k
         cfg = self.cfg
         t = k * cfg.cycle
@@ -347,11 +366,21 @@ class Replay:
             & (ly[None, :] >= cv[:, 2:3])
             & (ly[None, :] <= cv[:, 3:4])
         )  # (L, n)
+        z = np.broadcast_to(zxy, (self.n_filters, n, 2)).copy()
+        if cfg.radar_noise is not None:
+            for l in range(self.n_filters):
+                z[l] = zxy + self.rng.normal(0.0, cfg.radar_noise, size=zxy.shape)
+        self.k += 1
+        return CycleReports(k, t, measured, z, sog, cog, inside)
+
+    def step(self) -> ReplayStep:
+        """The next cycle's batches (module docstring)."""
+        cfg = self.cfg
+        rep = self.next_reports()
+        k, t, measured, sog, cog, inside = rep.k, rep.t, rep.measured, rep.sog, rep.cog, rep.inside
         out: list[EstimateArrays] = []
         for l in range(self.n_filters):
-            z = zxy
-            if cfg.radar_noise is not None:
-                z = zxy + self.rng.normal(0.0, cfg.radar_noise, size=zxy.shape)
+            z = rep.z[l]
             trk = self._tracker(l, t)
             cont = np.nonzero(self.active[l] & inside[l])[0]
             self.active[l] &= inside[l]
@@ -385,7 +414,6 @@ class Replay:
                 self.p[l, new] = fj @ p0 @ np.swapaxes(fj, 1, 2) + trk.q
                 self.age[l, new] = 0
                 self.active[l, new] = True
-        self.k += 1
         return ReplayStep(k, t, out)
 
     def summary(self) -> dict[str, Any]:
