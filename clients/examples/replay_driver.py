@@ -12,19 +12,22 @@ for the service and pacing on its queue.
 
 from __future__ import annotations
 
+import argparse
 import logging
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any, Protocol
 
 import numpy as np
 import numpy.typing as npt
 
 from fdi_service.schema import EstimateArrays
-from vessel_sim.replay import Replay
+from fdi_service.zenoh_config import DEFAULT_ENDPOINT, zenoh_config
+from vessel_sim.ais import clean, read_reports
+from vessel_sim.replay import Replay, ReplayConfig, sample_path
 
 from ..reporter import Reporter
 
-__all__ = ["Tracker", "cell_batches", "publish"]
+__all__ = ["Tracker", "cell_batches", "main", "publish"]
 
 log = logging.getLogger(__name__)
 Array = npt.NDArray[np.float64]
@@ -128,3 +131,27 @@ def publish(
     finally:
         for r in reporters:
             r.close()
+
+
+def main(
+    argv: Sequence[str] | None, doc: str, trackers: Callable[[Replay], Sequence[Tracker]]
+) -> int:
+    """The examples' command line: replay a file (default: the packaged Solent sample)
+    through ``trackers(replay)`` and publish it."""
+    p = argparse.ArgumentParser(description=doc.split("\n\n")[0])
+    p.add_argument("file", nargs="?", default=None, help="AIS file (default: the Solent sample)")
+    p.add_argument("--fleet", default="replay")
+    p.add_argument("--cycle", type=float, default=10.0, help="tracker cycle [s]")
+    p.add_argument("--radar-noise", type=float, default=None, metavar="SIGMA")
+    p.add_argument("--cycles", type=int, default=None, help="stop after this many cycles")
+    p.add_argument("--zenoh-connect", default=DEFAULT_ENDPOINT)
+    a = p.parse_args(argv)
+    logging.basicConfig(level="INFO", format="%(asctime)s %(name)s: %(message)s")
+    reports = clean(read_reports(a.file or sample_path()))
+    replay = Replay(reports, ReplayConfig(fleet=a.fleet, cycle=a.cycle, radar_noise=a.radar_noise))
+    import zenoh
+
+    with zenoh.open(zenoh_config(connect=[a.zenoh_connect])) as session:
+        n = publish(session, replay, list(trackers(replay)), cycles=a.cycles)
+    log.info("published %d cycles", n)
+    return 0

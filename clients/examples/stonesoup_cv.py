@@ -16,8 +16,6 @@ descriptors; :mod:`clients.examples.replay_driver` the loop and the publishing.
 
 from __future__ import annotations
 
-import argparse
-import logging
 import math
 from collections.abc import Sequence
 from datetime import UTC, datetime, timedelta
@@ -26,11 +24,9 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from fdi_service.zenoh_config import DEFAULT_ENDPOINT, zenoh_config
-from vessel_sim.ais import clean, read_reports
-from vessel_sim.replay import Replay, ReplayConfig, sample_path
+from vessel_sim.replay import Replay
 
-from .replay_driver import publish
+from . import replay_driver
 
 Array = npt.NDArray[np.float64]
 SPEED_SD = 8.0  # prior sd of a new track's velocity [m/s], as the replay's built-in tracker
@@ -105,23 +101,7 @@ def trackers(replay: Replay) -> list[StoneSoupCV]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("file", nargs="?", default=None, help="AIS file (default: the Solent sample)")
-    p.add_argument("--fleet", default="replay")
-    p.add_argument("--cycle", type=float, default=10.0, help="tracker cycle [s]")
-    p.add_argument("--radar-noise", type=float, default=None, metavar="SIGMA")
-    p.add_argument("--cycles", type=int, default=None, help="stop after this many cycles")
-    p.add_argument("--zenoh-connect", default=DEFAULT_ENDPOINT)
-    a = p.parse_args(argv)
-    logging.basicConfig(level="INFO", format="%(asctime)s %(name)s: %(message)s")
-    reports = clean(read_reports(a.file or sample_path()))
-    replay = Replay(reports, ReplayConfig(fleet=a.fleet, cycle=a.cycle, radar_noise=a.radar_noise))
-    import zenoh
-
-    with zenoh.open(zenoh_config(connect=[a.zenoh_connect])) as session:
-        n = publish(session, replay, list(trackers(replay)), cycles=a.cycles)
-    logging.getLogger("stonesoup_cv").info("published %d cycles", n)
-    return 0
+    return replay_driver.main(argv, __doc__ or "", trackers)
 
 
 if __name__ == "__main__":
