@@ -6,7 +6,10 @@ with radars, other noise), at the default options (cycle 10 s: warm-up 30 cycles
 150). Fault-free runs give every alarm-family test's false-alarm rate beside the binomial
 95 % interval of its level; runs with a tracker fault (filter 2's white-acceleration
 intensity x10 from t = 2400 s, after the reference) give the share of post-onset windows
-that alarm and isolate filter 2. Filters left unmonitored are counted.
+that alarm and isolate filter 2, beside the detectability bound P1 of the detection
+benchmark: the power of a clairvoyant 1-dof test whose non-centrality is the energy of what
+the fault changed in filter 2's innovations over the window (the same replay without the
+fault, run alongside). Filters left unmonitored are counted.
 
 The 84-minute file holds four test windows (N = 2000); the R replays of one window see the
 same ships, so they are replicates, not independent draws: each test's rate is also given
@@ -26,21 +29,24 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 import argparse
+import dataclasses
 import json
 import time
 from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from scipy import stats
 
 from fdi_service.monitor import Monitor, MonitorConfig
-from fdi_service.schema import Diagnosis
+from fdi_service.schema import Diagnosis, EstimateArrays
 from vessel_sim.ais import clean, read_reports
 from vessel_sim.replay import Replay, ReplayConfig, parse_replay_fault, sample_path
 
 SETTINGS: dict[str, float | None] = {"shared AIS": None, "radars 20 m": 20.0}
 FAULT = "filter=2,param=accel_psd,change=x10,at=2400"
+FAULTY = 2
 ONSET = 2400.0
 
 
@@ -52,24 +58,47 @@ def binomial_interval(n: int, p: float) -> tuple[float, float]:
 
 
 def replay_run(radar: float | None, run: int, runs: int, fault: str | None) -> dict[str, Any]:
-    """One replay through a fresh monitor: its windows and unmonitored filters."""
-    cfg = ReplayConfig(
-        cycle=10.0,
-        radar_noise=radar,
-        seed=run,
-        phase=run * 10.0 / runs,
-        faults=[parse_replay_fault(fault)] if fault else [],
-    )
-    rp = Replay(clean(read_reports(sample_path())), cfg)
+    """One replay through a fresh monitor: its windows and unmonitored filters; with a fault,
+    also each step's share of the detectability bound (``lam``, see :func:`p1`) from the
+    same replay without the fault run alongside."""
+    reports = clean(read_reports(sample_path()))
+    cfg = ReplayConfig(cycle=10.0, radar_noise=radar, seed=run, phase=run * 10.0 / runs)
+    faults = [parse_replay_fault(fault)] if fault else []
+    rp = Replay(reports, dataclasses.replace(cfg, faults=faults))
+    nominal = Replay(reports, cfg) if faults else None
     m = Monitor(MonitorConfig())
     for d in rp.descriptors():
         m.add_descriptor(d)
     windows: list[Diagnosis] = []
+    lam: list[tuple[float, float]] = []  # (time [s], the step's non-centrality)
     while not rp.done:
-        for b in rp.step().estimates:
+        step = rp.step()
+        if nominal is not None:
+            lam.append((step.time, _noncentrality(step.estimates, nominal.step().estimates)))
+        for b in step.estimates:
             windows += m.ingest(b)
     fm = m.fleets[cfg.fleet]
-    return {"windows": windows, "unmonitored": dict(fm.unmonitored), "phase": fm.phase}
+    return {"windows": windows, "unmonitored": dict(fm.unmonitored), "phase": fm.phase, "lam": lam}
+
+
+def _noncentrality(faulty: list[EstimateArrays], nominal: list[EstimateArrays]) -> float:
+    """Sum over filter 2's measured ships of (e_f - e_n)^T S_n^-1 (e_f - e_n): the energy of
+    what the fault changed in its innovations (the detection benchmark's bound)."""
+    f, n = faulty[FAULTY], nominal[FAULTY]
+    if not f.ship_ids.size:
+        return 0.0
+    ok = n.measured_mask & np.isin(n.ship_ids, f.ship_ids)
+    fi = np.searchsorted(f.ship_ids, n.ship_ids[ok])
+    de = f.innovation[fi] - n.innovation[ok]
+    sol = np.linalg.solve(n.innovation_cov[ok], de[..., None])[..., 0]
+    return float(np.einsum("ni,ni->", de, sol))
+
+
+def p1(lam: float, alpha: float = 0.01, n_filters: int = 4) -> float:
+    """Power of the clairvoyant 1-dof test with non-centrality lam at alpha / L (the
+    detection benchmark's bound P1)."""
+    crit = stats.chi2.isf(alpha / n_filters, 1)
+    return float(stats.ncx2.sf(crit, 1, lam)) if lam > 0 else alpha / n_filters
 
 
 def summarise(runs: list[dict[str, Any]], faulty: bool) -> dict[str, Any]:
@@ -79,6 +108,7 @@ def summarise(runs: list[dict[str, Any]], faulty: bool) -> dict[str, Any]:
     level: dict[str, float] = {}
     distinct: dict[str, dict[int, bool]] = defaultdict(dict)
     n_win = alarms = hits = post = 0
+    bounds: list[float] = []
     for r in runs:
         for d in r["windows"]:
             n_win += 1
@@ -92,7 +122,9 @@ def summarise(runs: list[dict[str, Any]], faulty: bool) -> dict[str, Any]:
                 w[d.window_index] = w.get(d.window_index, False) or b.exceeded
             if faulty and d.window_start >= ONSET:
                 post += 1
-                hits += d.alarm and d.isolated[:1] == [2]
+                hits += d.alarm and d.isolated[:1] == [FAULTY]
+                lam = sum(x for t, x in r["lam"] if d.window_start <= t <= d.window_end)
+                bounds.append(p1(lam))
     out: dict[str, Any] = {
         "runs": len(runs),
         "windows": n_win,
@@ -103,6 +135,7 @@ def summarise(runs: list[dict[str, Any]], faulty: bool) -> dict[str, Any]:
     if faulty:
         out["post_onset_windows"] = post
         out["detect_isolate"] = hits / max(post, 1)
+        out["P1"] = float(np.mean(bounds)) if bounds else 0.0
     else:
         out["tests"] = {
             k: {
@@ -157,9 +190,12 @@ def main(argv: list[str] | None = None) -> int:
                 f"{'inside' if inside else 'OUTSIDE'}; fired in {t['distinct_fired']} of "
                 f"{t['distinct_windows']} distinct windows"
             )
+        target = "met" if fy["detect_isolate"] >= 0.9 * fy["P1"] else "NOT met"
         print(
             f"  {FAULT}: detected and isolated in {fy['detect_isolate']:.3f} of "
-            f"{fy['post_onset_windows']} post-onset windows"
+            f"{fy['post_onset_windows']} post-onset windows; bound P1 {fy['P1']:.3f} "
+            f"(target >= 0.9 P1 where P1 >= 0.5: "
+            f"{target if fy['P1'] >= 0.5 else 'P1 < 0.5, no target'})"
         )
     a.out.mkdir(parents=True, exist_ok=True)
     name = "real_traffic_quick.json" if a.quick else "real_traffic.json"

@@ -80,3 +80,55 @@ def test_faulty_cell_turns_red_and_the_alarm_appears(tmp_path: Path) -> None:
         sim.kill()
         sim.wait()
         svc.stop()
+
+
+def test_recorded_traffic_is_drawn_on_latitude_and_longitude(tmp_path: Path) -> None:
+    """A replay's grid has a geodetic reference: the page draws the cells and tracks on the
+    chart (the API gives their latitudes and longitudes) and labels the corners in degrees."""
+    import sys
+
+    from playwright.sync_api import sync_playwright
+
+    svc = start_service(tmp_path, "--fleet", "replay")
+    sim = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "vessel_sim",
+            "replay",
+            "--fleet",
+            "replay",
+            "--zenoh-connect",
+            svc.endpoint,
+            "--linger",
+            "1",
+        ],
+        env=ENV,
+        capture_output=True,
+        timeout=120,
+    )
+    assert sim.returncode == 0, sim.stderr
+    try:
+        svc.wait_idle()
+        tracks = svc.get("/fleets/replay/tracks").json()
+        assert len(tracks["cells"]) == 4 and len(tracks["cells"][0]) == 4
+        lat, lon = tracks["cells"][0][0]
+        assert 50.4 < lat < 51.0 and -1.5 < lon < -0.6  # the Solent
+        ship = next(s for s in tracks["ships"] if s["points"])
+        assert len(ship["lat_lon"]) == len(ship["points"])
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=chromium(), args=CHROMIUM_ARGS)
+            try:
+                page = browser.new_page(viewport={"width": 1280, "height": 900})
+                page.goto(f"{svc.api}/", wait_until="domcontentloaded")
+                page.wait_for_selector("#map polygon.cell", timeout=30_000)
+                assert page.locator("#map polygon.cell").count() == 4
+                page.wait_for_selector("#map polyline", timeout=30_000)
+                labels = page.locator("#map text.axis").all_text_contents()
+                assert any("°N" in t and "°W" in t for t in labels), labels
+                ARTIFACTS.mkdir(exist_ok=True)
+                page.screenshot(path=str(ARTIFACTS / "dashboard-replay.png"), full_page=True)
+            finally:
+                browser.close()
+    finally:
+        svc.stop()

@@ -5,8 +5,10 @@ from __future__ import annotations
 
 from typing import Annotated
 
+import numpy as np
 from fastapi import APIRouter, HTTPException, Query
 
+from ..models.geo import to_lat_lon
 from ..monitor import TRACK_EVERY
 from ..schema import (
     CalibrateAccepted,
@@ -14,12 +16,27 @@ from ..schema import (
     CalibrationInfo,
     Diagnosis,
     FleetInfo,
+    Grid,
     ShipTrack,
     Tracks,
 )
 from .deps import MAX_INT, Auth, FleetPath, Runtime, unprocessable, view_of
 
 __all__ = ["router"]
+
+
+def _cells(grid: Grid) -> list[list[tuple[float, float]]] | None:
+    """The cells' corners in latitude and longitude [deg], by filter id (row-major from the
+    south-west cell), or None without a geodetic reference."""
+    if grid.geodetic is None:
+        return None
+    r, c = np.divmod(np.arange(grid.rows * grid.cols), grid.cols)
+    x0 = grid.origin[0] + c * grid.cell_size
+    y0 = grid.origin[1] + r * grid.cell_size
+    xs = np.stack([x0, x0 + grid.cell_size, x0 + grid.cell_size, x0], axis=1)
+    ys = np.stack([y0, y0, y0 + grid.cell_size, y0 + grid.cell_size], axis=1)
+    lat, lon = to_lat_lon(grid.geodetic, xs, ys)
+    return [list(zip(a.tolist(), b.tolist(), strict=True)) for a, b in zip(lat, lon, strict=True)]
 
 
 def router(auth: Auth) -> APIRouter:
@@ -37,15 +54,25 @@ def router(auth: Auth) -> APIRouter:
         since: Annotated[float | None, Query(description="Points after this time [s]")] = None,
     ) -> Tracks:
         per = rt.tracks(fleet, ship)
-        if per is None:
+        view = rt.view(fleet)
+        if per is None or view is None:
             raise HTTPException(404, f"unknown fleet {fleet!r}")
+        grid = view.info.grid
         ships = []
         for sid, pts in per.items():
             rows = pts if since is None else pts[pts[:, 0] > since]
+            ll = None
+            if grid.geodetic is not None and rows.size:
+                lat, lon = to_lat_lon(grid.geodetic, rows[:, 1], rows[:, 2])
+                ll = list(zip(lat.tolist(), lon.tolist(), strict=True))
             ships.append(
-                ShipTrack(ship_id=sid, points=[(p[0], p[1], p[2], p[3]) for p in rows.tolist()])
+                ShipTrack(
+                    ship_id=sid,
+                    points=[(p[0], p[1], p[2], p[3]) for p in rows.tolist()],
+                    lat_lon=ll,
+                )
             )
-        return Tracks(fleet=fleet, every_steps=TRACK_EVERY, ships=ships)
+        return Tracks(fleet=fleet, every_steps=TRACK_EVERY, ships=ships, cells=_cells(grid))
 
     @r.get(
         "/{fleet}/diagnosis",

@@ -98,12 +98,21 @@ class ShipTrack(BaseModel):
     points: list[tuple[float, float, float, float]] = Field(
         description="Fused estimate: time [s], x [m], y [m], heading [rad], oldest first"
     )
+    lat_lon: list[tuple[float, float]] | None = Field(
+        None,
+        description="The points' latitude and longitude [deg] (grids with a geodetic reference)",
+    )
 
 
 class Tracks(BaseModel):
     fleet: str
     every_steps: int = Field(description="Steps between kept points [steps]")
     ships: list[ShipTrack]
+    cells: list[list[tuple[float, float]]] | None = Field(
+        None,
+        description="Each cell's corners (south-west, south-east, north-east, north-west) as "
+        "latitude, longitude [deg], by filter id (grids with a geodetic reference)",
+    )
 
 
 class CalibrateRequest(BaseModel):

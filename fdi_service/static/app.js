@@ -21,7 +21,7 @@ async function api(path) {
 }
 
 function el(tag, attrs = {}, text = "") {
-  const ns = ["svg", "rect", "text", "polyline", "circle", "line", "g"].includes(tag);
+  const ns = ["svg", "rect", "text", "polyline", "polygon", "circle", "line", "g"].includes(tag);
   const e = ns ? document.createElementNS(SVGNS, tag) : document.createElement(tag);
   for (const [k, v] of Object.entries(attrs)) e.setAttribute(k, v);
   if (text) e.textContent = text;
@@ -40,11 +40,49 @@ function geometry(info) {
   };
 }
 
+// a grid with a geodetic reference: the cells' corners and the tracks in latitude and
+// longitude (from the API), drawn in an equirectangular frame at the area's mid-latitude
+function chartGeometry(cells) {
+  const pts = cells.flat();
+  const lats = pts.map((p) => p[0]), lons = pts.map((p) => p[1]);
+  const la0 = Math.min(...lats), la1 = Math.max(...lats);
+  const lo0 = Math.min(...lons), lo1 = Math.max(...lons);
+  const k = Math.cos(((la0 + la1) / 2) * Math.PI / 180);
+  const w = (lo1 - lo0) * k, h = la1 - la0, s = 100 / Math.max(w, h);
+  return {
+    chart: true, cells, w: w * s, h: h * s, bounds: [la0, la1, lo0, lo1],
+    P: (lat, lon) => [(lon - lo0) * k * s, (la1 - lat) * s],
+  };
+}
+
+function deg(v, pos, neg) {
+  return `${Math.abs(v).toFixed(3)}°${v >= 0 ? pos : neg}`;
+}
+
+function drawChart(svg, geo) {
+  for (const f of view.filters) {
+    const corners = geo.cells[f.filter_id];
+    if (!corners) continue;
+    const pts = corners.map(([la, lo]) => geo.P(la, lo).map((v) => v.toFixed(3)).join(","));
+    svg.append(el("polygon", {
+      class: `cell ${f.status}`, points: pts.join(" "),
+      "data-filter": f.filter_id, "data-status": f.status,
+    }));
+    const [x, y] = geo.P(corners[3][0], corners[3][1]);
+    svg.append(el("text", { x: x + 1.5, y: y + 4 }, `filter ${f.filter_id}`));
+  }
+  const [la0, la1, lo0, lo1] = geo.bounds;
+  svg.append(el("text", { class: "axis", x: 0.5, y: geo.h - 0.8 }, `${deg(la0, "N", "S")} ${deg(lo0, "E", "W")}`));
+  svg.append(el("text", { class: "axis", x: geo.w - 0.5, y: 3, "text-anchor": "end" }, `${deg(la1, "N", "S")} ${deg(lo1, "E", "W")}`));
+  svg.append(el("g", { id: "tracks" }));
+}
+
 function drawMap() {
   const svg = document.getElementById("map");
   const geo = view.geo;
   svg.replaceChildren();
   svg.setAttribute("viewBox", `0 0 ${geo.w} ${geo.h}`);
+  if (geo.chart) return drawChart(svg, geo);
   const cs = geo.g.cell_size * geo.s;
   for (const f of view.filters) {
     const r = Math.floor(f.filter_id / geo.g.cols), c = f.filter_id % geo.g.cols;
@@ -61,16 +99,23 @@ function drawMap() {
 async function drawTracks() {
   if (!view.fleet) return;
   const t = await api(`/fleets/${view.fleet}/tracks`);
+  if (t.cells && !view.geo.chart) {  // first sight of a geodetic grid: redraw on the chart
+    view.geo = chartGeometry(t.cells);
+    drawMap();
+  }
   const layer = document.getElementById("tracks");
   if (!layer) return;
   layer.replaceChildren();
   const geo = view.geo;
   for (const ship of t.ships) {
     if (!ship.points.length) continue;
-    const pts = ship.points.map((p) => `${geo.X(p[1]).toFixed(2)},${geo.Y(p[2]).toFixed(2)}`);
+    const xy = geo.chart
+      ? ship.lat_lon.map(([la, lo]) => geo.P(la, lo))
+      : ship.points.map((p) => [geo.X(p[1]), geo.Y(p[2])]);
+    const pts = xy.map(([x, y]) => `${x.toFixed(2)},${y.toFixed(2)}`);
     layer.append(el("polyline", { points: pts.join(" "), "data-ship": ship.ship_id }));
-    const last = ship.points[ship.points.length - 1];
-    layer.append(el("circle", { cx: geo.X(last[1]), cy: geo.Y(last[2]), r: 0.9 }));
+    const [cx, cy] = xy[xy.length - 1];
+    layer.append(el("circle", { cx, cy, r: 0.9 }));
   }
 }
 
@@ -153,7 +198,8 @@ async function openFleet(fleet) {
   if (view.source) view.source.close();
   const fleets = await api("/fleets");
   view.info = fleets.find((f) => f.fleet === fleet);
-  view.geo = geometry(view.info);
+  view.geo = view.geo && view.geo.chart && view.geo.fleet === fleet ? view.geo : geometry(view.info);
+  view.geo.fleet = fleet;
   const reports = await api(`/fleets/${fleet}/reports?limit=60`);
   for (const r of reports.reverse()) pushStats(r.window_index, r.bank);
   if (reports.length) document.getElementById("summary").textContent = reports[reports.length - 1].summary;
