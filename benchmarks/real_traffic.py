@@ -155,14 +155,21 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="2 runs per setting and case")
     ap.add_argument("--runs", type=int, default=None)
+    ap.add_argument(
+        "--fault",
+        default=FAULT,
+        help=f"the tracker fault of the faulty runs (filter 2, onset 2400 s; default {FAULT})",
+    )
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     a = ap.parse_args(argv)
     runs = a.runs or (2 if a.quick else 12)
     t0 = time.perf_counter()
-    result: dict[str, Any] = {"runs": runs, "fault": FAULT, "settings": {}}
+    if parse_replay_fault(a.fault).filter_id != FAULTY or parse_replay_fault(a.fault).at != ONSET:
+        ap.error(f"--fault must name filter {FAULTY} with at={ONSET:g}")
+    result: dict[str, Any] = {"runs": runs, "fault": a.fault, "settings": {}}
     for name, radar in SETTINGS.items():
         per: dict[str, Any] = {}
-        for case, fault in (("fault-free", None), ("faulty", FAULT)):
+        for case, fault in (("fault-free", None), ("faulty", a.fault)):
             done = []
             for i in range(runs):
                 done.append(replay_run(radar, i, runs, fault))
@@ -192,7 +199,7 @@ def main(argv: list[str] | None = None) -> int:
             )
         target = "met" if fy["detect_isolate"] >= 0.9 * fy["P1"] else "NOT met"
         print(
-            f"  {FAULT}: detected and isolated in {fy['detect_isolate']:.3f} of "
+            f"  {a.fault}: detected and isolated in {fy['detect_isolate']:.3f} of "
             f"{fy['post_onset_windows']} post-onset windows; bound P1 {fy['P1']:.3f} "
             f"(target >= 0.9 P1 where P1 >= 0.5: "
             f"{target if fy['P1'] >= 0.5 else 'P1 < 0.5, no target'})"

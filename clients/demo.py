@@ -220,8 +220,8 @@ def _replay_loop(
                 break
     print(
         f"\nreplay done: {windows} windows tested; API at {api}/api/v1/fleets/{a.fleet}"
-        "/diagnosis. On real traffic the bank test's false-alarm rate is not yet within its "
-        "level (docs/results: real traffic)."
+        "/diagnosis. With one shared AIS feed the bank test does not yet hold its level on "
+        "real traffic (docs/real-traffic.md, 'What it measures')."
     )
     if a.exit_after_diagnosis and fault_filter is not None:
         return 0 if isolated else 1
