@@ -256,7 +256,7 @@ def run(job: Job) -> list[Record]:
             np.repeat(res.coverage[faulty][None], nv, axis=0),
         )
         sel = np.nonzero(vout.tracked[0])[0]
-        idx = np.searchsorted(mz.ship_ids, sel).astype(np.intp)
+        idx = mz.slots.find(sel.astype(np.int64))
         z_var = np.zeros((nv, ns, 3))
         s_var = np.tile(np.eye(3), (nv, ns, 1, 1))
         for v in range(nv):

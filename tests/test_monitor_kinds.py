@@ -161,3 +161,20 @@ def test_version_1_and_version_2_batches_are_monitored_alike() -> None:
     assert f1.samples_seen == f2.samples_seen > 0
     np.testing.assert_array_equal(f1.rings.hy, f2.rings.hy)
     np.testing.assert_array_equal(f1.rings.hw, f2.rings.hw)
+
+
+def test_ship_slots_never_move_when_ships_come_later() -> None:
+    """A ship that appears later with a smaller id gets a new slot at the end: the others'
+    slots (the reference's track keys, the twins' states) stay where they were."""
+    from fdi_service.monitor.tracks import ShipSlots, TrackRings
+
+    rings = TrackRings(2)
+    slots = ShipSlots(rings)
+    assert slots.slots(np.array([5, 9])).tolist() == [0, 1]
+    rings.hy[:, 1, -1, 0] = 42.0  # ship 9's newest output
+    assert slots.slots(np.array([3, 9])).tolist() == [2, 1]
+    assert slots.find(np.array([9, 3, 5])).tolist() == [1, 2, 0]
+    assert slots.ship_ids.tolist() == [5, 9, 3]
+    assert rings.hy[0, 1, -1, 0] == 42.0 and rings.hy.shape[1] == 3
+    with pytest.raises(KeyError):
+        slots.find(np.array([4]))

@@ -130,7 +130,7 @@ class FleetMonitor:
 
     @property
     def ship_ids(self) -> IntArray:
-        """The ids of the ship slots (sorted)."""
+        """The ship id of each slot (in the order the ships first came)."""
         return self.slots.ship_ids
 
     @property

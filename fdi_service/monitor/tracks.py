@@ -119,27 +119,41 @@ class TrackRings:
 
 
 class ShipSlots:
-    """The ship ids of a fleet in sorted slots; new ids grow the rings of ``rings``."""
+    """The ship ids of a fleet in slots, in the order they first came; new ids grow the rings
+    of ``rings`` at the end.
+
+    Slots never move: the reference period keys its rows by slot (the tracks of the lag
+    products) and the twins keep their states by slot, so a ship that appears later must not
+    shift the others (recorded traffic brings ships all the time; the simulator's all come in
+    the first step, in id order).
+    """
 
     def __init__(self, rings: TrackRings) -> None:
         self.rings = rings
+        #: the ship id of each slot
         self.ship_ids = np.zeros(0, np.int64)
+        self._by_id = np.zeros(0, np.intp)  # the slots sorted by their ids
+
+    def find(self, ids: IntArray) -> npt.NDArray[np.intp]:
+        """The slots of known ``ids`` (KeyError for an unknown one)."""
+        sorted_ids = self.ship_ids[self._by_id]
+        pos = np.minimum(np.searchsorted(sorted_ids, ids), max(sorted_ids.size - 1, 0))
+        if ids.size and (sorted_ids.size == 0 or not np.all(sorted_ids[pos] == ids)):
+            raise KeyError("unknown ship id")
+        return self._by_id[pos].astype(np.intp)
 
     def slots(self, ids: IntArray) -> npt.NDArray[np.intp]:
         """The slots of ``ids``, adding the ids not seen before."""
-        pos = np.searchsorted(self.ship_ids, ids)
-        pos_c = np.minimum(pos, max(self.ship_ids.size - 1, 0))
-        new = ids[self.ship_ids[pos_c] != ids] if self.ship_ids.size else ids
-        if new.size:
-            self._grow(np.unique(new))
-            pos = np.searchsorted(self.ship_ids, ids)
-        return pos.astype(np.intp)
-
-    def _grow(self, new: IntArray) -> None:
-        ids = np.concatenate([self.ship_ids, new])
-        order = np.argsort(ids, kind="stable").astype(np.intp)
-        self.rings.grow(new.size, order)
-        self.ship_ids = ids[order]
+        sorted_ids = self.ship_ids[self._by_id]
+        pos = np.minimum(np.searchsorted(sorted_ids, ids), max(sorted_ids.size - 1, 0))
+        known = sorted_ids[pos] == ids if sorted_ids.size else np.zeros(ids.size, bool)
+        if not known.all():
+            new = np.unique(ids[~known])
+            n = self.ship_ids.size
+            self.rings.grow(new.size, np.arange(n + new.size, dtype=np.intp))
+            self.ship_ids = np.concatenate([self.ship_ids, new])
+            self._by_id = np.argsort(self.ship_ids, kind="stable").astype(np.intp)
+        return self.find(ids)
 
 
 class FusedTrackLog:
