@@ -53,6 +53,10 @@ from fdi_service.schema import (
 )
 
 
+def _now() -> float:
+    return time.monotonic()
+
+
 class ReportError(ValueError):
     """A descriptor or batch the service would reject; ``reason`` is its drop reason."""
 
@@ -73,8 +77,8 @@ class Reporter:
     descriptor_every : int
         Re-announce the descriptor every this many batches (a service that starts later
         also asks for it by a query) [batches].
-    pace_every : int
-        Ask the service's ingest queue every this many batches (0: never) [batches].
+    pace_interval : float
+        Ask the service's ingest queue at most this often (0: never) [s].
     """
 
     def __init__(
@@ -83,7 +87,7 @@ class Reporter:
         descriptor: FilterDescriptor | dict[str, Any],
         *,
         descriptor_every: int = 200,
-        pace_every: int = 50,
+        pace_interval: float = 0.5,
     ) -> None:
         try:
             self.descriptor = FilterDescriptor.model_validate(
@@ -95,7 +99,8 @@ class Reporter:
             raise ReportError("bad_descriptor", f"{where}: {first['msg']}") from None
         self.session = session
         self.descriptor_every = descriptor_every
-        self.pace_every = pace_every
+        self.pace_interval = pace_interval
+        self._paced_at = time.monotonic()
         self.sent = 0
         #: seconds spent waiting for the service's queue to drain
         self.paused = 0.0
@@ -159,7 +164,7 @@ class Reporter:
     def queue_fill(self) -> float | None:
         """The fullest service ingest queue's fill, 0-1 (None: no service answered)."""
         fills = []
-        for r in self.session.get("fdi/services/*/ingest", timeout=1.0):
+        for r in self.session.get("fdi/services/*/ingest", timeout=0.5):
             if r.ok is None:
                 continue
             try:
@@ -242,7 +247,9 @@ class Reporter:
         if self._pub is None:
             raise RuntimeError("Reporter not started (use it as a context manager)")
         payload = self.batch(step, time, *arrays, **named)
-        if self.pace_every and self.sent % self.pace_every == 0 and self.sent:
+        now = _now()
+        if self.pace_interval and now - self._paced_at >= self.pace_interval:
+            self._paced_at = now
             self.pace()
         self._pub.put(payload)
         self.sent += 1

@@ -75,3 +75,30 @@ def test_filterpy_cell_is_monitored_like_the_simulators_filters(tmp_path: Path) 
     nis = {c["filter_id"]: c["nis_mean"] for c in before[0]["consistency"]}
     assert 2.7 < nis[2] < 3.3  # the FilterPy filter is as consistent as the others
     assert len(after) >= 5 and all(r["isolated"][:1] == [2] for r in after)
+
+
+def test_reporter_waits_for_the_service_and_reads_its_queue(tmp_path: Path) -> None:
+    """wait_for_service sees the service's liveliness token; queue_fill reads its ingest
+    queue through fdi/services/{instance}/ingest (None when no service answers)."""
+    import zenoh
+
+    from fdi_service.zenoh_config import zenoh_config
+
+    from .conftest import free_port
+
+    lonely = f"tcp/127.0.0.1:{free_port()}"
+    with zenoh.open(zenoh_config(listen=[lonely])) as s:
+        rep = Reporter(s, Fleet(FleetConfig()).descriptors()[0])
+        assert rep.wait_for_service(timeout=1.0) is False
+        assert rep.queue_fill() is None
+    svc = start_service(tmp_path)
+    try:
+        with zenoh.open(zenoh_config(connect=[svc.endpoint])) as s:
+            rep = Reporter(s, Fleet(FleetConfig()).descriptors()[0])
+            assert rep.wait_for_service(timeout=20.0) is True
+            fill = rep.queue_fill()
+            assert fill is not None and 0.0 <= fill <= 1.0
+            rep.pace()  # an empty queue: returns at once
+            assert rep.paused == 0.0
+    finally:
+        svc.stop()
