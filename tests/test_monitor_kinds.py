@@ -10,7 +10,12 @@ import numpy as np
 import pytest
 
 from fdi_service.monitor import Monitor, MonitorConfig, Rejected
-from fdi_service.schema import EstimateArrays, decode_estimates, encode_estimates
+from fdi_service.schema import (
+    EstimateArrays,
+    FilterDescriptor,
+    decode_estimates,
+    encode_estimates,
+)
 from vessel_sim.ais import AisReports, clean, read_reports
 from vessel_sim.fleet import Fleet, FleetConfig
 from vessel_sim.replay import Replay, ReplayConfig, sample_path
@@ -178,3 +183,43 @@ def test_ship_slots_never_move_when_ships_come_later() -> None:
     assert rings.hy[0, 1, -1, 0] == 42.0 and rings.hy.shape[1] == 3
     with pytest.raises(KeyError):
         slots.find(np.array([4]))
+
+
+def test_ct_trackers_and_a_linear_filter_are_monitored() -> None:
+    """Kind ct (coordinated turn, EKF) calibrates on real traffic; the CV tracker declared
+    as kind linear (its F, H and Q written out) is monitored exactly as kind cv."""
+    from fdi_service.models.kinematic import cv_matrices
+
+    reports = clean(read_reports(sample_path()))
+    m_ct, windows = _run(Replay(reports, ReplayConfig(model="ct")))
+    fm = m_ct.fleets["replay"]
+    assert fm.phase == "monitoring" and windows
+    assert fm.descriptors[0].model_kind == "ct" and len(fm.descriptors[0].process_noise) == 5
+
+    cv, lin = Replay(reports, ReplayConfig()), Replay(reports, ReplayConfig())
+    f, _ = cv_matrices(10.0, 0.01)
+    descs = [
+        FilterDescriptor.model_validate(
+            {
+                **d.model_dump(),
+                "model_kind": "linear",
+                "parameters": {},
+                "linear": {"f": f.tolist(), "h": np.eye(2, 4).tolist()},
+            }
+        )
+        for d in lin.descriptors()
+    ]
+    m_cv, m_lin = Monitor(MonitorConfig()), Monitor(MonitorConfig())
+    for a, b in zip(cv.descriptors(), descs, strict=True):
+        m_cv.add_descriptor(a)
+        m_lin.add_descriptor(b)
+    out_cv, out_lin = [], []
+    while not cv.done:
+        for b in cv.step().estimates:
+            out_cv += m_cv.ingest(b)
+        for b in lin.step().estimates:
+            out_lin += m_lin.ingest(b)
+    assert len(out_cv) == len(out_lin) >= 3
+    for a, b in zip(out_cv, out_lin, strict=True):
+        assert [x.statistic for x in a.bank] == [x.statistic for x in b.bank]
+        assert a.status == b.status
