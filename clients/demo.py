@@ -205,15 +205,17 @@ def _replay_loop(
             elif last_state == "calibration_failed":
                 print(f"  {info.calibration_error}")
         if info.windows > windows:
-            windows = info.windows
-            d = c.diagnosis(a.fleet)
-            if d.window_index != last_window:
+            # every window since the last poll (several may close between two polls)
+            for d in reversed(c.reports(a.fleet, limit=info.windows - windows)):
+                if d.window_index <= last_window:
+                    continue
                 last_window = d.window_index
                 print(
                     f"[{time.monotonic() - t_start:5.1f} s] window {d.window_index} "
                     f"[{d.window_start:.0f}-{d.window_end:.0f} s]: {d.summary}"
                 )
                 isolated |= fault_filter is not None and fault_filter in d.isolated[:1]
+            windows = info.windows
         if sim.poll() is not None:
             quiet += 1  # the replay has ended: let the service finish its queue
             if quiet > 12:

@@ -137,6 +137,7 @@ def test_demo_replay_on_the_packaged_sample(tmp_path: Path) -> None:
         cwd=tmp_path,
     )
     assert r.returncode == 0, r.stdout + r.stderr
-    assert "fleet default: monitoring" in r.stdout and "window 0" in r.stdout
+    assert "fleet default: monitoring" in r.stdout
+    assert all(f"window {w} " in r.stdout for w in range(4))  # every window, none skipped
     assert "not identifiable, dropped" in r.stdout
     assert "windows tested" in r.stdout and time.monotonic() - t0 < 170
