@@ -144,21 +144,32 @@ def test_tls_router_with_access_control(tmp_path: Path) -> None:
         def dropped() -> int:
             return int(svc.get("/health").json()["ingest"]["dropped_total"])
 
+        def wait_dropped(n: int, timeout: float = 60.0) -> int:
+            """Poll until the service has counted ``n`` drops (bounded; no fixed sleep)."""
+            end = time.monotonic() + timeout
+            while dropped() < n and time.monotonic() < end:
+                time.sleep(0.2)
+            return dropped()
+
         member_conf = zenoh_config(mode=None, file=client_config(certs, "vessel-sim", port))
         with zenoh.open(member_conf) as member:
             health = [r for r in member.get("fdi/default/health/**", timeout=5.0) if r.ok]
             assert len(health) == 4  # the service answers members
             member.put(key, b"GARBAGEGARBAGE")
-            time.sleep(1.0)
-        assert dropped() == 1  # a member's message reaches the service (and is checked)
+            # a member's message reaches the service (and is checked)
+            assert wait_dropped(1) == 1
 
-        intruder_conf = zenoh_config(mode=None, file=client_config(certs, "intruder", port))
-        with zenoh.open(intruder_conf) as intruder:
-            assert [r for r in intruder.get("fdi/default/health/**", timeout=3.0) if r.ok] == []
-            intruder.put(key, b"GARBAGEGARBAGE")
-            intruder.put("fleet/default/control/faults", b"{}")
-            time.sleep(1.0)
-        assert dropped() == 1  # the router dropped the intruder's messages
+            intruder_conf = zenoh_config(mode=None, file=client_config(certs, "intruder", port))
+            with zenoh.open(intruder_conf) as intruder:
+                got = [r for r in intruder.get("fdi/default/health/**", timeout=3.0) if r.ok]
+                assert got == []
+                intruder.put(key, b"GARBAGEGARBAGE")
+                intruder.put("fleet/default/control/faults", b"{}")
+                # a member's message sent after the intruder's: once it is counted, an
+                # intruder's message that had got through would have been counted too
+                member.put(key, b"GARBAGEGARBAGE")
+                assert wait_dropped(2) == 2
+        assert dropped() == 2  # the router dropped the intruder's messages
 
         # no client certificate: mutual TLS refuses the connection
         no_cert = {"root_ca_certificate": str(certs / "ca.pem")}
