@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from fdi_service.schema import PHYSICAL_PARAMETERS
+from fdi_service.schema import PHYSICAL_PARAMETERS, FleetInfo
 from fdi_service.zenoh_config import DEFAULT_ENDPOINT, zenoh_config
 
 from .api_client import FdiClient, FdiError
@@ -173,6 +173,14 @@ def cmd_demo(a: argparse.Namespace) -> int:
                     proc.kill()
 
 
+def _fleet_info(c: FdiClient, fleet: str) -> FleetInfo | None:
+    """The fleet's entry of ``/fleets`` (None while it is unknown or the API does not answer)."""
+    try:
+        return next((f for f in c.fleets() if f.fleet == fleet), None)
+    except FdiError:
+        return None
+
+
 def _replay_loop(
     a: argparse.Namespace, c: FdiClient, api: str, t_start: float, sim: subprocess.Popen[bytes]
 ) -> int:
@@ -186,10 +194,7 @@ def _replay_loop(
     isolated = False
     while time.monotonic() - t_start < a.deadline:
         time.sleep(0.25)
-        try:
-            info = next((f for f in c.fleets() if f.fleet == a.fleet), None)
-        except FdiError:
-            continue
+        info = _fleet_info(c, a.fleet)
         if info is None:
             continue
         if info.state != last_state:
@@ -238,10 +243,7 @@ def _demo_loop(a: argparse.Namespace, c: FdiClient, api: str, t_start: float, en
     with zenoh.open(zenoh_config(connect=[endpoint])) as session:
         while time.monotonic() - t_start < a.deadline:
             time.sleep(0.25)
-            try:
-                info = next((f for f in c.fleets() if f.fleet == a.fleet), None)
-            except FdiError:
-                continue
+            info = _fleet_info(c, a.fleet)
             if info is None:
                 continue
             if info.state != last_state:

@@ -178,3 +178,14 @@ def _sim(svc: Service, *args: str, steps: int = STEPS, speed: float = 0.0) -> li
         svc.endpoint,
         *args,
     ]
+
+
+def run_demo(tmp: Path, *args: str) -> subprocess.CompletedProcess[str]:
+    """``fdi demo`` with ``args`` on free loopback ports and a database in ``tmp`` (bounded:
+    its own 150 s deadline, killed at 170 s)."""
+    return subprocess.run(
+        [sys.executable, "-m", "clients.cli", "demo", *args,
+         "--http", f"127.0.0.1:{free_port()}", "--zenoh-listen", f"tcp/127.0.0.1:{free_port()}",
+         "--db", str(tmp / "demo.sqlite"), "--deadline", "150"],
+        capture_output=True, text=True, timeout=170, env=ENV, cwd=tmp,
+    )  # fmt: skip

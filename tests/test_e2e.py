@@ -17,8 +17,7 @@ import pytest
 from fdi_service.schema import AlarmEvent, EstimateArrays, encode_estimates, estimates_key
 from fdi_service.zenoh_config import zenoh_config
 
-from .conftest import free_port
-from .procs import ENV, STEPS, Service, _sim, start_service
+from .procs import ENV, STEPS, Service, _sim, run_demo, start_service
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.e2e]
 ONSET = 2100
@@ -195,31 +194,7 @@ def test_bad_input_and_fault_commands(service: Service) -> None:
 
 @pytest.mark.parametrize("vessels", ["ships", "mixed"])
 def test_demo_isolates_the_injected_fault(tmp_path: Path, vessels: str) -> None:
-    hp, zp = free_port(), free_port()
-    r = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "clients.cli",
-            "demo",
-            "--exit-after-diagnosis",
-            "--http",
-            f"127.0.0.1:{hp}",
-            "--zenoh-listen",
-            f"tcp/127.0.0.1:{zp}",
-            "--db",
-            str(tmp_path / "demo.sqlite"),
-            "--deadline",
-            "150",
-            "--vessels",
-            vessels,
-        ],
-        capture_output=True,
-        text=True,
-        timeout=170,
-        env=ENV,
-        cwd=tmp_path,
-    )
+    r = run_demo(tmp_path, "--exit-after-diagnosis", "--vessels", vessels)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "filter 2 isolated" in r.stdout
     if vessels == "mixed":  # 12 filters, the ships' filter 2 faulty, the other classes healthy

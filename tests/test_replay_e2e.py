@@ -12,8 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .conftest import free_port
-from .procs import ENV, start_service
+from .procs import ENV, run_demo, start_service
 
 
 def _traffic(path: Path) -> None:
@@ -112,30 +111,8 @@ def test_bad_replay_arguments_are_one_line_and_exit_2(tmp_path: Path) -> None:
 
 
 def test_demo_replay_on_the_packaged_sample(tmp_path: Path) -> None:
-    hp, zp = free_port(), free_port()
     t0 = time.monotonic()
-    r = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "clients.cli",
-            "demo",
-            "--replay",
-            "--http",
-            f"127.0.0.1:{hp}",
-            "--zenoh-listen",
-            f"tcp/127.0.0.1:{zp}",
-            "--db",
-            str(tmp_path / "demo.sqlite"),
-            "--deadline",
-            "150",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=170,
-        env=ENV,
-        cwd=tmp_path,
-    )
+    r = run_demo(tmp_path, "--replay")
     assert r.returncode == 0, r.stdout + r.stderr
     assert "fleet default: monitoring" in r.stdout
     assert all(f"window {w} " in r.stdout for w in range(4))  # every window, none skipped

@@ -119,10 +119,7 @@ def _replay_parser(sub: Any) -> None:
         help="filter=2,param=accel_psd|turn_psd|ts,change=x4|+30%%,at=S[,end=S] (times in "
         "seconds from the first report; repeatable)",
     )
-    add_zenoh_arguments(rp, role="client")
-    rp.add_argument("--wait-subscribers", type=float, default=10.0, metavar="SECONDS")
-    rp.add_argument("--linger", type=float, default=3.0, metavar="SECONDS")
-    rp.add_argument("--log-level", default="INFO")
+    _session_arguments(rp)
 
 
 def _replay(a: argparse.Namespace) -> int:
@@ -180,23 +177,42 @@ def _replay(a: argparse.Namespace) -> int:
         summary["vessels"],
         summary["dropped"] or "none",
     )
+    stop = _stop_on_sigterm()
+    with SimulatorBus(_zenoh_conf(a), replay, publish_truth=False) as bus:
+        n = _publish(bus, a, replay.n_steps, stop, lambda: replay.k)
+        log.info("replayed %d of %d cycles", n, replay.n_steps)
+    return 0
+
+
+def _zenoh_conf(a: argparse.Namespace) -> Any:
+    """The session's configuration from the Zenoh flags (a peer on loopback by default)."""
     listen, connect, file = default_endpoints(a, role="client")
-    conf = zenoh_config(
+    return zenoh_config(
         listen=listen, connect=connect, file=file, mode=None if file is not None else "peer"
     )
+
+
+def _stop_on_sigterm() -> threading.Event:
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    with SimulatorBus(conf, replay, publish_truth=False) as bus:
-        if not bus.wait_for_subscribers(a.wait_subscribers):
-            log.warning("no subscriber on every estimate key after %.0f s", a.wait_subscribers)
-        try:
-            n = bus.run(replay.n_steps, speed=a.speed, stop=stop)
-        except KeyboardInterrupt:
-            n = replay.k
-        log.info("replayed %d of %d cycles", n, replay.n_steps)
-        if not stop.is_set():
-            stop.wait(a.linger)
-    return 0
+    return stop
+
+
+def _publish(bus: Any, a: argparse.Namespace, steps: int, stop: threading.Event, done: Any) -> int:
+    """Wait for the monitor to subscribe, publish ``steps`` steps at ``--speed``, then keep
+    the session open ``--linger`` seconds; the steps published (``done()`` after Ctrl-C)."""
+    if not bus.wait_for_subscribers(a.wait_subscribers):
+        log.warning(
+            "no subscriber on every estimate key after %.0f s; running anyway",
+            a.wait_subscribers,
+        )
+    try:
+        n = int(bus.run(steps, speed=a.speed, stop=stop))
+    except KeyboardInterrupt:
+        n = int(done())
+    if not stop.is_set():
+        stop.wait(a.linger)
+    return n
 
 
 def _fleet_arguments(r: argparse.ArgumentParser) -> None:
@@ -266,8 +282,13 @@ def _run_arguments(r: argparse.ArgumentParser) -> None:
         help="filter=2,param=d11,change=0.5%%,at=1200[,end=T] (at, end in "
         "simulated seconds; repeatable)",
     )
-    add_zenoh_arguments(r, role="client")
     r.add_argument("--no-truth", action="store_true", help="do not publish ground truth")
+    _session_arguments(r)
+
+
+def _session_arguments(r: argparse.ArgumentParser) -> None:
+    """The Zenoh session, the wait for the monitor and the linger of ``run`` and ``replay``."""
+    add_zenoh_arguments(r, role="client")
     r.add_argument(
         "--wait-subscribers",
         type=float,
@@ -344,23 +365,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             print("fleet-sim: --hovercraft and --usvs must be >= 0", file=sys.stderr)
             return 2
         fleet = MixedFleet(cfg, MixedConfig(hovercraft=a.hovercraft, usvs=a.usvs))
-    listen, connect, file = default_endpoints(a, role="client")
-    conf = zenoh_config(
-        listen=listen, connect=connect, file=file, mode=None if file is not None else "peer"
-    )
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    with SimulatorBus(conf, fleet, publish_truth=not a.no_truth) as bus:
+    stop = _stop_on_sigterm()
+    with SimulatorBus(_zenoh_conf(a), fleet, publish_truth=not a.no_truth) as bus:
         for cmd in faults:
             ack = bus.apply(cmd)
             if not ack.accepted:
                 print(f"fleet-sim: fault rejected: {ack.message}", file=sys.stderr)
                 return 2
-        if not bus.wait_for_subscribers(a.wait_subscribers):
-            log.warning(
-                "no subscriber on every estimate key after %.0f s; running anyway",
-                a.wait_subscribers,
-            )
         log.info(
             "fleet %s: %d ships%s, %dx%d grid, %s path, speed %g",
             a.fleet,
@@ -371,13 +382,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             a.path,
             a.speed,
         )
-        try:
-            n = bus.run(a.steps if a.steps is not None else 2**62, speed=a.speed, stop=stop)
-        except KeyboardInterrupt:
-            n = fleet.step_index
+        steps = a.steps if a.steps is not None else 2**62
+        n = _publish(bus, a, steps, stop, lambda: fleet.step_index)
         log.info("simulated %d steps", n)
-        if not stop.is_set():
-            stop.wait(a.linger)
     return 0
 
 

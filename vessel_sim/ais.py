@@ -105,22 +105,26 @@ class AisReports:
     def n(self) -> int:
         return int(self.mmsi.size)
 
+    def select(self, index: npt.NDArray[Any]) -> AisReports:
+        """The reports at ``index`` (a mask or positions, in that order); counts kept."""
+        return AisReports(
+            self.mmsi[index],
+            self.t[index],
+            self.lat[index],
+            self.lon[index],
+            self.sog[index],
+            self.cog[index],
+            self.heading[index],
+            self.rows,
+            Counter(self.dropped),
+        )
+
     def take(self, keep: npt.NDArray[np.bool_], reason: str) -> AisReports:
         """The reports where ``keep``; the others counted under ``reason``."""
-        dropped = Counter(self.dropped)
+        out = self.select(keep)
         if int((~keep).sum()):
-            dropped[reason] += int((~keep).sum())
-        return AisReports(
-            self.mmsi[keep],
-            self.t[keep],
-            self.lat[keep],
-            self.lon[keep],
-            self.sog[keep],
-            self.cog[keep],
-            self.heading[keep],
-            self.rows,
-            dropped,
-        )
+            out.dropped[reason] += int((~keep).sum())
+        return out
 
 
 # ---------------------------------------------------------------- parsing helpers
@@ -333,10 +337,7 @@ def clean(r: AisReports) -> AisReports:
     ok = (np.abs(r.lat) <= 90) & (np.abs(r.lon) <= 180) & ~((r.lat == 0) & (r.lon == 0))
     ok &= np.isfinite(r.lat) & np.isfinite(r.lon) & np.isfinite(r.t)
     r = r.take(ok, "invalid_position")
-    order = np.lexsort((r.t, r.mmsi))
-    r = r.take(np.ones(r.n, bool), "")  # a copy
-    for name in ("mmsi", "t", "lat", "lon", "sog", "cog", "heading"):
-        setattr(r, name, getattr(r, name)[order])
+    r = r.select(np.lexsort((r.t, r.mmsi)))
     dup = np.r_[False, (r.mmsi[1:] == r.mmsi[:-1]) & (r.t[1:] == r.t[:-1])]
     r = r.take(~dup, "duplicate")
     for _ in range(8):

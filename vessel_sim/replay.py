@@ -246,6 +246,7 @@ class Replay:
         self.r = sigma2 * np.eye(2)
         self.q = self._q(cfg.cycle, cfg.accel_psd, cfg.turn_psd)
         self.nominal = KinematicTracker(cfg.model, cfg.cycle, self.q, self.r)
+        self._faulty: dict[tuple[float, float, float], KinematicTracker] = {}
         nx = self.nominal.nx
         # per (cell, ship): predicted state and covariance, track age, active, last report
         self.x = np.zeros((nl, n, nx))
@@ -325,8 +326,11 @@ class Replay:
                 hit = True
         if not hit:
             return self.nominal
-        q = self._q(vals["ts"], vals["accel_psd"], vals["turn_psd"])
-        return KinematicTracker(cfg.model, vals["ts"], q, self.r)
+        key = (vals["ts"], vals["accel_psd"], vals["turn_psd"])
+        if key not in self._faulty:  # made once per wrong model, not every cycle
+            q = self._q(*key)
+            self._faulty[key] = KinematicTracker(cfg.model, vals["ts"], q, self.r)
+        return self._faulty[key]
 
     # ---------------------------------------------------------------- a cycle
     @property

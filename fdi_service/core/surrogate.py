@@ -37,6 +37,7 @@ from typing import Literal
 
 import numpy as np
 import numpy.typing as npt
+import scipy.linalg as sla
 
 from .errors import CalibrationError, DimensionError
 from .fusion import output_centre_gradient, weights
@@ -138,8 +139,6 @@ def identifiable(a: Array) -> npt.NDArray[np.bool_]:
     rule of ``numpy.linalg.lstsq`` (|r_jj| > |r_11| max(n, q) eps): the columns pivoted to
     the front up to the rank are kept.
     """
-    import scipy.linalg as sla
-
     n, q = a.shape
     keep = np.zeros(q, bool)
     if n == 0 or not np.any(a):
@@ -149,6 +148,16 @@ def identifiable(a: Array) -> npt.NDArray[np.bool_]:
     rank = int(np.sum(d > d[0] * max(n, q) * np.finfo(float).eps))
     keep[piv[:rank]] = True
     return keep
+
+
+def _positions(
+    kept: npt.NDArray[np.intp] | None, cols: npt.NDArray[np.intp]
+) -> npt.NDArray[np.intp]:
+    """Positions among the ``kept`` flat indices of ``cols`` (dropped ones left out; all kept
+    when ``kept`` is None)."""
+    if kept is None:
+        return cols
+    return np.searchsorted(kept, cols[np.isin(cols, kept)]).astype(np.intp)
 
 
 def _fit_kept(
@@ -199,11 +208,7 @@ class LocalSurrogate:
     def reduced(self, columns: npt.ArrayLike) -> npt.NDArray[np.intp]:
         """Positions among the tested parameters of the flat indices ``columns`` (those
         dropped are left out)."""
-        cols = np.asarray(columns, np.intp)
-        kept = self.kept
-        if kept is None:
-            return cols
-        return np.searchsorted(kept, cols[np.isin(cols, kept)]).astype(np.intp)
+        return _positions(self.kept, np.asarray(columns, np.intp))
 
     def residual(self, phi: Array, base: Array, target: Array) -> Array:
         """e = prediction - target, shape (n, C) [m or rad]."""
@@ -359,10 +364,7 @@ class FusedSurrogate:
         return int(self.theta.size + self.centres.size if kept is None else kept.size)
 
     def _reduced(self, cols: npt.NDArray[np.intp]) -> npt.NDArray[np.intp]:
-        kept = self.kept
-        if kept is None:
-            return cols
-        return np.searchsorted(kept, cols[np.isin(cols, kept)]).astype(np.intp)
+        return _positions(self.kept, cols)
 
     def consequent_columns(self, l: int) -> npt.NDArray[np.intp]:
         """Columns (among the tested parameters) of rule ``l``'s consequents."""

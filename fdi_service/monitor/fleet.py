@@ -125,7 +125,7 @@ class FleetMonitor:
         for family in (self.fused, self.bank):
             family.configure(cfg)
         self.physical.cfg = cfg
-        for d in getattr(self, "descriptors", {}).values():
+        for d in self.descriptors.values():
             self._bank_clip(d)
 
     @property
@@ -265,19 +265,22 @@ class FleetMonitor:
             calibration_steps=steps or self.cfg.calibration_steps,
         )
         self.phase = "calibrating"
-        self.reference.first = None
-        self.reference.clear()
-        self.consistency.clear()
-        self.physical.clear()
-        self.bank.clear()
-        self.fused.clear()
-        self.calibration = None
+        self._forget_calibration()
         self.windows = self.windows.restarted(self.cfg.window, self.cfg.stride)
         self._calibrated_for = {}
         self._set_status(
             dict.fromkeys(range(self.n_filters), "calibrating"), summary="recalibration started"
         )
         return (start_step if start_step is not None else nxt, self.cfg.calibration_steps)
+
+    def _forget_calibration(self) -> None:
+        """Drop every family's calibration and the reference: a new period starts at the next
+        usable step (recalibrate, and a calibration that failed)."""
+        self.reference.first = None
+        self.reference.clear()
+        for family in (self.consistency, self.physical, self.bank, self.fused):
+            family.clear()
+        self.calibration = None
 
     def reconfigure(self, cfg: MonitorConfig) -> bool:
         """Use new options; returns whether they need (and so started) a new calibration.
@@ -563,10 +566,7 @@ class FleetMonitor:
             self.calibration_failures,
             self.calibration_error,
         )
-        for family in (self.consistency, self.physical, self.bank, self.fused):
-            family.clear()
-        self.reference.first = None
-        self.calibration = None
+        self._forget_calibration()
         self.unmonitored = unmonitored
         self.phase = "calibration_failed"
         self.cfg = dataclasses.replace(self.cfg, calibration_start=None)
