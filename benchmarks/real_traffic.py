@@ -9,7 +9,8 @@ intensity x10 from t = 2400 s, after the reference) give the share of post-onset
 that alarm and isolate filter 2, beside the detectability bound P1 of the detection
 benchmark: the power of a clairvoyant 1-dof test whose non-centrality is the energy of what
 the fault changed in filter 2's innovations over the window (the same replay without the
-fault, run alongside). Filters left unmonitored are counted.
+fault, run alongside). Filters left unmonitored are counted. The alarm family is the bank
+and, for these trackers, the tuning test (``bank:l``, ``tuning:l``); each test is listed.
 
 The 84-minute file holds four test windows (N = 2000); the R replays of one window see the
 same ships, so they are replicates, not independent draws: each test's rate is also given
@@ -113,8 +114,8 @@ def summarise(runs: list[dict[str, Any]], faulty: bool) -> dict[str, Any]:
         for d in r["windows"]:
             n_win += 1
             alarms += d.alarm
-            for b in d.bank:
-                key = f"bank:{b.filter_id}"
+            for family, b in [("bank", b) for b in d.bank] + [("tuning", t) for t in d.tuning]:
+                key = f"{family}:{b.filter_id}"
                 tested[key] += 1
                 fired[key] += b.exceeded
                 level[key] = b.alpha

@@ -32,7 +32,7 @@ __all__ = [
 ]
 
 #: option families, in the order the help lists them
-FAMILIES = ("window", "fused", "bank", "physical", "service")
+FAMILIES = ("window", "fused", "bank", "tuning", "physical", "service")
 
 
 @dataclass(frozen=True)

@@ -86,5 +86,6 @@ def filter_window(report: dict[str, Any], l: int) -> FilterWindow:
         sensitivity=pick("sensitivity"),
         minmax=pick("minmax"),
         physical=[p for p in report.get("physical", []) if p.get("filter_id") == l],
+        tuning=pick("tuning"),
         consistency=pick("consistency"),
     )

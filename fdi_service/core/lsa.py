@@ -163,6 +163,10 @@ class Calibration:
     samples_per_step: float = 0.0
     floor: float = 0.0
     eig_floor: float | None = None
+    # the covariance of the tracks' own means, per sample squared (between_tracks), and the
+    # reference's sum of squared track lengths over its samples, sum_t n_t^2 / N_ref
+    between: Array | None = None
+    ref_sq: float = 0.0
 
     @property
     def p(self) -> int:
@@ -181,6 +185,7 @@ def calibrate(
     window_steps: float | None = None,
     samples_per_step: float | None = None,
     centre: Array | None = None,
+    between: bool = False,
 ) -> Calibration:
     """Reference mean, S and M from fault-free reference data.
 
@@ -217,6 +222,10 @@ def calibrate(
         The reference mean h_bar to centre on; default the mean of ``h``. For residuals
         other than the fitted model's own (cross-fitted ones,
         :func:`fdi_service.core.surrogate.cross_fitted_primary`), the model's in-sample mean.
+    between : bool
+        Also estimate how the tracks' own means differ (:func:`between_tracks`), so that a
+        window's V follows the lengths of *its* tracks (``window_statistics(sq=...)``):
+        for traffic of unlike ships (recorded AIS), not for a simulated fleet of one design.
     """
     n, p = h.shape
     if n < 5 * p:
@@ -246,6 +255,10 @@ def calibrate(
     m = gram / n
     if np.linalg.matrix_rank(m) < p:
         raise CalibrationError(f"sensitivity matrix M has rank < p = {p}")
+    tb, ref_sq = None, 0.0
+    if between:
+        tb, ref_sq = between_tracks(hc, track, step, s_long if gammas is None else gammas)
+        reason += "; the tracks' own means differ: V follows each window's track lengths"
     return Calibration(
         h_mean,
         s_win,
@@ -259,7 +272,104 @@ def calibrate(
         float(samples_per_step or 0.0),
         0.0,
         floor,
+        between=tb,
+        ref_sq=ref_sq,
     )
+
+
+def cap_tracks(sums: Array, counts: Array, v: Array, c: float) -> Array:
+    """The total of per-track sums, each shrunk to at most c standard deviations of its own.
+
+    Bounded influence at the level of a track (Huber's psi on each track's standardised
+    sum): a filter fault moves the sums of *all* its tracks, while one unusual ship (a
+    manoeuvre the reference never saw) moves one. Track t's sum s_t of n_t samples has,
+    fault-free, about n_t V (V the per-sample covariance); its norm
+    r_t = sqrt(s_t^T V^-1 s_t / n_t) is shrunk to c: s_t min(1, c / r_t). With c^2 a high
+    chi2_p quantile, Gaussian windows are hardly changed; the capped total has a smaller
+    variance than V predicts, so the test errs on the safe side. Measured on the Solent
+    replay: one ship carried 41 % of the one fault-free window's bank statistic that
+    exceeded its threshold.
+
+    Parameters
+    ----------
+    sums : (G, p) array
+        Centred sums of the tracks' primary residuals.
+    counts : (G,) array
+        Samples per track (0: no track; its sum is 0).
+    v : (p, p) array
+        Per-sample covariance of the primary residuals.
+    c : float
+        The radius, in standard deviations [-].
+
+    Returns
+    -------
+    (p,) array
+        sum_t s_t min(1, c / r_t).
+    """
+    n = np.maximum(np.asarray(counts, float), 1.0)
+    r2 = np.einsum("tp,tp->t", sums, np.linalg.solve(v, sums.T).T) / n
+    shrink = np.minimum(1.0, c / np.sqrt(np.maximum(r2, 1e-300)))
+    return np.asarray(shrink @ sums)
+
+
+def between_tracks(
+    hc: Array, track: IntArray, step: IntArray, within: Array
+) -> tuple[Array, float]:
+    """The covariance B of the tracks' own mean residuals, and sum_t n_t^2 / N.
+
+    Recorded traffic is not one fleet of one design: a tanker at anchor, a ferry and a RIB
+    give a CV tracker innovations of other sizes and correlations, so the primary residuals
+    of one track share a mean of their own, b_t, which differs from the next track's. A
+    window's sum over its tracks then has (random effects, tracks independent)
+
+    .. math::  \\mathrm{Cov}\\Big(\\sum_t s_t\\Big) = \\sum_t n_t W_{n_t} + \\sum_t n_t^2 B,
+
+    with W_T the within-track covariance over T steps (Bartlett weights, :func:`window_covariance`)
+    and B = Cov(b_t). The second term grows with the square of the track lengths: a window
+    in which one ship stays long (measured on the Solent sample: one ship 41 % of a false
+    alarm's statistic) has far more variance than the reference's S scaled to N. B is
+    estimated by the method of moments from the reference's per-track sums s_t,
+    B = sum_t (s_t s_t^T - n_t W_{n_t}) / sum_t n_t^2, its negative directions clipped to 0
+    (no excess: the tracks are alike, as in the simulator).
+
+    Parameters
+    ----------
+    hc : (n, p) array
+        Centred reference residuals.
+    track, step : (n,) int arrays
+        Track and step of each sample.
+    within : (p, p) or (M + 1, p, p) array
+        The long-run within-track covariance, or the lag products Gamma_0..M
+        (:func:`fdi_service.core.lags.lag_products`), weighted per track for its span.
+
+    Returns
+    -------
+    B : (p, p) array
+        Covariance of the track means [residual units squared].
+    ref_sq : float
+        sum_t n_t^2 / N over the reference's tracks [samples].
+    """
+    tracks, inv = np.unique(track, return_inverse=True)
+    p = hc.shape[1]
+    sums = np.zeros((tracks.size, p))
+    np.add.at(sums, inv, hc)
+    n_t = np.bincount(inv, minlength=tracks.size).astype(float)
+    outer = np.einsum("ti,tj->ij", sums, sums)
+    if within.ndim == 3:
+        first = np.full(tracks.size, np.iinfo(np.int64).max)
+        last = np.full(tracks.size, np.iinfo(np.int64).min)
+        np.minimum.at(first, inv, step)
+        np.maximum.at(last, inv, step)
+        span = (last - first + 1).astype(float)
+        w = np.zeros((p, p))
+        for t_span in np.unique(span):
+            w += n_t[span == t_span].sum() * window_covariance(within, float(t_span))
+    else:
+        w = n_t.sum() * within
+    sq = float(n_t @ n_t)
+    excess = 0.5 * ((outer - w) + (outer - w).T) / sq
+    vals, vecs = np.linalg.eigh(excess)
+    return np.asarray((vecs * np.maximum(vals, 0.0)) @ vecs.T), sq / hc.shape[0]
 
 
 def calibrate_window_lags(
@@ -326,7 +436,12 @@ def calibrate_window_lags(
 
 # ------------------------------------------------------------------ tests
 def window_statistics(
-    cal: Calibration, h_sum: Array, gram_sum: Array, n: int, s_window: Array | None = None
+    cal: Calibration,
+    h_sum: Array,
+    gram_sum: Array,
+    n: int,
+    s_window: Array | None = None,
+    sq: float | None = None,
 ) -> tuple[Array, Array, Array]:
     """X, its covariance V under H0 and the window's M, from a window's running sums.
 
@@ -344,6 +459,10 @@ def window_statistics(
         The window's own covariance of its primary residuals, to use instead of the
         reference's S (:func:`window_own_covariance`); the estimation term stays the
         reference's.
+    sq : float, optional
+        sum_t n_t^2 / N over the window's tracks [samples]: with a calibration that has
+        ``between`` (:func:`between_tracks`), V gains sq B and the estimation term of h_bar
+        its share ref_sq B.
 
     Returns
     -------
@@ -376,6 +495,9 @@ def window_statistics(
             s = _clip_relative(s, cal.gammas[0], cal.floor)
         else:
             s, _ = _make_pd(s, cal.eig_floor)
+    if cal.between is not None:
+        s = s + (sq if sq is not None else cal.ref_sq) * cal.between
+        s_long = s_long + cal.ref_sq * cal.between
     v = s + (n / cal.n) * (a.T @ s_long @ a)
     v, _ = _make_pd(v)
     return x, v, m_w
@@ -496,6 +618,7 @@ class LocalTests:
         n: int,
         s_window: Array | None = None,
         scale: float = 1.0,
+        sq: float | None = None,
     ) -> tuple[Array, LocalTests]:
         """X and the tests of one window (see :func:`window_statistics`).
 
@@ -505,7 +628,7 @@ class LocalTests:
         the chi2 value (hotelling_equivalent), the scale c was measured on; without that
         conversion this is Cov(X) = c V. So statistic * scale is the window's unscaled value.
         """
-        x, v, m_w = window_statistics(cal, h_sum, gram_sum, n, s_window)
+        x, v, m_w = window_statistics(cal, h_sum, gram_sum, n, s_window, sq)
         return x, cls(v, m_w, hotelling_n=None if s_window is None else n, scale=scale)
 
     def restricted(self, keep: npt.ArrayLike) -> LocalTests:

@@ -60,6 +60,12 @@ class ModelKind(Protocol):
     parameters: ClassVar[tuple[str, ...]]
     #: the bank's bounded-influence quantile when MonitorConfig.bank_clip is not set (1: off)
     bank_clip: ClassVar[float]
+    #: whether the tests' V follows each window's track lengths by default
+    #: (MonitorConfig.traffic_variance, core.lsa.between_tracks)
+    unlike_tracks: ClassVar[bool]
+    #: the bank's track-level bounded-influence quantile (MonitorConfig.bank_track_clip;
+    #: 1: off)
+    bank_track_clip: ClassVar[float]
 
     def twin_bank(self, d: FilterDescriptor, params: tuple[str, ...]) -> TwinBank | None: ...
 
@@ -73,6 +79,8 @@ class Ship3Dof:
     name: ClassVar[str] = "ship3dof"
     parameters: ClassVar[tuple[str, ...]] = PHYSICAL_PARAMETERS
     bank_clip: ClassVar[float] = 1.0
+    unlike_tracks: ClassVar[bool] = False
+    bank_track_clip: ClassVar[float] = 1.0
 
     def twin_bank(self, d: FilterDescriptor, params: tuple[str, ...]) -> TwinBank:
         """The nominal twin and one per parameter in ``params`` (a relative step each)."""
@@ -112,6 +120,8 @@ class Usv:
     name: ClassVar[str] = "usv"
     parameters: ClassVar[tuple[str, ...]] = PHYSICAL_PARAMETERS
     bank_clip: ClassVar[float] = 1.0
+    unlike_tracks: ClassVar[bool] = False
+    bank_track_clip: ClassVar[float] = 1.0
 
     def twin_bank(self, d: FilterDescriptor, params: tuple[str, ...]) -> None:
         return None
@@ -128,6 +138,10 @@ class _Kinematic:
     parameters: ClassVar[tuple[str, ...]] = ()
     #: recorded traffic is heavy-tailed: bounded influence (core.surrogate.clip_scores)
     bank_clip: ClassVar[float] = 0.99
+    #: and its ships are unlike (anchored, ferries, RIBs): each track has a mean of its own
+    unlike_tracks: ClassVar[bool] = True
+    #: and one unusual ship must not make an alarm (core.lsa.cap_tracks)
+    bank_track_clip: ClassVar[float] = 0.999
 
     def twin_bank(self, d: FilterDescriptor, params: tuple[str, ...]) -> None:
         return None

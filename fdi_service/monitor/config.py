@@ -32,11 +32,13 @@ CALIBRATION_FIELDS = (
     "bank_target",
     "bank_channels",
     "bank_clip",
+    "traffic_variance",
     "ar_basis",
     "frame",
     "lag_depth",
     "max_lag",
     "physical",
+    "tuning",
     "fused_test",
     "fused_validation_steps",
     "fused_learning_steps",
@@ -244,6 +246,31 @@ class MonitorConfig:
         gt=0.5,
         le=1.0,
         family="bank",
+    )
+    bank_track_clip: float | None = option(
+        None,
+        "bounded influence per ship: each ship's sum of bank scores in a window is shrunk "
+        "to this chi-square quantile of its own length (1: off; default 0.999 for kinematic "
+        "and linear trackers, off for the ship models)",
+        unit="-",
+        gt=0.5,
+        le=1.0,
+        family="bank",
+    )
+    traffic_variance: Literal["auto", "on", "off"] = option(
+        "auto",
+        "the bank test's variance follows each window's track lengths, from how much the "
+        "reference's tracks differ in their own means (core.lsa.between_tracks; auto: on "
+        "for kinematic and linear trackers of recorded traffic, off for the ship models)",
+        family="bank",
+    )
+    # ---- tuning test
+    tuning: Literal["auto", "on", "off"] = option(
+        "auto",
+        "run the tuning test (each filter's innovation size against its S and their lag-1 "
+        "correlation, against the reference; joins the alarm family). auto: on in fleets "
+        "with kinematic or linear trackers, off for the ship models",
+        family="tuning",
     )
     # ---- physical-parameter test
     physical: bool = option(

@@ -1,12 +1,13 @@
 """The decision of one window: family-wise levels, evidence ranking, isolation, status, summary.
 
 The alarm families share alpha (Bonferroni across and within them): the bank, the
-physical-parameter test when on, the fused global test when it joins (``fused_alarm``, once
-validated). Isolated filters are those with a fired test of the alarm families, ranked by
-their most significant test's Bonferroni-adjusted p-value; ``raised_by`` lists the fired
-tests (``bank:2``, ``physical:2:d11``, ``global``). If only the fused test fired, the rules
-whose min-max (else sensitivity) test fired are isolated. Without an alarm the summary says
-which parameter changes the window could have revealed.
+physical-parameter test when on, the tuning test where it runs, the fused global test when
+it joins (``fused_alarm``, once validated). Isolated filters are those with a fired test of
+the alarm families, ranked by their most significant test's Bonferroni-adjusted p-value;
+``raised_by`` lists the fired tests (``bank:2``, ``physical:2:d11``, ``tuning:2``,
+``global``). If only the fused test fired, the rules whose min-max (else sensitivity) test
+fired are isolated. Without an alarm the summary says which parameter changes the window
+could have revealed.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..schema import FilterStatus, FilterTestResult, PhysicalTestResult
+from ..schema import FilterStatus, FilterTestResult, PhysicalTestResult, TuningTestResult
 from .config import MonitorConfig
 from .families.fused import FusedOutcome
 from .results import log_pvalue
@@ -36,9 +37,10 @@ class Levels:
     isolation: float
 
 
-def levels(cfg: MonitorConfig, n_filters: int) -> Levels:
-    """The Bonferroni levels of the alarm families (module docstring)."""
-    n_fam = 1 + int(cfg.physical) + int(cfg.fused_alarm)
+def levels(cfg: MonitorConfig, n_filters: int, tuning: bool = False) -> Levels:
+    """The Bonferroni levels of the alarm families (module docstring); ``tuning``: whether
+    the fleet runs the tuning test."""
+    n_fam = 1 + int(cfg.physical) + int(tuning) + int(cfg.fused_alarm)
     a_fam = cfg.alpha / n_fam
     return Levels(a_fam, a_fam / n_filters, cfg.alpha / n_filters)
 
@@ -62,6 +64,7 @@ def decide(
     physical: list[PhysicalTestResult],
     fused: FusedOutcome,
     fused_joins: bool,
+    tuning: list[TuningTestResult] | None = None,
 ) -> Decision:
     """The decision from the window's tests (module docstring); ``fused_joins``: whether the
     fused global test is part of the alarm family in this window."""
@@ -82,6 +85,11 @@ def decide(
             for r in physical
             if r.exceeded
         ]
+    evidence += [
+        (log_pvalue(r) - np.log(r.alpha / cfg.alpha), r.filter_id, f"tuning:{r.filter_id}")
+        for r in tuning or []
+        if r.exceeded
+    ]
     evidence.sort()
     isolated = list(dict.fromkeys(l for _, l, _ in evidence))
     g = fused.global_

@@ -13,7 +13,8 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-from typing import Any, Literal
+from collections.abc import Sequence
+from typing import Any, Literal, TypeVar
 
 import numpy as np
 import numpy.typing as npt
@@ -41,11 +42,14 @@ from .families.bank import BankFamily
 from .families.consistency import ConsistencyFamily
 from .families.fused import FusedFamily
 from .families.physical import PhysicalFamily
+from .families.tuning import TuningFamily
 from .reference import ReferenceBuffer, kept_ships
 from .results import result
 from .rows import PhysicalRows, StepRows, step_rows
 from .sums import WindowRing, WindowSums
 from .tracks import TRACK_EVERY, FusedTrackLog, ShipSlots, TrackRings
+
+R = TypeVar("R", bound=FilterTestResult)
 
 __all__ = ["FleetMonitor", "Phase"]
 
@@ -92,6 +96,7 @@ class FleetMonitor:
         self.fused = FusedFamily(cfg, self.centres, self.spread)
         self.bank = BankFamily(cfg, nl)
         self.physical = PhysicalFamily(cfg, nl)
+        self.tuning = TuningFamily(nl)
         self.consistency = ConsistencyFamily()
         self.calibration: CalibrationInfo | None = None
         self.windows = WindowRing(cfg.window, cfg.stride)
@@ -129,6 +134,14 @@ class FleetMonitor:
             self._bank_clip(d)
 
     @property
+    def tuning_on(self) -> bool:
+        """Whether the tuning test runs in this fleet (MonitorConfig.tuning; auto: where a
+        filter's model kind tracks unlike ships, the kinematic and linear trackers)."""
+        if self.cfg.tuning != "auto":
+            return self.cfg.tuning == "on"
+        return any(model_kind(d.model_kind).unlike_tracks for d in self.descriptors.values())
+
+    @property
     def ship_ids(self) -> IntArray:
         """The ship id of each slot (in the order the ships first came)."""
         return self.slots.ship_ids
@@ -154,7 +167,7 @@ class FleetMonitor:
         """Filter l's status and its statistics in the latest window."""
         d = self.latest
 
-        def pick(results: list[FilterTestResult]) -> FilterTestResult | None:
+        def pick(results: Sequence[R]) -> R | None:
             return next((r for r in results if r.filter_id == l), None)
 
         return FilterHealth(
@@ -169,6 +182,7 @@ class FleetMonitor:
             sensitivity=None if d is None else pick(d.sensitivity),
             minmax=None if d is None else pick(d.minmax),
             physical=[] if d is None else [p for p in d.physical if p.filter_id == l],
+            tuning=None if d is None else pick(d.tuning),
         )
 
     # ---------------------------------------------------------------- life cycle
@@ -178,6 +192,7 @@ class FleetMonitor:
         self.centres[d.filter_id] = d.cell_centre
         self.descriptors[d.filter_id] = d
         self.consistency.dims[d.filter_id] = len(d.output_channels)
+        self.tuning.dims[d.filter_id] = len(d.output_channels)
         self._bank_clip(d)
         avail = sorted(
             set.intersection(*(set(present_slots(x)) for x in self.descriptors.values()))
@@ -197,9 +212,13 @@ class FleetMonitor:
             self.recalibrate()
 
     def _bank_clip(self, d: FilterDescriptor) -> None:
-        """Filter d's bounded-influence quantile: the option's, else its model kind's."""
-        q = self.cfg.bank_clip
-        self.bank.clip_of[d.filter_id] = model_kind(d.model_kind).bank_clip if q is None else q
+        """Filter d's bounded-influence quantiles and traffic variance: the options', else
+        its model kind's."""
+        kind = model_kind(d.model_kind)
+        q, tv, tq = self.cfg.bank_clip, self.cfg.traffic_variance, self.cfg.bank_track_clip
+        self.bank.clip_of[d.filter_id] = kind.bank_clip if q is None else q
+        self.bank.track_clip_of[d.filter_id] = kind.bank_track_clip if tq is None else tq
+        self.bank.between_of[d.filter_id] = kind.unlike_tracks if tv == "auto" else tv == "on"
 
     def take_events(self) -> list[StatusChange]:
         """The status changes since the last call (the caller publishes and stores them)."""
@@ -278,7 +297,7 @@ class FleetMonitor:
         usable step (recalibrate, and a calibration that failed)."""
         self.reference.first = None
         self.reference.clear()
-        for family in (self.consistency, self.physical, self.bank, self.fused):
+        for family in (self.consistency, self.physical, self.tuning, self.bank, self.fused):
             family.clear()
         self.calibration = None
 
@@ -307,6 +326,7 @@ class FleetMonitor:
             **self.fused.export(),
             **self.bank.export(),
             **self.physical.export(),
+            **self.tuning.export(),
             **self.consistency.export(),
             ref_steps=self.reference.steps,
             calibration=self.calibration,
@@ -322,7 +342,7 @@ class FleetMonitor:
         st = saved.unpack(blob, self.cfg.calibration_key())
         if st is None:
             return False
-        for family in (self.fused, self.bank, self.physical, self.consistency):
+        for family in (self.fused, self.bank, self.physical, self.tuning, self.consistency):
             family.restore(st)
         self.reference.steps = st["ref_steps"]
         self.calibration = st["calibration"]
@@ -451,6 +471,8 @@ class FleetMonitor:
             win.fused_n += rows.ships.size
         self.bank.accumulate(rows, win)
         self.physical.accumulate(rows, win)
+        if self.tuning_on:
+            self.tuning.accumulate(rows, self.rings, win)
         merged = self.windows.close_if_full()
         if merged is None:
             return []
@@ -473,6 +495,8 @@ class FleetMonitor:
             self.fused.add_reference(rows, keep, ref)
         self.bank.add_reference(rows, keep, ref)
         self.physical.add_reference(rows, keep, ref)
+        if self.tuning_on:
+            self.tuning.add_reference(rows, self.rings, ref)
         assert ref.first is not None
         if rows.k - ref.first + 1 >= cfg.calibration_steps:
             ref.steps = (ref.first, rows.k)
@@ -506,11 +530,16 @@ class FleetMonitor:
             if (a := self.bank.armax_check(self.fleet, l, self.descriptors.get(l), ref)) is not None
         ]
         phys_lags = self.physical.calibrate(ctx)
-        # a filter is monitored if an alarm-family test covers it: its bank model or its twins
+        tuning_lags = self.tuning.calibrate(ctx) if self.tuning_on else [-1] * self.n_filters
+        # a filter is monitored if an alarm-family test covers it: its bank model, its twins
+        # or its tuning test
         unmonitored = {
-            l: self.bank.failures.get(l, "no samples in the reference period")
+            l: "; ".join(
+                [self.bank.failures.get(l, "no samples in the reference period")]
+                + ([self.tuning.failures[l]] if l in self.tuning.failures else [])
+            )
             for l in range(self.n_filters)
-            if l not in self.bank.cals and l not in self.physical.cals
+            if l not in self.bank.cals and l not in self.physical.cals and l not in self.tuning.cals
         }
         dropped = _grouped(self.fused.dropped, self.bank.dropped)
         steps = ref.steps
@@ -526,6 +555,7 @@ class FleetMonitor:
             lag_depth_fused=-1 if cal_f is None else cal_f.lag_depth,
             lag_depth_bank=lags,
             lag_depth_physical=phys_lags,
+            lag_depth_tuning=tuning_lags,
             lag_reason=(fused_error or "fused test off") if cal_f is None else cal_f.lag_reason,
             lag_reason_bank=reasons,
             window_steps=float(t_win),
@@ -579,12 +609,13 @@ class FleetMonitor:
     def diagnose(self, win: WindowSums) -> Diagnosis:
         """The tests and the decision of one window's sums (also the latest diagnosis)."""
         cfg = self.cfg
-        lv = levels(cfg, self.n_filters)
+        lv = levels(cfg, self.n_filters, tuning=self.tuning_on)
         fused_joins = cfg.fused_alarm and self.fused.validated
         fused = self.fused.test(win, lv.family if cfg.fused_alarm else lv.detection, lv.isolation)
         bank, bank_global = self.bank.test(win, lv.detection)
         physical = self.physical.test(win, lv.family)
-        dec = decide(cfg, self.n_filters, bank, physical, fused, fused_joins)
+        tuning = self.tuning.test(win, lv.detection) if self.tuning_on else []
+        dec = decide(cfg, self.n_filters, bank, physical, fused, fused_joins, tuning)
         status: dict[int, FilterStatus] = {
             l: "unmonitored" if l in self.unmonitored else st for l, st in dec.status.items()
         }
@@ -610,6 +641,7 @@ class FleetMonitor:
             minmax=fused.minmax,
             consistency=self.consistency.test(win.consistency, cfg.alpha),
             physical=physical,
+            tuning=tuning,
             status={str(k): v for k, v in status.items()},
             summary=dec.summary,
         )

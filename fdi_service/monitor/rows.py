@@ -17,10 +17,12 @@ import numpy.typing as npt
 from ..core.surrogate import body_regressors
 from .tracks import TrackRings
 
-__all__ = ["BankRows", "PhysicalRows", "StepRows", "step_rows"]
+__all__ = ["TRACK_STRIDE", "BankRows", "PhysicalRows", "StepRows", "step_rows"]
 
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
+#: track id of (filter l, ship slot s) in the bank's rows: l * TRACK_STRIDE + s
+TRACK_STRIDE = 10_000_019
 #: one filter's bank rows of a step: regressors (n, C, 20), base (n, C), target (n, C), track
 BankRows = tuple[Array, Array, Array, IntArray]
 #: one filter's physical rows of a step: scores H (n, P), sum G^T S^-1 G (P, P), ship slots
@@ -80,7 +82,7 @@ def step_rows(
     phi_b, tgt_b = body_regressors(hy, he, hu, None if own_output else z[:, ships])
     base_b = np.zeros_like(tgt_b)
     n_filters = valid.shape[0]
-    track = (np.arange(n_filters)[:, None] * 10_000_019 + ships[None, :]).astype(np.int64)
+    track = (np.arange(n_filters)[:, None] * TRACK_STRIDE + ships[None, :]).astype(np.int64)
     bank: dict[int, BankRows] = {}
     for l in range(n_filters):
         sel = np.nonzero(v[l])[0]

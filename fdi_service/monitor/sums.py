@@ -16,9 +16,50 @@ import numpy.typing as npt
 
 from ..core.consistency import ConsistencySums
 
-__all__ = ["WindowRing", "WindowSums"]
+__all__ = ["TrackCounts", "WindowRing", "WindowSums"]
 
 Array = npt.NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class TrackCounts:
+    """Samples per ship slot of one filter in a block or window; blocks add.
+
+    A window's ``sq`` = sum_t n_t^2 / N is what its variance needs where the tracks' own
+    means differ (:func:`fdi_service.core.lsa.between_tracks`); a sum of squares does not
+    add over blocks, the counts do.
+    """
+
+    counts: npt.NDArray[np.int64]
+    #: per slot, the sums of (some components of) the samples' primary residuals, or None
+    sums: Array | None = None
+
+    @classmethod
+    def of(cls, slots: npt.NDArray[np.integer[Any]], h: Array | None = None) -> TrackCounts:
+        """The counts of the samples of ``slots`` (n,), and the sums of their rows h (n, p)."""
+        counts = np.bincount(slots).astype(np.int64)
+        if h is None:
+            return cls(counts)
+        sums = np.zeros((counts.size, h.shape[1]))
+        np.add.at(sums, slots, h)
+        return cls(counts, sums)
+
+    def __add__(self, other: TrackCounts) -> TrackCounts:
+        a, b = (self, other) if self.counts.size >= other.counts.size else (other, self)
+        counts = a.counts.copy()
+        counts[: b.counts.size] += b.counts
+        sums = None
+        if a.sums is not None and b.sums is not None:
+            sums = a.sums.copy()
+            sums[: b.counts.size] += b.sums
+        return TrackCounts(counts, sums)
+
+    @property
+    def sq(self) -> float:
+        """sum_t n_t^2 / N [samples] (0 without samples)."""
+        n = int(self.counts.sum())
+        c = self.counts.astype(float)
+        return float(c @ c) / n if n else 0.0
 
 
 def _total(arrays: list[Array | None]) -> Array | None:
@@ -38,10 +79,14 @@ class WindowSums:
     bank_sum: dict[int, Array] = field(default_factory=dict)
     bank_gram: dict[int, Array] = field(default_factory=dict)
     bank_n: dict[int, int] = field(default_factory=dict)
+    bank_tracks: dict[int, TrackCounts] = field(default_factory=dict)
     consistency: dict[int, ConsistencySums] = field(default_factory=dict)
     phys_sum: dict[int, Array] = field(default_factory=dict)
     phys_gram: dict[int, Array] = field(default_factory=dict)
     phys_n: dict[int, int] = field(default_factory=dict)
+    tuning_sum: dict[int, Array] = field(default_factory=dict)
+    tuning_n: dict[int, int] = field(default_factory=dict)
+    tuning_tracks: dict[int, TrackCounts] = field(default_factory=dict)
     t_start: float | None = None
     t_end: float = 0.0
     step_end: int = 0
@@ -66,10 +111,14 @@ class WindowSums:
             bank_sum=add([b.bank_sum for b in blocks]),
             bank_gram=add([b.bank_gram for b in blocks]),
             bank_n=add([b.bank_n for b in blocks]),
+            bank_tracks=add([b.bank_tracks for b in blocks]),
             consistency=add([b.consistency for b in blocks]),
             phys_sum=add([b.phys_sum for b in blocks]),
             phys_gram=add([b.phys_gram for b in blocks]),
             phys_n=add([b.phys_n for b in blocks]),
+            tuning_sum=add([b.tuning_sum for b in blocks]),
+            tuning_n=add([b.tuning_n for b in blocks]),
+            tuning_tracks=add([b.tuning_tracks for b in blocks]),
             t_start=blocks[0].t_start,
             t_end=blocks[-1].t_end,
             step_end=blocks[-1].step_end,

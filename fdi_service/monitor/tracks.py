@@ -13,7 +13,7 @@ from typing import TypeVar
 import numpy as np
 import numpy.typing as npt
 
-from ..core.consistency import WHITENESS_LAGS, whiten
+from ..core.consistency import WHITENESS_LAGS
 from ..core.fusion import weights, wrap_angle
 from ..core.surrogate import HISTORY
 
@@ -53,6 +53,8 @@ class TrackRings:
         self.he = np.zeros((n_rows, 0, HISTORY + 1, 3))
         self.hu = np.zeros((n_rows, 0, HISTORY + 1, 3))
         self.hw = np.zeros((n_rows, 0, WLAG + 1, 3))
+        #: log det S of each track's latest step (the filter's own S, declared channels)
+        self.logdet = np.zeros((n_rows, 0))
         self.last_step = np.zeros((n_rows, 0), np.int64)
         self.run = np.zeros((n_rows, 0), np.int64)
 
@@ -67,13 +69,14 @@ class TrackRings:
         self.he = grow(self.he, 0.0)
         self.hu = grow(self.hu, 0.0)
         self.hw = grow(self.hw, 0.0)
+        self.logdet = grow(self.logdet, 0.0)
         self.last_step = grow(self.last_step, -2)
         self.run = grow(self.run, 0)
 
     def replicate(self, row: int, n: int) -> TrackRings:
         """``n`` copies of row ``row`` (what-if variants of one filter start from its past)."""
         out = TrackRings(n)
-        for name in ("hy", "he", "hu", "hw", "last_step", "run"):
+        for name in ("hy", "he", "hu", "hw", "logdet", "last_step", "run"):
             setattr(out, name, np.repeat(getattr(self, name)[row : row + 1], n, axis=0))
         return out
 
@@ -114,7 +117,9 @@ class TrackRings:
         self.hy[row, sel, HISTORY] = y
         self.he[row, sel, HISTORY] = innovation
         self.hu[row, sel, HISTORY] = u
-        self.hw[row, sel, WLAG] = whiten(innovation, innovation_cov)
+        chol = np.linalg.cholesky(innovation_cov)
+        self.hw[row, sel, WLAG] = np.linalg.solve(chol, innovation[..., None])[..., 0]
+        self.logdet[row, sel] = 2.0 * np.log(np.diagonal(chol, axis1=-2, axis2=-1)).sum(axis=-1)
         return y + innovation
 
 

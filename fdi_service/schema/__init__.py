@@ -87,6 +87,7 @@ from .reports import (
     PhysicalTestResult,
     StatusChange,
     TestResult,
+    TuningTestResult,
 )
 
 __all__ = [
@@ -117,6 +118,7 @@ __all__ = [
     "PHYSICAL_PARAMETERS",
     "ParameterName",
     "PhysicalTestResult",
+    "TuningTestResult",
     "SCHEMA_VERSION",
     "ACCEPTED_VERSIONS",
     "KIND_SPECS",

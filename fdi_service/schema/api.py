@@ -81,6 +81,7 @@ class FilterWindow(BaseModel):
     sensitivity: dict[str, Any] | None
     minmax: dict[str, Any] | None
     physical: list[dict[str, Any]]
+    tuning: dict[str, Any] | None = None
     consistency: dict[str, Any] | None
 
 

@@ -13,6 +13,7 @@ __all__ = [
     "TestResult",
     "FilterTestResult",
     "PhysicalTestResult",
+    "TuningTestResult",
     "ConsistencyReport",
     "ArmaxCheck",
     "CalibrationInfo",
@@ -55,6 +56,28 @@ class PhysicalTestResult(FilterTestResult):
         description="Filters whose scores of the same parameter served as control variates "
         "(a cross-filter contrast); empty: the filter's own score",
     )
+
+
+class TuningTestResult(FilterTestResult):
+    """3-dof local test of one filter's tuning against the reference: its innovations' size
+    against the S it reports (mean log NIS), their lag-1 correlation and the size of that S
+    (mean log det S)."""
+
+    size_ratio: float = Field(
+        description="The innovations' squared size against the reported S, relative to the "
+        "reference's: exp(change of the mean log NIS); 1 = as in the reference [-]"
+    )
+    size_ratio_ci: tuple[float, float] = Field(description="Its 95 % interval [-]")
+    lag1: float = Field(
+        description="Change of the mean lag-1 cosine of the whitened innovations (one cycle "
+        "apart) against the reference's; < 0: the gain is too high, > 0: too low [-]"
+    )
+    lag1_ci: float = Field(description="Half-width of its 95 % interval [-]")
+    s_ratio: float = Field(
+        description="The reported S against the reference's, per channel: exp(change of the "
+        "mean log det S / m); > 1: the filter now claims more uncertainty [-]"
+    )
+    s_ratio_ci: tuple[float, float] = Field(description="Its 95 % interval [-]")
 
 
 class ConsistencyReport(BaseModel):
@@ -115,6 +138,9 @@ class CalibrationInfo(BaseModel):
     lag_depth_bank: list[int] = Field(description="I per bank filter (-1: not calibrated)")
     lag_depth_physical: list[int] = Field(
         default_factory=list, description="I per filter of the physical test (-1: none)"
+    )
+    lag_depth_tuning: list[int] = Field(
+        default_factory=list, description="I per filter of the tuning test (-1: none)"
     )
     lag_reason: str = Field(description="Why the fused test's I (Eq. 10.199)")
     lag_reason_bank: list[str] = Field(default_factory=list)
@@ -191,6 +217,10 @@ class Diagnosis(BaseModel):
     physical: list[PhysicalTestResult] = Field(
         default_factory=list, description="Physical-parameter tests (with --physical)"
     )
+    tuning: list[TuningTestResult] = Field(
+        default_factory=list,
+        description="Tuning tests: innovation size and lag-1 correlation (with --tuning)",
+    )
     consistency: list[ConsistencyReport] = Field(
         default_factory=list, description="NIS, whiteness, NME and MSE per filter (baselines)"
     )
@@ -242,3 +272,4 @@ class FilterHealth(BaseModel):
     sensitivity: FilterTestResult | None = None
     minmax: FilterTestResult | None = None
     physical: list[PhysicalTestResult] = Field(default_factory=list)
+    tuning: TuningTestResult | None = None

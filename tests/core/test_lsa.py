@@ -19,8 +19,10 @@ from fdi_service.core.lags import (
 )
 from fdi_service.core.lsa import (
     LocalTests,
+    between_tracks,
     calibrate,
     calibrate_window_lags,
+    cap_tracks,
     chi2_result,
     hotelling_equivalent,
     information_shares,
@@ -352,3 +354,68 @@ def test_information_shares_compare_each_group_with_the_reference():
     groups = [np.array([0, 1]), np.array([2, 3]), np.array([4])]
     assert_allclose(information_shares(m_w, m_ref, groups), [1.0, 0.01, 1.0])
     assert information_shares(m_w, np.zeros((5, 5)), groups).tolist() == [0.0, 0.0, 0.0]
+
+
+def _unlike_tracks(rng, lengths, p, tau, sigma=1.0):
+    """Samples of tracks with a mean of their own, b_t ~ N(0, tau^2 I), plus white noise."""
+    track = np.repeat(np.arange(lengths.size), lengths)
+    step = np.concatenate([np.arange(n) for n in lengths])
+    means = rng.normal(scale=tau, size=(lengths.size, p))
+    h = means[track] + rng.normal(scale=sigma, size=(track.size, p))
+    return h, track.astype(np.int64), step.astype(np.int64)
+
+
+def test_between_tracks_estimates_the_spread_of_the_track_means(rng):
+    p, tau = 2, 0.3
+    lengths = rng.integers(20, 200, size=400)
+    h, track, step = _unlike_tracks(rng, lengths, p, tau)
+    b, ref_sq = between_tracks(h - h.mean(axis=0), track, step, np.eye(p))
+    # 400 track means: the variance estimate's sd is ~sqrt(2 / 400) of tau^2 (7 %)
+    assert_allclose(np.diag(b), tau**2, rtol=0.3)
+    assert ref_sq == pytest.approx(float(lengths @ lengths) / lengths.sum())
+    # alike tracks: no excess (its negative part clipped)
+    h0, track0, step0 = _unlike_tracks(rng, lengths, p, 0.0)
+    b0, _ = between_tracks(h0 - h0.mean(axis=0), track0, step0, np.eye(p))
+    assert np.trace(b0) < 0.02 * p
+
+
+def test_the_window_variance_follows_its_own_track_lengths(rng):
+    """A reference of many short tracks, windows of a few long ones: the reference's S
+    scaled to N over-rejects; with B and the window's sum n_t^2 / N the level holds."""
+    p, tau, reps, alpha = 2, 0.15, 400, 0.05
+    h, track, step = _unlike_tracks(rng, rng.integers(10, 60, size=600), p, tau)
+    cal = calibrate(h, np.eye(p) * h.shape[0], track, step, lag_depth=0, between=True)
+    plain = calibrate(h, np.eye(p) * h.shape[0], track, step, lag_depth=0)
+    assert cal.between is not None and plain.between is None
+    with_b, without = [], []
+    for _ in range(reps):
+        lengths = rng.integers(150, 250, size=6)  # six ships that stay all window
+        hw, tw, _ = _unlike_tracks(rng, lengths, p, tau)
+        n = hw.shape[0]
+        sq = float(lengths @ lengths) / n
+        for out, c in ((with_b, cal), (without, plain)):
+            x, t = LocalTests.for_window(c, hw.sum(axis=0), np.eye(p) * n, n, sq=sq)
+            out.append(t.global_test(x, alpha).exceeded)
+    se = np.sqrt(alpha * (1 - alpha) / reps)
+    assert abs(np.mean(with_b) - alpha) < 4 * se
+    assert np.mean(without) > alpha + 10 * se  # tau^2 sum n_t^2 dwarfs N sigma^2
+
+
+def test_cap_tracks_bounds_one_ships_share_and_keeps_the_rest(rng):
+    p, v = 2, np.eye(2)
+    counts = np.full(50, 40.0)
+    sums = rng.normal(size=(50, p)) * np.sqrt(counts)[:, None]
+    c = float(np.sqrt(stats.chi2.ppf(0.999, p)))
+    # Gaussian tracks: hardly touched
+    assert_allclose(cap_tracks(sums, counts, v, c), sums.sum(axis=0), atol=1e-9 + 0.05 * 40)
+    # one ship 30 standard deviations out: its share shrinks to c of its own length
+    odd = sums.copy()
+    odd[7] = [30.0 * np.sqrt(40.0), 0.0]
+    capped = cap_tracks(odd, counts, v, c)
+    expected = sums.sum(axis=0) - sums[7] + np.array([c * np.sqrt(40.0), 0.0])
+    assert_allclose(capped, expected, atol=0.05 * 40)
+    # a shift of every track (a filter fault) keeps most of its total
+    shifted = sums + 0.3 * counts[:, None] * np.array([1.0, 0.0])
+    assert cap_tracks(shifted, counts, v, c)[0] > 0.9 * shifted.sum(axis=0)[0]
+    # empty slots (no samples) count for nothing
+    assert_allclose(cap_tracks(np.zeros((3, p)), np.zeros(3), v, c), 0.0)

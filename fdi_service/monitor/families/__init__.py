@@ -7,6 +7,8 @@ window's sums, tests a window and exports its calibration:
   min-max (10.212) tests, with the learned null of its validation windows;
 - :mod:`.bank`: each filter's own body-frame surrogate, its marginal and global tests;
 - :mod:`.physical`: the physical-parameter score tests of the filters' twins;
+- :mod:`.tuning`: each filter's S, innovation size and lag-1 correlation against the
+  reference (the kinematic and linear trackers);
 - :mod:`.consistency`: NIS, whiteness, NME and MSE (section 10.5.4).
 
 The decision across them is :mod:`fdi_service.monitor.decision`.

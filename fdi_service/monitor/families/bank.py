@@ -16,10 +16,11 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
+from scipy import special
 
 from ...core.armax import exact_armax, steady_state_gain
 from ...core.errors import CalibrationError
-from ...core.lsa import Calibration, LocalTests, calibrate
+from ...core.lsa import Calibration, LocalTests, calibrate, cap_tracks
 from ...core.surrogate import (
     BODY_REGRESSORS,
     CHANNELS,
@@ -37,8 +38,8 @@ from ...schema import ArmaxCheck, FilterDescriptor, FilterTestResult
 from ..config import MonitorConfig
 from ..reference import ReferenceBuffer
 from ..results import filter_result
-from ..rows import StepRows
-from ..sums import WindowSums
+from ..rows import TRACK_STRIDE, StepRows
+from ..sums import TrackCounts, WindowSums
 from . import CalibrationContext
 
 __all__ = ["ARMAX_TOLERANCE", "BANK_FOLDS", "BankFamily"]
@@ -59,6 +60,12 @@ class BankFamily:
         #: each filter's bounded-influence quantile (MonitorConfig.bank_clip; 1: off),
         #: set by FleetMonitor from the option or the filter's model kind
         self.clip_of: dict[int, float] = {}
+        #: whether each filter's V follows the window's track lengths
+        #: (MonitorConfig.traffic_variance), set as clip_of is
+        self.between_of: dict[int, bool] = {}
+        #: each filter's track-level bounded-influence quantile
+        #: (MonitorConfig.bank_track_clip; 1: off), set as clip_of is
+        self.track_clip_of: dict[int, float] = {}
         #: the output slots every filter of the fleet measures (FleetMonitor sets them)
         self.available = [0, 1, 2]
         self.configure(cfg)
@@ -130,6 +137,7 @@ class BankFamily:
                     focus=sur.reduced(self.columns),
                     samples_per_step=st.n / ref.n_steps,
                     centre=sur.primary(ph, ba, tg).mean(axis=0),
+                    between=self.between_of.get(l, False),
                     **ctx.lag_options,
                 )
             except CalibrationError as exc:
@@ -188,8 +196,8 @@ class BankFamily:
         )
 
     def accumulate(self, r: StepRows, win: WindowSums) -> None:
-        for l, (ph, ba, tg, _tr) in r.bank.items():
-            self.add_rows(l, ph, ba, tg, win)
+        for l, (ph, ba, tg, tr) in r.bank.items():
+            self.add_rows(l, ph, ba, tg, win, tr)
 
     def add_rows(
         self,
@@ -198,16 +206,26 @@ class BankFamily:
         base: npt.NDArray[np.float64],
         target: npt.NDArray[np.float64],
         win: WindowSums,
+        track: npt.NDArray[np.int64] | None = None,
     ) -> None:
-        """Add filter l's bank rows (regressors, base, target) to ``win`` (if calibrated)."""
+        """Add filter l's bank rows (regressors, base, target) to ``win`` (if calibrated);
+        with their tracks (ids as in ``StepRows.bank``), also their counts per ship."""
         if l not in self.models:
             return
         sur = self.models[l]
-        hb = sur.primary(phi, base, target).sum(axis=0)
+        h = sur.primary(phi, base, target)
+        hb = h.sum(axis=0)
         gb = sur.gram(phi)
         win.bank_sum[l] = hb + win.bank_sum[l] if l in win.bank_sum else hb
         win.bank_gram[l] = gb + win.bank_gram[l] if l in win.bank_gram else gb
         win.bank_n[l] = win.bank_n.get(l, 0) + phi.shape[0]
+        cal = self.cals[l]
+        capped = self.track_clip_of.get(l, 1.0) < 1.0
+        if track is not None and (cal.between is not None or capped):
+            focus = sur.reduced(self.columns)
+            slots = track % TRACK_STRIDE
+            tc = TrackCounts.of(slots, h[:, focus] - cal.h_mean[focus] if capped else None)
+            win.bank_tracks[l] = tc + win.bank_tracks[l] if l in win.bank_tracks else tc
 
     def test(
         self, win: WindowSums, alpha: float
@@ -217,10 +235,23 @@ class BankFamily:
         bank_global: list[FilterTestResult] = []
         for l in range(self.n_filters):
             if l in self.cals and win.bank_n.get(l, 0) > 0:
+                tc = win.bank_tracks.get(l)
                 xb, bt = LocalTests.for_window(
-                    self.cals[l], win.bank_sum[l], win.bank_gram[l], win.bank_n[l]
+                    self.cals[l],
+                    win.bank_sum[l],
+                    win.bank_gram[l],
+                    win.bank_n[l],
+                    sq=None if tc is None else tc.sq,
                 )
                 focus = self.models[l].reduced(self.columns)
+                q = self.track_clip_of.get(l, 1.0)
+                if tc is not None and tc.sums is not None and q < 1.0:
+                    # each ship's share of the tested components, bounded (core.lsa.cap_tracks)
+                    c = float(np.sqrt(special.chdtri(focus.size, 1.0 - q)))
+                    v = bt.v[np.ix_(focus, focus)]
+                    xb = xb.copy()
+                    total = cap_tracks(tc.sums, tc.counts.astype(float), v, c)
+                    xb[focus] = total / np.sqrt(win.bank_n[l])
                 bank.append(filter_result(bt.marginal_test(xb, focus, alpha), l))
                 bank_global.append(filter_result(bt.global_test(xb, alpha), l))
         return bank, bank_global

@@ -1,0 +1,129 @@
+"""The tuning test: its scores, its calibration on recorded traffic (thin filters left to
+the bank, never reported healthy by a test that did not run) and a mistuned tracker found."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from fdi_service.monitor import Monitor, MonitorConfig
+from fdi_service.monitor.families.tuning import MIN_SHIPS, tuning_scores
+from fdi_service.monitor.sums import TrackCounts
+from fdi_service.monitor.tracks import TrackRings
+from vessel_sim.ais import clean, read_reports
+from vessel_sim.replay import Replay, ReplayConfig, parse_replay_fault, sample_path
+
+from .test_monitor_kinds import _run
+
+
+def test_scores_are_the_log_nis_the_lag_one_cosine_and_log_det_s() -> None:
+    w = np.array([[3.0, 4.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    prev = np.array([[-3.0, -4.0, 0.0], [0.0, 2.0, 0.0], [1.0, 0.0, 0.0]])
+    logdet = np.array([1.0, 2.0, 3.0])
+    h = tuning_scores(w, prev, np.array([True, True, False]), logdet)
+    assert h[0] == pytest.approx([np.log(25.0), -1.0, 1.0])  # reversed: anti-correlated
+    assert h[1] == pytest.approx([0.0, 0.0, 2.0])  # orthogonal
+    assert h[2, 1] == 0.0 and np.isfinite(h[2, 0])  # no previous update; |w| = 0 floored
+
+
+def test_the_rings_keep_each_tracks_log_det_s() -> None:
+    rings = TrackRings(1)
+    rings.grow(2, np.arange(2))
+    s = np.array([np.diag([4.0, 9.0, 1.0]), np.diag([1.0, 1.0, 1.0])])
+    rings.push(0, np.arange(2), 0, np.zeros((2, 3)), np.ones((2, 3)), s, np.zeros((2, 3)))
+    assert rings.logdet[0] == pytest.approx([np.log(36.0), 0.0])
+    assert rings.hw[0, 0, -1] == pytest.approx([0.5, 1.0 / 3.0, 1.0])
+
+
+def test_track_counts_add_over_blocks() -> None:
+    a = TrackCounts.of(np.array([0, 0, 3]))
+    b = TrackCounts.of(np.array([1, 3, 3, 3, 5]))
+    total = a + b
+    assert total.counts.tolist() == [2, 1, 0, 4, 0, 1]
+    assert total.sq == pytest.approx((4 + 1 + 16 + 1) / 8)
+    assert TrackCounts(np.zeros(0, np.int64)).sq == 0.0
+    # with sums of the rows: they add per slot too
+    c = TrackCounts.of(np.array([2, 0]), np.array([[1.0, 2.0], [3.0, 4.0]]))
+    d = TrackCounts.of(np.array([0]), np.array([[10.0, 10.0]]))
+    assert (c + d).sums is not None and (c + d).sums.tolist() == [[13, 14], [0, 0], [1, 2]]
+    assert (c + a).sums is None  # counts alone where one side has no sums
+
+
+def _replay(radar: float | None, fault: str | None) -> tuple[Monitor, list]:
+    cfg = ReplayConfig(cycle=10.0, radar_noise=radar, seed=0)
+    rp = Replay(
+        clean(read_reports(sample_path())),
+        dataclasses.replace(cfg, faults=[parse_replay_fault(fault)] if fault else []),
+    )
+    return _run(rp)
+
+
+def test_the_tuning_test_runs_where_the_reference_holds_enough_ships() -> None:
+    m, windows = _replay(None, None)
+    fm = m.fleets["replay"]
+    assert fm.tuning_on and fm.phase == "monitoring"
+    tuned = set(fm.tuning.cals)
+    # the Solent sample's busy cells (~70 ships) are tested; the thin ones (10-13 ships)
+    # are left to the bank test, with the reason, and are not unmonitored
+    assert tuned == {2, 3}
+    for l in {0, 1}:
+        assert f"(it needs {MIN_SHIPS}" in fm.tuning.failures[l]
+    assert fm.unmonitored == {}
+    cal = fm.calibration
+    assert cal is not None and [cal.lag_depth_tuning[l] >= 0 for l in (2, 3)] == [True, True]
+    # the bank's variance follows the windows' track lengths (kinematic trackers)
+    assert all(c.between is not None for c in fm.bank.cals.values())
+    assert windows
+    for d in windows:
+        assert {t.filter_id for t in d.tuning} == tuned
+        for t in d.tuning:
+            lo, hi = t.size_ratio_ci
+            assert lo < t.size_ratio < hi and t.lag1_ci > 0 and t.dof == 3
+            assert t.s_ratio_ci[0] < t.s_ratio < t.s_ratio_ci[1]
+    health = fm.health(2)
+    assert health.tuning is not None and health.tuning.filter_id == 2
+
+
+@pytest.mark.parametrize("radar", [None, 20.0], ids=["shared AIS", "radars"])
+def test_a_tenfold_process_noise_in_one_tracker_is_found(radar: float | None) -> None:
+    _, windows = _replay(radar, "filter=2,param=accel_psd,change=x10,at=2400")
+    post = [d for d in windows if d.window_start >= 2400]
+    assert post
+    fired = [d for d in post if "tuning:2" in d.raised_by]
+    # every window after the onset (the shared feed: 1.00 of 36 in the benchmark)
+    assert len(fired) == len(post), [d.raised_by for d in post]
+    for d in fired:
+        assert d.isolated[0] == 2
+        t = next(t for t in d.tuning if t.filter_id == 2)
+        # a higher gain: a larger S, anti-correlated innovations
+        assert t.s_ratio_ci[0] > 1.0 and t.lag1 + t.lag1_ci < 0.0
+        if radar is not None:
+            # and smaller against that S (with the shared feed the traffic moves the size
+            # of every filter's innovations far more: 5-8 times the reference's)
+            assert t.size_ratio_ci[1] < 1.0
+    for d in windows:
+        assert "tuning:3" not in d.raised_by
+
+
+def test_the_ship_models_run_no_tuning_test_unless_asked() -> None:
+    from vessel_sim.fleet import Fleet, FleetConfig
+
+    def run(cfg: MonitorConfig):
+        fleet = Fleet(FleetConfig(ships=4, path="eight", seed=5))
+        m = Monitor(cfg)
+        for d in fleet.descriptors():
+            m.add_descriptor(d)
+        for _ in range(400):
+            for b in fleet.step().estimates:
+                m.ingest(b)
+        return next(iter(m.fleets.values()))
+
+    base = dict(warmup=20, calibration_steps=200, window=200, fused_test=False)
+    fm = run(MonitorConfig(**base))
+    assert fm.phase == "monitoring" and not fm.tuning_on and fm.tuning.cals == {}
+    on = run(MonitorConfig(**base, tuning="on"))
+    # four ships: too few for the tuning test's variance, so it says why; the bank tests
+    assert on.tuning_on and on.tuning.cals == {} and "4 ships" in on.tuning.failures[0]
+    assert on.unmonitored == {}
