@@ -15,7 +15,9 @@ and, for these trackers, the tuning test (``bank:l``, ``tuning:l``); each test i
 The 84-minute file holds four test windows (N = 2000); the R replays of one window see the
 same ships, so they are replicates, not independent draws: each test's rate is also given
 over the distinct windows (a window counts as fired if any replicate fired), which is what
-the binomial interval can honestly be laid against.
+the binomial interval can honestly be laid against. So the fault-free level is also
+checked on synthetic traffic that follows the trackers' model (:func:`synthetic_traffic`:
+60 CV ships at a time, 24 h, ~220 independent windows).
 
     python -m benchmarks.real_traffic            # 12 runs per setting and case
     python -m benchmarks.real_traffic --quick    # 2 (what CI runs)
@@ -33,7 +35,7 @@ import argparse
 import dataclasses
 import json
 import time
-from collections import defaultdict
+from collections import Counter, defaultdict
 from pathlib import Path
 from typing import Any
 
@@ -42,10 +44,12 @@ from scipy import stats
 
 from fdi_service.monitor import Monitor, MonitorConfig
 from fdi_service.schema import Diagnosis, EstimateArrays
-from vessel_sim.ais import clean, read_reports
-from vessel_sim.replay import Replay, ReplayConfig, parse_replay_fault, sample_path
+from vessel_sim.ais import AisReports, clean, read_reports
+from vessel_sim.replay import AIS_SIGMA, Replay, ReplayConfig, parse_replay_fault, sample_path
 
 SETTINGS: dict[str, float | None] = {"shared AIS": None, "radars 20 m": 20.0}
+#: vessels at a time in the synthetic traffic (the Solent sample's busy cells hold ~70)
+SYNTHETIC_SHIPS = 60
 FAULT = "filter=2,param=accel_psd,change=x10,at=2400"
 FAULTY = 2
 ONSET = 2400.0
@@ -58,11 +62,73 @@ def binomial_interval(n: int, p: float) -> tuple[float, float]:
     return (float(stats.binom.ppf(0.025, n, p)) / n, float(stats.binom.ppf(0.975, n, p)) / n)
 
 
-def replay_run(radar: float | None, run: int, runs: int, fault: str | None) -> dict[str, Any]:
-    """One replay through a fresh monitor: its windows and unmonitored filters; with a fault,
-    also each step's share of the detectability bound (``lam``, see :func:`p1`) from the
-    same replay without the fault run alongside."""
-    reports = clean(read_reports(sample_path()))
+def synthetic_traffic(hours: float, ships: int, seed: int) -> AisReports:
+    """AIS reports of traffic that follows the trackers' own model: ``ships`` vessels at a
+    time in a 40 km square off the Solent, each a nearly-constant-velocity track (white
+    acceleration of the replay's intensity, 0.01 m^2/s^3) reported every 2-12 s with the
+    replay's AIS position noise (3 m); a ship that leaves the square is replaced by a new
+    one (a new MMSI) at a random place. Fault-free windows of it are independent draws,
+    unlike the replicates of the four windows of the recorded sample."""
+    rng = np.random.default_rng(seed)
+    side, q, dt = 40_000.0, ReplayConfig.accel_psd, 1.0
+    n_t = int(hours * 3600 / dt)
+    pos = rng.uniform(0, side, (ships, 2))
+    speed, course = rng.uniform(2.0, 8.0, ships), rng.uniform(-np.pi, np.pi, ships)
+    vel = np.stack([speed * np.cos(course), speed * np.sin(course)], axis=1)
+    mmsi = np.arange(ships, dtype=np.int64) + 200_000_000
+    next_report = rng.uniform(0, 12, ships)
+    rows: list[Any] = []
+    for k in range(n_t):
+        t = k * dt
+        vel += rng.normal(0.0, np.sqrt(q * dt), vel.shape)
+        pos += vel * dt
+        out = np.any((pos < 0) | (pos > side), axis=1)
+        if out.any():  # replaced by a new ship
+            n_out = int(out.sum())
+            pos[out] = rng.uniform(0, side, (n_out, 2))
+            sp, co = rng.uniform(2.0, 8.0, n_out), rng.uniform(-np.pi, np.pi, n_out)
+            vel[out] = np.stack([sp * np.cos(co), sp * np.sin(co)], axis=1)
+            mmsi[out] = mmsi.max() + 1 + np.arange(n_out)
+        due = np.flatnonzero(next_report <= t)
+        if due.size:
+            xy = pos[due] + rng.normal(0.0, AIS_SIGMA, (due.size, 2))
+            v = vel[due]
+            sog, cog = np.hypot(v[:, 0], v[:, 1]), np.arctan2(v[:, 1], v[:, 0])
+            rows.append(np.column_stack([mmsi[due], np.full(due.size, t), xy, sog, cog]))
+            next_report[due] = t + rng.uniform(2.0, 12.0, due.size)
+    a = np.concatenate(rows)
+    lat0, lon0 = 50.6, -1.5
+    lat = lat0 + a[:, 3] / 111_320.0
+    lon = lon0 + a[:, 2] / (111_320.0 * np.cos(np.radians(lat0)))
+    n = a.shape[0]
+    return clean(
+        AisReports(
+            a[:, 0].astype(np.int64),
+            1.45e9 + a[:, 1],
+            lat,
+            lon,
+            a[:, 4],
+            a[:, 5],
+            np.full(n, np.nan),
+            n,
+            Counter(),
+        )
+    )
+
+
+def replay_run(
+    radar: float | None,
+    run: int,
+    runs: int,
+    fault: str | None,
+    reports: AisReports | None = None,
+) -> dict[str, Any]:
+    """One replay (of the packaged sample, or of ``reports``) through a fresh monitor: its
+    windows and unmonitored filters; with a fault, also each step's share of the
+    detectability bound (``lam``, see :func:`p1`) from the same replay without the fault
+    run alongside."""
+    if reports is None:
+        reports = clean(read_reports(sample_path()))
     cfg = ReplayConfig(cycle=10.0, radar_noise=radar, seed=run, phase=run * 10.0 / runs)
     faults = [parse_replay_fault(fault)] if fault else []
     rp = Replay(reports, dataclasses.replace(cfg, faults=faults))
@@ -152,6 +218,18 @@ def summarise(runs: list[dict[str, Any]], faulty: bool) -> dict[str, Any]:
     return out
 
 
+def _print_tests(summary: dict[str, Any]) -> None:
+    """One line per alarm-family test: its fault-free rate beside its binomial interval."""
+    for k, t in summary["tests"].items():
+        inside = t["interval"][0] <= t["rate"] <= t["interval"][1]
+        print(
+            f"  {k}: {t['rate']:.3f} of {t['windows']} at level {t['alpha']:.4f} "
+            f"(interval {t['interval'][0]:.3f}-{t['interval'][1]:.3f}) "
+            f"{'inside' if inside else 'OUTSIDE'}; fired in {t['distinct_fired']} of "
+            f"{t['distinct_windows']} distinct windows"
+        )
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="2 runs per setting and case")
@@ -161,9 +239,17 @@ def main(argv: list[str] | None = None) -> int:
         default=FAULT,
         help=f"the tracker fault of the faulty runs (filter 2, onset 2400 s; default {FAULT})",
     )
+    ap.add_argument(
+        "--synthetic-hours",
+        type=float,
+        default=None,
+        help="hours of synthetic model-following traffic for the fault-free level check "
+        "(default 24: ~220 windows; --quick: 6)",
+    )
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     a = ap.parse_args(argv)
     runs = a.runs or (2 if a.quick else 12)
+    hours = a.synthetic_hours or (6.0 if a.quick else 24.0)
     t0 = time.perf_counter()
     if parse_replay_fault(a.fault).filter_id != FAULTY or parse_replay_fault(a.fault).at != ONSET:
         ap.error(f"--fault must name filter {FAULTY} with at={ONSET:g}")
@@ -181,6 +267,14 @@ def main(argv: list[str] | None = None) -> int:
                 )
             per[case] = summarise(done, fault is not None)
         result["settings"][name] = per
+    traffic = synthetic_traffic(hours, SYNTHETIC_SHIPS, seed=1)
+    syn = replay_run(None, 0, 1, None, reports=traffic)
+    print(
+        f"[{time.perf_counter() - t0:6.1f} s] synthetic CV traffic, {hours:g} h, "
+        f"{SYNTHETIC_SHIPS} ships at a time: {len(syn['windows'])} windows",
+        flush=True,
+    )
+    result["synthetic"] = {"hours": hours, "ships": SYNTHETIC_SHIPS, **summarise([syn], False)}
     result["wall_s"] = round(time.perf_counter() - t0, 1)
     for name, per in result["settings"].items():
         ff, fy = per["fault-free"], per["faulty"]
@@ -190,14 +284,7 @@ def main(argv: list[str] | None = None) -> int:
             f"(alpha 0.01: 95 % interval {lo:.3f}-{hi:.3f}); "
             f"unmonitored filters {ff['unmonitored']}"
         )
-        for k, t in ff["tests"].items():
-            inside = t["interval"][0] <= t["rate"] <= t["interval"][1]
-            print(
-                f"  {k}: {t['rate']:.3f} of {t['windows']} at level {t['alpha']:.4f} "
-                f"(interval {t['interval'][0]:.3f}-{t['interval'][1]:.3f}) "
-                f"{'inside' if inside else 'OUTSIDE'}; fired in {t['distinct_fired']} of "
-                f"{t['distinct_windows']} distinct windows"
-            )
+        _print_tests(ff)
         target = "met" if fy["detect_isolate"] >= 0.9 * fy["P1"] else "NOT met"
         print(
             f"  {a.fault}: detected and isolated in {fy['detect_isolate']:.3f} of "
@@ -205,6 +292,15 @@ def main(argv: list[str] | None = None) -> int:
             f"(target >= 0.9 P1 where P1 >= 0.5: "
             f"{target if fy['P1'] >= 0.5 else 'P1 < 0.5, no target'})"
         )
+    sy = result["synthetic"]
+    lo, hi = sy["alarm_interval"]
+    print(
+        f"\nsynthetic CV traffic ({sy['hours']:g} h, {sy['ships']} ships at a time, shared "
+        f"feed; windows independent): {sy['windows']} windows, alarm rate "
+        f"{sy['alarm_rate']:.3f} (alpha 0.01: 95 % interval {lo:.3f}-{hi:.3f}); "
+        f"unmonitored filters {sy['unmonitored']}"
+    )
+    _print_tests(sy)
     a.out.mkdir(parents=True, exist_ok=True)
     name = "real_traffic_quick.json" if a.quick else "real_traffic.json"
     (a.out / name).write_text(json.dumps(result, indent=1) + "\n")

@@ -51,8 +51,8 @@ def test_stonesoup_cv_is_the_builtin_tracker() -> None:
 
 @pytest.mark.parametrize("module, cycles", [("filterpy_cv", None), ("stonesoup_cv", 300)])
 def test_sdk_examples_end_to_end(tmp_path: Path, module: str, cycles: int | None) -> None:
-    """Through Zenoh and the service: the windows' bank statistics are those of the built-in
-    tracker's batches in an in-process monitor."""
+    """Through Zenoh and the service: the windows' bank and tuning statistics are those of
+    the built-in tracker's batches in an in-process monitor."""
     pytest.importorskip("filterpy" if module == "filterpy_cv" else "stonesoup")
     svc = start_service(tmp_path, "--fleet", "solent")
     try:
@@ -69,7 +69,9 @@ def test_sdk_examples_end_to_end(tmp_path: Path, module: str, cycles: int | None
         svc.wait_idle()
         reports = svc.get("/fleets/solent/reports", limit=100).json()
         assert reports, "no window tested"
-        got = {d["window_index"]: [b["statistic"] for b in d["bank"]] for d in reports}
+        got = {
+            d["window_index"]: [b["statistic"] for b in d["bank"] + d["tuning"]] for d in reports
+        }
         # the built-in tracker's batches, the same cycles, in an in-process monitor
         rp = Replay(clean(read_reports(sample_path())), ReplayConfig(fleet="solent"))
         m = Monitor(MonitorConfig())
@@ -79,7 +81,7 @@ def test_sdk_examples_end_to_end(tmp_path: Path, module: str, cycles: int | None
         for _ in range(cycles or rp.n_steps):
             for b in rp.step().estimates:
                 for d in m.ingest(b):
-                    want[d.window_index] = [x.statistic for x in d.bank]
+                    want[d.window_index] = [x.statistic for x in d.bank + d.tuning]
         assert set(got) == set(want)
         for w in got:
             np.testing.assert_allclose(got[w], want[w], rtol=1e-6)

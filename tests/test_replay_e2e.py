@@ -97,7 +97,8 @@ def test_replay_into_the_service_says_what_it_cannot_test(tmp_path: Path) -> Non
 def test_bad_replay_arguments_are_one_line_and_exit_2(tmp_path: Path) -> None:
     for args, message in [
         (["--cycle", "0"], "--cycle must be a positive number"),
-        (["--fault", "filter=1,param=d11,change=x2"], "param is one of"),
+        (["--fault", "filter=1,param=d11,change=x2"], "filter fault is one of"),
+        (["--fault", "sensor=9,kind=bias_x,change=5", "--radar-noise", "20"], "the grid has"),
         ([str(tmp_path / "missing.csv")], "No such file"),
     ]:
         r = subprocess.run(

@@ -107,7 +107,7 @@ def test_a_tenfold_process_noise_in_one_tracker_is_found(radar: float | None) ->
         assert "tuning:3" not in d.raised_by
 
 
-def test_the_ship_models_run_no_tuning_test_unless_asked() -> None:
+def test_the_ship_models_run_the_tuning_test_only_when_asked() -> None:
     from vessel_sim.fleet import Fleet, FleetConfig
 
     def run(cfg: MonitorConfig):
@@ -124,6 +124,9 @@ def test_the_ship_models_run_no_tuning_test_unless_asked() -> None:
     fm = run(MonitorConfig(**base))
     assert fm.phase == "monitoring" and not fm.tuning_on and fm.tuning.cals == {}
     on = run(MonitorConfig(**base, tuning="on"))
-    # four ships: too few for the tuning test's variance, so it says why; the bank tests
-    assert on.tuning_on and on.tuning.cals == {} and "4 ships" in on.tuning.failures[0]
+    # asked for: the simulator's ships are alike, so no traffic variance and no floor on
+    # the ships a reference holds (4 here)
+    assert on.tuning_on and set(on.tuning.cals) == set(range(on.n_filters))
+    assert all(c.between is None for c in on.tuning.cals.values())
+    assert on.latest is not None and {t.filter_id for t in on.latest.tuning} == set(on.tuning.cals)
     assert on.unmonitored == {}

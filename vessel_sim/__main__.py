@@ -116,8 +116,11 @@ def _replay_parser(sub: Any) -> None:
         action="append",
         default=[],
         metavar="SPEC",
-        help="filter=2,param=accel_psd|turn_psd|ts,change=x4|+30%%,at=S[,end=S] (times in "
-        "seconds from the first report; repeatable)",
+        help="a tracker's model: filter=2,param=accel_psd|turn_psd|ts,change=x4|+30%%; its "
+        "tuning: filter=2,kind=q_scale|r_scale,change=10; a sensor (sensor=0: the shared "
+        "feed; with --radar-noise, cell C's radar): sensor=C,kind=bias_x|bias_y,change=M "
+        "[m], kind=latency,change=S [s], kind=dropout,change=P [0-1]; each with at=S[,end=S] "
+        "in seconds from the first report (repeatable)",
     )
     _session_arguments(rp)
 
@@ -164,9 +167,6 @@ def _replay(a: argparse.Namespace) -> int:
         replay = Replay(reports, cfg)
     except ValueError as exc:
         print(f"fleet-sim replay: {exc}", file=sys.stderr)
-        return 2
-    if any(f.filter_id >= replay.n_filters for f in faults):
-        print(f"fleet-sim replay: a fault names a filter >= {replay.n_filters}", file=sys.stderr)
         return 2
     summary = replay.summary()
     log.info(

@@ -58,33 +58,80 @@ __all__ = [
     "ReplayStep",
     "parse_replay_fault",
     "sample_path",
+    "AIS_SIGMA",
+    "FAULT_PARAMS",
+    "SENSOR_KINDS",
+    "TUNING_KINDS",
 ]
 
 log = logging.getLogger(__name__)
 Array = npt.NDArray[np.float64]
 #: AIS (GNSS) position error [m], one sigma per axis: what R assumes for a report
 AIS_SIGMA = 3.0
+#: a tracker's model parameters a fault may change (by a factor or a relative change)
 FAULT_PARAMS = ("accel_psd", "turn_psd", "ts")
+#: a tracker's tuning: its Q or R times a factor
+TUNING_KINDS = ("q_scale", "r_scale")
+#: a sensor's faults, with their units: a position bias east or north [m], reports applied
+#: late [s], a share of its reports lost [-]
+SENSOR_KINDS = {"bias_x": "m", "bias_y": "m", "latency": "s", "dropout": "-"}
 
 
 @dataclass(frozen=True)
 class ReplayFault:
-    """Cell ``filter_id``'s tracker uses ``param`` x ``factor`` from ``at`` to ``end`` [s]."""
+    """From ``at`` to ``end`` [s]: cell ``filter_id``'s tracker uses ``param`` x ``factor``
+    (``param`` a model parameter or ``q_scale``/``r_scale``), or, with ``sensor``, cell
+    ``filter_id``'s sensor has the fault ``param`` of size ``factor`` (in the kind's unit,
+    :data:`SENSOR_KINDS`)."""
 
     filter_id: int
     param: str
     factor: float
     at: float = 0.0
     end: float | None = None
+    sensor: bool = False
 
     def active(self, t: float) -> bool:
         return t >= self.at and (self.end is None or t < self.end)
 
+    @property
+    def label(self) -> str:
+        """E.g. "filter 2: q_scale x10" or "sensor 3: bias_x 5 m"."""
+        if self.sensor:
+            return (
+                f"sensor {self.filter_id}: {self.param} {self.factor:g} {SENSOR_KINDS[self.param]}"
+            )
+        return f"filter {self.filter_id}: {self.param} x{self.factor:g}"
+
+
+def _factor(spec: str, c: str) -> float:
+    """The factor of a change: ``x4`` / ``x0.25``, or a relative change ``+30%`` / ``-0.2``."""
+    try:
+        return (
+            float(c[1:])
+            if c.lower().startswith("x")
+            else 1.0 + (float(c[:-1]) / 100 if c.endswith("%") else float(c))
+        )
+    except ValueError:
+        raise ValueError(
+            f"fault spec {spec!r}: change {c!r} is not x<factor> or a change"
+        ) from None
+
 
 def parse_replay_fault(spec: str) -> ReplayFault:
-    """``filter=2,param=accel_psd,change=x4,at=600[,end=1800]`` -> ReplayFault.
+    """A replay fault from its spec (``fleet-sim replay --fault``).
 
-    ``change`` is a factor (``x4``, ``x0.25``) or a relative change (``+30%``, ``-0.2``).
+    - ``filter=2,param=accel_psd,change=x4`` -- a model parameter (``accel_psd``,
+      ``turn_psd``, ``ts``) by a factor (``x4``, ``x0.25``) or a relative change (``+30%``,
+      ``-0.2``);
+    - ``filter=2,kind=q_scale,change=10`` -- the tracker's Q (``q_scale``) or R
+      (``r_scale``) times a factor (``10``, ``x10`` and ``0.25`` alike);
+    - ``sensor=3,kind=bias_x,change=5`` -- cell 3's sensor: a position bias east
+      (``bias_x``) or north (``bias_y``) [m], reports applied late (``latency`` [s]) or a
+      share of them lost (``dropout``, 0-1). With one shared AIS feed every cell's sensor is
+      that feed: ``sensor=0`` names it.
+
+    ``at`` and ``end`` (optional) are seconds from the first report.
     """
     f: dict[str, str] = {}
     for part in spec.split(","):
@@ -92,24 +139,51 @@ def parse_replay_fault(spec: str) -> ReplayFault:
         if not sep:
             raise ValueError(f"fault spec {spec!r}: {part!r} is not key=value")
         f[k.strip()] = v.strip()
-    unknown = set(f) - {"filter", "param", "change", "at", "end"}
-    if unknown or not {"filter", "param", "change"} <= set(f):
-        raise ValueError(f"fault spec {spec!r}: needs filter, param, change (at, end optional)")
-    if f["param"] not in FAULT_PARAMS:
-        raise ValueError(f"a replay fault's param is one of {FAULT_PARAMS}, not {f['param']!r}")
+    unknown = set(f) - {"filter", "sensor", "param", "kind", "change", "at", "end"}
+    target = [k for k in ("filter", "sensor") if k in f]
+    what = [k for k in ("param", "kind") if k in f]
+    if unknown or len(target) != 1 or len(what) != 1 or "change" not in f:
+        raise ValueError(
+            f"fault spec {spec!r}: needs filter=L or sensor=C, param= or kind=, change= "
+            "(at, end optional)"
+        )
+    name, sensor = f[what[0]], target[0] == "sensor"
     c = f["change"]
-    factor = (
-        float(c[1:])
-        if c.lower().startswith("x")
-        else 1.0 + (float(c[:-1]) / 100 if c.endswith("%") else float(c))
-    )
+    if sensor:
+        if name not in SENSOR_KINDS:
+            raise ValueError(f"a sensor fault's kind is one of {tuple(SENSOR_KINDS)}, not {name!r}")
+        try:
+            size = float(c)
+        except ValueError:
+            raise ValueError(f"fault spec {spec!r}: change {c!r} is not a number") from None
+        if not math.isfinite(size) or (name == "latency" and size < 0):
+            raise ValueError(f"fault spec {spec!r}: {name} must be finite (latency >= 0)")
+        if name == "dropout" and not 0.0 <= size <= 1.0:
+            raise ValueError(f"fault spec {spec!r}: dropout is a share of reports, 0-1")
+    else:
+        if name not in FAULT_PARAMS + TUNING_KINDS:
+            raise ValueError(
+                f"a replay filter fault is one of {FAULT_PARAMS + TUNING_KINDS}, not {name!r}"
+            )
+        scale = name in TUNING_KINDS and not c.lower().startswith("x") and not c.endswith("%")
+        size = float(c) if scale and _is_number(c) else _factor(spec, c)
+        if not (math.isfinite(size) and size > 0):
+            raise ValueError(f"fault spec {spec!r}: the factor must be > 0")
     at = float(f.get("at", 0.0))
     end = float(f["end"]) if "end" in f else None
-    if not (math.isfinite(factor) and factor > 0 and math.isfinite(at) and at >= 0):
-        raise ValueError(f"fault spec {spec!r}: the factor must be > 0, at finite and >= 0")
+    if not (math.isfinite(at) and at >= 0):
+        raise ValueError(f"fault spec {spec!r}: at must be finite and >= 0")
     if end is not None and not (math.isfinite(end) and end > at):
         raise ValueError(f"fault spec {spec!r}: end must be finite and after at")
-    return ReplayFault(int(f["filter"]), f["param"], factor, at, end)
+    return ReplayFault(int(f[target[0]]), name, size, at, end, sensor)
+
+
+def _is_number(c: str) -> bool:
+    try:
+        float(c)
+    except ValueError:
+        return False
+    return True
 
 
 @dataclass
@@ -139,9 +213,10 @@ class ReplayConfig:
 @dataclass
 class CycleReports:
     """One cycle's reports: cycle ``k`` ending at ``t`` [s from the first report]; per ship
-    (n, the replay's ``ids``) whether it was ``measured``, its reported speed [m/s] and course
-    [rad]; per cell and ship (L, n) the plot ``z`` [m] (the report, or each radar's noisy
-    plot of it) and whether the cell sees the ship (``inside``)."""
+    (n, the replay's ``ids``) its reported speed [m/s] and course [rad]; per cell and ship
+    (L, n) whether the cell's sensor has a report of it (``measured``: a report arrived and
+    the sensor did not lose it), the plot ``z`` [m] (the report, or each radar's noisy plot
+    of it, with the sensor's faults) and whether the cell sees the ship (``inside``)."""
 
     k: int
     t: float
@@ -246,7 +321,15 @@ class Replay:
         self.r = sigma2 * np.eye(2)
         self.q = self._q(cfg.cycle, cfg.accel_psd, cfg.turn_psd)
         self.nominal = KinematicTracker(cfg.model, cfg.cycle, self.q, self.r)
-        self._faulty: dict[tuple[float, float, float], KinematicTracker] = {}
+        self._faulty: dict[tuple[float, ...], KinematicTracker] = {}
+        for f in cfg.faults:
+            if f.sensor and cfg.radar_noise is None and f.filter_id != 0:
+                raise ValueError(
+                    f"{f.label}: with one shared AIS feed the only sensor is the feed, sensor=0 "
+                    "(--radar-noise gives each cell its own)"
+                )
+            if f.filter_id >= nl:
+                raise ValueError(f"{f.label}: the grid has {nl} cells (0-{nl - 1})")
         nx = self.nominal.nx
         # per (cell, ship): predicted state and covariance, track age, active, last report
         self.x = np.zeros((nl, n, nx))
@@ -312,24 +395,32 @@ class Replay:
         return FaultAck(
             accepted=False,
             message=f"a replay's trackers have no {cmd.param}: use fleet-sim replay --fault "
-            f"filter=L,param={'|'.join(FAULT_PARAMS)},change=x4",
+            f"filter=L,param={'|'.join(FAULT_PARAMS)},change=x4, "
+            f"filter=L,kind={'|'.join(TUNING_KINDS)},change=10 or "
+            f"sensor=C,kind={'|'.join(SENSOR_KINDS)},change=SIZE",
             command=cmd,
         )
 
     def _tracker(self, l: int, t: float) -> KinematicTracker:
         cfg = self.cfg
-        vals = {"accel_psd": cfg.accel_psd, "turn_psd": cfg.turn_psd, "ts": cfg.cycle}
+        vals = {
+            "accel_psd": cfg.accel_psd,
+            "turn_psd": cfg.turn_psd,
+            "ts": cfg.cycle,
+            "q_scale": 1.0,
+            "r_scale": 1.0,
+        }
         hit = False
         for f in cfg.faults:
-            if f.filter_id == l and f.active(t):
+            if not f.sensor and f.filter_id == l and f.active(t):
                 vals[f.param] *= f.factor
                 hit = True
         if not hit:
             return self.nominal
-        key = (vals["ts"], vals["accel_psd"], vals["turn_psd"])
+        key = (vals["ts"], vals["accel_psd"], vals["turn_psd"], vals["q_scale"], vals["r_scale"])
         if key not in self._faulty:  # made once per wrong model, not every cycle
-            q = self._q(*key)
-            self._faulty[key] = KinematicTracker(cfg.model, vals["ts"], q, self.r)
+            q = self._q(*key[:3]) * vals["q_scale"]
+            self._faulty[key] = KinematicTracker(cfg.model, vals["ts"], q, self.r * vals["r_scale"])
         return self._faulty[key]
 
     # ---------------------------------------------------------------- a cycle
@@ -374,17 +465,39 @@ class Replay:
         if cfg.radar_noise is not None:
             for l in range(self.n_filters):
                 z[l] = zxy + self.rng.normal(0.0, cfg.radar_noise, size=zxy.shape)
+        seen = np.broadcast_to(measured, (self.n_filters, n)).copy()
+        for f in cfg.faults:
+            if f.sensor and f.active(t):
+                self._sensor_fault(f, z, seen, sog, cog)
         self.k += 1
-        return CycleReports(k, t, measured, z, sog, cog, inside)
+        return CycleReports(k, t, seen, z, sog, cog, inside)
+
+    def _sensor_fault(
+        self, f: ReplayFault, z: Array, seen: npt.NDArray[np.bool_], sog: Array, cog: Array
+    ) -> None:
+        """Sensor fault ``f`` on the plots ``z`` (L, n, 2) and report flags ``seen`` (L, n) of
+        the cells that use the sensor: every cell with one shared feed, else cell f's radar."""
+        cells = slice(None) if self.cfg.radar_noise is None else slice(f.filter_id, f.filter_id + 1)
+        if f.param == "bias_x":
+            z[cells, :, 0] += f.factor
+        elif f.param == "bias_y":
+            z[cells, :, 1] += f.factor
+        elif f.param == "latency":
+            # the report is taken as the cycle's end, but describes the ship f.factor s before
+            z[cells, :, 0] -= sog * np.cos(cog) * f.factor
+            z[cells, :, 1] -= sog * np.sin(cog) * f.factor
+        else:  # dropout: each report lost with probability f.factor
+            lost = self.rng.random(seen[cells].shape) < f.factor
+            seen[cells] &= ~lost
 
     def step(self) -> ReplayStep:
         """The next cycle's batches (module docstring)."""
         cfg = self.cfg
         rep = self.next_reports()
-        k, t, measured, sog, cog, inside = rep.k, rep.t, rep.measured, rep.sog, rep.cog, rep.inside
+        k, t, sog, cog, inside = rep.k, rep.t, rep.sog, rep.cog, rep.inside
         out: list[EstimateArrays] = []
         for l in range(self.n_filters):
-            z = rep.z[l]
+            z, measured = rep.z[l], rep.measured[l]
             trk = self._tracker(l, t)
             cont = np.nonzero(self.active[l] & inside[l])[0]
             self.active[l] &= inside[l]

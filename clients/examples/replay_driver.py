@@ -66,10 +66,10 @@ def cell_batches(replay: Replay, trackers: list[Tracker]) -> Iterator[list[Estim
             e = np.zeros((cont.size, 2))
             cov = np.zeros((cont.size, 2, 2))
             for i, s in enumerate(cont):
-                z = rep.z[l, s] if rep.measured[s] else None
+                z = rep.z[l, s] if rep.measured[l, s] else None
                 y[i], e[i], cov[i] = trk.cycle(int(s), z)
             age[l, cont] += 1
-            meas = rep.measured[cont]
+            meas = rep.measured[l, cont]
             out.append(
                 EstimateArrays(
                     fleet=replay.cfg.fleet,
@@ -86,7 +86,7 @@ def cell_batches(replay: Replay, trackers: list[Tracker]) -> Iterator[list[Estim
                     measured=meas.copy(),
                 )
             )
-            new = np.nonzero(~active[l] & rep.inside[l] & rep.measured)[0]
+            new = np.nonzero(~active[l] & rep.inside[l] & rep.measured[l])[0]
             for s in new:
                 trk.start(int(s), rep.z[l, s], float(rep.sog[s]), float(rep.cog[s]))
             active[l, new] = True

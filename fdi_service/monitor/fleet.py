@@ -218,7 +218,8 @@ class FleetMonitor:
         q, tv, tq = self.cfg.bank_clip, self.cfg.traffic_variance, self.cfg.bank_track_clip
         self.bank.clip_of[d.filter_id] = kind.bank_clip if q is None else q
         self.bank.track_clip_of[d.filter_id] = kind.bank_track_clip if tq is None else tq
-        self.bank.between_of[d.filter_id] = kind.unlike_tracks if tv == "auto" else tv == "on"
+        between = kind.unlike_tracks if tv == "auto" else tv == "on"
+        self.bank.between_of[d.filter_id] = self.tuning.between_of[d.filter_id] = between
 
     def take_events(self) -> list[StatusChange]:
         """The status changes since the last call (the caller publishes and stores them)."""

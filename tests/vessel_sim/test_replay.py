@@ -102,14 +102,108 @@ def test_a_tracker_fault_changes_only_its_cell() -> None:
     assert faulty.descriptors()[1].parameters == nominal.descriptors()[1].parameters
 
 
+def test_fault_kinds_parse_with_their_units() -> None:
+    q = parse_replay_fault("filter=2,kind=q_scale,change=10,at=60")
+    assert (q.param, q.factor, q.sensor, q.label) == (
+        "q_scale",
+        10.0,
+        False,
+        "filter 2: q_scale x10",
+    )
+    assert parse_replay_fault("filter=2,kind=r_scale,change=x0.25").factor == 0.25
+    assert parse_replay_fault("filter=2,kind=r_scale,change=-75%").factor == pytest.approx(0.25)
+    b = parse_replay_fault("sensor=3,kind=bias_x,change=5")
+    assert (b.sensor, b.filter_id, b.factor, b.label) == (True, 3, 5.0, "sensor 3: bias_x 5 m")
+    assert parse_replay_fault("sensor=0,kind=latency,change=20").label == "sensor 0: latency 20 s"
+    old = parse_replay_fault("filter=1,param=accel_psd,change=x10")
+    assert (old.param, old.factor, old.sensor) == ("accel_psd", 10.0, False)
+
+
+def _cycles(cfg: ReplayConfig, n: int) -> list:
+    rp = Replay(clean(read_reports(sample_path())), cfg)
+    return [rp.step().estimates for _ in range(n)]
+
+
+def _diff(a: list, b: list, field: str) -> np.ndarray:
+    """Per cell, the summed absolute difference of a batch field over the cycles."""
+    out = np.zeros(len(a[0]))
+    for ca, cb in zip(a, b, strict=True):
+        for x, y in zip(ca, cb, strict=True):
+            if x.ship_ids.size:
+                out[x.filter_id] += float(np.abs(getattr(x, field) - getattr(y, field)).sum())
+    return out
+
+
+def test_tuning_faults_change_only_their_filter() -> None:
+    nominal = _cycles(ReplayConfig(), 60)
+    for kind in ("q_scale", "r_scale"):
+        f = parse_replay_fault(f"filter=2,kind={kind},change=10,at=100")
+        faulty = _cycles(ReplayConfig(faults=[f]), 60)
+        d = _diff(nominal, faulty, "innovation_cov")
+        assert d[2] > 0 and np.all(np.delete(d, 2) == 0), kind
+
+
+def test_sensor_faults_reach_the_cells_that_use_the_sensor() -> None:
+    # one shared feed: its bias moves every cell's plots
+    shared = _cycles(ReplayConfig(), 40)
+    biased = _cycles(ReplayConfig(faults=[parse_replay_fault("sensor=0,kind=bias_x,change=5")]), 40)
+    d = _diff(shared, biased, "z")
+    assert np.all(d[[l for l in range(len(d)) if shared[-1][l].ship_ids.size]] > 0)
+    for ca, cb in zip(shared, biased, strict=True):
+        for x, y in zip(ca, cb, strict=True):
+            m = x.measured_mask
+            np.testing.assert_allclose(y.z[m, 0] - x.z[m, 0], 5.0, atol=1e-9)  # 5 m east
+            np.testing.assert_allclose(y.z[m, 1], x.z[m, 1], atol=1e-9)
+    # independent radars: cell 3's radar only
+    radar = ReplayConfig(radar_noise=20.0)
+    clean_r = _cycles(radar, 40)
+    for spec in ("sensor=3,kind=bias_y,change=-8", "sensor=3,kind=latency,change=30"):
+        f = parse_replay_fault(spec)
+        d = _diff(clean_r, _cycles(ReplayConfig(radar_noise=20.0, faults=[f]), 40), "z")
+        assert d[3] > 0 and np.all(d[:3] == 0), spec
+    # dropout: cell 3 loses about that share of its reports, the others none
+    lost = _cycles(
+        ReplayConfig(
+            radar_noise=20.0, faults=[parse_replay_fault("sensor=3,kind=dropout,change=0.5")]
+        ),
+        40,
+    )
+    n3 = sum(int(c[3].measured_mask.sum()) for c in clean_r)
+    m3 = sum(int(c[3].measured_mask.sum()) for c in lost)
+    assert 0.4 * n3 < m3 < 0.6 * n3
+    assert [int(c[0].measured_mask.sum()) for c in clean_r] == [
+        int(c[0].measured_mask.sum()) for c in lost
+    ]
+
+
+def test_a_sensor_fault_names_an_existing_sensor() -> None:
+    reps = clean(read_reports(sample_path()))
+    with pytest.raises(ValueError, match="the only sensor is the feed, sensor=0"):
+        Replay(reps, ReplayConfig(faults=[parse_replay_fault("sensor=2,kind=bias_x,change=5")]))
+    with pytest.raises(ValueError, match="the grid has 4 cells"):
+        Replay(
+            reps,
+            ReplayConfig(
+                radar_noise=20.0, faults=[parse_replay_fault("sensor=7,kind=bias_x,change=5")]
+            ),
+        )
+
+
 @pytest.mark.parametrize(
     "spec, message",
     [
-        ("filter=1,param=d11,change=x2", "param is one of"),
+        ("filter=1,param=d11,change=x2", "filter fault is one of"),
         ("filter=1,param=ts,change=x0", "factor must be > 0"),
-        ("filter=1,param=ts,change=x2,at=inf", "at finite"),
-        ("filter=1,param=ts", "needs filter, param, change"),
+        ("filter=1,param=ts,change=x2,at=inf", "at must be finite"),
+        ("filter=1,param=ts", "needs filter=L or sensor=C"),
+        ("filter=1,sensor=1,kind=bias_x,change=5", "needs filter=L or sensor=C"),
         ("filter=1,param=ts,change=x2,at=10,end=5", "end must be"),
+        ("filter=1,kind=q_scale,change=0", "factor must be > 0"),
+        ("filter=1,kind=r_scale,change=abc", "is not x<factor>"),
+        ("sensor=1,kind=q_scale,change=5", "sensor fault's kind is one of"),
+        ("sensor=1,kind=dropout,change=1.5", "share of reports, 0-1"),
+        ("sensor=1,kind=latency,change=-2", "latency >= 0"),
+        ("sensor=1,kind=bias_x,change=nan", "must be finite"),
     ],
 )
 def test_bad_fault_specs(spec: str, message: str) -> None:

@@ -62,8 +62,8 @@ Array = npt.NDArray[np.float64]
 NIS_FLOOR = 1e-8
 #: the scores: log NIS, lag-1 cosine, log det S
 P = 3
-#: fewest ships a filter's reference must hold for its tuning test: the variance of a
-#: window follows how the ships' own means differ (core.lsa.between_tracks), estimated from
+#: fewest ships a filter's reference must hold for its tuning test where its variance
+#: follows how the ships' own means differ (core.lsa.between_tracks), estimated from
 #: one mean per ship; from G ships a 2 x 2 covariance has a relative sd of about sqrt(2 / G)
 #: (0.3 at 20). Measured on the Solent sample: the filters with 10 and 13 ships fired on
 #: traffic alone (a window of new, turning ships: lag-1 change +0.39, statistic 47 against
@@ -105,6 +105,9 @@ class TuningFamily:
         self.n_filters = n_filters
         #: each filter's number of outputs m (FleetMonitor sets them; default 3)
         self.dims: dict[int, int] = {}
+        #: whether each filter's V follows the window's track lengths
+        #: (MonitorConfig.traffic_variance, as for the bank; FleetMonitor sets them)
+        self.between_of: dict[int, bool] = {}
         self.clear()
 
     def clear(self) -> None:
@@ -141,7 +144,8 @@ class TuningFamily:
             if st.n == 0:
                 continue
             ships = int(np.unique(st.get("track")).size)
-            if ships < MIN_SHIPS:
+            between = self.between_of.get(l, True)
+            if between and ships < MIN_SHIPS:
                 self.failures[l] = (
                     f"tuning test not calibrated: {ships} ships in the reference period "
                     f"(it needs {MIN_SHIPS}: its variance comes from how ships differ)"
@@ -155,7 +159,7 @@ class TuningFamily:
                     st.get("track"),
                     st.get("step"),
                     samples_per_step=st.n / ctx.reference.n_steps,
-                    between=True,
+                    between=between,
                     **ctx.lag_options,
                 )
                 lags[l] = self.cals[l].lag_depth
@@ -180,12 +184,9 @@ class TuningFamily:
         out = []
         for l in sorted(win.tuning_n):
             n = win.tuning_n[l]
+            tc = win.tuning_tracks.get(l)
             x, tests = LocalTests.for_window(
-                self.cals[l],
-                win.tuning_sum[l],
-                np.eye(P) * n,
-                n,
-                sq=win.tuning_tracks[l].sq,
+                self.cals[l], win.tuning_sum[l], np.eye(P) * n, n, sq=None if tc is None else tc.sq
             )
             r = tests.global_test(x, alpha)
             shift = x / np.sqrt(n)  # the window's mean change of each score
