@@ -19,7 +19,10 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from pydantic import ValidationError
+
 from fdi_service.schema import (
+    FAULT_KINDS,
     PHYSICAL_PARAMETERS,
     FilterHealth,
 )
@@ -115,10 +118,29 @@ def parser() -> argparse.ArgumentParser:
     scr.add_argument(
         "--report", default="scenario-report.json", help="JSON report (default %(default)s)"
     )
-    i = sub.add_parser("inject", parents=[common], help="inject a fault into a local filter")
-    i.add_argument("--filter", type=int, required=True, help="filter id")
-    i.add_argument("--param", choices=PHYSICAL_PARAMETERS, required=True)
-    i.add_argument("--change", required=True, help="relative change, e.g. 0.5%% or 0.005")
+    i = sub.add_parser(
+        "inject", parents=[common], help="inject a fault into a local filter or a sensor"
+    )
+    target = i.add_mutually_exclusive_group(required=True)
+    target.add_argument("--filter", type=int, help="filter id (model and tuning faults)")
+    target.add_argument(
+        "--sensor", type=int, help="sensor id (sensor faults; 0 = a replay's shared feed)"
+    )
+    i.add_argument(
+        "--kind",
+        choices=tuple(FAULT_KINDS),
+        default="param",
+        help="what changes: a model parameter (param, the default, with --param), Q or R by a "
+        "factor (q_scale, r_scale), a sensor's bias_x, bias_y [m], bias_psi [rad], "
+        "latency [s] or dropout [share]",
+    )
+    i.add_argument("--param", choices=PHYSICAL_PARAMETERS, help="the parameter (kind param)")
+    i.add_argument(
+        "--change",
+        required=True,
+        help="param: relative change, e.g. 0.5%% or 0.005; q_scale, r_scale: factor, e.g. 10; "
+        "sensor kinds: the size in the kind's unit",
+    )
     i.add_argument("--at", type=float, default=None, help="start [simulated s] (default now)")
     i.add_argument("--end", type=float, default=None, help="repair time [simulated s]")
     i.add_argument("--timeout", type=float, default=5.0)
@@ -370,7 +392,13 @@ def _session(a: argparse.Namespace) -> Any:
 
 def cmd_inject(a: argparse.Namespace) -> int:
     try:
-        cmd = fault_command(a.fleet, a.filter, a.param, a.change, a.at, a.end)
+        cmd = fault_command(
+            a.fleet, a.filter, a.param, a.change, a.at, a.end, kind=a.kind, sensor_id=a.sensor
+        )
+    except ValidationError as exc:
+        why = "; ".join(str(e["msg"]).removeprefix("Value error, ") for e in exc.errors())
+        print(f"fdi inject: {why}", file=sys.stderr)
+        return 2
     except ValueError as exc:
         print(f"fdi inject: {exc}", file=sys.stderr)
         return 2

@@ -60,7 +60,8 @@ def add_parser(sub: Any, common: argparse.ArgumentParser) -> None:
         "--replay-fault",
         default=None,
         metavar="SPEC",
-        help="with --replay: a tracker fault, e.g. filter=2,param=accel_psd,change=x10,at=2400",
+        help="with --replay: a tracker or sensor fault (fleet-sim replay --fault), e.g. "
+        "filter=2,kind=q_scale,change=10,at=2400 or sensor=0,kind=dropout,change=0.5",
     )
     d.add_argument(
         "--exit-after-diagnosis",
@@ -189,8 +190,9 @@ def _replay_loop(
     and a --replay-fault: if the faulty filter was isolated), 1 otherwise."""
     last_state, last_window, windows, quiet = "", -1, 0, 0
     fault_filter = None
-    if a.replay_fault:
-        fault_filter = int(dict(kv.split("=", 1) for kv in a.replay_fault.split(","))["filter"])
+    if a.replay_fault:  # a filter's fault names the filter to isolate; a sensor's does not
+        spec = dict(kv.split("=", 1) for kv in a.replay_fault.split(",") if "=" in kv)
+        fault_filter = int(spec["filter"]) if spec.get("filter", "").isdigit() else None
     isolated = False
     while time.monotonic() - t_start < a.deadline:
         time.sleep(0.25)
@@ -227,8 +229,9 @@ def _replay_loop(
                 break
     print(
         f"\nreplay done: {windows} windows tested; API at {api}/api/v1/fleets/{a.fleet}"
-        "/diagnosis. With one shared AIS feed the bank test does not yet hold its level on "
-        "real traffic (docs/real-traffic.md, 'What it measures')."
+        "/diagnosis. On the packaged sample no fault-free window alarms and a mistuned "
+        "tracker is found in every window after its onset; the fault's kind and size are not "
+        "named yet (docs/real-traffic.md, 'What it measures')."
     )
     if a.exit_after_diagnosis and fault_filter is not None:
         return 0 if isolated else 1

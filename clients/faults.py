@@ -40,20 +40,37 @@ def inject(session: Any, cmd: FaultCommand, *, timeout: float = 5.0) -> FaultAck
 
 def fault_command(
     fleet: str,
-    filter_id: int,
-    param: str,
+    filter_id: int | None,
+    param: str | None,
     change: str,
     at: float | None = None,
     end: float | None = None,
+    *,
+    kind: str = "param",
+    sensor_id: int | None = None,
 ) -> FaultCommand:
-    """The command that changes ``param`` of ``filter_id``'s model by ``change`` ("0.5%" or
-    "0.005") from simulated time ``at`` [s] (default now) until ``end`` [s]; ValueError for a
-    change that is not a finite relative change below 50 %."""
-    return FaultCommand(
-        fleet=fleet,
-        filter_id=filter_id,
-        param=param,
-        change=parse_change(change),
-        at=at,
-        end=end,
+    """The command of a fault from simulated time ``at`` [s] (default now) until ``end`` [s]:
+    with kind "param", ``param`` of ``filter_id``'s model by a relative ``change`` ("0.5%" or
+    "0.005"); with q_scale or r_scale, its Q or R by a factor ("10", "x10", "0.25"); with a
+    sensor kind, ``sensor_id``'s fault of size ``change`` in the kind's unit (FAULT_KINDS).
+    ValueError (pydantic's, a ValueError) for a change the kind does not allow."""
+    if kind == "param":
+        value = parse_change(change)
+    else:
+        text = change.strip()
+        try:
+            value = float(text[1:] if text.lower().startswith("x") else text)
+        except ValueError:
+            raise ValueError(f"change {change!r} is not a number") from None
+    return FaultCommand.model_validate(
+        {
+            "fleet": fleet,
+            "kind": kind,
+            "filter_id": filter_id,
+            "sensor_id": sensor_id,
+            "param": param,
+            "change": value,
+            "at": at,
+            "end": end,
+        }
     )

@@ -119,3 +119,49 @@ def test_demo_replay_on_the_packaged_sample(tmp_path: Path) -> None:
     assert all(f"window {w} " in r.stdout for w in range(4))  # every window, none skipped
     assert "not identifiable, dropped" in r.stdout
     assert "windows tested" in r.stdout and time.monotonic() - t0 < 170
+
+
+def test_fault_commands_of_every_replay_kind_over_zenoh(tmp_path: Path) -> None:
+    """``fdi inject`` to a running replay: a tracker's Q and a sensor's bias are accepted and
+    said with their unit; a ship-model parameter is refused with the forms that exist; a
+    change the kind does not allow is one line, exit 2."""
+    svc = start_service(tmp_path, "--fleet", "solent")
+    log = (tmp_path / "replay.log").open("w")
+    replay = subprocess.Popen(
+        [sys.executable, "-m", "vessel_sim", "replay", "--fleet", "solent", "--speed", "20"]
+        + ["--zenoh-connect", svc.endpoint],
+        stdout=subprocess.DEVNULL,
+        stderr=log,
+        env=ENV,
+    )
+
+    def inject(*args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(
+            [sys.executable, "-m", "clients.cli", "inject", "--fleet", "solent", *args]
+            + ["--zenoh-connect", svc.endpoint, "--timeout", "20"],
+            capture_output=True,
+            text=True,
+            timeout=60,
+            env=ENV,
+        )
+
+    try:
+        r = inject("--filter", "2", "--kind", "q_scale", "--change", "10")
+        assert r.returncode == 0 and r.stdout.startswith("accepted: filter 2: q_scale x10 from")
+        r = inject("--sensor", "0", "--kind", "bias_x", "--change", "5", "--at", "3000")
+        assert r.returncode == 0 and "accepted: sensor 0: bias_x 5 m from 3000 s" in r.stdout
+        r = inject("--filter", "2", "--param", "d11", "--change", "1%")
+        assert r.returncode == 1 and "rejected: a replay's trackers have no d11" in r.stdout
+        r = inject("--sensor", "3", "--kind", "bias_x", "--change", "5")
+        assert r.returncode == 1 and "the only sensor is the feed, sensor=0" in r.stdout
+        r = inject("--filter", "2", "--kind", "q_scale", "--change", "0")
+        assert r.returncode == 2 and "factor in (0, 1e4]" in r.stderr
+        assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
+        r = inject("--sensor", "1", "--kind", "q_scale", "--change", "2")
+        assert r.returncode == 2 and "names filter_id, not sensor_id" in r.stderr
+    finally:
+        replay.terminate()
+        replay.wait(timeout=30)
+        log.close()
+        svc.stop()
+    assert "fault command: filter 2: q_scale x10 from" in (tmp_path / "replay.log").read_text()

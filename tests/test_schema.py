@@ -158,6 +158,31 @@ def test_fault_command_validation():
     assert FaultCommand(schema_version=1, filter_id=1, param="d11", change=0.01).filter_id == 1
 
 
+def test_fault_commands_of_each_kind():
+    old = FaultCommand.model_validate_json('{"filter_id": 2, "param": "d11", "change": 0.01}')
+    assert (old.kind, old.target, old.what) == ("param", "filter 2", "d11 +1 %")
+    q = FaultCommand(kind="q_scale", filter_id=2, change=10.0)
+    assert (q.target, q.what) == ("filter 2", "q_scale x10")
+    b = FaultCommand(kind="bias_x", sensor_id=3, change=5.0)
+    assert (b.target, b.what) == ("sensor 3", "bias_x 5 m")
+    assert FaultCommand(kind="latency", sensor_id=0, change=2.0).what == "latency 2 s"
+    assert FaultCommand(kind="dropout", sensor_id=0, change=0.5).what == "dropout 0.5 of reports"
+    bad = [
+        (dict(kind="q_scale", sensor_id=1, change=2.0), "names filter_id, not sensor_id"),
+        (dict(kind="bias_x", filter_id=1, change=2.0), "names sensor_id, not filter_id"),
+        (dict(kind="q_scale", filter_id=1, param="d11", change=2.0), "only then"),
+        (dict(kind="param", filter_id=1, change=0.01), "only then"),
+        (dict(filter_id=1, param="d11", change=0.6), "relative change in"),
+        (dict(kind="r_scale", filter_id=1, change=0.0), "factor in"),
+        (dict(kind="latency", sensor_id=1, change=-1.0), "latency must be >= 0"),
+        (dict(kind="dropout", sensor_id=1, change=1.5), "share of reports"),
+        (dict(kind="bias_y", sensor_id=1, change=float("inf")), "finite"),
+    ]
+    for fields, message in bad:
+        with pytest.raises(ValueError, match=message):
+            FaultCommand(**fields)
+
+
 # ---------------------------------------------------------------- descriptors, version 2
 def _descriptor(**kw):
     base = dict(

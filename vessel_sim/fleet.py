@@ -181,12 +181,23 @@ def estimate_batches(
     return batches
 
 
+def not_a_model_fault(cmd: FaultCommand) -> FaultAck:
+    """The simulator's answer to a fault of another kind than a model parameter."""
+    return FaultAck(
+        accepted=False,
+        command=cmd,
+        message=f"the simulator's filters take model-parameter faults (kind param), not "
+        f"{cmd.kind}: Q, R and sensor faults are the replay's (fleet-sim replay)",
+    )
+
+
 def schedule_fault(
     faults: FaultSchedule, cmd: FaultCommand, index: int, now: int, ts: float, what: str
 ) -> FaultAck:
     """Add ``cmd`` to ``faults`` as a fault of its filter number ``index`` there, at step
     ``now``: ``at``/``end`` are simulated times [s] (None = from now, no end), a start in the
     past is now; the acknowledgement says "filter L: <what> +x % from step S"."""
+    assert cmd.param is not None and cmd.filter_id is not None  # the callers check the kind
     start = max(now if cmd.at is None else int(np.ceil(cmd.at / ts)), now)
     end = None if cmd.end is None else int(np.ceil(cmd.end / ts))
     try:
@@ -303,6 +314,8 @@ class Fleet:
         """Schedule a fault; ``at``/``end`` are simulated times [s] (None = from now)."""
         if cmd.fleet != self.cfg.fleet:
             return FaultAck(accepted=False, message=f"this simulator runs fleet {self.cfg.fleet!r}")
+        if cmd.kind != "param" or cmd.filter_id is None or cmd.param is None:
+            return not_a_model_fault(cmd)
         return schedule_fault(
             self.faults, cmd, cmd.filter_id, self.step_index, self.cfg.ts, cmd.param
         )

@@ -56,6 +56,7 @@ from .fleet import (
     StepResult,
     acceleration_noise,
     estimate_batches,
+    not_a_model_fault,
     schedule_fault,
 )
 from .references import make_paths
@@ -243,6 +244,8 @@ class MixedFleet:
     def inject(self, cmd: FaultCommand) -> FaultAck:
         """Schedule a fault in any of the 3C filters (the USVs' filters: d22, i.e. beta)."""
         c = self.grid.n_cells
+        if cmd.kind != "param" or cmd.filter_id is None:
+            return not_a_model_fault(cmd)
         if cmd.fleet != self.cfg.fleet or cmd.filter_id < c:
             return self.ships.inject(cmd)
         j = cmd.filter_id // c - 1

@@ -323,13 +323,7 @@ class Replay:
         self.nominal = KinematicTracker(cfg.model, cfg.cycle, self.q, self.r)
         self._faulty: dict[tuple[float, ...], KinematicTracker] = {}
         for f in cfg.faults:
-            if f.sensor and cfg.radar_noise is None and f.filter_id != 0:
-                raise ValueError(
-                    f"{f.label}: with one shared AIS feed the only sensor is the feed, sensor=0 "
-                    "(--radar-noise gives each cell its own)"
-                )
-            if f.filter_id >= nl:
-                raise ValueError(f"{f.label}: the grid has {nl} cells (0-{nl - 1})")
+            self._check_fault(f)
         nx = self.nominal.nx
         # per (cell, ship): predicted state and covariance, track age, active, last report
         self.x = np.zeros((nl, n, nx))
@@ -391,15 +385,54 @@ class Replay:
         ]
 
     def inject(self, cmd: FaultCommand) -> FaultAck:
-        """Fault commands name ship-model parameters, which a kinematic tracker has not."""
+        """A fault command over Zenoh: a tracker's Q or R scale, or a sensor's bias, latency
+        or dropout, from ``at`` (None: now) [s from the first report]. Ship-model parameters
+        (m11 ... d33), which a kinematic tracker has not, and a heading bias, which it does
+        not measure, are refused with the forms that exist."""
+        if cmd.fleet != self.cfg.fleet:
+            return FaultAck(accepted=False, message=f"this replay runs fleet {self.cfg.fleet!r}")
+        if cmd.kind not in TUNING_KINDS and cmd.kind not in SENSOR_KINDS:
+            what = cmd.param if cmd.kind == "param" else cmd.kind
+            return FaultAck(
+                accepted=False,
+                message=f"a replay's trackers have no {what}: over Zenoh kind "
+                f"{'|'.join(TUNING_KINDS)} (filter_id) or {'|'.join(SENSOR_KINDS)} "
+                f"(sensor_id); fleet-sim replay --fault also takes "
+                f"filter=L,param={'|'.join(FAULT_PARAMS)},change=x4",
+                command=cmd,
+            )
+        now = self.k * self.cfg.cycle
+        sensor = cmd.kind in SENSOR_KINDS
+        target = cmd.sensor_id if sensor else cmd.filter_id
+        assert target is not None  # FaultCommand checks that the kind's id is given
+        at = now if cmd.at is None else max(cmd.at, now)
+        try:
+            if cmd.end is not None and cmd.end <= at:
+                raise ValueError(f"end {cmd.end:g} s is not after the start {at:g} s")
+            f = ReplayFault(target, cmd.kind, cmd.change, at, cmd.end, sensor)
+            self._check_fault(f)
+        except ValueError as exc:
+            return FaultAck(accepted=False, message=str(exc), command=cmd)
+        self.cfg.faults.append(f)
         return FaultAck(
-            accepted=False,
-            message=f"a replay's trackers have no {cmd.param}: use fleet-sim replay --fault "
-            f"filter=L,param={'|'.join(FAULT_PARAMS)},change=x4, "
-            f"filter=L,kind={'|'.join(TUNING_KINDS)},change=10 or "
-            f"sensor=C,kind={'|'.join(SENSOR_KINDS)},change=SIZE",
+            accepted=True,
             command=cmd,
+            start_step=int(math.ceil(at / self.cfg.cycle)),
+            message=f"{cmd.target}: {cmd.what} from {at:g} s"
+            + ("" if cmd.end is None else f" to {cmd.end:g} s"),
         )
+
+    def _check_fault(self, f: ReplayFault) -> None:
+        """ValueError for a fault whose cell or sensor the replay does not have."""
+        if f.sensor and self.cfg.radar_noise is None and f.filter_id != 0:
+            raise ValueError(
+                f"{f.label}: with one shared AIS feed the only sensor is the feed, sensor=0 "
+                "(--radar-noise gives each cell its own)"
+            )
+        if f.filter_id >= self.n_filters:
+            raise ValueError(
+                f"{f.label}: the grid has {self.n_filters} cells (0-{self.n_filters - 1})"
+            )
 
     def _tracker(self, l: int, t: float) -> KinematicTracker:
         cfg = self.cfg

@@ -67,8 +67,11 @@ from .estimates import (
     encode_estimates,
 )
 from .messages import (
+    FAULT_KINDS,
+    SENSOR_FAULT_KINDS,
     FaultAck,
     FaultCommand,
+    FaultKind,
     FilterDescriptor,
     Geodetic,
     Grid,
@@ -103,7 +106,10 @@ __all__ = [
     "EstimateArrays",
     "EstimateBatch",
     "FaultAck",
+    "FAULT_KINDS",
+    "SENSOR_FAULT_KINDS",
     "FaultCommand",
+    "FaultKind",
     "FilterDescriptor",
     "FilterHealth",
     "FilterHistory",

@@ -23,6 +23,9 @@ __all__ = [
     "ModelKindName",
     "FilterDescriptor",
     "ShipTruth",
+    "FAULT_KINDS",
+    "SENSOR_FAULT_KINDS",
+    "FaultKind",
     "FaultCommand",
     "FaultAck",
 ]
@@ -215,16 +218,47 @@ class ShipTruth(_Message):
 
 
 # ---------------------------------------------------------------- faults
-class FaultCommand(_Message):
-    """Change one local filter's model parameter by a relative amount from a time on.
+#: what a fault command changes (FaultCommand.kind) and the unit of its ``change``: a model
+#: parameter by a relative change; a filter's Q or R by a factor; a sensor's position bias
+#: east or north [m], heading bias [rad], latency [s] or share of lost reports [-]
+FAULT_KINDS: dict[str, str] = {
+    "param": "relative",
+    "q_scale": "factor",
+    "r_scale": "factor",
+    "bias_x": "m",
+    "bias_y": "m",
+    "bias_psi": "rad",
+    "latency": "s",
+    "dropout": "share",
+}
+#: the kinds that act on a sensor (``sensor_id``), not on a filter
+SENSOR_FAULT_KINDS = ("bias_x", "bias_y", "bias_psi", "latency", "dropout")
+FaultKind = Literal[
+    "param", "q_scale", "r_scale", "bias_x", "bias_y", "bias_psi", "latency", "dropout"
+]
 
-    The real ship is unchanged: only the filter's model is wrong.
+
+class FaultCommand(_Message):
+    """A fault from a time on: one local filter's model parameter by a relative amount
+    (``kind`` "param", the default, with ``param``), its Q or R by a factor (``q_scale``,
+    ``r_scale``), or one sensor's bias, latency or dropout (``sensor_id``; the unit of
+    ``change`` is :data:`FAULT_KINDS`'s).
+
+    The real ship is unchanged: only the filter's model, or what its sensor reports, is wrong.
     """
 
     fleet: str = "default"
-    filter_id: int = Field(ge=0)
-    param: ParameterName
-    change: float = Field(gt=-0.5, lt=0.5, description="Relative change, e.g. 0.005 = +0.5 %")
+    kind: FaultKind = Field(default="param", description="What the fault changes (FAULT_KINDS)")
+    filter_id: int | None = Field(default=None, ge=0, description="The filter (filter kinds)")
+    sensor_id: int | None = Field(
+        default=None, ge=0, description="The sensor (sensor kinds): a cell's, or 0 = a shared feed"
+    )
+    param: ParameterName | None = Field(default=None, description="The parameter (kind param)")
+    change: float = Field(
+        description="param: relative change in (-0.5, 0.5), e.g. 0.005 = +0.5 %; q_scale, "
+        "r_scale: factor > 0; bias_x, bias_y [m]; bias_psi [rad]; latency [s] >= 0; dropout: "
+        "share of reports lost, 0-1"
+    )
     at: float | None = Field(
         default=None, ge=0, description="Simulated time the fault starts [s]; None = now"
     )
@@ -234,6 +268,51 @@ class FaultCommand(_Message):
     @classmethod
     def _fleet(cls, v: str) -> str:
         return check_fleet_name(v)
+
+    @field_validator("change", "at", "end")
+    @classmethod
+    def _finite(cls, v: float | None) -> float | None:
+        if v is not None and not math.isfinite(v):
+            raise ValueError("must be finite")
+        return v
+
+    @model_validator(mode="after")
+    def _kind_fields(self) -> FaultCommand:
+        sensor = self.kind in SENSOR_FAULT_KINDS
+        if sensor and (self.sensor_id is None or self.filter_id is not None):
+            raise ValueError(f"a {self.kind} fault names sensor_id, not filter_id")
+        if not sensor and (self.filter_id is None or self.sensor_id is not None):
+            raise ValueError(f"a {self.kind} fault names filter_id, not sensor_id")
+        if (self.kind == "param") != (self.param is not None):
+            raise ValueError("param is given with kind param, and only then")
+        c = self.change
+        if self.kind == "param" and not -0.5 < c < 0.5:
+            raise ValueError(f"change {c} of a parameter must be a relative change in (-0.5, 0.5)")
+        if self.kind in ("q_scale", "r_scale") and not 0.0 < c <= 1e4:
+            raise ValueError(f"change {c} of {self.kind} must be a factor in (0, 1e4]")
+        if self.kind == "latency" and c < 0:
+            raise ValueError(f"a latency must be >= 0 s, got {c}")
+        if self.kind == "dropout" and not 0.0 <= c <= 1.0:
+            raise ValueError(f"a dropout is a share of reports, 0-1, got {c}")
+        return self
+
+    @property
+    def target(self) -> str:
+        """ "filter 2" or "sensor 3"."""
+        return f"sensor {self.sensor_id}" if self.filter_id is None else f"filter {self.filter_id}"
+
+    @property
+    def what(self) -> str:
+        """What changes and by how much, in the kind's unit: "d11 +1 %", "q_scale x10",
+        "bias_x 5 m"."""
+        unit = FAULT_KINDS[self.kind]
+        if self.kind == "param":
+            return f"{self.param} {self.change * 100:+.3g} %"
+        if unit == "factor":
+            return f"{self.kind} x{self.change:g}"
+        if unit == "share":
+            return f"{self.kind} {self.change:g} of reports"
+        return f"{self.kind} {self.change:g} {unit}"
 
 
 class FaultAck(_Message):

@@ -246,3 +246,30 @@ def test_replay_of_a_file_in_every_format(tmp_path: Path) -> None:
     while not rp.done:
         n += sum(b.ship_ids.size for b in rp.step().estimates)
     assert rp.n_steps == 121 and n > 150  # cycles 0 .. 120 hold 0 .. 1203 s
+
+
+def test_fault_commands_reach_the_replay_with_their_kind() -> None:
+    from fdi_service.schema import FaultCommand
+
+    reps = clean(read_reports(sample_path()))
+    nominal, rp = Replay(reps, ReplayConfig(fleet="f")), Replay(reps, ReplayConfig(fleet="f"))
+    for _ in range(10):
+        nominal.step(), rp.step()
+    ack = rp.inject(FaultCommand(fleet="f", kind="r_scale", filter_id=2, change=4.0))
+    assert ack.accepted and ack.message == "filter 2: r_scale x4 from 100 s"
+    assert ack.start_step == 10
+    late = rp.inject(FaultCommand(fleet="f", kind="dropout", sensor_id=0, change=0.5, at=5000))
+    assert late.accepted and late.message == "sensor 0: dropout 0.5 of reports from 5000 s"
+    a, b = nominal.step().estimates, rp.step().estimates
+    assert np.abs(a[2].innovation_cov - b[2].innovation_cov).max() > 0
+    assert all(np.array_equal(a[l].innovation_cov, b[l].innovation_cov) for l in (0, 1, 3))
+    for cmd, message in [
+        (FaultCommand(fleet="f", filter_id=1, param="d11", change=0.01), "have no d11"),
+        (FaultCommand(fleet="f", kind="bias_psi", sensor_id=0, change=0.01), "have no bias_psi"),
+        (FaultCommand(fleet="f", kind="bias_x", sensor_id=2, change=5.0), "sensor=0"),
+        (FaultCommand(fleet="f", kind="q_scale", filter_id=9, change=5.0), "grid has 4 cells"),
+        (FaultCommand(fleet="g", kind="q_scale", filter_id=1, change=5.0), "runs fleet 'f'"),
+        (FaultCommand(fleet="f", kind="q_scale", filter_id=1, change=5.0, at=10, end=20), "end"),
+    ]:
+        ack = rp.inject(cmd)
+        assert not ack.accepted and message in ack.message, ack.message
