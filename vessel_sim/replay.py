@@ -104,14 +104,16 @@ class ReplayFault:
         return f"filter {self.filter_id}: {self.param} x{self.factor:g}"
 
 
-def _factor(spec: str, c: str) -> float:
-    """The factor of a change: ``x4`` / ``x0.25``, or a relative change ``+30%`` / ``-0.2``."""
+def _factor(spec: str, c: str, bare: str = "change") -> float:
+    """The factor of a change: ``x4`` / ``x0.25``, a relative change ``+30%``, and a bare
+    number as a relative change (``-0.2``; ``bare`` "change") or as the factor itself
+    (``10``; ``bare`` "factor", the tuning kinds')."""
     try:
-        return (
-            float(c[1:])
-            if c.lower().startswith("x")
-            else 1.0 + (float(c[:-1]) / 100 if c.endswith("%") else float(c))
-        )
+        if c.lower().startswith("x"):
+            return float(c[1:])
+        if c.endswith("%"):
+            return 1.0 + float(c[:-1]) / 100
+        return float(c) if bare == "factor" else 1.0 + float(c)
     except ValueError:
         raise ValueError(
             f"fault spec {spec!r}: change {c!r} is not x<factor> or a change"
@@ -165,8 +167,7 @@ def parse_replay_fault(spec: str) -> ReplayFault:
             raise ValueError(
                 f"a replay filter fault is one of {FAULT_PARAMS + TUNING_KINDS}, not {name!r}"
             )
-        scale = name in TUNING_KINDS and not c.lower().startswith("x") and not c.endswith("%")
-        size = float(c) if scale and _is_number(c) else _factor(spec, c)
+        size = _factor(spec, c, "factor" if name in TUNING_KINDS else "change")
         if not (math.isfinite(size) and size > 0):
             raise ValueError(f"fault spec {spec!r}: the factor must be > 0")
     at = float(f.get("at", 0.0))
@@ -176,14 +177,6 @@ def parse_replay_fault(spec: str) -> ReplayFault:
     if end is not None and not (math.isfinite(end) and end > at):
         raise ValueError(f"fault spec {spec!r}: end must be finite and after at")
     return ReplayFault(int(f[target[0]]), name, size, at, end, sensor)
-
-
-def _is_number(c: str) -> bool:
-    try:
-        float(c)
-    except ValueError:
-        return False
-    return True
 
 
 @dataclass

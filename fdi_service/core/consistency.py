@@ -38,8 +38,14 @@ WHITENESS_LAGS: tuple[int, ...] = (1, 2, 5, 10)
 
 def whiten(innovation: Array, cov: Array) -> Array:
     """w = L^-1 e with S = L L^T, shapes (n, m) and (n, m, m)."""
+    return whiten_logdet(innovation, cov)[0]
+
+
+def whiten_logdet(innovation: Array, cov: Array) -> tuple[Array, Array]:
+    """w = L^-1 e (n, m) and log det S (n,) from one Cholesky factor S = L L^T."""
     chol = np.linalg.cholesky(cov)
-    return np.linalg.solve(chol, innovation[..., None])[..., 0]
+    w = np.linalg.solve(chol, innovation[..., None])[..., 0]
+    return w, 2.0 * np.log(np.diagonal(chol, axis1=-2, axis2=-1)).sum(axis=-1)
 
 
 @dataclass

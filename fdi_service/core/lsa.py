@@ -173,6 +173,25 @@ class Calibration:
         return int(self.h_mean.size)
 
 
+def _lag_depth(
+    hc: Array,
+    track: IntArray,
+    step: IntArray,
+    lag_depth: int | None,
+    max_lag: int,
+    focus: npt.ArrayLike | None,
+) -> tuple[int, str]:
+    """I and why: the configured one, else chosen from the (focus components of the)
+    centred residuals ``hc`` (:func:`fdi_service.core.lags.choose_lag_depth`)."""
+    if lag_depth is not None:
+        return lag_depth, f"fixed by configuration (I = {lag_depth})"
+    sub = hc if focus is None else hc[:, np.asarray(focus)]
+    depth, reason = choose_lag_depth(sub, track, step, max_lag=max_lag)
+    if focus is not None:
+        reason = f"on the {sub.shape[1]} tested components: {reason}"
+    return depth, reason
+
+
 def calibrate(
     h: Array,
     gram: Array,
@@ -234,13 +253,7 @@ def calibrate(
         raise DimensionError(f"gram {gram.shape} does not match p = {p}")
     h_mean = h.mean(axis=0) if centre is None else np.asarray(centre, float)
     hc = h - h_mean
-    if lag_depth is None:
-        sub = hc if focus is None else hc[:, np.asarray(focus)]
-        lag_depth, reason = choose_lag_depth(sub, track, step, max_lag=max_lag)
-        if focus is not None:
-            reason = f"on the {sub.shape[1]} tested components: {reason}"
-    else:
-        reason = f"fixed by configuration (I = {lag_depth})"
+    lag_depth, reason = _lag_depth(hc, track, step, lag_depth, max_lag, focus)
     s0 = hc.T @ hc / n
     # The truncated sum of Eq. 10.199 need not be positive definite; eigenvalues below a
     # tenth of the smallest eigenvalue of the lag-0 covariance (positive definite) are
@@ -277,7 +290,7 @@ def calibrate(
     )
 
 
-def cap_tracks(sums: Array, counts: Array, v: Array, c: float) -> Array:
+def cap_tracks(sums: Array, counts: npt.ArrayLike, v: Array, c: float) -> Array:
     """The total of per-track sums, each shrunk to at most c standard deviations of its own.
 
     Bounded influence at the level of a track (Huber's psi on each track's standardised
@@ -367,9 +380,8 @@ def between_tracks(
     else:
         w = n_t.sum() * within
     sq = float(n_t @ n_t)
-    excess = 0.5 * ((outer - w) + (outer - w).T) / sq
-    vals, vecs = np.linalg.eigh(excess)
-    return np.asarray((vecs * np.maximum(vals, 0.0)) @ vecs.T), sq / hc.shape[0]
+    b, _ = _make_pd((outer - w) / sq, 0.0)
+    return b, sq / hc.shape[0]
 
 
 def calibrate_window_lags(

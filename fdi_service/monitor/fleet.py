@@ -131,7 +131,7 @@ class FleetMonitor:
             family.configure(cfg)
         self.physical.cfg = cfg
         for d in self.descriptors.values():
-            self._bank_clip(d)
+            self._kind_options(d)
 
     @property
     def tuning_on(self) -> bool:
@@ -193,7 +193,7 @@ class FleetMonitor:
         self.descriptors[d.filter_id] = d
         self.consistency.dims[d.filter_id] = len(d.output_channels)
         self.tuning.dims[d.filter_id] = len(d.output_channels)
-        self._bank_clip(d)
+        self._kind_options(d)
         avail = sorted(
             set.intersection(*(set(present_slots(x)) for x in self.descriptors.values()))
         )
@@ -211,7 +211,7 @@ class FleetMonitor:
             )
             self.recalibrate()
 
-    def _bank_clip(self, d: FilterDescriptor) -> None:
+    def _kind_options(self, d: FilterDescriptor) -> None:
         """Filter d's bounded-influence quantiles and traffic variance: the options', else
         its model kind's."""
         kind = model_kind(d.model_kind)

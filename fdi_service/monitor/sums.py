@@ -16,9 +16,15 @@ import numpy.typing as npt
 
 from ..core.consistency import ConsistencySums
 
-__all__ = ["TrackCounts", "WindowRing", "WindowSums"]
+__all__ = ["TrackCounts", "WindowRing", "WindowSums", "add_to"]
 
 Array = npt.NDArray[np.float64]
+
+
+def add_to(sums: dict[int, Any], key: int, value: Any) -> None:
+    """``sums[key] += value``, or ``value`` where the key has none yet (every running sum of a
+    block or window is kept so, per filter)."""
+    sums[key] = sums[key] + value if key in sums else value
 
 
 @dataclass(frozen=True)
@@ -99,7 +105,7 @@ class WindowSums:
             out: dict[int, Any] = {}
             for d in dicts:
                 for k, v in d.items():
-                    out[k] = v if k not in out else out[k] + v
+                    add_to(out, k, v)
             return out
 
         return cls(

@@ -13,7 +13,7 @@ from typing import TypeVar
 import numpy as np
 import numpy.typing as npt
 
-from ..core.consistency import WHITENESS_LAGS
+from ..core.consistency import WHITENESS_LAGS, whiten_logdet
 from ..core.fusion import weights, wrap_angle
 from ..core.surrogate import HISTORY
 
@@ -117,9 +117,7 @@ class TrackRings:
         self.hy[row, sel, HISTORY] = y
         self.he[row, sel, HISTORY] = innovation
         self.hu[row, sel, HISTORY] = u
-        chol = np.linalg.cholesky(innovation_cov)
-        self.hw[row, sel, WLAG] = np.linalg.solve(chol, innovation[..., None])[..., 0]
-        self.logdet[row, sel] = 2.0 * np.log(np.diagonal(chol, axis1=-2, axis2=-1)).sum(axis=-1)
+        self.hw[row, sel, WLAG], self.logdet[row, sel] = whiten_logdet(innovation, innovation_cov)
         return y + innovation
 
 

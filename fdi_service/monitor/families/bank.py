@@ -39,7 +39,7 @@ from ..config import MonitorConfig
 from ..reference import ReferenceBuffer
 from ..results import filter_result
 from ..rows import TRACK_STRIDE, StepRows
-from ..sums import TrackCounts, WindowSums
+from ..sums import TrackCounts, WindowSums, add_to
 from . import CalibrationContext
 
 __all__ = ["ARMAX_TOLERANCE", "BANK_FOLDS", "BankFamily"]
@@ -216,16 +216,16 @@ class BankFamily:
         h = sur.primary(phi, base, target)
         hb = h.sum(axis=0)
         gb = sur.gram(phi)
-        win.bank_sum[l] = hb + win.bank_sum[l] if l in win.bank_sum else hb
-        win.bank_gram[l] = gb + win.bank_gram[l] if l in win.bank_gram else gb
-        win.bank_n[l] = win.bank_n.get(l, 0) + phi.shape[0]
+        add_to(win.bank_sum, l, hb)
+        add_to(win.bank_gram, l, gb)
+        add_to(win.bank_n, l, phi.shape[0])
         cal = self.cals[l]
         capped = self.track_clip_of.get(l, 1.0) < 1.0
         if track is not None and (cal.between is not None or capped):
             focus = sur.reduced(self.columns)
             slots = track % TRACK_STRIDE
             tc = TrackCounts.of(slots, h[:, focus] - cal.h_mean[focus] if capped else None)
-            win.bank_tracks[l] = tc + win.bank_tracks[l] if l in win.bank_tracks else tc
+            add_to(win.bank_tracks, l, tc)
 
     def test(
         self, win: WindowSums, alpha: float
@@ -250,7 +250,7 @@ class BankFamily:
                     c = float(np.sqrt(special.chdtri(focus.size, 1.0 - q)))
                     v = bt.v[np.ix_(focus, focus)]
                     xb = xb.copy()
-                    total = cap_tracks(tc.sums, tc.counts.astype(float), v, c)
+                    total = cap_tracks(tc.sums, tc.counts, v, c)
                     xb[focus] = total / np.sqrt(win.bank_n[l])
                 bank.append(filter_result(bt.marginal_test(xb, focus, alpha), l))
                 bank_global.append(filter_result(bt.global_test(xb, alpha), l))

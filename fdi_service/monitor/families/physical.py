@@ -41,7 +41,7 @@ from ..config import MonitorConfig
 from ..reference import ReferenceBuffer
 from ..results import result_fields
 from ..rows import PhysicalRows, StepRows
-from ..sums import WindowSums
+from ..sums import WindowSums, add_to
 from . import CalibrationContext
 
 __all__ = ["ContrastCalibration", "PhysicalFamily"]
@@ -192,9 +192,9 @@ class PhysicalFamily:
         if l not in self.cals:
             return
         hs = h.sum(axis=0)
-        win.phys_sum[l] = hs + win.phys_sum[l] if l in win.phys_sum else hs
-        win.phys_gram[l] = gram + win.phys_gram[l] if l in win.phys_gram else gram
-        win.phys_n[l] = win.phys_n.get(l, 0) + h.shape[0]
+        add_to(win.phys_sum, l, hs)
+        add_to(win.phys_gram, l, gram)
+        add_to(win.phys_n, l, h.shape[0])
 
     def test(self, win: WindowSums, a_fam: float) -> list[PhysicalTestResult]:
         """Per (filter, parameter) 1-dof tests, their levels, estimates and detectability.

@@ -38,6 +38,7 @@ correlation; R too large raises S, lowers the size and raises the correlation).
 from __future__ import annotations
 
 import logging
+from collections.abc import Iterable
 from typing import Any
 
 import numpy as np
@@ -49,7 +50,7 @@ from ...schema import TuningTestResult
 from ..reference import ReferenceBuffer
 from ..results import result_fields
 from ..rows import StepRows
-from ..sums import TrackCounts, WindowSums
+from ..sums import TrackCounts, WindowSums, add_to
 from ..tracks import WLAG, TrackRings
 from . import CalibrationContext
 
@@ -116,11 +117,14 @@ class TuningFamily:
         self.failures: dict[int, str] = {}
 
     @staticmethod
-    def rows(r: StepRows, rings: TrackRings) -> dict[int, tuple[Array, npt.NDArray[np.intp]]]:
-        """Per filter, the scores (n, 2) of step ``r``'s samples and their ship slots."""
+    def rows(
+        r: StepRows, rings: TrackRings, filters: Iterable[int] | None = None
+    ) -> dict[int, tuple[Array, npt.NDArray[np.intp]]]:
+        """Per filter (of ``filters``, default all), the scores (n, 3) of step ``r``'s samples
+        and their ship slots."""
         out = {}
         run = rings.run[:, r.ships]
-        for l in range(r.valid.shape[0]):
+        for l in range(r.valid.shape[0]) if filters is None else filters:
             sel = np.nonzero(r.valid[l])[0]
             if not sel.size:
                 continue
@@ -169,14 +173,11 @@ class TuningFamily:
         return lags
 
     def accumulate(self, r: StepRows, rings: TrackRings, win: WindowSums) -> None:
-        for l, (h, slots) in self.rows(r, rings).items():
-            if l not in self.cals:
-                continue
-            hs = h.sum(axis=0)
-            tc = TrackCounts.of(slots)
-            win.tuning_sum[l] = hs + win.tuning_sum[l] if l in win.tuning_sum else hs
-            win.tuning_n[l] = win.tuning_n.get(l, 0) + h.shape[0]
-            win.tuning_tracks[l] = tc + win.tuning_tracks[l] if l in win.tuning_tracks else tc
+        for l, (h, slots) in self.rows(r, rings, sorted(self.cals)).items():
+            add_to(win.tuning_sum, l, h.sum(axis=0))
+            add_to(win.tuning_n, l, h.shape[0])
+            if self.cals[l].between is not None:
+                add_to(win.tuning_tracks, l, TrackCounts.of(slots))
 
     def test(self, win: WindowSums, alpha: float) -> list[TuningTestResult]:
         """Each calibrated filter's 3-dof test at level ``alpha`` (per filter), with the size
