@@ -12,6 +12,14 @@ the fault changed in filter 2's innovations over the window (the same replay wit
 fault, run alongside). Filters left unmonitored are counted. The alarm family is the bank
 and, for these trackers, the tuning test (``bank:l``, ``tuning:l``); each test is listed.
 
+The fault kinds of real trackers (issue 20) each get a row too, per setting: filter 2's
+process noise Q x10 and x0.1, its measurement noise R x4 and x0.25, a position bias of
+2 sigma_R east and reports 2 cycles late in the sensor filter 2 uses (with the shared feed,
+that feed: every filter sees it) -- the share of post-onset windows that alarm and isolate
+filter 2 beside P1, and for the noise kinds the share of detected windows that name the kind
+(``tuning:2:q_scale``) with the true factor inside the estimate's 95 % interval. A heading
+bias has no row: these trackers measure no heading or course.
+
 The 84-minute file holds four test windows (N = 2000); the R replays of one window see the
 same ships, so they are replicates, not independent draws: each test's rate is also given
 over the distinct windows (a window counts as fired if any replicate fired), which is what
@@ -19,8 +27,8 @@ the binomial interval can honestly be laid against. So the fault-free level is a
 checked on synthetic traffic that follows the trackers' model (:func:`synthetic_traffic`:
 60 CV ships at a time, 24 h, ~220 independent windows).
 
-    python -m benchmarks.real_traffic            # 12 runs per setting and case
-    python -m benchmarks.real_traffic --quick    # 2 (what CI runs)
+    python -m benchmarks.real_traffic            # 12 runs per setting and case, 4 per kind
+    python -m benchmarks.real_traffic --quick    # 2 and 1 (what CI runs)
 """
 
 from __future__ import annotations
@@ -53,6 +61,23 @@ SYNTHETIC_SHIPS = 60
 FAULT = "filter=2,param=accel_psd,change=x10,at=2400"
 FAULTY = 2
 ONSET = 2400.0
+
+
+def kind_faults(radar: float | None) -> dict[str, tuple[str, str | None, float]]:
+    """The fault-kind rows of one setting: name -> (replay spec, the noise kind to name or
+    None, its true factor). A sensor fault is in the sensor filter 2 uses: cell 2's radar,
+    or the shared feed (sensor 0)."""
+    sigma = float(np.hypot(AIS_SIGMA, radar or 0.0))
+    sensor = 0 if radar is None else FAULTY
+    at = f"at={ONSET:g}"
+    return {
+        "Q x10": (f"filter={FAULTY},kind=q_scale,change=10,{at}", "q_scale", 10.0),
+        "Q x0.1": (f"filter={FAULTY},kind=q_scale,change=0.1,{at}", "q_scale", 0.1),
+        "R x4": (f"filter={FAULTY},kind=r_scale,change=4,{at}", "r_scale", 4.0),
+        "R x0.25": (f"filter={FAULTY},kind=r_scale,change=0.25,{at}", "r_scale", 0.25),
+        "bias 2 sigma_R": (f"sensor={sensor},kind=bias_x,change={2 * sigma:.3g},{at}", None, 0),
+        "latency 2 cycles": (f"sensor={sensor},kind=latency,change=20,{at}", None, 0.0),
+    }
 
 
 def binomial_interval(n: int, p: float) -> tuple[float, float]:
@@ -168,14 +193,22 @@ def p1(lam: float, alpha: float = 0.01, n_filters: int = 4) -> float:
     return float(stats.ncx2.sf(crit, 1, lam)) if lam > 0 else alpha / n_filters
 
 
-def summarise(runs: list[dict[str, Any]], faulty: bool) -> dict[str, Any]:
-    """Rates per test (fault-free) or the detect-and-isolate share (faulty)."""
+def summarise(
+    runs: list[dict[str, Any]],
+    faulty: bool,
+    kind: str | None = None,
+    factor: float = 1.0,
+) -> dict[str, Any]:
+    """Rates per test (fault-free) or the detect-and-isolate share (faulty); with a noise
+    ``kind``, also the share of detected windows that name it with ``factor`` inside the
+    estimate's interval."""
     fired: dict[str, int] = defaultdict(int)
     tested: dict[str, int] = defaultdict(int)
     level: dict[str, float] = {}
     distinct: dict[str, dict[int, bool]] = defaultdict(dict)
-    n_win = alarms = hits = post = 0
+    n_win = alarms = hits = post = named = sized = 0
     bounds: list[float] = []
+    isolated: Counter[str] = Counter()
     for r in runs:
         for d in r["windows"]:
             n_win += 1
@@ -189,7 +222,14 @@ def summarise(runs: list[dict[str, Any]], faulty: bool) -> dict[str, Any]:
                 w[d.window_index] = w.get(d.window_index, False) or b.exceeded
             if faulty and d.window_start >= ONSET:
                 post += 1
-                hits += d.alarm and d.isolated[:1] == [FAULTY]
+                hit = d.alarm and d.isolated[:1] == [FAULTY]
+                hits += hit
+                isolated[",".join(map(str, d.isolated)) or "-"] += 1
+                t = next((t for t in d.tuning if t.filter_id == FAULTY), None)
+                if hit and kind is not None and f"tuning:{FAULTY}:{kind}" in d.raised_by:
+                    named += 1
+                    lo, hi = t.noise_scale_ci if t and t.noise_scale_ci else (0.0, 0.0)
+                    sized += lo <= factor <= hi
                 lam = sum(x for t, x in r["lam"] if d.window_start <= t <= d.window_end)
                 bounds.append(p1(lam))
     out: dict[str, Any] = {
@@ -203,6 +243,10 @@ def summarise(runs: list[dict[str, Any]], faulty: bool) -> dict[str, Any]:
         out["post_onset_windows"] = post
         out["detect_isolate"] = hits / max(post, 1)
         out["P1"] = float(np.mean(bounds)) if bounds else 0.0
+        out["isolated"] = dict(isolated)
+        if kind is not None:
+            out["named"] = named / max(hits, 1)
+            out["sized"] = sized / max(hits, 1)
     else:
         out["tests"] = {
             k: {
@@ -235,6 +279,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="2 runs per setting and case")
     ap.add_argument("--runs", type=int, default=None)
     ap.add_argument(
+        "--kind-runs",
+        type=int,
+        default=None,
+        help="runs per fault kind and setting (default 4; --quick: 1; 0: no fault-kind rows)",
+    )
+    ap.add_argument(
         "--fault",
         default=FAULT,
         help=f"the tracker fault of the faulty runs (filter 2, onset 2400 s; default {FAULT})",
@@ -249,6 +299,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     a = ap.parse_args(argv)
     runs = a.runs or (2 if a.quick else 12)
+    kind_runs = a.kind_runs if a.kind_runs is not None else (1 if a.quick else 4)
     hours = a.synthetic_hours or (6.0 if a.quick else 24.0)
     t0 = time.perf_counter()
     if parse_replay_fault(a.fault).filter_id != FAULTY or parse_replay_fault(a.fault).at != ONSET:
@@ -266,6 +317,15 @@ def main(argv: list[str] | None = None) -> int:
                     flush=True,
                 )
             per[case] = summarise(done, fault is not None)
+        kinds: dict[str, Any] = {}
+        for label, (spec, kind, factor) in (kind_faults(radar) if kind_runs else {}).items():
+            done = [replay_run(radar, i, kind_runs, spec) for i in range(kind_runs)]
+            kinds[label] = {"fault": spec, **summarise(done, True, kind, factor)}
+            print(
+                f"[{time.perf_counter() - t0:6.1f} s] {name}, {label}: {kind_runs} run(s)",
+                flush=True,
+            )
+        per["kinds"] = kinds
         result["settings"][name] = per
     traffic = synthetic_traffic(hours, SYNTHETIC_SHIPS, seed=1)
     syn = replay_run(None, 0, 1, None, reports=traffic)
@@ -292,6 +352,23 @@ def main(argv: list[str] | None = None) -> int:
             f"(target >= 0.9 P1 where P1 >= 0.5: "
             f"{target if fy['P1'] >= 0.5 else 'P1 < 0.5, no target'})"
         )
+        for label, k in per["kinds"].items():
+            target = (
+                ("met" if k["detect_isolate"] >= 0.9 * k["P1"] else "NOT met")
+                if k["P1"] >= 0.5
+                else "P1 < 0.5, no target"
+            )
+            named = (
+                f"; named {k['named']:.2f}, factor inside its interval {k['sized']:.2f} "
+                "of the detected"
+                if "named" in k
+                else ""
+            )
+            print(
+                f"  {label} ({k['fault']}): detected and isolated {k['detect_isolate']:.2f} of "
+                f"{k['post_onset_windows']}, P1 {k['P1']:.2f} ({target}){named}; isolated "
+                f"{k['isolated']}"
+            )
     sy = result["synthetic"]
     lo, hi = sy["alarm_interval"]
     print(

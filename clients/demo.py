@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from fdi_service.schema import PHYSICAL_PARAMETERS, FleetInfo
+from fdi_service.schema import PHYSICAL_PARAMETERS, FaultCommand, FleetInfo
 from fdi_service.zenoh_config import DEFAULT_ENDPOINT, zenoh_config
 
 from .api_client import FdiClient, FdiError
@@ -40,6 +40,14 @@ def add_parser(sub: Any, common: argparse.ArgumentParser) -> None:
     d.add_argument("--fault-filter", type=int, default=2)
     d.add_argument("--fault-param", choices=PHYSICAL_PARAMETERS, default="d11")
     d.add_argument("--fault-change", default="1%")
+    d.add_argument(
+        "--fault",
+        default=None,
+        metavar="SPEC",
+        help="the fault to inject after calibration, in place of --fault-filter/-param/-change: "
+        "filter=2,param=d11,change=1%%, filter=2,kind=q_scale,change=10 (the service then runs "
+        "its tuning test) or sensor=2,kind=bias_x,change=5 (cell 2's sensor, seen by filter 2)",
+    )
     d.add_argument("--speed", type=float, default=0.0, help="simulator real-time factor")
     d.add_argument(
         "--no-physical",
@@ -70,6 +78,13 @@ def add_parser(sub: Any, common: argparse.ArgumentParser) -> None:
     )
 
 
+def _demo_fault(a: argparse.Namespace) -> FaultCommand:
+    """The simulator demo's fault: ``--fault``, else --fault-filter/-param/-change."""
+    if a.fault:
+        return FaultCommand.from_spec(a.fault, a.fleet)
+    return fault_command(a.fleet, a.fault_filter, a.fault_param, a.fault_change)
+
+
 def _commands(a: argparse.Namespace, endpoint: str, db: Path) -> tuple[list[str], list[str]]:
     """The service's and the simulator's command lines."""
     svc_cmd = [
@@ -87,6 +102,8 @@ def _commands(a: argparse.Namespace, endpoint: str, db: Path) -> tuple[list[str]
     ]
     if not a.no_physical:
         svc_cmd.append("--physical")
+    if a.replay is None and _demo_fault(a).kind != "param":
+        svc_cmd += ["--tuning", "on"]  # the ship fleet's tuning test names Q and R faults
     sim_cmd = [
         sys.executable,
         "-m",
@@ -119,6 +136,12 @@ def _commands(a: argparse.Namespace, endpoint: str, db: Path) -> tuple[list[str]
 
 def cmd_demo(a: argparse.Namespace) -> int:
     """Start service and simulator, inject a fault after calibration, wait for isolation."""
+    if a.replay is None:
+        try:
+            _demo_fault(a)
+        except ValueError as exc:
+            print(f"fdi demo: bad --fault: {exc}", file=sys.stderr)
+            return 2
     t_start = time.monotonic()
     host, _, port = a.http.rpartition(":")
     api = f"http://{host}:{port}"
@@ -230,8 +253,8 @@ def _replay_loop(
     print(
         f"\nreplay done: {windows} windows tested; API at {api}/api/v1/fleets/{a.fleet}"
         "/diagnosis. On the packaged sample no fault-free window alarms and a mistuned "
-        "tracker is found in every window after its onset; the fault's kind and size are not "
-        "named yet (docs/real-traffic.md, 'What it measures')."
+        "tracker is found in every window after its onset, its noise (Q or R) named with its "
+        "factor (docs/real-traffic.md, 'What it measures')."
     )
     if a.exit_after_diagnosis and fault_filter is not None:
         return 0 if isolated else 1
@@ -243,6 +266,10 @@ def _demo_loop(a: argparse.Namespace, c: FdiClient, api: str, t_start: float, en
 
     injected_at: float | None = None
     last_state, last_window = "", -1
+    cmd = _demo_fault(a)
+    # the filter to isolate: the faulty one, or the one that uses the faulty sensor (each
+    # cell's filter has its own sensor in the demo)
+    target = cmd.filter_id if cmd.filter_id is not None else cmd.sensor_id
     with zenoh.open(zenoh_config(connect=[endpoint])) as session:
         while time.monotonic() - t_start < a.deadline:
             time.sleep(0.25)
@@ -261,10 +288,7 @@ def _demo_loop(a: argparse.Namespace, c: FdiClient, api: str, t_start: float, en
                     f"lag depth {cal.lag_depth_fused}; bank p={cal.p_bank}"
                 )
                 try:
-                    ack = inject(
-                        session,
-                        fault_command(a.fleet, a.fault_filter, a.fault_param, a.fault_change),
-                    )
+                    ack = inject(session, cmd)
                 except NoSimulator as exc:
                     print(f"  {exc}")
                     continue
@@ -283,11 +307,11 @@ def _demo_loop(a: argparse.Namespace, c: FdiClient, api: str, t_start: float, en
                 f"[{time.monotonic() - t_start:5.1f} s] window {d.window_index} "
                 f"[{d.window_start:.0f}-{d.window_end:.0f} s]: {d.summary}"
             )
-            if d.window_start >= injected_at and a.fault_filter in d.isolated[:1]:
+            if d.window_start >= injected_at and target in d.isolated[:1]:
                 print()
                 print_diagnosis(d)
                 print(
-                    f"\nfilter {a.fault_filter} isolated "
+                    f"\nfilter {target} isolated "
                     f"{d.window_end - injected_at:.0f} simulated s after the fault; "
                     f"API at {api}/api/v1/fleets/{a.fleet}/diagnosis"
                 )
@@ -298,7 +322,7 @@ def _demo_loop(a: argparse.Namespace, c: FdiClient, api: str, t_start: float, en
                 a.deadline = float("inf")
                 injected_at = float("inf")
     print(
-        f"deadline of {a.deadline:.0f} s passed before filter {a.fault_filter} was isolated",
+        f"deadline of {a.deadline:.0f} s passed before filter {target} was isolated",
         file=sys.stderr,
     )
     return 1

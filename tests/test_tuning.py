@@ -91,7 +91,7 @@ def test_a_tenfold_process_noise_in_one_tracker_is_found(radar: float | None) ->
     _, windows = _replay(radar, "filter=2,param=accel_psd,change=x10,at=2400")
     post = [d for d in windows if d.window_start >= 2400]
     assert post
-    fired = [d for d in post if "tuning:2" in d.raised_by]
+    fired = [d for d in post if any(r.startswith("tuning:2") for r in d.raised_by)]
     # every window after the onset (the shared feed: 1.00 of 36 in the benchmark)
     assert len(fired) == len(post), [d.raised_by for d in post]
     for d in fired:
@@ -104,7 +104,38 @@ def test_a_tenfold_process_noise_in_one_tracker_is_found(radar: float | None) ->
             # of every filter's innovations far more: 5-8 times the reference's)
             assert t.size_ratio_ci[1] < 1.0
     for d in windows:
-        assert "tuning:3" not in d.raised_by
+        assert not any(r.startswith("tuning:3") for r in d.raised_by)
+
+
+@pytest.mark.parametrize(
+    ("radar", "kind", "factor"),
+    [
+        (None, "q_scale", 10.0),
+        (None, "q_scale", 0.1),
+        (None, "r_scale", 4.0),
+        (20.0, "r_scale", 0.25),
+    ],
+    ids=["shared Qx10", "shared Qx0.1", "shared Rx4", "radars Rx0.25"],
+)
+def test_a_mistuned_tracker_is_named_and_its_factor_estimated(
+    radar: float | None, kind: str, factor: float
+) -> None:
+    _, windows = _replay(radar, f"filter=2,kind={kind},change={factor},at=2400")
+    post = [d for d in windows if d.window_start >= 2400]
+    assert post
+    for d in post:
+        # raised with the noise named, isolated, and the factor's interval holds the truth
+        assert f"tuning:2:{kind}" in d.raised_by and d.isolated[0] == 2, d.raised_by
+        t = next(t for t in d.tuning if t.filter_id == 2)
+        assert t.noise_kind == kind and t.noise_scale_ci is not None
+        assert t.noise_scale_ci[0] < factor < t.noise_scale_ci[1]
+        assert t.noise_misfit is not None and t.noise_misfit < 13.8
+        name = {"q_scale": "process", "r_scale": "measurement"}[kind]
+        assert f"filter 2: {name} noise x" in d.summary
+    for d in windows:  # the healthy filter's estimate holds 1, and names nothing
+        t = next(t for t in d.tuning if t.filter_id == 3)
+        assert t.noise_kind is None and t.noise_scale_ci is not None
+        assert t.noise_scale_ci[0] < 1.0 < t.noise_scale_ci[1]
 
 
 def test_the_ship_models_run_the_tuning_test_only_when_asked() -> None:
@@ -130,3 +161,30 @@ def test_the_ship_models_run_the_tuning_test_only_when_asked() -> None:
     assert all(c.between is None for c in on.tuning.cals.values())
     assert on.latest is not None and {t.filter_id for t in on.latest.tuning} == set(on.tuning.cals)
     assert on.unmonitored == {}
+
+
+def test_a_ship_filters_measurement_noise_is_named_and_sized() -> None:
+    """On the simulator's ship fleet (the compiled EKF's noise twins), R x0.25 in filter 1
+    after the reference: raised as r_scale, the factor's interval holding 0.25."""
+    from vessel_sim.faults import fault_command
+    from vessel_sim.fleet import Fleet, FleetConfig
+
+    fleet = Fleet(FleetConfig(ships=10, seed=5))
+    assert fleet.inject(
+        fault_command("filter=1,kind=r_scale,change=0.25,at=800", "default")
+    ).accepted
+    m = Monitor(
+        MonitorConfig(warmup=20, calibration_steps=600, window=1000, tuning="on", fused_test=False)
+    )
+    for d in fleet.descriptors():
+        m.add_descriptor(d)
+    windows = []
+    for _ in range(1400):
+        for b in fleet.step().estimates:
+            windows += m.ingest(b)
+    post = [d for d in windows if d.window_start >= 800]
+    assert post
+    for d in post:
+        assert "tuning:1:r_scale" in d.raised_by
+        t = next(t for t in d.tuning if t.filter_id == 1)
+        assert t.noise_scale_ci is not None and t.noise_scale_ci[0] < 0.25 < t.noise_scale_ci[1]

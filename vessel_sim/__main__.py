@@ -16,10 +16,9 @@ import threading
 from collections.abc import Sequence
 from typing import Any
 
-from fdi_service.schema import FaultCommand, parse_change
 from fdi_service.zenoh_config import add_zenoh_arguments, default_endpoints, zenoh_config
 
-from .faults import parse_fault_spec
+from .faults import fault_command
 from .fleet import Fleet, FleetConfig
 from .mixed import MixedConfig, MixedFleet
 from .references import PATHS
@@ -35,19 +34,6 @@ def parse_grid(text: str) -> tuple[int, int]:
     if not (1 <= r <= 64 and 1 <= c <= 64):
         raise argparse.ArgumentTypeError("grid rows and columns must be in 1..64")
     return r, c
-
-
-def fault_command(spec: str, fleet: str) -> FaultCommand:
-    """``filter=2,param=d11,change=0.5%,at=1200[,end=3000]`` -> FaultCommand."""
-    f = parse_fault_spec(spec)
-    return FaultCommand(
-        fleet=fleet,
-        filter_id=int(f["filter"]),
-        param=f["param"],
-        change=parse_change(f["change"]),
-        at=float(f["at"]) if "at" in f else None,
-        end=float(f["end"]) if "end" in f else None,
-    )
 
 
 def parser() -> argparse.ArgumentParser:
@@ -279,8 +265,9 @@ def _run_arguments(r: argparse.ArgumentParser) -> None:
         action="append",
         default=[],
         metavar="SPEC",
-        help="filter=2,param=d11,change=0.5%%,at=1200[,end=T] (at, end in "
-        "simulated seconds; repeatable)",
+        help="filter=2,param=d11,change=0.5%%,at=1200[,end=T]; filter=2,kind=q_scale|r_scale,"
+        "change=10 (a factor); sensor=C,kind=bias_x|bias_y|bias_psi|latency,change=X [m, rad, "
+        "s] (at, end in simulated seconds; repeatable)",
     )
     r.add_argument("--no-truth", action="store_true", help="do not publish ground truth")
     _session_arguments(r)

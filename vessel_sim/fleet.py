@@ -35,6 +35,7 @@ from fdi_service.models.ship import (
 )
 from fdi_service.schema import (
     SCHEMA_VERSION,
+    SENSOR_FAULT_KINDS,
     EstimateArrays,
     FaultAck,
     FaultCommand,
@@ -43,7 +44,7 @@ from fdi_service.schema import (
 from fdi_service.schema import Grid as GridModel
 
 from .control.feedback_linearization import FeedbackLinearizingController
-from .faults import Fault, FaultSchedule
+from .faults import NOISE_KINDS, Fault, FaultSchedule, SensorFault
 from .filters import LocalFilterBank
 from .filters.grid_pf import GridParticleFilters
 from .grid import Grid
@@ -181,40 +182,75 @@ def estimate_batches(
     return batches
 
 
-def not_a_model_fault(cmd: FaultCommand) -> FaultAck:
-    """The simulator's answer to a fault of another kind than a model parameter."""
+def not_a_model_fault(cmd: FaultCommand, why: str = "") -> FaultAck:
+    """The answer to a fault these filters cannot take: of another kind than a model
+    parameter, unless ``why`` says otherwise."""
     return FaultAck(
         accepted=False,
         command=cmd,
-        message=f"the simulator's filters take model-parameter faults (kind param), not "
-        f"{cmd.kind}: Q, R and sensor faults are the replay's (fleet-sim replay)",
+        message=why
+        or f"these filters take model-parameter faults (kind param), not {cmd.kind}: Q, R "
+        f"and sensor faults are the ship fleet's (fleet-sim run) and the replay's",
     )
 
 
 def schedule_fault(
-    faults: FaultSchedule, cmd: FaultCommand, index: int, now: int, ts: float, what: str
+    faults: FaultSchedule,
+    cmd: FaultCommand,
+    index: int,
+    now: int,
+    ts: float,
+    what: str,
+    *,
+    n_sensors: int = 0,
 ) -> FaultAck:
-    """Add ``cmd`` to ``faults`` as a fault of its filter number ``index`` there, at step
-    ``now``: ``at``/``end`` are simulated times [s] (None = from now, no end), a start in the
-    past is now; the acknowledgement says "filter L: <what> +x % from step S"."""
-    assert cmd.param is not None and cmd.filter_id is not None  # the callers check the kind
+    """Add ``cmd`` to ``faults`` as a fault of its filter (or sensor) number ``index`` there,
+    at step ``now``: ``at``/``end`` are simulated times [s] (None = from now, no end), a
+    start in the past is now; the acknowledgement says "filter L: <what> +x % from step S"
+    (a parameter; ``what`` its name) or "<target>: <kind and size> from step S"."""
     start = max(now if cmd.at is None else int(np.ceil(cmd.at / ts)), now)
     end = None if cmd.end is None else int(np.ceil(cmd.end / ts))
     try:
         if end is not None and end <= start:
             raise ValueError(f"end step {end} is not after start {start}")
-        faults.add(Fault(index, cmd.param, cmd.change, start, end))
+        if cmd.kind in SENSOR_FAULT_KINDS:
+            faults.add_sensor(SensorFault(index, cmd.kind, cmd.change, start, end), n_sensors)
+            text = f"{cmd.target}: {cmd.what}"
+        elif cmd.kind == "param":
+            assert cmd.param is not None
+            faults.add(Fault(index, cmd.param, cmd.change, start, end))
+            text = f"{cmd.target}: {what} {cmd.change * 100:+.3g} %"
+        else:
+            faults.add(Fault(index, cmd.kind, cmd.change, start, end))
+            text = f"{cmd.target}: {cmd.what}"
     except ValueError as exc:
         return FaultAck(accepted=False, message=str(exc), command=cmd)
     return FaultAck(
         accepted=True,
         command=cmd,
         start_step=start,
-        message=(
-            f"filter {cmd.filter_id}: {what} {cmd.change * 100:+.3g} % from step {start}"
-            + ("" if end is None else f" to step {end}")
-        ),
+        message=f"{text} from step {start}" + ("" if end is None else f" to step {end}"),
     )
+
+
+def reported_poses(history: Array, latency: float, ts: float) -> Array:
+    """The poses (n, 3) reported with ``latency`` [s]: the pose history (H, n, 3), oldest
+    first, the last the current one, interpolated linearly between steps (heading along its
+    shortest arc); the oldest where the history is shorter."""
+    lag = latency / ts
+    back = min(int(np.floor(lag)), history.shape[0] - 1)
+    frac = 0.0 if back == history.shape[0] - 1 else lag - np.floor(lag)
+    newer = history[-1 - back]
+    older = history[max(-2 - back, -history.shape[0])]
+    d = older - newer
+    d[:, 2] = wrap_angle(d[:, 2])
+    out = newer + frac * d
+    out[:, 2] = wrap_angle(out[:, 2])
+    return np.asarray(out, dtype=np.float64)
+
+
+#: the longest reporting latency the simulator keeps the pose history for [steps]
+MAX_LATENCY_STEPS = 10_000
 
 
 @dataclass(frozen=True)
@@ -278,6 +314,9 @@ class Fleet:
         self.actuator_settings = np.zeros((n, 5))
         self.step_index = 0
         self._r_chol = np.linalg.cholesky(cfg.measurement_noise())
+        #: the true poses of the last steps, oldest first (kept while a latency needs them)
+        self._poses: list[Array] = []
+        self._pose_depth = 0
 
     @property
     def n_filters(self) -> int:
@@ -314,11 +353,64 @@ class Fleet:
         """Schedule a fault; ``at``/``end`` are simulated times [s] (None = from now)."""
         if cmd.fleet != self.cfg.fleet:
             return FaultAck(accepted=False, message=f"this simulator runs fleet {self.cfg.fleet!r}")
-        if cmd.kind != "param" or cmd.filter_id is None or cmd.param is None:
-            return not_a_model_fault(cmd)
+        if cmd.kind in SENSOR_FAULT_KINDS:
+            return self._inject_sensor(cmd)
+        assert cmd.filter_id is not None
+        if cmd.kind in NOISE_KINDS and not isinstance(self.filters, GridKalmanFilters):
+            return not_a_model_fault(
+                cmd, "the particle filters take model-parameter faults only (kind param)"
+            )
         return schedule_fault(
-            self.faults, cmd, cmd.filter_id, self.step_index, self.cfg.ts, cmd.param
+            self.faults, cmd, cmd.filter_id, self.step_index, self.cfg.ts, str(cmd.param)
         )
+
+    @property
+    def n_sensors(self) -> int:
+        """The sensors: one per cell, or one shared feed (sensor 0)."""
+        return 1 if self.cfg.shared_sensors else self.grid.n_cells
+
+    def _inject_sensor(self, cmd: FaultCommand) -> FaultAck:
+        assert cmd.sensor_id is not None
+        if cmd.kind == "dropout":
+            return not_a_model_fault(
+                cmd,
+                "the ship filters end a track on a missing report (no predict-only cycle): "
+                "dropout is the replay's (fleet-sim replay)",
+            )
+        if cmd.kind == "latency":
+            depth = int(np.ceil(cmd.change / self.cfg.ts)) + 2
+            if depth > MAX_LATENCY_STEPS:
+                return not_a_model_fault(
+                    cmd,
+                    f"latency {cmd.change:g} s is more than {MAX_LATENCY_STEPS} steps of "
+                    f"{self.cfg.ts:g} s",
+                )
+            self._pose_depth = max(self._pose_depth, depth)
+        return schedule_fault(
+            self.faults,
+            cmd,
+            cmd.sensor_id,
+            self.step_index,
+            self.cfg.ts,
+            cmd.kind,
+            n_sensors=self.n_sensors,
+        )
+
+    def _sensor_faults(self, z: Array, eta: Array, noise: Array, k: int) -> None:
+        """Apply the sensor faults active at step ``k`` to the reports z (L, n, 3) in
+        place (``eta`` the true poses, ``noise`` the sensors' noise); keeps the pose history
+        a latency needs."""
+        if self._pose_depth:
+            self._poses.append(eta.copy())
+            del self._poses[: -self._pose_depth]
+        for f in self.faults.sensors_at(k):
+            rows = slice(None) if self.cfg.shared_sensors else slice(f.sensor_id, f.sensor_id + 1)
+            if f.kind == "latency":
+                late = reported_poses(np.stack(self._poses), f.change, self.cfg.ts)
+                z[rows] = late[None] + noise[rows]
+            else:
+                z[rows, :, ("bias_x", "bias_y", "bias_psi").index(f.kind)] += f.change
+        z[..., 2] = wrap_angle(z[..., 2])
 
     # ---------------------------------------------------------------- the loop
     def step(self) -> StepResult:
@@ -327,12 +419,14 @@ class Fleet:
         n, nl = cfg.ships, self.grid.n_cells
         for l in self.faults.changed_at(k):
             self.filters.set_parameters(l, self.faults.parameters(l, k))
+            if isinstance(self.filters, GridKalmanFilters):
+                self.filters.set_noise(l, *self.faults.noise(l, k))
 
         noise = self.rng.standard_normal((nl, n, 3)) @ self._r_chol.T
         if cfg.shared_sensors:
             noise[:] = noise[0]
         z = self.x[None, :, 0:3] + noise
-        z[..., 2] = wrap_angle(z[..., 2])
+        self._sensor_faults(z, self.x[:, 0:3], noise, k)
         eta_d, eta_d_dot, eta_d_ddot = self.paths.pose(t)
         tau_star = self.controller.earth_force(self.x, eta_d, eta_d_dot, eta_d_ddot, self.bias_hat)
         rot = rotation(self.x[:, 2])  # the heading does not change before the ship moves

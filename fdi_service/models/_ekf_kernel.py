@@ -200,6 +200,8 @@ def ekf_bank_step(
     d: Array,
     q: Array,
     r: Array,
+    q_scale: Array,
+    r_scale: Array,
     p0: Array,
     z: Array,
     u: Array,
@@ -214,7 +216,8 @@ def ekf_bank_step(
     """One step of every (filter, ship) slot, in place; returns the number of updates.
 
     Shapes: x (L, n, 6), p (L, n, 6, 6), tracked/coverage (L, n) bool, age (L, n) int64,
-    m_inv/d (L, 3, 3), q (6, 6), r (3, 3), p0 (6, 6), z (L, n, 3), u (n, 3); the outputs are
+    m_inv/d (L, 3, 3), q (6, 6), r (3, 3), q_scale/r_scale (L,) (filter l runs
+    q_scale[l] q and r_scale[l] r), p0 (6, 6), z (L, n, 3), u (n, 3); the outputs are
     the FilterOutput fields (L, n, ...), written for every slot.
     """
     nl, n = tracked.shape
@@ -228,6 +231,8 @@ def ekf_bank_step(
     for l in range(nl):
         mi = m_inv[l]
         dm = d[l]
+        qs = q_scale[l]
+        rs = r_scale[l]
         for i in range(n):
             was = tracked[l, i] and coverage[l, i]
             start = coverage[l, i] and not tracked[l, i]
@@ -239,7 +244,7 @@ def ekf_bank_step(
                 out_y[l, i, a] = xl[a]
                 out_eps[l, i, a] = z[l, i, a] - xl[a]
                 for c in range(3):
-                    out_s[l, i, a, c] = pl[a, c] + r[a, c]
+                    out_s[l, i, a, c] = pl[a, c] + rs * r[a, c]
             out_eps[l, i, 2] = _wrap(out_eps[l, i, 2])
             if was:
                 s = out_s[l, i]
@@ -272,9 +277,9 @@ def ekf_bank_step(
                         )
                 # P = B (I - K C)^T + K R K^T = B - B[:, :3] K^T + K R K^T
                 for a in range(6):
-                    kr0 = kt[0, a] * r[0, 0] + kt[1, a] * r[1, 0] + kt[2, a] * r[2, 0]
-                    kr1 = kt[0, a] * r[0, 1] + kt[1, a] * r[1, 1] + kt[2, a] * r[2, 1]
-                    kr2 = kt[0, a] * r[0, 2] + kt[1, a] * r[1, 2] + kt[2, a] * r[2, 2]
+                    kr0 = rs * (kt[0, a] * r[0, 0] + kt[1, a] * r[1, 0] + kt[2, a] * r[2, 0])
+                    kr1 = rs * (kt[0, a] * r[0, 1] + kt[1, a] * r[1, 1] + kt[2, a] * r[2, 1])
+                    kr2 = rs * (kt[0, a] * r[0, 2] + kt[1, a] * r[1, 2] + kt[2, a] * r[2, 2])
                     for c in range(6):
                         pl[a, c] = (
                             b[a, c]
@@ -306,7 +311,7 @@ def ekf_bank_step(
                     fp[a, c] = acc
             for a in range(6):
                 for c in range(a, 6):
-                    acc = q[a, c]
+                    acc = qs * q[a, c]
                     for k in range(6):
                         acc += fp[a, k] * fm[c, k]
                     pl[a, c] = acc

@@ -103,6 +103,9 @@ class GridKalmanFilters:
         self.n_ships = n_ships
         self.q = np.asarray(q, float)
         self.r = np.asarray(r, float)
+        #: per filter, the factors its Q and R are run with (a mistuned filter: set_noise)
+        self.q_scale = np.ones(self.n_filters)
+        self.r_scale = np.ones(self.n_filters)
         self.ts = float(ts)
         self.m_inv = np.zeros((self.n_filters, 3, 3))
         self.d = np.zeros((self.n_filters, 3, 3))
@@ -148,6 +151,7 @@ class GridKalmanFilters:
             theta=self.theta,
         )
         out._p0 = self._p0.copy()
+        out.q_scale[:], out.r_scale[:] = self.q_scale[l], self.r_scale[l]
         out.x[:] = self.x[l]
         out.p[:] = self.p[l]
         out.tracked[:] = self.tracked[l]
@@ -158,6 +162,13 @@ class GridKalmanFilters:
         """Replace filter ``l``'s model (fault injection or repair)."""
         self.m_inv[l], self.d[l] = params.model_matrices()
         self.beta[l] = params.d22 / params.m22
+
+    def set_noise(self, l: int, q_scale: float = 1.0, r_scale: float = 1.0) -> None:
+        """Run filter ``l`` with ``q_scale`` Q and ``r_scale`` R (a mistuned filter, or its
+        repair with 1, 1); a new track's initial covariance stays the nominal one."""
+        if not (q_scale > 0 and r_scale > 0):
+            raise ValueError(f"noise factors must be > 0, got Q x{q_scale}, R x{r_scale}")
+        self.q_scale[l], self.r_scale[l] = q_scale, r_scale
 
     def step(self, z: Array, u: Array, coverage: BoolArray) -> FilterOutput:
         """Measurement update with z (L, n, 3), then time update with u (n, 3).
@@ -172,7 +183,8 @@ class GridKalmanFilters:
         old = self.tracked.copy()
 
         y_pred = self.x[..., :3].copy()
-        s = self.p[..., :3, :3] + self.r
+        r = self.r_scale[:, None, None, None] * self.r  # (L, 1, 3, 3)
+        s = self.p[..., :3, :3] + r
         eps = z - y_pred
         eps[..., 2] = wrap_angle(eps[..., 2])
         out = FilterOutput(
@@ -193,7 +205,7 @@ class GridKalmanFilters:
             self.x[idx] = self.x[idx] + np.einsum("mij,mj->mi", k, eps[idx])
             ikc = np.broadcast_to(np.eye(6), p.shape).copy()
             ikc[:, :, :3] -= k
-            self.p[idx] = ikc @ p @ np.swapaxes(ikc, 1, 2) + k @ self.r @ kt
+            self.p[idx] = ikc @ p @ np.swapaxes(ikc, 1, 2) + k @ r[idx[0], 0] @ kt
         if start.any():
             si = np.nonzero(start)
             self.x[si] = 0.0
@@ -218,9 +230,22 @@ class GridKalmanFilters:
                 assert f_ship is not None
                 f = f_ship
             self.x[act] = xn
-            self.p[act] = f @ self.p[act] @ np.swapaxes(f, 1, 2) + self.q
+            q = self.q_scale[act[0], None, None] * self.q
+            self.p[act] = f @ self.p[act] @ np.swapaxes(f, 1, 2) + q
             self.age[act] += 1
         return out
+
+    def step_slots(self, slots: npt.NDArray[np.intp], z: Array, u: Array) -> FilterOutput:
+        """:meth:`step` with every filter measuring the ships in ``slots`` alike: z (n, 3),
+        u (n, 3); the other slots' tracks end (twins of one filter fed with its batch)."""
+        nt, cap = self.n_filters, self.n_ships
+        zz = np.zeros((nt, cap, 3))
+        zz[:, slots] = z
+        uu = np.zeros((cap, 3))
+        uu[slots] = u
+        cover = np.zeros((nt, cap), bool)
+        cover[:, slots] = True
+        return self.step(zz, uu, cover)
 
     def _hinf_update(self, idx: tuple[npt.NDArray[np.intp], ...], eps: Array) -> None:
         """The H-infinity measurement update (Eq. 10.158, W = I) of the tracks ``idx``.
@@ -231,8 +256,8 @@ class GridKalmanFilters:
         P^-1 - theta I + C^T R^-1 C > 0 for every track (HInfinityFilterError otherwise).
         """
         p = self.p[idx]
-        ctrc = np.zeros((6, 6))
-        ctrc[:3, :3] = np.linalg.inv(self.r)
+        ctrc = np.zeros((idx[0].size, 6, 6))
+        ctrc[:, :3, :3] = np.linalg.inv(self.r)[None] / self.r_scale[idx[0], None, None]
         info = np.linalg.inv(p) - self.theta * np.eye(6) + ctrc
         low = np.linalg.eigvalsh(0.5 * (info + np.swapaxes(info, 1, 2))).min(axis=1)
         if np.any(low <= 0):
@@ -244,7 +269,7 @@ class GridKalmanFilters:
         m = np.eye(6) - self.theta * p + ctrc @ p
         pd = np.swapaxes(np.linalg.solve(np.swapaxes(m, 1, 2), np.swapaxes(p, 1, 2)), 1, 2)
         pd = 0.5 * (pd + np.swapaxes(pd, 1, 2))  # P D, symmetric in exact arithmetic
-        k = pd[:, :, :3] @ ctrc[:3, :3]
+        k = pd[:, :, :3] @ ctrc[:, :3, :3]
         self.x[idx] = self.x[idx] + np.einsum("mij,mj->mi", k, eps)
         self.p[idx] = pd
 
@@ -274,6 +299,8 @@ class GridKalmanFilters:
             self.d,
             self.q,
             self.r,
+            self.q_scale,
+            self.r_scale,
             self._p0,
             np.ascontiguousarray(z, float),
             np.ascontiguousarray(u, float),

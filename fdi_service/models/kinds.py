@@ -6,13 +6,15 @@ A model kind says what the monitor can do with a filter beyond its innovations:
 - ``twin_bank``: the filter step that the physical-parameter test runs as twins of the filter
   (:mod:`fdi_service.models.twins`), or None where the kind has no such test;
 - ``linearised``: its discrete model linearised at a straight cruise, from which the exact
-  ARMAX form of the filter is derived (:mod:`fdi_service.core.armax`), or None.
+  ARMAX form of the filter is derived (:mod:`fdi_service.core.armax`), or None;
+- ``noise_twins``: copies of the filter with its Q or R scaled, which name and size a
+  mistuning the tuning test finds (:mod:`fdi_service.models.noise_twins`), or None.
 
 :data:`MODEL_KINDS` is the registry; :func:`model_kind` looks a name up. A new kind is a
 new class here and a new entry of the schema's ``KIND_SPECS`` and ``model_kind``; the monitor
 asks the kind, never compares names. The kinematic kinds (``cv``, ``ct``) and ``linear`` have
-neither twins nor an ARMAX cross-check: their filters are monitored by the bank and
-consistency tests on the outputs they declare.
+neither physical twins nor an ARMAX cross-check: their filters are monitored by the bank,
+tuning and consistency tests on the outputs they declare; ``cv`` and ``ct`` have noise twins.
 """
 
 from __future__ import annotations
@@ -24,6 +26,8 @@ import numpy as np
 import numpy.typing as npt
 
 from ..schema import KIND_SPECS, PHYSICAL_PARAMETERS, FilterDescriptor
+from .kinematic import KinematicTracker
+from .noise_twins import NoiseTwins, kinematic_twins, ship_twins
 from .ship import ShipParameters, rk4_step
 from .twins import TwinBank
 
@@ -71,6 +75,8 @@ class ModelKind(Protocol):
 
     def linearised(self, d: FilterDescriptor, surge_speed: float) -> LinearModel | None: ...
 
+    def noise_twins(self, d: FilterDescriptor) -> NoiseTwins | None: ...
+
 
 class Ship3Dof:
     """The 3-DOF ship of Eqs. 10.12-10.17 (:mod:`fdi_service.models.ship`); input: the
@@ -86,6 +92,12 @@ class Ship3Dof:
         """The nominal twin and one per parameter in ``params`` (a relative step each)."""
         return TwinBank(
             _ship(d), params, np.asarray(d.process_noise), np.asarray(d.measurement_noise), d.ts
+        )
+
+    def noise_twins(self, d: FilterDescriptor) -> NoiseTwins:
+        """Twins with the descriptor's Q or R scaled (the compiled kernel)."""
+        return ship_twins(
+            _ship(d), np.asarray(d.process_noise), np.asarray(d.measurement_noise), d.ts
         )
 
     def linearised(self, d: FilterDescriptor, surge_speed: float) -> LinearModel:
@@ -129,6 +141,9 @@ class Usv:
     def linearised(self, d: FilterDescriptor, surge_speed: float) -> None:
         return None
 
+    def noise_twins(self, d: FilterDescriptor) -> None:
+        return None
+
 
 class _Kinematic:
     """A filter with no ship model: its bank and consistency tests run on its innovations;
@@ -148,6 +163,23 @@ class _Kinematic:
 
     def linearised(self, d: FilterDescriptor, surge_speed: float) -> None:
         return None
+
+    def noise_twins(self, d: FilterDescriptor) -> NoiseTwins | None:
+        """Twins of the descriptor's tracker (cv, ct; measuring x, y and optionally the
+        course) with its Q or R scaled; None for another kind or other outputs."""
+        outs = d.output_channels
+        if self.name not in ("cv", "ct") or outs[:2] != ("x", "y") or len(outs) > 3:
+            return None
+        if len(outs) == 3 and outs[2] != "course":
+            return None
+        tracker = KinematicTracker(
+            self.name,
+            d.ts,
+            np.asarray(d.process_noise),
+            np.asarray(d.measurement_noise),
+            course=len(outs) == 3,
+        )
+        return kinematic_twins(tracker)
 
 
 class Cv(_Kinematic):

@@ -185,17 +185,27 @@ class KinematicTracker:
 
     # ---------------------------------------------------------------- a cycle
     def step(
-        self, x: Array, p: Array, z: Array, measured: npt.NDArray[np.bool_]
+        self,
+        x: Array,
+        p: Array,
+        z: Array,
+        measured: npt.NDArray[np.bool_],
+        *,
+        q: Array | None = None,
+        r: Array | None = None,
     ) -> tuple[Array, Array, KinematicStep]:
         """One cycle of the tracks (m,): the measurement update where ``measured``, then the
         time update to the next cycle.
 
         ``x`` (m, n) and ``p`` (m, n, n) are the predictions for this cycle; returns the
         predictions for the next one and this cycle's outputs (innovation 0, z = y_pred
-        where not measured).
+        where not measured). ``q`` (m, n, n) and ``r`` (m, c, c), where given, are each
+        track's own Q and R in place of the tracker's (twins of other tunings).
         """
+        q_all = self.q if q is None else q
+        r_all = self.r if r is None else r
         y, h = self.measure(x)
-        s = h @ p @ np.swapaxes(h, 1, 2) + self.r
+        s = h @ p @ np.swapaxes(h, 1, 2) + r_all
         eps = np.where(measured[:, None], z - y, 0.0)
         if self.course:
             eps[:, 2] = wrap_angle(eps[:, 2])
@@ -207,10 +217,11 @@ class KinematicTracker:
             xu[idx] = x[idx] + np.einsum("mij,mj->mi", k, eps[idx])
             ikh = np.eye(self.nx) - k @ hm
             # Joseph form: stays symmetric positive definite in float arithmetic
-            pu[idx] = ikh @ pm @ np.swapaxes(ikh, 1, 2) + k @ self.r @ np.swapaxes(k, 1, 2)
+            r_m = r_all if r is None else r_all[idx]
+            pu[idx] = ikh @ pm @ np.swapaxes(ikh, 1, 2) + k @ r_m @ np.swapaxes(k, 1, 2)
         if self.kind == "ct":
             xu[:, 3] = wrap_angle(xu[:, 3])
         xn, fj = self.transition(xu)
-        pn = fj @ pu @ np.swapaxes(fj, 1, 2) + self.q
+        pn = fj @ pu @ np.swapaxes(fj, 1, 2) + q_all
         out = KinematicStep(y, eps, s, np.where(measured[:, None], z, y))
         return xn, 0.5 * (pn + np.swapaxes(pn, 1, 2)), out

@@ -79,14 +79,7 @@ class TwinBank:
         """
         if n_slots > self.filters.n_ships:
             self.filters.resize(max(n_slots, 2 * self.filters.n_ships))
-        nt, cap = self.filters.n_filters, self.filters.n_ships
-        zz = np.zeros((nt, cap, 3))
-        zz[:, slots] = z
-        uu = np.zeros((cap, 3))
-        uu[slots] = u
-        cover = np.zeros((nt, cap), bool)
-        cover[:, slots] = True
-        out = self.filters.step(zz, uu, cover)
+        out = self.filters.step_slots(slots, z, u)
         eps = out.innovation[:, slots]
         g = np.moveaxis((eps[1:] - eps[0]) / STEP, 0, -1)
         return out.tracked[0, slots], g, out.track_age[0, slots]

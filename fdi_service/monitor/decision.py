@@ -5,9 +5,10 @@ physical-parameter test when on, the tuning test where it runs, the fused global
 it joins (``fused_alarm``, once validated). Isolated filters are those with a fired test of
 the alarm families, ranked by their most significant test's Bonferroni-adjusted p-value;
 ``raised_by`` lists the fired tests (``bank:2``, ``physical:2:d11``, ``tuning:2``,
-``global``). If only the fused test fired, the rules whose min-max (else sensitivity) test
-fired are isolated. Without an alarm the summary says which parameter changes the window
-could have revealed.
+``global``); a tuning test whose change one noise scaling explains says which
+(``tuning:2:q_scale``, ``tuning:2:r_scale``). If only the fused test fired, the rules
+whose min-max (else sensitivity) test fired are isolated. Without an alarm the summary
+says which parameter changes the window could have revealed.
 """
 
 from __future__ import annotations
@@ -86,7 +87,11 @@ def decide(
             if r.exceeded
         ]
     evidence += [
-        (log_pvalue(r) - np.log(r.alpha / cfg.alpha), r.filter_id, f"tuning:{r.filter_id}")
+        (
+            log_pvalue(r) - np.log(r.alpha / cfg.alpha),
+            r.filter_id,
+            f"tuning:{r.filter_id}" + (f":{r.noise_kind}" if r.noise_kind else ""),
+        )
         for r in tuning or []
         if r.exceeded
     ]
@@ -106,14 +111,34 @@ def decide(
     status: dict[int, FilterStatus] = {
         l: ("faulty" if l in isolated else "healthy") for l in range(n_filters)
     }
-    return Decision(alarm, isolated, raised, status, summary(alarm, isolated, raised, physical))
+    text = summary(alarm, isolated, raised, physical, tuning or [])
+    return Decision(alarm, isolated, raised, status, text)
+
+
+#: the noise kinds' names in a summary
+NOISE_NAMES = {"q_scale": "process noise", "r_scale": "measurement noise"}
+
+
+def noise_text(r: TuningTestResult) -> str:
+    """'process noise x9.8 (x6.1-x15.7)' of a tuning test that names its noise."""
+    assert r.noise_kind is not None and r.noise_scale is not None and r.noise_scale_ci
+    lo, hi = r.noise_scale_ci
+    return (
+        f"{NOISE_NAMES[r.noise_kind]} x{r.noise_scale:.2g} "
+        f"({'<=' if lo <= 2.0**-6 else ''}x{lo:.2g}-{'>=' if hi >= 2.0**6 else ''}x{hi:.2g})"
+    )
 
 
 def summary(
-    alarm: bool, isolated: list[int], raised: list[str], physical: list[PhysicalTestResult]
+    alarm: bool,
+    isolated: list[int],
+    raised: list[str],
+    physical: list[PhysicalTestResult],
+    tuning: list[TuningTestResult] | None = None,
 ) -> str:
     """The window's one-line summary: what fired and what was isolated, each isolated
-    filter's estimated parameter change, or what the window could have revealed."""
+    filter's estimated parameter change or noise factor, or what the window could have
+    revealed."""
     if not alarm:
         return "no fault detected" + detectability(physical)
     if isolated:
@@ -130,6 +155,9 @@ def summary(
                 f"; filter {l}: {best.param} off by {100 * best.delta:+.2f} % "
                 f"(±{100 * best.delta_ci:.2f} %)"
             )
+        named = [r for r in tuning or [] if r.filter_id == l and r.exceeded and r.noise_kind]
+        if named:
+            text += f"; filter {l}: {noise_text(named[0])}"
     return text
 
 

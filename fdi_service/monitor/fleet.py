@@ -428,6 +428,7 @@ class FleetMonitor:
         z_cur = np.zeros((nl, ns, 3))
         phys: dict[int, PhysicalRows] = {}
         t = None
+        tuning_on = self.tuning_on
         for l, b in batches.items():
             t = b.time
             if b.ship_ids.size == 0:
@@ -437,6 +438,8 @@ class FleetMonitor:
                 twin_rows = self.physical.step(l, self.descriptors[l], b, idx, ns)
                 if twin_rows is not None:
                     phys[l] = twin_rows
+            if tuning_on:
+                self.tuning.step_twins(l, self.descriptors[l], b, idx, ns)
             z_cur[l, idx] = self.rings.push(l, idx, k, *to_slots(b, self.descriptors[l]))
             # a predict-only cycle keeps the track (its history) but is no sample
             valid[l, idx] = (
@@ -472,8 +475,8 @@ class FleetMonitor:
             win.fused_n += rows.ships.size
         self.bank.accumulate(rows, win)
         self.physical.accumulate(rows, win)
-        if self.tuning_on:
-            self.tuning.accumulate(rows, self.rings, win)
+        if tuning_on:
+            self.tuning.accumulate(rows, self.rings, win, cfg.warmup)
         merged = self.windows.close_if_full()
         if merged is None:
             return []
@@ -497,7 +500,7 @@ class FleetMonitor:
         self.bank.add_reference(rows, keep, ref)
         self.physical.add_reference(rows, keep, ref)
         if self.tuning_on:
-            self.tuning.add_reference(rows, self.rings, ref)
+            self.tuning.add_reference(rows, self.rings, ref, cfg.warmup)
         assert ref.first is not None
         if rows.k - ref.first + 1 >= cfg.calibration_steps:
             ref.steps = (ref.first, rows.k)

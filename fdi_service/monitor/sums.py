@@ -93,6 +93,9 @@ class WindowSums:
     tuning_sum: dict[int, Array] = field(default_factory=dict)
     tuning_n: dict[int, int] = field(default_factory=dict)
     tuning_tracks: dict[int, TrackCounts] = field(default_factory=dict)
+    #: per filter, its noise twins' summed scores (H, 3) and their sample count
+    tuning_twin_sum: dict[int, Array] = field(default_factory=dict)
+    tuning_twin_n: dict[int, int] = field(default_factory=dict)
     t_start: float | None = None
     t_end: float = 0.0
     step_end: int = 0
@@ -125,6 +128,8 @@ class WindowSums:
             tuning_sum=add([b.tuning_sum for b in blocks]),
             tuning_n=add([b.tuning_n for b in blocks]),
             tuning_tracks=add([b.tuning_tracks for b in blocks]),
+            tuning_twin_sum=add([b.tuning_twin_sum for b in blocks]),
+            tuning_twin_n=add([b.tuning_twin_n for b in blocks]),
             t_start=blocks[0].t_start,
             t_end=blocks[-1].t_end,
             step_end=blocks[-1].step_end,

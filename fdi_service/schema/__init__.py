@@ -78,6 +78,7 @@ from .messages import (
     LinearSpec,
     ModelKindName,
     ShipTruth,
+    parse_fault_spec,
 )
 from .reports import (
     AlarmEvent,
@@ -151,5 +152,6 @@ __all__ = [
     "liveliness_key",
     "ingest_key",
     "parse_change",
+    "parse_fault_spec",
     "truth_key",
 ]

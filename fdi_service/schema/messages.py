@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 from typing import Literal
 
 import numpy as np
@@ -14,6 +15,7 @@ from .base import (
     ParameterName,
     _Message,
     check_fleet_name,
+    parse_change,
 )
 
 __all__ = [
@@ -28,6 +30,7 @@ __all__ = [
     "FaultKind",
     "FaultCommand",
     "FaultAck",
+    "parse_fault_spec",
 ]
 
 
@@ -296,6 +299,13 @@ class FaultCommand(_Message):
             raise ValueError(f"a dropout is a share of reports, 0-1, got {c}")
         return self
 
+    @classmethod
+    def from_spec(cls, spec: str, fleet: str) -> FaultCommand:
+        """The command of a spec such as ``filter=2,kind=q_scale,change=10,at=600`` or
+        ``sensor=3,kind=bias_x,change=5`` (:func:`parse_fault_spec`); ValueError with one
+        line naming the field and what is allowed."""
+        return _fault_from_spec(spec, fleet)
+
     @property
     def target(self) -> str:
         """ "filter 2" or "sensor 3"."""
@@ -313,6 +323,81 @@ class FaultCommand(_Message):
         if unit == "share":
             return f"{self.kind} {self.change:g} of reports"
         return f"{self.kind} {self.change:g} {unit}"
+
+
+_SPEC = re.compile(r"^\s*(\w+)\s*=\s*([^,]+?)\s*$")
+_KEYS = {"filter", "sensor", "param", "kind", "change", "at", "end"}
+
+
+def parse_fault_spec(spec: str) -> dict[str, str]:
+    """'filter=2,param=d11,change=0.5%,at=1200[,end=3000]' (or ``kind=`` in place of
+    ``param=``, ``sensor=C`` in place of ``filter=L``) -> dict of its fields."""
+    out: dict[str, str] = {}
+    for part in spec.split(","):
+        m = _SPEC.match(part)
+        if not m:
+            raise ValueError(f"bad fault field {part!r} in {spec!r} (want key=value)")
+        out[m.group(1)] = m.group(2)
+    unknown = set(out) - _KEYS
+    targets = [k for k in ("filter", "sensor") if k in out]
+    whats = [k for k in ("param", "kind") if k in out]
+    if unknown or len(targets) != 1 or len(whats) != 1 or "change" not in out:
+        raise ValueError(
+            f"fault {spec!r}: need filter=L or sensor=C, param= or kind=, change= "
+            f"(optional at, end); got {sorted(out)}"
+        )
+    return out
+
+
+def _number(spec: str, key: str, text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise ValueError(f"fault {spec!r}: {key} {text!r} is not a number") from None
+    if not math.isfinite(v):
+        raise ValueError(f"fault {spec!r}: {key} must be finite, got {text!r}")
+    return v
+
+
+def _fault_from_spec(spec: str, fleet: str) -> FaultCommand:
+    """A fault command from its spec (``fleet-sim run --fault``, ``fdi demo --fault``):
+
+    - ``filter=2,param=d11,change=0.5%`` -- a model parameter by a relative change;
+    - ``filter=2,kind=q_scale,change=10`` (``x10`` alike) -- the filter's Q or R times k;
+    - ``sensor=3,kind=bias_x,change=5`` -- sensor 3's reports 5 m east (``bias_y`` north,
+      ``bias_psi`` [rad], ``latency`` [s]);
+
+    each with optional ``at`` and ``end`` [s]. Raises ValueError with one line naming the
+    field and what is allowed.
+    """
+    f = parse_fault_spec(spec)
+    kind = f.get("kind", "param")
+    c = f["change"]
+    if kind == "param":
+        try:
+            change = parse_change(c)
+        except ValueError as exc:
+            raise ValueError(f"fault {spec!r}: change {c!r}: {exc}") from None
+    else:
+        change = _number(spec, "change", c[1:] if c[:1] in ("x", "X") else c)
+    target = "sensor" if "sensor" in f else "filter"
+    fields = {
+        "fleet": fleet,
+        "kind": kind,
+        f"{target}_id": int(_number(spec, target, f[target])),
+        "param": f.get("param"),
+        "change": change,
+        "at": _number(spec, "at", f["at"]) if "at" in f else None,
+        "end": _number(spec, "end", f["end"]) if "end" in f else None,
+    }
+    try:
+        return FaultCommand.model_validate(fields)
+    except ValueError as exc:  # pydantic's ValidationError: one line per field
+        errors = getattr(exc, "errors", None)
+        if errors is None:
+            raise
+        text = "; ".join(f"{'.'.join(map(str, e['loc'])) or 'fault'}: {e['msg']}" for e in errors())
+        raise ValueError(f"fault {spec!r}: {text}") from None
 
 
 class FaultAck(_Message):

@@ -78,6 +78,26 @@ class TuningTestResult(FilterTestResult):
         "mean log det S / m); > 1: the filter now claims more uncertainty [-]"
     )
     s_ratio_ci: tuple[float, float] = Field(description="Its 95 % interval [-]")
+    noise_kind: Literal["q_scale", "r_scale"] | None = Field(
+        default=None,
+        description="Which noise scaling of the filter explains the change: q_scale (its "
+        "process noise Q) or r_scale (its measurement noise R); None: none does alone, the "
+        "two fit alike, or the kind has no noise twins (noise_note says which)",
+    )
+    noise_scale: float | None = Field(
+        default=None,
+        description="The factor of that noise against the reference's (of the better-fitting "
+        "kind where none is named), from the noise twins [-]",
+    )
+    noise_scale_ci: tuple[float, float] | None = Field(
+        default=None, description="Its 95 % interval, within 1/64 ... 64 [-]"
+    )
+    noise_misfit: float | None = Field(
+        default=None,
+        description="How far the best scaling is from explaining the scores' change: chi2 "
+        "with 2 dof where it is the right one [-]",
+    )
+    noise_note: str | None = Field(default=None, description="Why no noise is named")
 
 
 class ConsistencyReport(BaseModel):

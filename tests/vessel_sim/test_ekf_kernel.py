@@ -12,7 +12,11 @@ def _banks(n_ships):
     cfg = FleetConfig(ships=n_ships)
     params = [SUPPLY_VESSEL] * 3 + [SUPPLY_VESSEL.changed("d22", 0.01)]
     args = (params, n_ships, cfg.process_noise(), cfg.measurement_noise(), cfg.ts)
-    return GridKalmanFilters(*args, engine="numpy"), GridKalmanFilters(*args)
+    ref, fast = GridKalmanFilters(*args, engine="numpy"), GridKalmanFilters(*args)
+    for bank in (ref, fast):  # mistuned filters: Q x10 in filter 1, R x0.25 in filter 2
+        bank.set_noise(1, q_scale=10.0)
+        bank.set_noise(2, r_scale=0.25)
+    return ref, fast
 
 
 def test_compiled_matches_numpy_with_tracks_starting_and_stopping():
@@ -44,6 +48,27 @@ def test_compiled_matches_numpy_with_tracks_starting_and_stopping():
     t = ref.tracked
     np.testing.assert_allclose(fast.x[t], ref.x[t], rtol=1e-9, atol=1e-7)
     np.testing.assert_allclose(fast.p[t], ref.p[t], rtol=1e-7, atol=1e-12)
+
+
+def test_a_filter_runs_its_own_noise_factors():
+    ref, _ = _banks(3)
+    nominal, _ = _banks(3)
+    nominal.set_noise(1)
+    nominal.set_noise(2)
+    z = np.zeros((4, 3, 3))
+    u = np.zeros((3, 3))
+    cov = np.ones((4, 3), bool)
+    for _ in range(3):
+        a, b = ref.step(z, u, cov), nominal.step(z, u, cov)
+    r = FleetConfig().measurement_noise()
+    # S = P + R: R x0.25 in filter 2; P grows with Q x10 in filter 1; filters 0 and 3 alike
+    assert np.all(np.diag(a.innovation_cov[1, 0]) > np.diag(b.innovation_cov[1, 0]))
+    np.testing.assert_allclose(a.innovation_cov[0], b.innovation_cov[0])
+    assert np.all(
+        np.diag(a.innovation_cov[2, 0]) < np.diag(b.innovation_cov[2, 0]) - 0.5 * np.diag(r)
+    )
+    with pytest.raises(ValueError, match="> 0"):
+        ref.set_noise(0, q_scale=0.0)
 
 
 def test_unknown_engine_is_refused():

@@ -29,10 +29,18 @@ joins the alarm family; it reports the size ratio exp(delta h1), the lag-1 chang
 and the S ratio exp(delta h3 / m) with their 95 % intervals. Measured on the Solent replay
 with a tenfold white-acceleration intensity in one CV tracker and one shared AIS feed: S
 ratio 3.4 (2.2-5.5), lag-1 change -0.23 +- 0.16, while the size ratio of *every* filter
-swung 5-8 times with the traffic; h3 finds it there. Which noise is off (Q or R, by how
-much) needs the filter's model to map these shifts to (q, r) scales: that is the next step
-(the shifts' signs already say much: Q too large raises S and lowers the size and the lag-1
-correlation; R too large raises S, lowers the size and raises the correlation).
+swung 5-8 times with the traffic; h3 finds it there.
+
+Which noise is off, and by how much, the filter's noise twins say
+(:mod:`fdi_service.models.noise_twins`, for the kinds that have them): copies of the filter
+run on its own measurements with Q or R times k on a log grid; the window's mean scores of
+each twin minus the nominal twin's are the shifts that hypothesis predicts, and
+:func:`~fdi_service.core.noise_fit.fit_noise` picks the kind and factor whose predicted
+shift is nearest the observed one in the test's metric (V / n), with a profile interval.
+The signs already say much: Q too large raises S and lowers the size and the lag-1
+correlation (too high a gain); R too large raises S, lowers the size and raises the
+correlation (too low a gain). A fired test whose change one scaling explains is raised as
+``tuning:l:q_scale`` or ``tuning:l:r_scale``.
 """
 
 from __future__ import annotations
@@ -44,9 +52,13 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from ...core.consistency import whiten_logdet
 from ...core.errors import CalibrationError
 from ...core.lsa import Calibration, LocalTests, calibrate
-from ...schema import TuningTestResult
+from ...core.noise_fit import fit_noise
+from ...models.kinds import model_kind
+from ...models.noise_twins import FACTORS, NoiseTwins
+from ...schema import EstimateArrays, FilterDescriptor, TuningTestResult
 from ..reference import ReferenceBuffer
 from ..results import result_fields
 from ..rows import StepRows
@@ -54,7 +66,7 @@ from ..sums import TrackCounts, WindowSums, add_to
 from ..tracks import WLAG, TrackRings
 from . import CalibrationContext
 
-__all__ = ["TuningFamily", "tuning_scores"]
+__all__ = ["TuningFamily", "TwinScores", "tuning_scores"]
 
 log = logging.getLogger(__name__)
 Array = npt.NDArray[np.float64]
@@ -99,6 +111,59 @@ def tuning_scores(w: Array, w_prev: Array, has_prev: npt.NDArray[np.bool_], logd
     return np.stack([np.log(np.maximum(q, NIS_FLOOR)), cos, logdet], axis=1)
 
 
+class TwinScores:
+    """The tuning scores of one filter's noise twins, by ship slot: each twin's last whitened
+    innovation (for the lag-1 cosine) and its scores of the last step."""
+
+    def __init__(self, twins: NoiseTwins) -> None:
+        self.twins = twins
+        h, c = twins.n_hyp, twins.n_out
+        self.w_prev = np.zeros((h, 0, c))
+        self.last = np.zeros((h, 0, P))
+        self.has_prev = np.zeros(0, bool)
+        self.scored = np.zeros(0, bool)
+
+    def _grow(self, cap: int) -> None:
+        old = self.has_prev.size
+        h, c = self.twins.n_hyp, self.twins.n_out
+        w_prev, last = np.zeros((h, cap, c)), np.zeros((h, cap, P))
+        w_prev[:, :old], last[:, :old] = self.w_prev, self.last
+        has_prev, scored = np.zeros(cap, bool), np.zeros(cap, bool)
+        has_prev[:old] = self.has_prev
+        self.w_prev, self.last, self.has_prev, self.scored = w_prev, last, has_prev, scored
+
+    def step(self, idx: npt.NDArray[np.intp], b: EstimateArrays, n_slots: int) -> None:
+        """Advance the twins with batch ``b`` of the ships in slots ``idx`` and score them."""
+        out = self.twins.step(idx, b.track_age, b.z, b.u, b.measured_mask, n_slots)
+        if self.twins.cap > self.has_prev.size:
+            self._grow(self.twins.cap)
+        self.scored[:] = False
+        sel = np.nonzero(out.ok)[0]
+        if sel.size:
+            s = idx[sel]
+            h, c = self.twins.n_hyp, self.twins.n_out
+            w, logdet = whiten_logdet(out.innovation[:, sel], out.innovation_cov[:, sel])
+            prev = np.broadcast_to(self.has_prev[s], (h, s.size)).reshape(-1)
+            scores = tuning_scores(
+                w.reshape(-1, c), self.w_prev[:, s].reshape(-1, c), prev, logdet.reshape(-1)
+            )
+            self.last[:, s] = scores.reshape(h, s.size, P)
+            self.w_prev[:, s] = w
+            self.scored[s] = True
+        gone = np.ones(self.has_prev.size, bool)
+        gone[idx] = False
+        self.has_prev[gone] = False
+        self.has_prev[idx] = out.ok
+
+    def scores(
+        self, slots: npt.NDArray[np.intp], warmup: int
+    ) -> tuple[Array, npt.NDArray[np.bool_]]:
+        """Every twin's scores (H, n, 3) of ``slots`` in the last step, and which of them
+        count: scored then, past ``warmup`` cycles of the twins' track."""
+        ok = self.scored[slots] & (self.twins.age[slots] >= warmup)
+        return self.last[:, slots], ok
+
+
 class TuningFamily:
     """The tuning tests of one fleet's filters (module docstring)."""
 
@@ -109,10 +174,16 @@ class TuningFamily:
         #: whether each filter's V follows the window's track lengths
         #: (MonitorConfig.traffic_variance, as for the bank; FleetMonitor sets them)
         self.between_of: dict[int, bool] = {}
+        #: each filter's noise twins, and the filters whose kind has none
+        self.twins: dict[int, TwinScores] = {}
+        self.untwinned: set[int] = set()
         self.clear()
 
     def clear(self) -> None:
         self.cals: dict[int, Calibration] = {}
+        #: per filter, the nominal noise twin's summed scores (3,) and count over the
+        #: reference period (noise_twins.fit_noise's reference)
+        self.twin_ref: dict[int, tuple[Array, int]] = {}
         #: why a filter's tuning test is not calibrated
         self.failures: dict[int, str] = {}
 
@@ -137,9 +208,39 @@ class TuningFamily:
             out[l] = (tuning_scores(hw[:, WLAG], prev, has_prev, rings.logdet[l, slots]), slots)
         return out
 
-    def add_reference(self, r: StepRows, rings: TrackRings, ref: ReferenceBuffer) -> None:
+    def step_twins(
+        self,
+        l: int,
+        d: FilterDescriptor,
+        b: EstimateArrays,
+        idx: npt.NDArray[np.intp],
+        n_slots: int,
+    ) -> None:
+        """Advance filter l's noise twins (descriptor ``d``) with its batch ``b`` of the ships
+        in slots ``idx``; a kind without twins is asked once."""
+        if l in self.untwinned:
+            return
+        twins = self.twins.get(l)
+        if twins is None:
+            made = model_kind(d.model_kind).noise_twins(d)
+            if made is None:
+                self.untwinned.add(l)
+                return
+            twins = self.twins[l] = TwinScores(made)
+        twins.step(idx, b, n_slots)
+
+    def add_reference(
+        self, r: StepRows, rings: TrackRings, ref: ReferenceBuffer, warmup: int
+    ) -> None:
+        """Keep step ``r``'s scores for the calibration, and sum its nominal noise twin's
+        scores of the same samples past the twins' ``warmup``."""
         for l, (h, slots) in self.rows(r, rings).items():
             ref.tuning[l].add(h=h, track=slots.astype(np.int64), step=np.full(slots.size, r.k))
+            twins = self.twins.get(l)
+            if twins is not None:
+                th, ok = twins.scores(slots, warmup)
+                total, n = self.twin_ref.get(l, (np.zeros(P), 0))
+                self.twin_ref[l] = (total + th[0, ok].sum(axis=0), n + int(ok.sum()))
 
     def calibrate(self, ctx: CalibrationContext) -> list[int]:
         """Calibrate each filter's scores; the lag depths (-1: none)."""
@@ -172,12 +273,19 @@ class TuningFamily:
                 self.failures[l] = f"tuning test not calibrated: {exc}"
         return lags
 
-    def accumulate(self, r: StepRows, rings: TrackRings, win: WindowSums) -> None:
+    def accumulate(self, r: StepRows, rings: TrackRings, win: WindowSums, warmup: int) -> None:
+        """Add step ``r``'s scores to ``win``, and its noise twins' scores of the same
+        samples past the twins' ``warmup`` [cycles]."""
         for l, (h, slots) in self.rows(r, rings, sorted(self.cals)).items():
             add_to(win.tuning_sum, l, h.sum(axis=0))
             add_to(win.tuning_n, l, h.shape[0])
             if self.cals[l].between is not None:
                 add_to(win.tuning_tracks, l, TrackCounts.of(slots))
+            twins = self.twins.get(l)
+            if twins is not None:
+                th, ok = twins.scores(slots, warmup)
+                add_to(win.tuning_twin_sum, l, th[:, ok].sum(axis=1))
+                add_to(win.tuning_twin_n, l, int(ok.sum()))
 
     def test(self, win: WindowSums, alpha: float) -> list[TuningTestResult]:
         """Each calibrated filter's 3-dof test at level ``alpha`` (per filter), with the size
@@ -196,6 +304,7 @@ class TuningFamily:
             out.append(
                 TuningTestResult.model_validate(
                     {
+                        **self._noise(l, win, shift, tests.v / n),
                         **result_fields(r),
                         "filter_id": l,
                         "size_ratio": float(np.exp(shift[0])),
@@ -215,8 +324,33 @@ class TuningFamily:
             )
         return out
 
+    def _noise(self, l: int, win: WindowSums, shift: Array, cov: Array) -> dict[str, Any]:
+        """The noise twins' fit of filter l's shift (module docstring), as result fields."""
+        if l not in self.twins:
+            return {"noise_note": "this filter's model kind has no noise twins"}
+        nt = win.tuning_twin_n.get(l, 0)
+        if not nt:
+            return {"noise_note": "the noise twins have no sample past their warm-up"}
+        total, n_ref = self.twin_ref.get(l, (np.zeros(P), 0))
+        fit = fit_noise(
+            shift,
+            cov,
+            FACTORS,
+            win.tuning_twin_sum[l] / nt,
+            total / n_ref if n_ref else None,
+            self.dims.get(l, 3),
+        )
+        return {
+            "noise_kind": fit.kind,
+            "noise_scale": fit.factor,
+            "noise_scale_ci": fit.factor_ci,
+            "noise_misfit": fit.statistic,
+            "noise_note": fit.note,
+        }
+
     def export(self) -> dict[str, Any]:
-        return {"tuning_cal": self.cals}
+        return {"tuning_cal": self.cals, "tuning_twin_ref": self.twin_ref}
 
     def restore(self, st: dict[str, Any]) -> None:
         self.cals = st.get("tuning_cal", {})
+        self.twin_ref = st.get("tuning_twin_ref", {})
