@@ -16,9 +16,11 @@ The fault kinds of real trackers (issue 20) each get a row too, per setting: fil
 process noise Q x10 and x0.1, its measurement noise R x4 and x0.25, a position bias of
 2 sigma_R east and reports 2 cycles late in the sensor filter 2 uses (with the shared feed,
 that feed: every filter sees it) -- the share of post-onset windows that alarm and isolate
-filter 2 beside P1, and for the noise kinds the share of detected windows that name the kind
-(``tuning:2:q_scale``) with the true factor inside the estimate's 95 % interval. A heading
-bias has no row: these trackers measure no heading or course.
+filter 2 beside P1, and the share of detected windows that name the kind
+(``tuning:2:q_scale``, ``sensor:2:bias_x``) with the true size inside the estimate's 95 %
+interval. A heading bias has no row: these trackers measure no heading or course. The sensor
+faults of the shared feed cannot be tested (every filter sees them alike; the row says so);
+with radars, sensor 2 is cell 2's.
 
 The 84-minute file holds four test windows (N = 2000); the R replays of one window see the
 same ships, so they are replicates, not independent draws: each test's rate is also given
@@ -63,21 +65,46 @@ FAULTY = 2
 ONSET = 2400.0
 
 
-def kind_faults(radar: float | None) -> dict[str, tuple[str, str | None, float]]:
-    """The fault-kind rows of one setting: name -> (replay spec, the noise kind to name or
-    None, its true factor). A sensor fault is in the sensor filter 2 uses: cell 2's radar,
-    or the shared feed (sensor 0)."""
+def kind_faults(radar: float | None) -> dict[str, tuple[str, str, float]]:
+    """The fault-kind rows of one setting: name -> (replay spec, the raised test that names
+    it, e.g. ``tuning:2:q_scale``, its true size). A sensor fault is in the sensor filter 2
+    uses: cell 2's radar, or the shared feed (sensor 0)."""
     sigma = float(np.hypot(AIS_SIGMA, radar or 0.0))
     sensor = 0 if radar is None else FAULTY
     at = f"at={ONSET:g}"
+    bias = float(f"{2 * sigma:.3g}")
+    tun, sen = f"tuning:{FAULTY}", f"sensor:{FAULTY}"
     return {
-        "Q x10": (f"filter={FAULTY},kind=q_scale,change=10,{at}", "q_scale", 10.0),
-        "Q x0.1": (f"filter={FAULTY},kind=q_scale,change=0.1,{at}", "q_scale", 0.1),
-        "R x4": (f"filter={FAULTY},kind=r_scale,change=4,{at}", "r_scale", 4.0),
-        "R x0.25": (f"filter={FAULTY},kind=r_scale,change=0.25,{at}", "r_scale", 0.25),
-        "bias 2 sigma_R": (f"sensor={sensor},kind=bias_x,change={2 * sigma:.3g},{at}", None, 0),
-        "latency 2 cycles": (f"sensor={sensor},kind=latency,change=20,{at}", None, 0.0),
+        "Q x10": (f"filter={FAULTY},kind=q_scale,change=10,{at}", f"{tun}:q_scale", 10.0),
+        "Q x0.1": (f"filter={FAULTY},kind=q_scale,change=0.1,{at}", f"{tun}:q_scale", 0.1),
+        "R x4": (f"filter={FAULTY},kind=r_scale,change=4,{at}", f"{tun}:r_scale", 4.0),
+        "R x0.25": (f"filter={FAULTY},kind=r_scale,change=0.25,{at}", f"{tun}:r_scale", 0.25),
+        "bias 2 sigma_R": (
+            f"sensor={sensor},kind=bias_x,change={bias},{at}",
+            f"{sen}:bias_x",
+            bias,
+        ),
+        "latency 2 cycles": (
+            f"sensor={sensor},kind=latency,change=20,{at}",
+            f"{sen}:latency",
+            20.0,
+        ),
     }
+
+
+def sized(d: Diagnosis, named: str, size: float, l: int = FAULTY) -> bool:
+    """Whether window ``d``'s estimate of filter l's fault ``named`` (``tuning:2:q_scale``,
+    ``sensor:2:latency`` ...) holds its true ``size`` in its 95 % interval."""
+    if named.startswith("tuning:"):
+        t = next((t for t in d.tuning if t.filter_id == l), None)
+        lo, hi = t.noise_scale_ci if t and t.noise_scale_ci else (0.0, 0.0)
+        return lo <= size <= hi
+    s = next((s for s in d.sensor if s.filter_id == l), None)
+    if s is None:
+        return False
+    if named.endswith("latency"):
+        return abs(s.latency - size) <= s.latency_ci
+    return abs(s.bias_x - size) <= s.bias_ci[0]
 
 
 def binomial_interval(n: int, p: float) -> tuple[float, float]:
@@ -170,7 +197,14 @@ def replay_run(
         for b in step.estimates:
             windows += m.ingest(b)
     fm = m.fleets[cfg.fleet]
-    return {"windows": windows, "unmonitored": dict(fm.unmonitored), "phase": fm.phase, "lam": lam}
+    untested = fm.calibration.sensor_untested if fm.calibration is not None else {}
+    return {
+        "windows": windows,
+        "unmonitored": dict(fm.unmonitored),
+        "phase": fm.phase,
+        "lam": lam,
+        "sensor_untested": [f"filter {l}: {why}" for l, why in untested.items()],
+    }
 
 
 def _noncentrality(faulty: list[EstimateArrays], nominal: list[EstimateArrays]) -> float:
@@ -196,24 +230,25 @@ def p1(lam: float, alpha: float = 0.01, n_filters: int = 4) -> float:
 def summarise(
     runs: list[dict[str, Any]],
     faulty: bool,
-    kind: str | None = None,
-    factor: float = 1.0,
+    named_as: str | None = None,
+    size: float = 1.0,
 ) -> dict[str, Any]:
-    """Rates per test (fault-free) or the detect-and-isolate share (faulty); with a noise
-    ``kind``, also the share of detected windows that name it with ``factor`` inside the
-    estimate's interval."""
+    """Rates per test (fault-free) or the detect-and-isolate share (faulty); with the test
+    ``named_as`` that names the fault (``tuning:2:q_scale``), also the share of detected
+    windows that raise it with the true ``size`` inside the estimate's interval."""
     fired: dict[str, int] = defaultdict(int)
     tested: dict[str, int] = defaultdict(int)
     level: dict[str, float] = {}
     distinct: dict[str, dict[int, bool]] = defaultdict(dict)
-    n_win = alarms = hits = post = named = sized = 0
+    n_win = alarms = hits = post = named = n_sized = 0
     bounds: list[float] = []
     isolated: Counter[str] = Counter()
     for r in runs:
         for d in r["windows"]:
             n_win += 1
             alarms += d.alarm
-            for family, b in [("bank", b) for b in d.bank] + [("tuning", t) for t in d.tuning]:
+            tested_now = [("bank", b) for b in d.bank] + [("tuning", t) for t in d.tuning]
+            for family, b in tested_now + [("sensor", s) for s in d.sensor]:
                 key = f"{family}:{b.filter_id}"
                 tested[key] += 1
                 fired[key] += b.exceeded
@@ -225,11 +260,9 @@ def summarise(
                 hit = d.alarm and d.isolated[:1] == [FAULTY]
                 hits += hit
                 isolated[",".join(map(str, d.isolated)) or "-"] += 1
-                t = next((t for t in d.tuning if t.filter_id == FAULTY), None)
-                if hit and kind is not None and f"tuning:{FAULTY}:{kind}" in d.raised_by:
+                if hit and named_as is not None and named_as in d.raised_by:
                     named += 1
-                    lo, hi = t.noise_scale_ci if t and t.noise_scale_ci else (0.0, 0.0)
-                    sized += lo <= factor <= hi
+                    n_sized += sized(d, named_as, size)
                 lam = sum(x for t, x in r["lam"] if d.window_start <= t <= d.window_end)
                 bounds.append(p1(lam))
     out: dict[str, Any] = {
@@ -244,9 +277,10 @@ def summarise(
         out["detect_isolate"] = hits / max(post, 1)
         out["P1"] = float(np.mean(bounds)) if bounds else 0.0
         out["isolated"] = dict(isolated)
-        if kind is not None:
+        out["sensor_untested"] = sorted({w for r in runs for w in r["sensor_untested"]})
+        if named_as is not None:
             out["named"] = named / max(hits, 1)
-            out["sized"] = sized / max(hits, 1)
+            out["sized"] = n_sized / max(hits, 1)
     else:
         out["tests"] = {
             k: {
@@ -318,9 +352,9 @@ def main(argv: list[str] | None = None) -> int:
                 )
             per[case] = summarise(done, fault is not None)
         kinds: dict[str, Any] = {}
-        for label, (spec, kind, factor) in (kind_faults(radar) if kind_runs else {}).items():
+        for label, (spec, named_as, size) in (kind_faults(radar) if kind_runs else {}).items():
             done = [replay_run(radar, i, kind_runs, spec) for i in range(kind_runs)]
-            kinds[label] = {"fault": spec, **summarise(done, True, kind, factor)}
+            kinds[label] = {"fault": spec, **summarise(done, True, named_as, size)}
             print(
                 f"[{time.perf_counter() - t0:6.1f} s] {name}, {label}: {kind_runs} run(s)",
                 flush=True,
@@ -359,11 +393,14 @@ def main(argv: list[str] | None = None) -> int:
                 else "P1 < 0.5, no target"
             )
             named = (
-                f"; named {k['named']:.2f}, factor inside its interval {k['sized']:.2f} "
+                f"; named {k['named']:.2f}, size inside its interval {k['sized']:.2f} "
                 "of the detected"
                 if "named" in k
                 else ""
             )
+            why = [w for w in k["sensor_untested"] if w.startswith(f"filter {FAULTY}:")]
+            if k["detect_isolate"] == 0 and why and "sensor" in k["fault"]:
+                named += f"; sensor test of {why[0]}"
             print(
                 f"  {label} ({k['fault']}): detected and isolated {k['detect_isolate']:.2f} of "
                 f"{k['post_onset_windows']}, P1 {k['P1']:.2f} ({target}){named}; isolated "

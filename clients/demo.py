@@ -102,8 +102,11 @@ def _commands(a: argparse.Namespace, endpoint: str, db: Path) -> tuple[list[str]
     ]
     if not a.no_physical:
         svc_cmd.append("--physical")
-    if a.replay is None and _demo_fault(a).kind != "param":
+    kind = _demo_fault(a).kind if a.replay is None else "param"
+    if kind in ("q_scale", "r_scale"):
         svc_cmd += ["--tuning", "on"]  # the ship fleet's tuning test names Q and R faults
+    elif kind != "param":
+        svc_cmd += ["--sensor-test", "on"]  # and its sensor test a cell sensor's bias
     sim_cmd = [
         sys.executable,
         "-m",

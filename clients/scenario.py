@@ -22,6 +22,11 @@ A scenario (see ``clients/scenarios/`` for the shipped set)::
     change = "1%"
     start = 2100                  # simulated time [s]
     end = 3300                    # optional: the fault is repaired then
+    [[faults]]                    # other kinds: kind = q_scale | r_scale (filter, a factor)
+    sensor = 1                    # or bias_x | bias_y | bias_psi | latency (sensor: cell 1's;
+    kind = "bias_x"               # its filter is filter 1), change in m, rad or s
+    change = 5
+    start = 2100
     [[expect]]
     kind = "isolated"             # the faulty filter is isolated ...
     filter = 2
@@ -44,6 +49,12 @@ Expectation kinds:
 - ``detectable_above`` (param, change): every window's smallest detectable change of that
   parameter (90 % power) exceeds ``change``: the service says this fault is below what the
   window can see.
+- ``raised`` (filter, test, within): among the first ``within`` windows that end after the
+  onset of the filter's first fault, one raises ``test`` (``tuning:2:q_scale``,
+  ``sensor:1:bias_x``): the kind of the fault named.
+
+A sensor fault counts as a fault of the filter that uses the sensor (each cell's own; with
+``shared_sensors``, every filter's).
 
 Without ``--api`` the runner starts service and simulator on free loopback ports and runs at
 full speed; with ``--api`` and ``--zenoh-connect`` it attaches to running ones (fault times
@@ -65,9 +76,16 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
-from fdi_service.schema import Diagnosis, FaultCommand, ParameterName, parse_change
+from fdi_service.schema import Diagnosis, FaultCommand, FaultKind, ParameterName, parse_change
 from fdi_service.zenoh_config import zenoh_config
 
 from .api_client import FdiClient, FdiError, read_token
@@ -92,16 +110,65 @@ class FleetSpec(_Strict):
 
 
 class FaultSpec(_Strict):
-    filter: int = Field(ge=0)
-    param: ParameterName
-    change: str | float = Field(description="e.g. '1%' or 0.01")
+    filter: int | None = Field(None, ge=0, description="The filter (filter faults)")
+    sensor: int | None = Field(None, ge=0, description="The sensor (sensor faults)")
+    kind: FaultKind = "param"
+    param: ParameterName | None = None
+    change: str | float = Field(
+        description="param: e.g. '1%' or 0.01; q_scale, r_scale: a factor; bias [m, rad], "
+        "latency [s]"
+    )
     start: float = Field(ge=0, description="Simulated time the fault starts [s]")
     end: float | None = Field(None, description="Time it is repaired [s]")
 
+    @model_validator(mode="after")
+    def _kind_fields(self) -> FaultSpec:
+        """The kind's fields and ranges: FaultCommand's checks, as one line."""
+        try:
+            self.command("default")
+        except ValidationError as exc:
+            raise ValueError(
+                "; ".join(e["msg"].removeprefix("Value error, ") for e in exc.errors())
+            ) from None
+        except ValueError as exc:  # a change that is not a number
+            raise ValueError(str(exc)) from None
+        return self
+
     @property
     def relative(self) -> float:
+        """The change in the kind's unit (a relative change for a parameter)."""
+        if self.kind == "param":
+            return self.change if isinstance(self.change, float) else parse_change(self.change)
+        text = str(self.change).strip()
+        return float(text[1:] if text[:1] in ("x", "X") else text)
 
-        return self.change if isinstance(self.change, float) else parse_change(self.change)
+    @property
+    def target(self) -> int:
+        """The filter the fault shows in: its own, or the one that uses the sensor."""
+        return self.filter if self.filter is not None else int(self.sensor or 0)
+
+    def command(self, fleet: str) -> FaultCommand:
+        """The fault as a command (``fdi inject``), from ``start`` to ``end``."""
+        return FaultCommand.model_validate(
+            {
+                "fleet": fleet,
+                "kind": self.kind,
+                "filter_id": self.filter,
+                "sensor_id": self.sensor,
+                "param": self.param,
+                "change": self.relative,
+                "at": self.start,
+                "end": self.end,
+            }
+        )
+
+    @property
+    def spec(self) -> str:
+        """The fault as ``fleet-sim run --fault`` takes it."""
+        who = f"filter={self.filter}" if self.filter is not None else f"sensor={self.sensor}"
+        what = f"param={self.param}" if self.kind == "param" else f"kind={self.kind}"
+        end = f",end={self.end}" if self.end is not None else ""
+        return f"{who},{what},change={self.relative},at={self.start}{end}"
 
     @field_validator("end")
     @classmethod
@@ -120,8 +187,10 @@ class Expectation(_Strict):
         "not_isolated",
         "unrevealable",
         "detectable_above",
+        "raised",
     ]
     filter: int | None = Field(None, ge=0)
+    test: str | None = Field(None, description="raised: the test, e.g. 'tuning:2:q_scale'")
     within: int = Field(2, ge=1, description="Windows")
     at_most: int = Field(0, ge=0)
     param: ParameterName | None = None
@@ -134,6 +203,7 @@ class Expectation(_Strict):
             "not_isolated": ("filter",),
             "unrevealable": ("param",),
             "detectable_above": ("param", "change"),
+            "raised": ("filter", "test"),
         }.get(self.kind, ())
         missing = [n for n in need if getattr(self, n) is None]
         if missing:
@@ -186,7 +256,7 @@ def _ts(reports: list[Diagnosis]) -> float:
 def _active(faults: list[FaultSpec], l: int, d: Diagnosis) -> bool:
     """Whether filter l had a fault acting during window d."""
     return any(
-        f.filter == l and f.start <= d.window_end and (f.end is None or f.end > d.window_start)
+        f.target == l and f.start <= d.window_end and (f.end is None or f.end > d.window_start)
         for f in faults
     )
 
@@ -197,7 +267,9 @@ def _describe(e: Expectation) -> str:
         parts.append(f"filter {e.filter}")
     if e.param is not None:
         parts.append(e.param)
-    if e.kind in ("isolated", "recovered"):
+    if e.test is not None:
+        parts.append(e.test)
+    if e.kind in ("isolated", "recovered", "raised"):
         parts.append(f"within {e.within} window(s)")
     if e.kind == "false_alarms":
         parts.append(f"at most {e.at_most}")
@@ -219,11 +291,20 @@ def _check(sc: Scenario, e: Expectation, rs: list[Diagnosis]) -> tuple[bool, str
     if not rs:
         return False, "no window was tested"
     faults = sc.faults
-    if e.kind in ("isolated", "recovered"):
-        mine = sorted((f for f in faults if f.filter == e.filter), key=lambda f: f.start)
+    if e.kind in ("isolated", "recovered", "raised"):
+        mine = sorted((f for f in faults if f.target == e.filter), key=lambda f: f.start)
         if not mine:
             return False, f"the scenario has no fault in filter {e.filter}"
         f = mine[0]
+        if e.kind == "raised":
+            after = [r for r in rs if r.window_end > f.start][: e.within]
+            hit = next((i for i, r in enumerate(after) if e.test in r.raised_by), None)
+            if hit is None:
+                return (
+                    False,
+                    f"not raised in {len(after)} window(s): {[r.raised_by for r in after]}",
+                )
+            return True, f"raised in window {hit + 1} after onset: {after[hit].summary}"
         if e.kind == "isolated":
             after = [r for r in rs if r.window_end > f.start][: e.within]
             hit = next((i for i, r in enumerate(after) if e.filter in r.isolated), None)
@@ -258,7 +339,7 @@ def _check(sc: Scenario, e: Expectation, rs: list[Diagnosis]) -> tuple[bool, str
             if r.alarm
             and (
                 any(not _active(faults, l, r) for l in r.isolated)
-                or (not r.isolated and not any(_active(faults, f.filter, r) for f in faults))
+                or (not r.isolated and not any(_active(faults, f.target, r) for f in faults))
             )
         ]
         return len(false) <= e.at_most, f"{len(false)} false alarm(s) in {len(rs)} windows"
@@ -328,8 +409,7 @@ def _sim_args(sc: Scenario, endpoint: str) -> list[str]:
     if f.shared_sensors:
         args.append("--shared-sensors")
     for x in sc.faults:
-        spec = f"filter={x.filter},param={x.param},change={x.relative},at={x.start}"
-        args += ["--fault", spec + (f",end={x.end}" if x.end is not None else "")]
+        args += ["--fault", x.spec]
     return args
 
 
@@ -404,8 +484,7 @@ def run_attached(
         last = before[0].window_index if before else -1
         with zenoh.open(zenoh_config(connect=connect)) as s:
             for f in sc.faults:
-                cmd = FaultCommand(fleet=sc.fleet.fleet, filter_id=f.filter, param=f.param,
-                                   change=f.relative, at=f.start, end=f.end)  # fmt: skip
+                cmd = f.command(sc.fleet.fleet)
                 try:
                     ack = inject(s, cmd)
                 except NoSimulator as exc:

@@ -87,5 +87,6 @@ def filter_window(report: dict[str, Any], l: int) -> FilterWindow:
         minmax=pick("minmax"),
         physical=[p for p in report.get("physical", []) if p.get("filter_id") == l],
         tuning=pick("tuning"),
+        sensor=pick("sensor"),
         consistency=pick("consistency"),
     )

@@ -39,6 +39,7 @@ CALIBRATION_FIELDS = (
     "max_lag",
     "physical",
     "tuning",
+    "sensor_test",
     "fused_test",
     "fused_validation_steps",
     "fused_learning_steps",
@@ -270,6 +271,13 @@ class MonitorConfig:
         "run the tuning test (each filter's innovation size against its S and their lag-1 "
         "correlation, against the reference; joins the alarm family). auto: on in fleets "
         "with kinematic or linear trackers, off for the ship models",
+        family="tuning",
+    )
+    sensor_test: Literal["auto", "on", "off"] = option(
+        "auto",
+        "run the sensor test (each filter's reports against the other filters' of the "
+        "ships they share: a sensor's position bias or latency; joins the alarm family). "
+        "auto: on in fleets with kinematic or linear trackers, off for the ship models",
         family="tuning",
     )
     # ---- physical-parameter test

@@ -6,9 +6,10 @@ it joins (``fused_alarm``, once validated). Isolated filters are those with a fi
 the alarm families, ranked by their most significant test's Bonferroni-adjusted p-value;
 ``raised_by`` lists the fired tests (``bank:2``, ``physical:2:d11``, ``tuning:2``,
 ``global``); a tuning test whose change one noise scaling explains says which
-(``tuning:2:q_scale``, ``tuning:2:r_scale``). If only the fused test fired, the rules
-whose min-max (else sensitivity) test fired are isolated. Without an alarm the summary
-says which parameter changes the window could have revealed.
+(``tuning:2:q_scale``, ``tuning:2:r_scale``); so does a sensor test (``sensor:2:bias_x``,
+``sensor:2:latency``), unless the strongest sensor test explains it. If only the fused
+test fired, the rules whose min-max (else sensitivity) test fired are isolated. Without an
+alarm the summary says which parameter changes the window could have revealed.
 """
 
 from __future__ import annotations
@@ -17,7 +18,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..schema import FilterStatus, FilterTestResult, PhysicalTestResult, TuningTestResult
+from ..schema import (
+    FilterStatus,
+    FilterTestResult,
+    PhysicalTestResult,
+    SensorTestResult,
+    TuningTestResult,
+)
 from .config import MonitorConfig
 from .families.fused import FusedOutcome
 from .results import log_pvalue
@@ -38,10 +45,12 @@ class Levels:
     isolation: float
 
 
-def levels(cfg: MonitorConfig, n_filters: int, tuning: bool = False) -> Levels:
-    """The Bonferroni levels of the alarm families (module docstring); ``tuning``: whether
-    the fleet runs the tuning test."""
-    n_fam = 1 + int(cfg.physical) + int(tuning) + int(cfg.fused_alarm)
+def levels(
+    cfg: MonitorConfig, n_filters: int, tuning: bool = False, sensor: bool = False
+) -> Levels:
+    """The Bonferroni levels of the alarm families (module docstring); ``tuning``,
+    ``sensor``: whether the fleet runs the tuning and the sensor tests."""
+    n_fam = 1 + int(cfg.physical) + int(tuning) + int(sensor) + int(cfg.fused_alarm)
     a_fam = cfg.alpha / n_fam
     return Levels(a_fam, a_fam / n_filters, cfg.alpha / n_filters)
 
@@ -66,6 +75,7 @@ def decide(
     fused: FusedOutcome,
     fused_joins: bool,
     tuning: list[TuningTestResult] | None = None,
+    sensor: list[SensorTestResult] | None = None,
 ) -> Decision:
     """The decision from the window's tests (module docstring); ``fused_joins``: whether the
     fused global test is part of the alarm family in this window."""
@@ -95,6 +105,15 @@ def decide(
         for r in tuning or []
         if r.exceeded
     ]
+    evidence += [
+        (
+            log_pvalue(r) - np.log(r.alpha / cfg.alpha),
+            r.filter_id,
+            f"sensor:{r.filter_id}" + (f":{r.fault_kind}" if r.fault_kind else ""),
+        )
+        for r in sensor or []
+        if r.exceeded and r.explained_by is None
+    ]
     evidence.sort()
     isolated = list(dict.fromkeys(l for _, l, _ in evidence))
     g = fused.global_
@@ -111,7 +130,7 @@ def decide(
     status: dict[int, FilterStatus] = {
         l: ("faulty" if l in isolated else "healthy") for l in range(n_filters)
     }
-    text = summary(alarm, isolated, raised, physical, tuning or [])
+    text = summary(alarm, isolated, raised, physical, tuning or [], sensor or [])
     return Decision(alarm, isolated, raised, status, text)
 
 
@@ -135,6 +154,7 @@ def summary(
     raised: list[str],
     physical: list[PhysicalTestResult],
     tuning: list[TuningTestResult] | None = None,
+    sensor: list[SensorTestResult] | None = None,
 ) -> str:
     """The window's one-line summary: what fired and what was isolated, each isolated
     filter's estimated parameter change or noise factor, or what the window could have
@@ -158,7 +178,20 @@ def summary(
         named = [r for r in tuning or [] if r.filter_id == l and r.exceeded and r.noise_kind]
         if named:
             text += f"; filter {l}: {noise_text(named[0])}"
+        fired_s = [r for r in sensor or [] if r.filter_id == l and r.exceeded and r.fault_kind]
+        if fired_s:
+            text += f"; {sensor_text(fired_s[0])}"
     return text
+
+
+def sensor_text(r: SensorTestResult) -> str:
+    """'sensor 2: 5.1 m east bias (±0.4 m)' or 'sensor 2: reports 2.1 s late (±0.6 s)'."""
+    if r.fault_kind == "latency":
+        return f"sensor {r.filter_id}: reports {r.latency:.2g} s late (±{r.latency_ci:.2g} s)"
+    east = r.fault_kind == "bias_x"
+    b, ci = (r.bias_x, r.bias_ci[0]) if east else (r.bias_y, r.bias_ci[1])
+    way = ("east" if b >= 0 else "west") if east else ("north" if b >= 0 else "south")
+    return f"sensor {r.filter_id}: {abs(b):.2g} m {way} bias (±{ci:.2g} m)"
 
 
 def detectability(physical: list[PhysicalTestResult]) -> str:

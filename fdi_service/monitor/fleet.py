@@ -42,6 +42,7 @@ from .families.bank import BankFamily
 from .families.consistency import ConsistencyFamily
 from .families.fused import FusedFamily
 from .families.physical import PhysicalFamily
+from .families.sensor import SensorFamily
 from .families.tuning import TuningFamily
 from .reference import ReferenceBuffer, kept_ships
 from .results import result
@@ -97,6 +98,7 @@ class FleetMonitor:
         self.bank = BankFamily(cfg, nl)
         self.physical = PhysicalFamily(cfg, nl)
         self.tuning = TuningFamily(nl)
+        self.sensor = SensorFamily(nl)
         self.consistency = ConsistencyFamily()
         self.calibration: CalibrationInfo | None = None
         self.windows = WindowRing(cfg.window, cfg.stride)
@@ -142,6 +144,14 @@ class FleetMonitor:
         return any(model_kind(d.model_kind).unlike_tracks for d in self.descriptors.values())
 
     @property
+    def sensor_on(self) -> bool:
+        """Whether the sensor test runs in this fleet (MonitorConfig.sensor_test; auto: as
+        the tuning test's)."""
+        if self.cfg.sensor_test != "auto":
+            return self.cfg.sensor_test == "on"
+        return any(model_kind(d.model_kind).unlike_tracks for d in self.descriptors.values())
+
+    @property
     def ship_ids(self) -> IntArray:
         """The ship id of each slot (in the order the ships first came)."""
         return self.slots.ship_ids
@@ -183,6 +193,7 @@ class FleetMonitor:
             minmax=None if d is None else pick(d.minmax),
             physical=[] if d is None else [p for p in d.physical if p.filter_id == l],
             tuning=None if d is None else pick(d.tuning),
+            sensor=None if d is None else pick(d.sensor),
         )
 
     # ---------------------------------------------------------------- life cycle
@@ -193,6 +204,7 @@ class FleetMonitor:
         self.descriptors[d.filter_id] = d
         self.consistency.dims[d.filter_id] = len(d.output_channels)
         self.tuning.dims[d.filter_id] = len(d.output_channels)
+        self.sensor.ts[d.filter_id] = d.ts
         self._kind_options(d)
         avail = sorted(
             set.intersection(*(set(present_slots(x)) for x in self.descriptors.values()))
@@ -220,6 +232,7 @@ class FleetMonitor:
         self.bank.track_clip_of[d.filter_id] = kind.bank_track_clip if tq is None else tq
         between = kind.unlike_tracks if tv == "auto" else tv == "on"
         self.bank.between_of[d.filter_id] = self.tuning.between_of[d.filter_id] = between
+        self.sensor.between_of[d.filter_id] = between
 
     def take_events(self) -> list[StatusChange]:
         """The status changes since the last call (the caller publishes and stores them)."""
@@ -298,7 +311,14 @@ class FleetMonitor:
         usable step (recalibrate, and a calibration that failed)."""
         self.reference.first = None
         self.reference.clear()
-        for family in (self.consistency, self.physical, self.tuning, self.bank, self.fused):
+        for family in (
+            self.consistency,
+            self.physical,
+            self.tuning,
+            self.sensor,
+            self.bank,
+            self.fused,
+        ):
             family.clear()
         self.calibration = None
 
@@ -328,6 +348,7 @@ class FleetMonitor:
             **self.bank.export(),
             **self.physical.export(),
             **self.tuning.export(),
+            **self.sensor.export(),
             **self.consistency.export(),
             ref_steps=self.reference.steps,
             calibration=self.calibration,
@@ -343,7 +364,14 @@ class FleetMonitor:
         st = saved.unpack(blob, self.cfg.calibration_key())
         if st is None:
             return False
-        for family in (self.fused, self.bank, self.physical, self.tuning, self.consistency):
+        for family in (
+            self.fused,
+            self.bank,
+            self.physical,
+            self.tuning,
+            self.sensor,
+            self.consistency,
+        ):
             family.restore(st)
         self.reference.steps = st["ref_steps"]
         self.calibration = st["calibration"]
@@ -477,6 +505,8 @@ class FleetMonitor:
         self.physical.accumulate(rows, win)
         if tuning_on:
             self.tuning.accumulate(rows, self.rings, win, cfg.warmup)
+        if self.sensor_on:
+            self.sensor.accumulate(rows, win)
         merged = self.windows.close_if_full()
         if merged is None:
             return []
@@ -501,6 +531,8 @@ class FleetMonitor:
         self.physical.add_reference(rows, keep, ref)
         if self.tuning_on:
             self.tuning.add_reference(rows, self.rings, ref, cfg.warmup)
+        if self.sensor_on:
+            self.sensor.add_reference(rows, ref)
         assert ref.first is not None
         if rows.k - ref.first + 1 >= cfg.calibration_steps:
             ref.steps = (ref.first, rows.k)
@@ -535,6 +567,8 @@ class FleetMonitor:
         ]
         phys_lags = self.physical.calibrate(ctx)
         tuning_lags = self.tuning.calibrate(ctx) if self.tuning_on else [-1] * self.n_filters
+        if self.sensor_on:
+            self.sensor.calibrate(ctx)
         # a filter is monitored if an alarm-family test covers it: its bank model, its twins
         # or its tuning test
         unmonitored = {
@@ -560,6 +594,7 @@ class FleetMonitor:
             lag_depth_bank=lags,
             lag_depth_physical=phys_lags,
             lag_depth_tuning=tuning_lags,
+            sensor_untested={str(l): why for l, why in self.sensor.failures.items()},
             lag_reason=(fused_error or "fused test off") if cal_f is None else cal_f.lag_reason,
             lag_reason_bank=reasons,
             window_steps=float(t_win),
@@ -613,13 +648,21 @@ class FleetMonitor:
     def diagnose(self, win: WindowSums) -> Diagnosis:
         """The tests and the decision of one window's sums (also the latest diagnosis)."""
         cfg = self.cfg
-        lv = levels(cfg, self.n_filters, tuning=self.tuning_on)
+        # a family joins the split where it tests some filter: fixed at the calibration,
+        # independent of the tested statistics (the shared feed's sensor test tests none)
+        lv = levels(
+            cfg,
+            self.n_filters,
+            tuning=self.tuning_on and bool(self.tuning.cals),
+            sensor=self.sensor_on and bool(self.sensor.cals),
+        )
         fused_joins = cfg.fused_alarm and self.fused.validated
         fused = self.fused.test(win, lv.family if cfg.fused_alarm else lv.detection, lv.isolation)
         bank, bank_global = self.bank.test(win, lv.detection)
         physical = self.physical.test(win, lv.family)
         tuning = self.tuning.test(win, lv.detection) if self.tuning_on else []
-        dec = decide(cfg, self.n_filters, bank, physical, fused, fused_joins, tuning)
+        sensor = self.sensor.test(win, lv.detection) if self.sensor_on else []
+        dec = decide(cfg, self.n_filters, bank, physical, fused, fused_joins, tuning, sensor)
         status: dict[int, FilterStatus] = {
             l: "unmonitored" if l in self.unmonitored else st for l, st in dec.status.items()
         }
@@ -646,6 +689,7 @@ class FleetMonitor:
             consistency=self.consistency.test(win.consistency, cfg.alpha),
             physical=physical,
             tuning=tuning,
+            sensor=sensor,
             status={str(k): v for k, v in status.items()},
             summary=dec.summary,
         )

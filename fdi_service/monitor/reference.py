@@ -47,7 +47,8 @@ class RowStore:
 
 class ReferenceBuffer:
     """The reference period of one fleet: its first and last step, the share of ships it
-    keeps, and the rows of each family (fused, and per filter bank, physical and tuning)."""
+    keeps, and the rows of each family (fused, and per filter bank, physical, tuning and
+    sensor)."""
 
     def __init__(self, n_filters: int) -> None:
         self.n_filters = n_filters
@@ -63,6 +64,7 @@ class ReferenceBuffer:
         self.bank = {l: RowStore() for l in range(self.n_filters)}
         self.phys = {l: RowStore() for l in range(self.n_filters)}
         self.tuning = {l: RowStore() for l in range(self.n_filters)}
+        self.sensor = {l: RowStore() for l in range(self.n_filters)}
 
     def start(self, k: int, n_ships: int, steps: int, max_samples: int) -> None:
         """The period starts at step k with ``n_ships`` ships per step over ``steps`` steps."""

@@ -96,6 +96,10 @@ class WindowSums:
     #: per filter, its noise twins' summed scores (H, 3) and their sample count
     tuning_twin_sum: dict[int, Array] = field(default_factory=dict)
     tuning_twin_n: dict[int, int] = field(default_factory=dict)
+    sensor_sum: dict[int, Array] = field(default_factory=dict)
+    sensor_gram: dict[int, Array] = field(default_factory=dict)
+    sensor_n: dict[int, int] = field(default_factory=dict)
+    sensor_tracks: dict[int, TrackCounts] = field(default_factory=dict)
     t_start: float | None = None
     t_end: float = 0.0
     step_end: int = 0
@@ -130,6 +134,10 @@ class WindowSums:
             tuning_tracks=add([b.tuning_tracks for b in blocks]),
             tuning_twin_sum=add([b.tuning_twin_sum for b in blocks]),
             tuning_twin_n=add([b.tuning_twin_n for b in blocks]),
+            sensor_sum=add([b.sensor_sum for b in blocks]),
+            sensor_gram=add([b.sensor_gram for b in blocks]),
+            sensor_n=add([b.sensor_n for b in blocks]),
+            sensor_tracks=add([b.sensor_tracks for b in blocks]),
             t_start=blocks[0].t_start,
             t_end=blocks[-1].t_end,
             step_end=blocks[-1].step_end,

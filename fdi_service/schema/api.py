@@ -82,6 +82,7 @@ class FilterWindow(BaseModel):
     minmax: dict[str, Any] | None
     physical: list[dict[str, Any]]
     tuning: dict[str, Any] | None = None
+    sensor: dict[str, Any] | None = None
     consistency: dict[str, Any] | None
 
 

@@ -13,6 +13,7 @@ __all__ = [
     "TestResult",
     "FilterTestResult",
     "PhysicalTestResult",
+    "SensorTestResult",
     "TuningTestResult",
     "ConsistencyReport",
     "ArmaxCheck",
@@ -100,6 +101,28 @@ class TuningTestResult(FilterTestResult):
     noise_note: str | None = Field(default=None, description="Why no noise is named")
 
 
+class SensorTestResult(FilterTestResult):
+    """3-dof local test of the sensor a filter uses, against the other filters that track
+    the same ships (fdi_service.monitor.families.sensor): a position bias and a latency of
+    its reports, estimated with their 95 % intervals."""
+
+    bias_x: float = Field(description="Estimated position bias east of the sensor [m]")
+    bias_y: float = Field(description="Estimated position bias north [m]")
+    bias_ci: tuple[float, float] = Field(description="Half-widths of their 95 % intervals [m]")
+    latency: float = Field(description="Estimated latency of its reports [s]")
+    latency_ci: float = Field(description="Half-width of its 95 % interval [s]")
+    fault_kind: Literal["bias_x", "bias_y", "latency"] | None = Field(
+        default=None,
+        description="The kind a fired test names (bias only or latency only explains it); "
+        "None: not fired, or neither alone explains it",
+    )
+    explained_by: int | None = Field(
+        default=None,
+        description="A fired test that the strongest fired sensor test explains (its filter "
+        "shares ships with that sensor's): not isolated",
+    )
+
+
 class ConsistencyReport(BaseModel):
     """Classical consistency tests of one local filter over a window (Section 10.5.4)."""
 
@@ -179,6 +202,11 @@ class CalibrationInfo(BaseModel):
     unmonitored: dict[str, str] = Field(
         default_factory=dict, description="Filters no test covers, with the reason"
     )
+    sensor_untested: dict[str, str] = Field(
+        default_factory=dict,
+        description="Filters whose sensor test is not calibrated, with the reason (e.g. one "
+        "shared feed)",
+    )
 
 
 class Diagnosis(BaseModel):
@@ -241,6 +269,11 @@ class Diagnosis(BaseModel):
         default_factory=list,
         description="Tuning tests: innovation size and lag-1 correlation (with --tuning)",
     )
+    sensor: list[SensorTestResult] = Field(
+        default_factory=list,
+        description="Sensor tests: each filter's outputs against the others' on shared ships "
+        "(with --sensor-test)",
+    )
     consistency: list[ConsistencyReport] = Field(
         default_factory=list, description="NIS, whiteness, NME and MSE per filter (baselines)"
     )
@@ -293,3 +326,4 @@ class FilterHealth(BaseModel):
     minmax: FilterTestResult | None = None
     physical: list[PhysicalTestResult] = Field(default_factory=list)
     tuning: TuningTestResult | None = None
+    sensor: SensorTestResult | None = None

@@ -8,7 +8,9 @@ window's sums, tests a window and exports its calibration:
 - :mod:`.bank`: each filter's own body-frame surrogate, its marginal and global tests;
 - :mod:`.physical`: the physical-parameter score tests of the filters' twins;
 - :mod:`.tuning`: each filter's S, innovation size and lag-1 correlation against the
-  reference (the kinematic and linear trackers);
+  reference (the kinematic and linear trackers), with the noise twins that name Q or R;
+- :mod:`.sensor`: each filter's reports against the other filters' of the same ships (a
+  sensor's position bias or latency);
 - :mod:`.consistency`: NIS, whiteness, NME and MSE (section 10.5.4).
 
 The decision across them is :mod:`fdi_service.monitor.decision`.

@@ -1,0 +1,102 @@
+"""The sensor test: a cell sensor's position bias or latency, found from the other filters
+that track the same ships, named and sized; a shared feed said to be untestable."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fdi_service.core.surrogate import HISTORY
+from fdi_service.monitor import Monitor, MonitorConfig
+from fdi_service.monitor.families.sensor import sensor_rows
+from vessel_sim.faults import fault_command
+from vessel_sim.fleet import Fleet, FleetConfig
+from vessel_sim.replay import AIS_SIGMA
+
+from .test_tuning import _replay
+
+
+def test_the_scores_are_the_offset_from_the_others_and_its_along_track_part() -> None:
+    hy = np.zeros((3, 2, HISTORY + 1, 3))
+    hy[:, :, :, 0] = 2.0 * np.arange(-HISTORY, 1)  # every ship moves east at 2 m/s (ts 1 s)
+    hy[2, 0, :, 0] += 9.0  # filter 2's output is off too: it does not count
+    z = np.zeros((3, 2, 3))
+    z[2, 0, 0] = 3.0  # sensor 2's report of ship 0 is 3 m east of the others'
+    valid = np.array([[True, True], [True, False], [True, False]])
+    h, v, ok = sensor_rows(hy, z, valid, np.ones(3))
+    assert ok.tolist() == [[True, False], [True, False], [True, False]]  # ship 1: one filter
+    assert h[2, 0] == pytest.approx([3.0, 0.0, -6.0])  # d = +3 m, -v.d = -2 * 3
+    assert h[0, 0] == pytest.approx([-1.5, 0.0, 3.0])  # the others see half of it, opposite
+    assert v[2, 0] == pytest.approx([2.0, 0.0])
+
+
+def _ships(spec: str | None, steps: int = 1400, **fleet: object) -> list:
+    f = Fleet(FleetConfig(ships=10, seed=5, **fleet))  # type: ignore[arg-type]
+    if spec:
+        assert f.inject(fault_command(spec, "default")).accepted
+    m = Monitor(
+        MonitorConfig(
+            warmup=20, calibration_steps=600, window=1000, sensor_test="on", fused_test=False
+        )
+    )
+    for d in f.descriptors():
+        m.add_descriptor(d)
+    out: list = []
+    for _ in range(steps):
+        for b in f.step().estimates:
+            out += m.ingest(b)
+    return out
+
+
+def test_a_biased_cell_sensor_is_isolated_named_and_sized() -> None:
+    windows = _ships("sensor=2,kind=bias_x,change=5,at=800")
+    post = [d for d in windows if d.window_start >= 800]
+    assert post
+    for d in post:
+        assert d.isolated[:1] == [2] and "sensor:2:bias_x" in d.raised_by, d.raised_by
+        s = next(s for s in d.sensor if s.filter_id == 2)
+        if d.window_start >= 1000:  # past the filter's transient onto the biased reports
+            assert abs(s.bias_x - 5.0) < s.bias_ci[0] and abs(s.bias_y) < s.bias_ci[1]
+            assert "sensor 2: 5 m east bias" in d.summary
+        # the neighbours' contrasts move too: explained by sensor 2, not isolated
+        assert all(s.explained_by == 2 for s in d.sensor if s.exceeded and s.filter_id != 2)
+    for d in windows:
+        if d.window_end < 800:
+            assert not d.alarm
+
+
+def test_a_late_cell_sensor_is_named_as_latency() -> None:
+    windows = _ships("sensor=1,kind=latency,change=2,at=800")
+    post = [d for d in windows if d.window_start >= 800]
+    assert post
+    for d in post:
+        assert d.isolated[:1] == [1] and "sensor:1:latency" in d.raised_by, d.raised_by
+        s = next(s for s in d.sensor if s.filter_id == 1)
+        if d.window_start >= 1000:
+            assert abs(s.latency - 2.0) < s.latency_ci
+            assert "sensor 1: reports 2 s late" in d.summary
+
+
+def test_one_shared_feed_leaves_the_sensor_test_uncalibrated_and_says_why() -> None:
+    f = Fleet(FleetConfig(ships=6, seed=5, shared_sensors=True))
+    m = Monitor(MonitorConfig(warmup=20, calibration_steps=300, sensor_test="on"))
+    for d in f.descriptors():
+        m.add_descriptor(d)
+    for _ in range(340):
+        for b in f.step().estimates:
+            m.ingest(b)
+    cal = m.fleets["default"].calibration
+    assert cal is not None and cal.sensor_untested
+    assert all("share one feed" in why for why in cal.sensor_untested.values())
+
+
+def test_a_cell_radars_bias_is_found_on_recorded_traffic() -> None:
+    sigma = float(np.hypot(AIS_SIGMA, 20.0))  # the replay's AIS sigma and the radars'
+    _, windows = _replay(20.0, f"sensor=2,kind=bias_x,change={2 * sigma:.3g},at=2400")
+    post = [d for d in windows if d.window_start >= 2400]
+    assert post
+    found = [d for d in post if d.isolated[:1] == [2] and "sensor:2:bias_x" in d.raised_by]
+    assert len(found) == len(post), [d.raised_by for d in post]
+    for d in found:
+        s = next(s for s in d.sensor if s.filter_id == 2)
+        assert abs(s.bias_x - 2 * sigma) < s.bias_ci[0]
