@@ -33,6 +33,9 @@ __all__ = ["BLIND_CHANGE", "Decision", "Levels", "decide", "levels"]
 
 #: a parameter whose smallest detectable change exceeds this is reported as not revealed
 BLIND_CHANGE = 0.05
+#: an estimated parameter change this large is no model error (FaultCommand's own range for
+#: a parameter fault is (-50 %, 50 %)): the summary says the fault is of another kind
+PLAUSIBLE_CHANGE = 0.5
 
 
 @dataclass(frozen=True)
@@ -171,10 +174,14 @@ def summary(
         fired_p = [p for p in physical if p.filter_id == l and p.exceeded]
         if fired_p:
             best = max(fired_p, key=lambda p: p.statistic)
-            text += (
-                f"; filter {l}: {best.param} off by {100 * best.delta:+.2f} % "
-                f"(±{100 * best.delta_ci:.2f} %)"
-            )
+            change = f"{best.param} off by {100 * best.delta:+.2f} % (±{100 * best.delta_ci:.2f} %)"
+            if abs(best.delta) < PLAUSIBLE_CHANGE:
+                text += f"; filter {l}: {change}"
+            else:  # e.g. the onset of a sensor bias: the twins' scores follow the jump
+                text += (
+                    f"; filter {l}: its model's parameters would have to change beyond any "
+                    f"model error ({change}): not a model-parameter fault"
+                )
         named = [r for r in tuning or [] if r.filter_id == l and r.exceeded and r.noise_kind]
         if named:
             text += f"; filter {l}: {noise_text(named[0])}"
