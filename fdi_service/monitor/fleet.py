@@ -135,21 +135,27 @@ class FleetMonitor:
         for d in self.descriptors.values():
             self._kind_options(d)
 
-    @property
-    def tuning_on(self) -> bool:
-        """Whether the tuning test runs in this fleet (MonitorConfig.tuning; auto: where a
+    def _runs(self, setting: str) -> bool:
+        """Whether a test with this auto|on|off ``setting`` runs in this fleet (auto: where a
         filter's model kind tracks unlike ships, the kinematic and linear trackers)."""
-        if self.cfg.tuning != "auto":
-            return self.cfg.tuning == "on"
+        if setting != "auto":
+            return setting == "on"
         return any(model_kind(d.model_kind).unlike_tracks for d in self.descriptors.values())
 
     @property
+    def tuning_on(self) -> bool:
+        """Whether the tuning test runs in this fleet (MonitorConfig.tuning)."""
+        return self._runs(self.cfg.tuning)
+
+    @property
     def sensor_on(self) -> bool:
-        """Whether the sensor test runs in this fleet (MonitorConfig.sensor_test; auto: as
-        the tuning test's)."""
-        if self.cfg.sensor_test != "auto":
-            return self.cfg.sensor_test == "on"
-        return any(model_kind(d.model_kind).unlike_tracks for d in self.descriptors.values())
+        """Whether the sensor test runs in this fleet (MonitorConfig.sensor_test)."""
+        return self._runs(self.cfg.sensor_test)
+
+    @property
+    def _families(self) -> tuple[Any, ...]:
+        """The test families, each with clear, export and restore."""
+        return (self.fused, self.bank, self.physical, self.tuning, self.sensor, self.consistency)
 
     @property
     def ship_ids(self) -> IntArray:
@@ -311,14 +317,7 @@ class FleetMonitor:
         usable step (recalibrate, and a calibration that failed)."""
         self.reference.first = None
         self.reference.clear()
-        for family in (
-            self.consistency,
-            self.physical,
-            self.tuning,
-            self.sensor,
-            self.bank,
-            self.fused,
-        ):
+        for family in self._families:
             family.clear()
         self.calibration = None
 
@@ -344,12 +343,7 @@ class FleetMonitor:
         return saved.pack(
             self.cfg.calibration_key(),
             self.descriptors,
-            **self.fused.export(),
-            **self.bank.export(),
-            **self.physical.export(),
-            **self.tuning.export(),
-            **self.sensor.export(),
-            **self.consistency.export(),
+            **{k: v for family in self._families for k, v in family.export().items()},
             ref_steps=self.reference.steps,
             calibration=self.calibration,
         )
@@ -364,14 +358,7 @@ class FleetMonitor:
         st = saved.unpack(blob, self.cfg.calibration_key())
         if st is None:
             return False
-        for family in (
-            self.fused,
-            self.bank,
-            self.physical,
-            self.tuning,
-            self.sensor,
-            self.consistency,
-        ):
+        for family in self._families:
             family.restore(st)
         self.reference.steps = st["ref_steps"]
         self.calibration = st["calibration"]
@@ -456,7 +443,7 @@ class FleetMonitor:
         z_cur = np.zeros((nl, ns, 3))
         phys: dict[int, PhysicalRows] = {}
         t = None
-        tuning_on = self.tuning_on
+        tuning_on, sensor_on = self.tuning_on, self.sensor_on
         for l, b in batches.items():
             t = b.time
             if b.ship_ids.size == 0:
@@ -505,7 +492,7 @@ class FleetMonitor:
         self.physical.accumulate(rows, win)
         if tuning_on:
             self.tuning.accumulate(rows, self.rings, win, cfg.warmup)
-        if self.sensor_on:
+        if sensor_on:
             self.sensor.accumulate(rows, win)
         merged = self.windows.close_if_full()
         if merged is None:
