@@ -18,8 +18,13 @@ For every faulty window it also computes the detectability bound of docs/correct
 lambda = sum_k de_k^T S_k^-1 de_k, de = the faulty variant's innovations minus the nominal
 filter's on the same data, and P1 = P(chi2_1(lambda) > chi2_1,1-alpha/L).
 
-    python -m benchmarks.detection --quick   # CI (< 2 min): calibration, d11 and d33 at 1 %
-    python -m benchmarks.detection           # the full study (17-28 min on 2 cores, by load)
+    python -m benchmarks.detection --quick   # CI (< 5 min): calibration, d11 and d33 at 1 %
+    python -m benchmarks.detection           # the full study (30-45 min on 2 cores, by load)
+
+After the model parameters it runs the faults real trackers have -- Q and R mistuned, a cell
+sensor's position and heading bias, its latency -- beside them (benchmarks/fault_kinds.py,
+its own table and JSON; ``--no-kinds`` leaves them out, ``python -m benchmarks.fault_kinds``
+runs them alone).
 
 Runs are windows: the windows of one realisation share its reference (their test
 statistics are correlated through it), so the binomial intervals printed are a little too
@@ -63,6 +68,7 @@ from fdi_service.monitor.rows import StepRows
 from fdi_service.schema import PHYSICAL_PARAMETERS, Diagnosis, FilterTestResult
 from vessel_sim.fleet import Fleet, FleetConfig
 
+from . import fault_kinds
 from .detection_report import (
     DELTAS,
     PARAMS,
@@ -458,6 +464,11 @@ def main(argv: list[str] | None = None) -> int:
         help="monitor option for both monitors, e.g. bank_channels=x,y or lag_depth=3",
     )
     p.add_argument("--params", default=None, help="comma-separated subset of m11,d11,d22,d33")
+    p.add_argument(
+        "--no-kinds",
+        action="store_true",
+        help="leave out the noise and sensor fault kinds (benchmarks/fault_kinds.py)",
+    )
     a = p.parse_args(argv)
     if a.quick:
         variants: tuple[tuple[str, float], ...] = (("d11", 0.01), ("d33", 0.01))
@@ -506,9 +517,13 @@ def main(argv: list[str] | None = None) -> int:
         (a.out / "detection.txt").write_text(text.rstrip() + "\n")
     for png in _plots(summary, a.out) if not a.quick else []:
         print(f"wrote {png}")
-    if a.quick:
-        return _quick_check(records)
-    return 0
+    status = _quick_check(records) if a.quick else 0
+    if not a.no_kinds:
+        print("\nThe noise and sensor fault kinds (benchmarks/fault_kinds.py):", flush=True)
+        status = max(
+            status, fault_kinds.main(["--out", str(a.out)] + (["--quick"] if a.quick else []))
+        )
+    return status
 
 
 def _quick_check(records: list[Record]) -> int:

@@ -2,19 +2,18 @@
 sensor's bias and latency -- detected, isolated, named and sized.
 
 Seeded realisations of the ship fleet (supply vessel, Ts = 1 s, 10 ships, 2x2 grid,
-figure-eight, one sensor per cell) through the service's monitor with the tuning and sensor
-tests on (``tuning = on``, ``sensor_test = on``: the ship models run them on request),
-warm-up 20 steps, a reference of 600, windows of N = 1000 samples. Per realisation one fault
-from t = 800 s (after the reference): filter 1's Q x10 or x0.1, filter 2's R x4 or x0.25, a
-bias of 2 sigma_R east in cell 2's sensor, a latency of 2 cycles in cell 1's, and one
-fault-free run. Reported per fault: the share of post-onset windows (past a 200 s
-transient) that alarm and isolate the faulty filter, the share of those that name the kind
-(``tuning:1:q_scale``, ``sensor:2:bias_x`` ...) and the share whose 95 % interval holds the
-true size; fault-free: the alarm rate of the enlarged alarm family beside the binomial
-interval of its alpha (the windows of one realisation share its reference, so the interval
-is a little too narrow; the realisations are given). Beside benchmarks/detection.py, whose
-model-parameter study feeds the results page. The heading bias is not in the table: the
-sensor test compares positions only (docs/method.md).
+figure-eight, one sensor per cell) through the service's monitor with the tuning and sensor tests
+on (``tuning = on``, ``sensor_test = on``: the ship models run them on request), warm-up 20
+steps, a reference of 600, windows of N = 1000 samples. Per realisation one fault from t =
+800 s (after the reference): filter 1's Q x10 or x0.1, filter 2's R x4 or x0.25, a bias of 2
+sigma_R east in cell 2's sensor, a heading bias of 2 sigma_psi in cell 3's, a latency of 2
+cycles in cell 1's, and one fault-free run. Reported per fault: the share of post-onset
+windows (past a 200 s transient) that alarm and isolate the faulty filter, the share of
+those that name the kind (``tuning:1:q_scale``, ``sensor:2:bias_x`` ...) and the share whose
+95 % interval holds the true size; fault-free: the alarm rate of the enlarged alarm family
+beside the binomial interval of its alpha (the windows of one realisation share its
+reference, so the interval is a little too narrow; the realisations are given). Beside
+benchmarks/detection.py, whose model-parameter study feeds the results page.
 
     python -m benchmarks.fault_kinds --quick   # CI: 1 realisation per fault
     python -m benchmarks.fault_kinds           # 6 realisations per fault (~10 min on 2 cores)
@@ -44,6 +43,10 @@ from .real_traffic import binomial_interval, sized
 ONSET = 800.0
 SETTLE = 200.0  # [s] after the onset: windows that start later are scored
 STEPS = 2400
+#: the quick form's floor of the detected, isolated and named share of every kind (_check)
+QUICK_FLOOR = 0.75
+#: twice the fleet's heading noise sigma_psi [rad]
+SIGMA_PSI_2 = 2.0 * FleetConfig().sigma_psi
 #: name -> (fault spec, the faulty filter, the test that names it, its true size)
 FAULTS: dict[str, tuple[str, int, str, float]] = {
     "Q x10": ("filter=1,kind=q_scale,change=10", 1, "tuning:1:q_scale", 10.0),
@@ -51,6 +54,12 @@ FAULTS: dict[str, tuple[str, int, str, float]] = {
     "R x4": ("filter=2,kind=r_scale,change=4", 2, "tuning:2:r_scale", 4.0),
     "R x0.25": ("filter=2,kind=r_scale,change=0.25", 2, "tuning:2:r_scale", 0.25),
     "bias 2 sigma_R": ("sensor=2,kind=bias_x,change=2", 2, "sensor:2:bias_x", 2.0),
+    "heading bias 2 sigma_psi": (
+        f"sensor=3,kind=bias_psi,change={SIGMA_PSI_2!r}",
+        3,
+        "sensor:3:bias_psi",
+        SIGMA_PSI_2,
+    ),
     "latency 2 cycles": ("sensor=1,kind=latency,change=2", 1, "sensor:1:latency", 2.0),
 }
 
@@ -137,7 +146,25 @@ def main(argv: list[str] | None = None) -> int:
     out = a.out / ("fault_kinds_quick.json" if a.quick else "fault_kinds.json")
     out.write_text(json.dumps(result, indent=1) + "\n")
     print(f"\nwrote {out} ({result['wall_s']} s)")
-    return 0
+    return _check(result) if a.quick else 0
+
+
+def _check(result: dict[str, Any]) -> int:
+    """CI: the fault-free alarm rate at most its interval's top, and every fault kind
+    detected, isolated and named in at least QUICK_FLOOR of its windows (measured with 6
+    realisations: 0.94-1.00, docs/method.md; 13 windows of one realisation put a rate of
+    0.95 at 0.75 or more with probability 0.99)."""
+    bad = []
+    ff = result["fault_free"]
+    if ff["alarm_rate"] > ff["alarm_interval"][1]:
+        bad.append(f"fault-free alarm rate {ff['alarm_rate']:.3f} above its interval")
+    for name, r in result["faults"].items():
+        got = r["detect_isolate"] * r["named"]
+        if got < QUICK_FLOOR:
+            bad.append(f"{name}: detected, isolated and named in {got:.2f} < {QUICK_FLOOR}")
+    for line in bad:
+        print(f"FAILED: {line}")
+    return 1 if bad else 0
 
 
 if __name__ == "__main__":

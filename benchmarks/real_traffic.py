@@ -104,6 +104,8 @@ def sized(d: Diagnosis, named: str, size: float, l: int = FAULTY) -> bool:
         return False
     if named.endswith("latency"):
         return abs(s.latency - size) <= s.latency_ci
+    if named.endswith("bias_psi"):
+        return s.bias_psi is not None and abs(s.bias_psi - size) <= (s.bias_psi_ci or 0.0)
     return abs(s.bias_x - size) <= s.bias_ci[0]
 
 

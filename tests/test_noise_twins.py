@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fdi_service.core.noise_fit import MISFIT, fit_noise
+from fdi_service.core.noise_fit import fit_noise, misfit_bound
 from fdi_service.models.kinematic import KinematicTracker, cv_matrices
 from fdi_service.models.noise_twins import FACTORS, hypotheses, kinematic_twins
 from fdi_service.monitor.families.tuning import TwinScores
@@ -87,7 +87,7 @@ def test_a_track_that_restarts_starts_anew_in_the_twins() -> None:
     assert ok.tolist() == [True, False]  # a new track's first report is no sample
     scores.step(slots[:1], _batch(5, np.array([5]), z[5, :1], np.ones(1, bool)), 2)
     assert twins.user_age[1] == -1  # ship 1 left: it starts anew when it comes back
-    assert not scores.has_prev[1]
+    assert scores.run[1] == 0
 
 
 def _means(g_q: np.ndarray, g_r: np.ndarray) -> np.ndarray:
@@ -118,7 +118,9 @@ def test_the_fit_names_the_kind_and_holds_the_factor_in_its_interval() -> None:
     # no change: nothing named; a change neither explains: nothing named, and why
     assert fit_noise(np.zeros(3), cov, FACTORS, means).kind is None
     odd = fit_noise(np.array([0.5, 0.5, -0.5]), cov, FACTORS, means)
-    assert odd.kind is None and odd.statistic > MISFIT and "no single factor" in str(odd.note)
+    assert (
+        odd.kind is None and odd.statistic > misfit_bound(3) and "no single factor" in str(odd.note)
+    )
     # when the scores cannot tell Q from R (identical predicted shifts), it says so
     same = _means(lambda a: np.array([0, 0, a]), lambda a: np.array([0, 0, a]))
     alike = fit_noise(np.array([0, 0, 2.0]), cov, FACTORS, same)

@@ -23,11 +23,23 @@ def test_the_scores_are_the_offset_from_the_others_and_its_along_track_part() ->
     z = np.zeros((3, 2, 3))
     z[2, 0, 0] = 3.0  # sensor 2's report of ship 0 is 3 m east of the others'
     valid = np.array([[True, True], [True, False], [True, False]])
-    h, v, ok = sensor_rows(hy, z, valid, np.ones(3))
+    h, rate, wt, ok = sensor_rows(hy, z, valid, np.ones(3), np.zeros(3))
     assert ok.tolist() == [[True, False], [True, False], [True, False]]  # ship 1: one filter
-    assert h[2, 0] == pytest.approx([3.0, 0.0, -6.0])  # d = +3 m, -v.d = -2 * 3
-    assert h[0, 0] == pytest.approx([-1.5, 0.0, 3.0])  # the others see half of it, opposite
-    assert v[2, 0] == pytest.approx([2.0, 0.0])
+    assert h[2, 0] == pytest.approx([3.0, 0.0, 0.0, -6.0])  # d = +3 m, -v.d = -2 * 3
+    assert h[0, 0] == pytest.approx([-1.5, 0.0, 0.0, 3.0])  # the others see half, opposite
+    assert rate[2, 0] == pytest.approx([2.0, 0.0, 0.0]) and wt[2, 0] == pytest.approx([1, 1, 0])
+
+
+def test_an_angle_is_compared_on_the_circle_and_weighed_by_r() -> None:
+    hy = np.zeros((2, 1, HISTORY + 1, 3))
+    hy[:, :, :, 2] = 0.01 * np.arange(-HISTORY, 1)  # turning at 0.01 rad/s
+    hy[1, :, :, 2] += 2.0 * np.pi  # filter 1 unwrapped its track one turn further
+    z = np.zeros((2, 1, 3))
+    z[0, 0, 2], z[1, 0, 2] = np.pi - 0.01, -np.pi + 0.01 + 2.0 * np.pi  # 0.02 rad apart
+    h, rate, wt, ok = sensor_rows(hy, z, np.ones((2, 1), bool), np.ones(2), np.full(2, 100.0))
+    assert h[0, 0, 2] == pytest.approx(100.0 * -0.02) and h[1, 0, 2] == pytest.approx(2.0)
+    assert rate[0, 0, 2] == pytest.approx(0.01) and wt[0, 0] == pytest.approx([1, 1, 100])
+    assert h[0, 0, 3] == pytest.approx(-100.0 * 0.01 * -0.02)  # -(v.d + w r d_psi)
 
 
 def _ships(spec: str | None, steps: int = 1400, **fleet: object) -> list:
@@ -46,6 +58,21 @@ def _ships(spec: str | None, steps: int = 1400, **fleet: object) -> list:
         for b in f.step().estimates:
             out += m.ingest(b)
     return out
+
+
+def test_a_heading_bias_in_a_cell_sensor_is_isolated_named_and_sized() -> None:
+    """2 sigma_psi (0.4 deg) in cell 2's heading reports: the 4-dof sensor test of a ship
+    filter (it measures psi) names bias_psi and holds the size in its interval."""
+    change = float(np.deg2rad(0.4))
+    windows = _ships(f"sensor=2,kind=bias_psi,change={change!r},at=800")
+    post = [d for d in windows if d.window_start >= 1000]
+    assert post
+    for d in post:
+        assert d.isolated[:1] == [2] and "sensor:2:bias_psi" in d.raised_by, d.raised_by
+        s = next(s for s in d.sensor if s.filter_id == 2)
+        assert s.dof == 4 and s.bias_psi is not None and s.bias_psi_ci is not None
+        assert abs(s.bias_psi - change) < s.bias_psi_ci
+        assert "sensor 2: heading bias 0." in d.summary, d.summary
 
 
 def test_a_biased_cell_sensor_is_isolated_named_and_sized() -> None:

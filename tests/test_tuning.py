@@ -9,23 +9,34 @@ import numpy as np
 import pytest
 
 from fdi_service.monitor import Monitor, MonitorConfig
-from fdi_service.monitor.families.tuning import MIN_SHIPS, tuning_scores
+from fdi_service.monitor.families.tuning import LAMBDA, MIN_SHIPS, long_lag, tuning_scores
 from fdi_service.monitor.sums import TrackCounts
-from fdi_service.monitor.tracks import TrackRings
+from fdi_service.monitor.tracks import WLAG, TrackRings
 from vessel_sim.ais import clean, read_reports
 from vessel_sim.replay import Replay, ReplayConfig, parse_replay_fault, sample_path
 
 from .test_monitor_kinds import _run
 
 
-def test_scores_are_the_log_nis_the_lag_one_cosine_and_log_det_s() -> None:
+def test_scores_are_the_log_nis_the_lag_one_cosine_log_det_s_and_the_long_lag_cosine() -> None:
     w = np.array([[3.0, 4.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
     prev = np.array([[-3.0, -4.0, 0.0], [0.0, 2.0, 0.0], [1.0, 0.0, 0.0]])
     logdet = np.array([1.0, 2.0, 3.0])
-    h = tuning_scores(w, prev, np.array([True, True, False]), logdet)
-    assert h[0] == pytest.approx([np.log(25.0), -1.0, 1.0])  # reversed: anti-correlated
-    assert h[1] == pytest.approx([0.0, 0.0, 2.0])  # orthogonal
-    assert h[2, 1] == 0.0 and np.isfinite(h[2, 0])  # no previous update; |w| = 0 floored
+    far = np.array([[0.0, 0.0, 5.0], [2.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    h = tuning_scores(w, prev, np.array([True, True, False]), logdet, far)
+    assert h[0] == pytest.approx([np.log(25.0), -1.0, 1.0, 0.0])  # reversed; far orthogonal
+    assert h[1] == pytest.approx([0.0, 0.0, 2.0, 1.0])  # orthogonal; far aligned
+    assert h[2, 1] == 0.0 and h[2, 3] == 0.0 and np.isfinite(h[2, 0])  # |w| = 0 floored
+
+
+def test_the_long_lag_sum_weighs_lag_j_by_lambda_to_j_minus_2_over_the_unbroken_run() -> None:
+    hist = np.ones((2, WLAG - 1, 3))  # lags 2 .. WLAG
+    has = np.zeros((2, WLAG - 1), bool)
+    has[0] = True
+    has[1, :2] = True  # lags 2 and 3 only
+    a = long_lag(hist, has)
+    full = (1.0 - LAMBDA ** (WLAG - 1)) / (1.0 - LAMBDA)
+    assert a[0] == pytest.approx([full] * 3) and a[1] == pytest.approx([1.0 + LAMBDA] * 3)
 
 
 def test_the_rings_keep_each_tracks_log_det_s() -> None:
@@ -80,7 +91,8 @@ def test_the_tuning_test_runs_where_the_reference_holds_enough_ships() -> None:
         assert {t.filter_id for t in d.tuning} == tuned
         for t in d.tuning:
             lo, hi = t.size_ratio_ci
-            assert lo < t.size_ratio < hi and t.lag1_ci > 0 and t.dof == 3
+            # 8 dof: the four scores and their contrasts with the CV tracker's nominal twin
+            assert lo < t.size_ratio < hi and t.lag1_ci > 0 and t.dof == 8
             assert t.s_ratio_ci[0] < t.s_ratio < t.s_ratio_ci[1]
     health = fm.health(2)
     assert health.tuning is not None and health.tuning.filter_id == 2
@@ -163,15 +175,18 @@ def test_the_ship_models_run_the_tuning_test_only_when_asked() -> None:
     assert on.unmonitored == {}
 
 
-def test_a_ship_filters_measurement_noise_is_named_and_sized() -> None:
-    """On the simulator's ship fleet (the compiled EKF's noise twins), R x0.25 in filter 1
-    after the reference: raised as r_scale, the factor's interval holding 0.25."""
+@pytest.mark.parametrize(("kind", "change"), [("r_scale", 0.25), ("q_scale", 10.0)])
+def test_a_ship_filters_noise_is_named_and_sized(kind: str, change: float) -> None:
+    """On the simulator's ship fleet (the compiled EKF's noise twins), R x0.25 or Q x10 in
+    filter 1 after the reference: raised as that kind, the factor's interval holding the
+    true one. Q x10 changes S by 5 % there, as R x1.06 would: the long-lag score tells them
+    apart (a gain too high leaves a negative correlation at every lag)."""
     from vessel_sim.faults import fault_command
     from vessel_sim.fleet import Fleet, FleetConfig
 
     fleet = Fleet(FleetConfig(ships=10, seed=5))
     assert fleet.inject(
-        fault_command("filter=1,kind=r_scale,change=0.25,at=800", "default")
+        fault_command(f"filter=1,kind={kind},change={change:g},at=800", "default")
     ).accepted
     m = Monitor(
         MonitorConfig(warmup=20, calibration_steps=600, window=1000, tuning="on", fused_test=False)
@@ -185,6 +200,6 @@ def test_a_ship_filters_measurement_noise_is_named_and_sized() -> None:
     post = [d for d in windows if d.window_start >= 800]
     assert post
     for d in post:
-        assert "tuning:1:r_scale" in d.raised_by
+        assert f"tuning:1:{kind}" in d.raised_by
         t = next(t for t in d.tuning if t.filter_id == 1)
-        assert t.noise_scale_ci is not None and t.noise_scale_ci[0] < 0.25 < t.noise_scale_ci[1]
+        assert t.noise_scale_ci is not None and t.noise_scale_ci[0] < change < t.noise_scale_ci[1]

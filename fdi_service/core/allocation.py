@@ -83,3 +83,38 @@ def power_levels(mu: npt.ArrayLike, alpha: float, floor: float = 0.1) -> Array:
     # the brentq tolerance leaves the sum within ~1e-12 of its target; renormalise exactly
     opt *= (1 - floor) * alpha / opt.sum()
     return np.asarray(floor * uniform + opt)
+
+
+def filter_levels(mu: npt.ArrayLike, alpha: float, power: bool, floor: float = 0.1) -> Array:
+    """The levels of one family's per-filter tests, summing to ``alpha``.
+
+    Parameters
+    ----------
+    mu : (L,) array
+        Each tested filter's standardised shift at the family's design alternative,
+        sqrt(lambda) of its noncentrality [-]; a non-finite entry (a filter the design
+        cannot be evaluated for, e.g. a kind without noise twins) takes the median of the
+        finite ones, so it is neither favoured nor starved.
+    alpha : float
+        The family's level spent on these filters [-].
+    power : bool
+        Weighted by power (:func:`power_levels`), else uniform (alpha / L).
+    floor : float
+        :func:`power_levels`' uniform share [-].
+
+    Returns
+    -------
+    (L,) array
+        Each filter's level [-]. The levels are valid (the family-wise error <= alpha) when
+        ``mu`` does not depend on the tested statistics: the callers take it from the
+        window's sensitivities and the reference's covariance (the traffic), as the
+        physical test's levels.
+    """
+    m = np.asarray(mu, float)
+    if not power or m.size == 0:
+        return np.full(m.shape, alpha / max(m.size, 1))
+    finite = np.isfinite(m)
+    if not finite.any():
+        return np.full(m.shape, alpha / m.size)
+    m = np.where(finite, m, float(np.median(m[finite])))
+    return power_levels(m, alpha, floor)

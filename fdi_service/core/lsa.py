@@ -116,19 +116,24 @@ def _reference_covariances(
     floor: float,
     window_steps: float | None,
     samples_per_step: float | None,
+    var_floor: Array,
 ) -> tuple[Array, Array, Array | None, bool, str]:
     """S of a window and the long-run S of centred reference residuals ``hc`` (see
-    :func:`calibrate`), the lag products kept (or None), whether S was clipped, and what
-    was done (appended to the calibration's reason)."""
+    :func:`calibrate`; ``var_floor`` added to the lag-0 covariance), the lag products kept
+    (or None), whether S was clipped, and what was done (appended to the calibration's
+    reason)."""
     how = ""
     # with per-window lengths, the lag products give both the long-run S and every window's
     gammas = None
     if window_steps is not None and samples_per_step is not None and lag_depth > 0:
         gammas = lag_products(hc, track, step, lag_depth)
+        gammas[0] += np.diag(var_floor)
         g = gammas[1:].sum(axis=0)
         s_long, reg = _make_pd(gammas[0] + g + g.T, floor)
     else:
-        s_long, reg = _make_pd(lagged_covariance(hc, track, step, lag_depth), floor)
+        s_long, reg = _make_pd(
+            lagged_covariance(hc, track, step, lag_depth) + np.diag(var_floor), floor
+        )
     if reg:
         how += "; indefinite directions of S clipped"
     s_win = s_long
@@ -137,7 +142,9 @@ def _reference_covariances(
         how += "; lags weighted 1 - m/T, T = each window's own length"
     elif window_steps is not None and lag_depth > 0:
         s_win, _ = _make_pd(
-            lagged_covariance(hc, track, step, lag_depth, window_steps=window_steps), floor
+            lagged_covariance(hc, track, step, lag_depth, window_steps=window_steps)
+            + np.diag(var_floor),
+            floor,
         )
         how += f"; lags weighted 1 - m/T for windows of T = {window_steps:.0f} steps"
     return s_win, s_long, gammas, reg, how
@@ -205,6 +212,7 @@ def calibrate(
     samples_per_step: float | None = None,
     centre: Array | None = None,
     between: bool = False,
+    var_floor: Array | None = None,
 ) -> Calibration:
     """Reference mean, S and M from fault-free reference data.
 
@@ -245,6 +253,11 @@ def calibrate(
         Also estimate how the tracks' own means differ (:func:`between_tracks`), so that a
         window's V follows the lengths of *its* tracks (``window_statistics(sq=...)``):
         for traffic of unlike ships (recorded AIS), not for a simulated fleet of one design.
+    var_floor : (p,) array, optional
+        A variance per component added to the lag-0 covariance [units of h squared]: a
+        residual the reference shows (nearly) constant -- a filter's scores less those of
+        its exact twin -- is then tested against this floor, not refused as linearly
+        dependent.
     """
     n, p = h.shape
     if n < 5 * p:
@@ -254,7 +267,8 @@ def calibrate(
     h_mean = h.mean(axis=0) if centre is None else np.asarray(centre, float)
     hc = h - h_mean
     lag_depth, reason = _lag_depth(hc, track, step, lag_depth, max_lag, focus)
-    s0 = hc.T @ hc / n
+    vf = np.zeros(p) if var_floor is None else np.asarray(var_floor, float)
+    s0 = hc.T @ hc / n + np.diag(vf)
     # The truncated sum of Eq. 10.199 need not be positive definite; eigenvalues below a
     # tenth of the smallest eigenvalue of the lag-0 covariance (positive definite) are
     # clipped to it: those directions' long-run variance is not resolved by the data.
@@ -262,7 +276,7 @@ def calibrate(
     if floor <= 0:
         raise CalibrationError("the reference primary residuals are linearly dependent")
     s_win, s_long, gammas, reg, how = _reference_covariances(
-        hc, track, step, lag_depth, floor, window_steps, samples_per_step
+        hc, track, step, lag_depth, floor, window_steps, samples_per_step, vf
     )
     reason += how
     m = gram / n

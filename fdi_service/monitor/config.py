@@ -289,7 +289,9 @@ class MonitorConfig:
     physical_levels: Literal["power", "uniform"] = option(
         "power",
         "split of the physical test's alpha: power (weighted Bonferroni, where the "
-        "window can see a change of physical_design) or uniform",
+        "window can see a change of physical_design) or uniform; the tuning and sensor "
+        "tests split theirs over the filters alike (their designs: Q or R x2, a bias of "
+        "one sigma_R, a latency of one cycle)",
         family="physical",
     )
     physical_design: float = option(

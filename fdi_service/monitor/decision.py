@@ -192,9 +192,14 @@ def summary(
 
 
 def sensor_text(r: SensorTestResult) -> str:
-    """'sensor 2: 5.1 m east bias (±0.4 m)' or 'sensor 2: reports 2.1 s late (±0.6 s)'."""
+    """'sensor 2: 5.1 m east bias (±0.4 m)', 'sensor 2: heading bias 0.4° (±0.05°)' (the
+    angle channel: course where the filter measures course) or 'sensor 2: reports 2.1 s
+    late (±0.6 s)'."""
     if r.fault_kind == "latency":
         return f"sensor {r.filter_id}: reports {r.latency:.2g} s late (±{r.latency_ci:.2g} s)"
+    if r.fault_kind == "bias_psi" and r.bias_psi is not None and r.bias_psi_ci is not None:
+        deg, ci_deg = np.degrees(r.bias_psi), np.degrees(r.bias_psi_ci)
+        return f"sensor {r.filter_id}: heading bias {deg:.2g}° (±{ci_deg:.2g}°)"
     east = r.fault_kind == "bias_x"
     b, ci = (r.bias_x, r.bias_ci[0]) if east else (r.bias_y, r.bias_ci[1])
     way = ("east" if b >= 0 else "west") if east else ("north" if b >= 0 else "south")

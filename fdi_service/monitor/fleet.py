@@ -210,7 +210,9 @@ class FleetMonitor:
         self.descriptors[d.filter_id] = d
         self.consistency.dims[d.filter_id] = len(d.output_channels)
         self.tuning.dims[d.filter_id] = len(d.output_channels)
-        self.sensor.ts[d.filter_id] = d.ts
+        self.sensor.set_filter(
+            d.filter_id, d.ts, d.output_channels, np.asarray(d.measurement_noise, float)
+        )
         self._kind_options(d)
         avail = sorted(
             set.intersection(*(set(present_slots(x)) for x in self.descriptors.values()))
@@ -647,8 +649,9 @@ class FleetMonitor:
         fused = self.fused.test(win, lv.family if cfg.fused_alarm else lv.detection, lv.isolation)
         bank, bank_global = self.bank.test(win, lv.detection)
         physical = self.physical.test(win, lv.family)
-        tuning = self.tuning.test(win, lv.detection) if self.tuning_on else []
-        sensor = self.sensor.test(win, lv.detection) if self.sensor_on else []
+        power = cfg.physical_levels == "power"
+        tuning = self.tuning.test(win, lv.family, power) if self.tuning_on else []
+        sensor = self.sensor.test(win, lv.family, power) if self.sensor_on else []
         dec = decide(cfg, self.n_filters, bank, physical, fused, fused_joins, tuning, sensor)
         status: dict[int, FilterStatus] = {
             l: "unmonitored" if l in self.unmonitored else st for l, st in dec.status.items()

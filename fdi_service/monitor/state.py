@@ -15,7 +15,7 @@ from ..schema import FilterDescriptor
 __all__ = ["STATE_FORMAT", "descriptor_key", "pack", "unpack"]
 
 #: version of the saved state's format; a saved state of another is not restored
-STATE_FORMAT = 6
+STATE_FORMAT = 7
 
 
 def descriptor_key(d: FilterDescriptor) -> dict[str, Any]:

@@ -60,9 +60,10 @@ class PhysicalTestResult(FilterTestResult):
 
 
 class TuningTestResult(FilterTestResult):
-    """3-dof local test of one filter's tuning against the reference: its innovations' size
-    against the S it reports (mean log NIS), their lag-1 correlation and the size of that S
-    (mean log det S)."""
+    """Local test of one filter's tuning against the reference: its innovations' size against
+    the S it reports (mean log NIS), their correlation at lag 1 and at lags 2-10, the size of
+    that S (mean log det S): 4 dof; 8 where the filter's kind has noise twins, with the four
+    scores' contrasts against its nominal twin on the same measurements."""
 
     size_ratio: float = Field(
         description="The innovations' squared size against the reported S, relative to the "
@@ -74,6 +75,14 @@ class TuningTestResult(FilterTestResult):
         "apart) against the reference's; < 0: the gain is too high, > 0: too low [-]"
     )
     lag1_ci: float = Field(description="Half-width of its 95 % interval [-]")
+    lag_long: float | None = Field(
+        None,
+        description="Change of the mean cosine of each whitened innovation against the "
+        "track's earlier ones at lags 2-10 (weights 0.8^(j-2)); a gain off by a factor "
+        "leaves a correlation at every lag: < 0 too high, > 0 too low. None in reports "
+        "made before this score [-]",
+    )
+    lag_long_ci: float | None = Field(None, description="Half-width of its 95 % interval [-]")
     s_ratio: float = Field(
         description="The reported S against the reference's, per channel: exp(change of the "
         "mean log det S / m); > 1: the filter now claims more uncertainty [-]"
@@ -96,25 +105,35 @@ class TuningTestResult(FilterTestResult):
     noise_misfit: float | None = Field(
         default=None,
         description="How far the best scaling is from explaining the scores' change: chi2 "
-        "with 2 dof where it is the right one [-]",
+        "with p - 1 dof (p = 8: the 4 scores and their contrasts with the nominal twin; 1 "
+        "factor) where it is the right one [-]",
     )
     noise_note: str | None = Field(default=None, description="Why no noise is named")
 
 
 class SensorTestResult(FilterTestResult):
-    """3-dof local test of the sensor a filter uses, against the other filters that track
-    the same ships (fdi_service.monitor.families.sensor): a position bias and a latency of
-    its reports, estimated with their 95 % intervals."""
+    """Local test of the sensor a filter uses, against the other filters that track the same
+    ships (fdi_service.monitor.families.sensor): a position bias, an angle bias where the
+    filters measure heading or course (4 dof, else 3) and a latency of its reports,
+    estimated with their 95 % intervals."""
 
     bias_x: float = Field(description="Estimated position bias east of the sensor [m]")
     bias_y: float = Field(description="Estimated position bias north [m]")
     bias_ci: tuple[float, float] = Field(description="Half-widths of their 95 % intervals [m]")
+    bias_psi: float | None = Field(
+        default=None,
+        description="Estimated bias of its angle channel (heading psi, or course) [rad]; None "
+        "where the filter measures no angle",
+    )
+    bias_psi_ci: float | None = Field(
+        default=None, description="Half-width of its 95 % interval [rad]"
+    )
     latency: float = Field(description="Estimated latency of its reports [s]")
     latency_ci: float = Field(description="Half-width of its 95 % interval [s]")
-    fault_kind: Literal["bias_x", "bias_y", "latency"] | None = Field(
+    fault_kind: Literal["bias_x", "bias_y", "bias_psi", "latency"] | None = Field(
         default=None,
-        description="The kind a fired test names (bias only or latency only explains it); "
-        "None: not fired, or neither alone explains it",
+        description="The kind a fired test names (a position bias only, an angle bias only "
+        "or a latency only explains it); None: not fired, or no one alone explains it",
     )
     explained_by: int | None = Field(
         default=None,

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy import optimize, special
 
-from fdi_service.core.allocation import power_levels
+from fdi_service.core.allocation import filter_levels, power_levels
 
 
 def _mean_power(levels: np.ndarray, mu: np.ndarray) -> float:
@@ -60,3 +60,14 @@ def test_family_wise_error_under_no_change():
     # Bonferroni is exact up to the overlaps (P(two reject) ~ alpha^2): rate ~ 0.049
     assert rate <= alpha + 3 * np.sqrt(alpha * (1 - alpha) / t.shape[0])
     assert rate > alpha - 0.01
+
+
+def test_filter_levels_sum_to_alpha_and_give_a_filter_without_a_design_the_median() -> None:
+    mu = np.array([1.0, 4.0, np.nan, 3.0])
+    lv = filter_levels(mu, 0.01, power=True)
+    assert lv.sum() == pytest.approx(0.01)
+    # the NaN filter is treated as the median shift (3.0): the same level as filter 3
+    assert lv[2] == pytest.approx(lv[3]) and not np.allclose(lv, 0.0025)
+    assert filter_levels(mu, 0.01, power=False) == pytest.approx([0.0025] * 4)
+    assert filter_levels(np.full(3, np.nan), 0.03, power=True) == pytest.approx([0.01] * 3)
+    assert filter_levels(np.zeros(0), 0.01, power=True).size == 0

@@ -9,33 +9,40 @@ the *reports* the filters were fed (their measurements z), not the filters' outp
 output moves with its filter's tuning too (a tracker whose process noise is ten times larger
 lags less behind a turning ship, and its neighbours would look late against it), a report
 does not. Per sample of filter l whose ship at least one other filter measured in the same
-step, with d = z_l - mean of the others' reports (x, y) [m] and v the others' mean velocity
-from their outputs HISTORY cycles apart [m/s] (one cycle's difference is noisy enough to
-dilute the latency's regression: errors in v),
+step, with d = z_l - mean of the others' reports (x, y [m]; the angle, heading or course,
+against the others' circular mean [rad], where the filters measure one) and r = (v, omega)
+the others' mean rates from their outputs HISTORY cycles apart [m/s, rad/s] (one cycle's
+difference is noisy enough to dilute the latency's regression: errors in v),
 
 .. math::
 
-    h = \\begin{bmatrix} d \\\\ -v^T d \\end{bmatrix}, \\qquad
-    J^T J = \\begin{bmatrix} I & -v \\\\ -v^T & |v|^2 \\end{bmatrix},
+    h = J^T W d = \begin{bmatrix} W d \\ -r^T W d \\end{bmatrix}, \\qquad
+    J^T W J = \begin{bmatrix} W & -W r \\ -r^T W & r^T W r \\end{bmatrix},
+    \\qquad J = [I \\;\\; -r],
 
-the efficient score of theta = (b_x, b_y, tau) in E[d] = b - v tau (unit weight). Calibrated
-on the reference as every family (:func:`fdi_service.core.lsa.calibrate`: mean and lag
-covariance within tracks, the traffic variance where the kind's ships are unlike), the 3-dof
-global test joins the alarm family, and the report gives theta's estimate
-M^-1 (mean h - reference mean) with its 95 % intervals. The kind is named (``bias_x``,
-``bias_y`` or ``latency``) when one of the sub-models -- bias only, latency only -- explains
-the change (its misfit, the global statistic less its sensitivity statistic, at most
-chi2(0.999) of its dof) and the other does not come within chi2_1(0.95) of it; a bias is
-named by its larger standardised component.
+the efficient score of theta = (b_x, b_y, b_psi, tau) in E[d] = b - r tau, W = diag(1, 1,
+sigma_x^2 / sigma_psi^2) from the filter's R (the angle in position units; without an angle
+the b_psi row is left out: theta = (b_x, b_y, tau)). Calibrated on the reference as every
+family (:func:`fdi_service.core.lsa.calibrate`: mean and lag covariance within tracks, the
+traffic variance where the kind's ships are unlike), the 4-dof (3-dof) global test joins the
+alarm family, and the report gives theta's estimate M^-1 (mean h - reference mean) with its
+95 % intervals. The kind is named (``bias_x``, ``bias_y``, ``bias_psi`` or ``latency``) when
+one of the sub-models -- position bias only, angle bias only, latency only -- explains the
+change (its misfit, the global statistic less its sensitivity statistic, at most
+chi2(0.999) of its dof) and every other is worse by chi2_1(0.95) or more; a position bias is
+named by its larger standardised component. Measured on the ship fleet (Ts = 1 s,
+sigma_psi = 0.2 deg): a heading bias of 0.4 deg in cell 2's sensor read 0.39 deg
+(+-0.017 deg).
 
-A sensor is known by the filter that uses it: in the simulator and with the replay's
-cell radars each cell's filter has its own (sensor l is filter l's). With one shared feed the
+A sensor is known by the filter that uses it: in the simulator and with the replay's cell
+radars each cell's filter has its own (sensor l is filter l's). With one shared feed the
 filters' reports of a ship are the same, and a bias of that feed moves them all alike: no
-contrast can show it, and the calibration says so ("the filters share one feed ..."). A
-heading bias is not tested yet (x, y only). A bias in sensor c also moves the contrasts of
-the filters that share ships with c, by -b times the share of their samples shared with c:
-of the fired sensor tests, one whose estimate is opposite in sign to the strongest one's and
-smaller is reported as explained by it (``explained_by``), not isolated.
+contrast can show it, and the calibration says so ("the filters share one feed ..."). A bias
+in sensor c also moves the contrasts of the filters that share ships with c, by -b times the
+share of their samples shared with c: of the fired sensor tests, one whose estimate is
+opposite in sign to the strongest one's and smaller is reported as explained by it
+(``explained_by``), not isolated.
+
 """
 
 from __future__ import annotations
@@ -48,6 +55,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy import stats
 
+from ...core.allocation import filter_levels
 from ...core.errors import CalibrationError
 from ...core.lsa import Calibration, LocalTests, calibrate
 from ...core.surrogate import HISTORY
@@ -62,8 +70,10 @@ __all__ = ["SensorFamily", "sensor_rows"]
 
 log = logging.getLogger(__name__)
 Array = npt.NDArray[np.float64]
-#: the parameters: position bias east, north [m], latency [s]
-P = 3
+#: the parameters' rows: position bias east, north [m], angle bias [rad], latency [s];
+#: a filter that measures no angle has the three without it
+_ALL = [0, 1, 2, 3]
+_NO_ANGLE = [0, 1, 3]
 #: fewest ships a filter's reference must share with others where the variance follows how
 #: ships differ (as the tuning test's MIN_SHIPS)
 MIN_SHIPS = 20
@@ -73,8 +83,8 @@ _SEPARATION = float(stats.chi2.ppf(0.95, 1))
 
 
 def sensor_rows(
-    hy: Array, z: Array, valid: npt.NDArray[np.bool_], ts: Array
-) -> tuple[Array, Array, npt.NDArray[np.bool_]]:
+    hy: Array, z: Array, valid: npt.NDArray[np.bool_], ts: Array, angle_w: Array
+) -> tuple[Array, Array, Array, npt.NDArray[np.bool_]]:
     """The scores of one step (module docstring).
 
     Parameters
@@ -87,34 +97,59 @@ def sensor_rows(
         Which (filter, ship) samples count.
     ts : (L,) array
         Each filter's cycle [s].
+    angle_w : (L,) array
+        Each filter's weight of its angle channel, sigma_x^2 / sigma_angle^2 from its R
+        (0: it measures no angle) [m^2/rad^2].
 
     Returns
     -------
-    h : (L, m, 3) array
-        The scores (d_x, d_y, -v^T d) [m, m, m^2/s].
-    v : (L, m, 2) array
-        The others' mean velocity [m/s].
+    h : (L, m, 4) array
+        The scores (d_x, d_y, w d_psi, -(v^T d + w r d_psi)) [m, m, m^2/rad, m^2/s].
+    rate : (L, m, 3) array
+        The others' mean rates (v_x, v_y, r) [m/s, m/s, rad/s]; r is 0, and the angle is
+        left out of h, where no other filter measured the angle.
+    weights : (L, m, 3) array
+        diag W of each sample: 1, 1 and the angle's weight (0 where it is left out).
     ok : (L, m) bool array
         The samples with at least one other filter on the same ship.
     """
     w = valid.astype(float)[..., None]  # (L, m, 1)
-    y = z[:, :, :2]
-    vel = (hy[:, :, HISTORY, :2] - hy[:, :, 0, :2]) / (HISTORY * ts[:, None, None])
     cnt = w.sum(axis=0)  # (m, 1)
     ok = valid & (cnt[None, :, 0] >= 2)
     others = np.maximum(cnt[None] - w, 1.0)
-    d = y - ((w * y).sum(axis=0)[None] - w * y) / others
-    v = ((w * vel).sum(axis=0)[None] - w * vel) / others
-    h = np.concatenate([d, -np.einsum("lmi,lmi->lm", v, d)[..., None]], axis=-1)
-    return np.where(ok[..., None], h, 0.0), v, ok
+    y = z[:, :, :2]
+    d_pos = y - ((w * y).sum(axis=0)[None] - w * y) / others
+    # the angle against the circular mean of the others that measure one: the filters
+    # unwrap it along their own tracks, which may differ by turns
+    wa = w * (angle_w > 0)[:, None, None]
+    e = np.exp(1j * z[:, :, 2:3]) * wa
+    rest = e.sum(axis=0)[None] - e
+    has_a = (wa.sum(axis=0)[None] - wa) > 0  # (L, m, 1): another filter measured the angle
+    d_psi = np.where(has_a, np.angle(np.exp(1j * z[:, :, 2:3]) * np.conj(rest)), 0.0)
+    d = np.concatenate([d_pos, d_psi], axis=-1)
+    hist = hy[:, :, HISTORY] - hy[:, :, 0]
+    vel = hist / (HISTORY * ts[:, None, None])
+    rate = ((w * vel).sum(axis=0)[None] - w * vel) / others
+    rate[..., 2:3] = np.where(
+        has_a,
+        ((wa * vel[..., 2:3]).sum(axis=0)[None] - wa * vel[..., 2:3])
+        / np.maximum(wa.sum(axis=0)[None] - wa, 1.0),
+        0.0,
+    )
+    wt = np.ones(d.shape)
+    wt[..., 2] = angle_w[:, None] * has_a[..., 0]
+    wd = wt * d
+    h = np.concatenate([wd, -np.einsum("lmi,lmi->lm", rate, wd)[..., None]], axis=-1)
+    return np.where(ok[..., None], h, 0.0), rate, wt, ok
 
 
-def _gram(v: Array) -> Array:
-    """Summed J^T J (3, 3) of samples with velocities v (n, 2)."""
-    g = np.zeros((P, P))
-    g[0, 0] = g[1, 1] = v.shape[0]
-    g[:2, 2] = g[2, :2] = -v.sum(axis=0)
-    g[2, 2] = float(np.einsum("ni,ni->", v, v))
+def _gram(rate: Array, wt: Array) -> Array:
+    """Summed J^T W J (4, 4) of samples with rates (n, 3) and weights diag W (n, 3),
+    J = [I | -rate]."""
+    g = np.zeros((4, 4))
+    g[:3, :3] = np.diag(wt.sum(axis=0))
+    g[:3, 3] = g[3, :3] = -(wt * rate).sum(axis=0)
+    g[3, 3] = float(np.einsum("ni,ni,ni->", rate, rate, wt))
     return g
 
 
@@ -123,11 +158,44 @@ class SensorFamily:
 
     def __init__(self, n_filters: int) -> None:
         self.n_filters = n_filters
-        #: each filter's cycle [s] (FleetMonitor sets them from the descriptors)
+        #: each filter's cycle [s] and weight of its angle channel (0: none; FleetMonitor
+        #: sets them from the descriptors, :meth:`set_filter`)
         self.ts = np.ones(n_filters)
+        self.angle_w = np.zeros(n_filters)
+        #: each filter's sigma_x [m] and sigma of its angle [rad] (the power levels' design)
+        self.sigma = np.ones((n_filters, 2))
         #: whether each filter's V follows the window's track lengths (as the tuning test's)
         self.between_of: dict[int, bool] = {}
         self.clear()
+
+    def set_filter(self, l: int, ts: float, outputs: tuple[str, ...], r: Array) -> None:
+        """Filter l's cycle ``ts`` [s], measured channels and R: a filter that measures an
+        angle (heading or course) has it tested, weighed by sigma_x^2 / sigma_angle^2."""
+        self.ts[l] = ts
+        self.angle_w[l] = r[0, 0] / r[2, 2] if len(outputs) == 3 and r[2, 2] > 0 else 0.0
+        self.sigma[l] = (np.sqrt(r[0, 0]), np.sqrt(r[2, 2]) if self.angle_w[l] else 0.0)
+
+    def _design_shift(self, l: int, tests: LocalTests, n: int) -> float:
+        """sqrt of filter l's mean noncentrality at the design changes (:meth:`test`)."""
+        design = [self.sigma[l, 0], self.sigma[l, 0]]
+        if self.angle_w[l]:
+            design.append(self.sigma[l, 1])
+        design.append(self.ts[l])
+        shifts = tests.m * np.asarray(design)[None, :]  # column d: M delta_d
+        lam = n * np.einsum("id,ij,jd->d", shifts, np.linalg.pinv(tests.v), shifts)
+        return float(np.sqrt(np.mean(lam)))
+
+    def params(self, l: int) -> list[str]:
+        """Filter l's parameters, in its scores' order."""
+        return (
+            ["bias_x", "bias_y", "bias_psi", "latency"]
+            if self.angle_w[l]
+            else [
+                "bias_x",
+                "bias_y",
+                "latency",
+            ]
+        )
 
     def clear(self) -> None:
         self.cals: dict[int, Calibration] = {}
@@ -137,14 +205,17 @@ class SensorFamily:
     def rows(
         self, r: StepRows, filters: Iterable[int] | None = None
     ) -> dict[int, tuple[Array, Array, npt.NDArray[np.intp]]]:
-        """Per filter (of ``filters``, default all), the scores (n, 3), the summed J^T J and
-        the ship slots of step ``r``'s samples shared with another filter."""
-        h, v, ok = sensor_rows(r.hy, r.z, r.valid, self.ts)
+        """Per filter (of ``filters``, default all), the scores (n, 4; 3 without an angle:
+        d_psi left out), the summed J^T W J and the ship slots of step ``r``'s samples shared
+        with another filter."""
+        h, rate, wt, ok = sensor_rows(r.hy, r.z, r.valid, self.ts, self.angle_w)
         out = {}
         for l in range(self.n_filters) if filters is None else filters:
             sel = np.nonzero(ok[l])[0]
             if sel.size:
-                out[l] = (h[l, sel], _gram(v[l, sel]), r.ships[sel])
+                keep = _ALL if self.angle_w[l] else _NO_ANGLE
+                g = _gram(rate[l, sel], wt[l, sel])
+                out[l] = (h[l, sel][:, keep], g[np.ix_(keep, keep)], r.ships[sel])
         return out
 
     def add_reference(self, r: StepRows, ref: ReferenceBuffer) -> None:
@@ -205,35 +276,53 @@ class SensorFamily:
             if self.cals[l].between is not None:
                 add_to(win.sensor_tracks, l, TrackCounts.of(slots))
 
-    def test(self, win: WindowSums, alpha: float) -> list[SensorTestResult]:
-        """Each calibrated filter's 3-dof sensor test at level ``alpha``, its estimates and
-        the kind it names; then the fired tests that the strongest one explains."""
-        out = []
-        for l in sorted(win.sensor_n):
-            n = win.sensor_n[l]
+    def test(self, win: WindowSums, a_fam: float, power: bool) -> list[SensorTestResult]:
+        """Each calibrated filter's sensor test, its estimates and the kind it names; then
+        the fired tests that the strongest one explains.
+
+        The family spends ``a_fam`` times the share of the fleet's filters it tests in this
+        window: uniformly, or with ``power`` by :func:`core.allocation.filter_levels` at
+        each filter's noncentrality n (M delta)^T V^-1 (M delta) for a design change delta
+        of one parameter at a time -- a bias of one sigma of its R east, north and in its
+        angle, a latency of one cycle -- averaged (M from the window's rates, V from the
+        reference: the traffic's, not the tested reports')."""
+        ls = sorted(win.sensor_n)
+        stats_of = {}
+        for l in ls:
             tc = win.sensor_tracks.get(l)
-            x, tests = LocalTests.for_window(
+            stats_of[l] = LocalTests.for_window(
                 self.cals[l],
                 win.sensor_sum[l],
                 win.sensor_gram[l],
-                n,
+                win.sensor_n[l],
                 sq=None if tc is None else tc.sq,
             )
+        mu = [self._design_shift(l, stats_of[l][1], win.sensor_n[l]) for l in ls]
+        alphas = filter_levels(mu, a_fam * len(ls) / self.n_filters, power)
+        out = []
+        for l, alpha in zip(ls, alphas.tolist(), strict=True):
+            n = win.sensor_n[l]
+            x, tests = stats_of[l]
             r = tests.global_test(x, alpha)
             m_inv = np.linalg.pinv(tests.m)  # ships at rest leave the latency unidentified
             theta = m_inv @ x / np.sqrt(n)
             half = 1.96 * np.sqrt(np.diag(m_inv @ tests.v @ m_inv.T) / n)
-            kind = _kind(tests, x, r.statistic, theta, half) if r.exceeded else None
+            names = self.params(l)
+            kind = _kind(tests, x, r.statistic, theta, half, names) if r.exceeded else None
+            est = dict(zip(names, theta.tolist(), strict=True))
+            ci = dict(zip(names, half.tolist(), strict=True))
             out.append(
                 SensorTestResult.model_validate(
                     {
                         **result_fields(r),
                         "filter_id": l,
-                        "bias_x": float(theta[0]),
-                        "bias_y": float(theta[1]),
-                        "bias_ci": (float(half[0]), float(half[1])),
-                        "latency": float(theta[2]),
-                        "latency_ci": float(half[2]),
+                        "bias_x": est["bias_x"],
+                        "bias_y": est["bias_y"],
+                        "bias_ci": (ci["bias_x"], ci["bias_y"]),
+                        "bias_psi": est.get("bias_psi"),
+                        "bias_psi_ci": ci.get("bias_psi"),
+                        "latency": est["latency"],
+                        "latency_ci": ci["latency"],
                         "fault_kind": kind,
                     }
                 )
@@ -247,18 +336,27 @@ class SensorFamily:
         self.cals = st.get("sensor_cal", {})
 
 
-def _kind(tests: LocalTests, x: Array, g: float, theta: Array, half: Array) -> str | None:
-    """The kind a fired test names (module docstring), or None."""
-    mis_b = g - tests.sensitivity_test(x, [0, 1], 0.5).statistic
-    mis_t = g - tests.sensitivity_test(x, [2], 0.5).statistic
-    ok_b = mis_b <= stats.chi2.ppf(_NAMING, 1)
-    ok_t = mis_t <= stats.chi2.ppf(_NAMING, 2)
-    if ok_b and mis_t - mis_b >= _SEPARATION:
+def _kind(
+    tests: LocalTests, x: Array, g: float, theta: Array, half: Array, names: list[str]
+) -> str | None:
+    """The kind a fired test names (module docstring), or None: the sub-model -- position
+    bias, angle bias, latency -- whose misfit (the global statistic less its sensitivity
+    statistic) is at most chi2(_NAMING) of its dof while every other's is worse by
+    _SEPARATION or more."""
+    subs = {"bias": [0, 1], "bias_psi": [2], "latency": [len(names) - 1]}
+    if "bias_psi" not in names:
+        del subs["bias_psi"]
+    p = len(names)
+    mis = {k: g - tests.sensitivity_test(x, rows, 0.5).statistic for k, rows in subs.items()}
+    best = min(mis, key=lambda k: mis[k])
+    if mis[best] > stats.chi2.ppf(_NAMING, p - len(subs[best])):
+        return None
+    if any(mis[k] - mis[best] < _SEPARATION for k in mis if k != best):
+        return None
+    if best == "bias":
         z = np.abs(theta[:2]) / np.maximum(half[:2], 1e-12)
         return "bias_x" if z[0] >= z[1] else "bias_y"
-    if ok_t and mis_b - mis_t >= _SEPARATION:
-        return "latency"
-    return None
+    return best
 
 
 def _explained(results: list[SensorTestResult]) -> list[SensorTestResult]:
@@ -273,7 +371,18 @@ def _explained(results: list[SensorTestResult]) -> list[SensorTestResult]:
         b = np.array([r.bias_x, r.bias_y])
         opposite = float(b @ b_top) < 0 and float(b @ b) < float(b_top @ b_top)
         later = (r.latency * top.latency < 0) and abs(r.latency) < abs(top.latency)
-        if r is not top and r.exceeded and (opposite or (top.fault_kind == "latency" and later)):
+        turned = (
+            top.fault_kind == "bias_psi"
+            and r.bias_psi is not None
+            and top.bias_psi is not None
+            and r.bias_psi * top.bias_psi < 0
+            and abs(r.bias_psi) < abs(top.bias_psi)
+        )
+        if (
+            r is not top
+            and r.exceeded
+            and (opposite or turned or (top.fault_kind == "latency" and later))
+        ):
             r = r.model_copy(update={"explained_by": top.filter_id})
         out.append(r)
     return out
