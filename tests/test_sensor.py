@@ -8,7 +8,8 @@ import pytest
 
 from fdi_service.core.surrogate import HISTORY
 from fdi_service.monitor import Monitor, MonitorConfig
-from fdi_service.monitor.families.sensor import sensor_rows
+from fdi_service.monitor.families.sensor import _explained, sensor_rows
+from fdi_service.schema import SensorTestResult
 from vessel_sim.faults import fault_command
 from vessel_sim.fleet import Fleet, FleetConfig
 from vessel_sim.replay import AIS_SIGMA
@@ -127,3 +128,28 @@ def test_a_cell_radars_bias_is_found_on_recorded_traffic() -> None:
     for d in found:
         s = next(s for s in d.sensor if s.filter_id == 2)
         assert abs(s.bias_x - 2 * sigma) < s.bias_ci[0]
+
+
+def _fired(l: int, statistic: float, latency: float) -> SensorTestResult:
+    return SensorTestResult(
+        statistic=statistic,
+        dof=3,
+        threshold=20.0,
+        p_value=0.0,
+        alpha=0.001,
+        exceeded=True,
+        filter_id=l,
+        bias_x=0.0,
+        bias_y=0.0,
+        bias_ci=(1.7, 1.7),
+        latency=latency,
+        latency_ci=0.5,
+        fault_kind="latency",
+    )
+
+
+def test_the_largest_estimate_leads_not_the_largest_statistic() -> None:
+    """Measured on the Solent radars (20 s latency in radar 2): the neighbour 3 with more
+    shared ships had the larger statistic but the smaller estimate; it is the one explained."""
+    out = _explained([_fired(2, 6118.6, 18.7), _fired(3, 7591.1, -17.2)])
+    assert [r.explained_by for r in out] == [None, 2]

@@ -8,6 +8,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from fdi_service.core.noise_fit import misfit_bound
 from fdi_service.monitor import Monitor, MonitorConfig
 from fdi_service.monitor.families.tuning import LAMBDA, MIN_SHIPS, long_lag, tuning_scores
 from fdi_service.monitor.sums import TrackCounts
@@ -125,13 +126,16 @@ def test_a_tenfold_process_noise_in_one_tracker_is_found(radar: float | None) ->
         (None, "q_scale", 10.0),
         (None, "q_scale", 0.1),
         (None, "r_scale", 4.0),
+        (None, "r_scale", 0.25),
         (20.0, "r_scale", 0.25),
     ],
-    ids=["shared Qx10", "shared Qx0.1", "shared Rx4", "radars Rx0.25"],
+    ids=["shared Qx10", "shared Qx0.1", "shared Rx4", "shared Rx0.25", "radars Rx0.25"],
 )
 def test_a_mistuned_tracker_is_named_and_its_factor_estimated(
     radar: float | None, kind: str, factor: float
 ) -> None:
+    """R x0.25 with the shared feed hardly moves the tracker's own scores (its S is the
+    ships' motion between reports): the contrasts with the nominal twin find it."""
     _, windows = _replay(radar, f"filter=2,kind={kind},change={factor},at=2400")
     post = [d for d in windows if d.window_start >= 2400]
     assert post
@@ -141,7 +145,7 @@ def test_a_mistuned_tracker_is_named_and_its_factor_estimated(
         t = next(t for t in d.tuning if t.filter_id == 2)
         assert t.noise_kind == kind and t.noise_scale_ci is not None
         assert t.noise_scale_ci[0] < factor < t.noise_scale_ci[1]
-        assert t.noise_misfit is not None and t.noise_misfit < 13.8
+        assert t.noise_misfit is not None and t.noise_misfit < misfit_bound(t.dof)
         name = {"q_scale": "process", "r_scale": "measurement"}[kind]
         assert f"filter 2: {name} noise x" in d.summary
     for d in windows:  # the healthy filter's estimate holds 1, and names nothing

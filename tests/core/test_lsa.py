@@ -10,6 +10,7 @@ import pytest
 from numpy.testing import assert_allclose
 from scipy import stats
 
+from fdi_service.core.errors import CalibrationError
 from fdi_service.core.lags import (
     autocorrelation,
     choose_lag_depth,
@@ -419,3 +420,18 @@ def test_cap_tracks_bounds_one_ships_share_and_keeps_the_rest(rng):
     assert cap_tracks(shifted, counts, v, c)[0] > 0.9 * shifted.sum(axis=0)[0]
     # empty slots (no samples) count for nothing
     assert_allclose(cap_tracks(np.zeros((3, p)), np.zeros(3), v, c), 0.0)
+
+
+def test_a_variance_floor_calibrates_a_residual_the_reference_shows_constant() -> None:
+    """The tuning test's contrasts with an exact twin are 0 in the reference: refused as
+    linearly dependent without a floor, tested against it with one."""
+    rng = np.random.default_rng(3)
+    n = 400
+    h = np.column_stack([rng.standard_normal(n), np.zeros(n)])
+    track, step = np.zeros(n, np.int64), np.arange(n, dtype=np.int64)
+    with pytest.raises(CalibrationError):
+        calibrate(h, np.eye(2) * n, track, step, lag_depth=0)
+    cal = calibrate(h, np.eye(2) * n, track, step, lag_depth=0, var_floor=np.array([0.0, 1e-4]))
+    assert cal.s[1, 1] == pytest.approx(1e-4) and cal.s[0, 0] == pytest.approx(
+        np.var(h[:, 0]), rel=1e-6
+    )

@@ -39,10 +39,10 @@ radars each cell's filter has its own (sensor l is filter l's). With one shared 
 filters' reports of a ship are the same, and a bias of that feed moves them all alike: no
 contrast can show it, and the calibration says so ("the filters share one feed ..."). A bias
 in sensor c also moves the contrasts of the filters that share ships with c, by -b times the
-share of their samples shared with c: of the fired sensor tests, one whose estimate is
-opposite in sign to the strongest one's and smaller is reported as explained by it
-(``explained_by``), not isolated.
-
+share of their samples shared with c: of the fired sensor tests, the one with the largest
+estimate of the kind the strongest names leads (not the largest statistic: a neighbour with
+more shared ships may have that), and one whose estimate is opposite in sign to the leader's
+and smaller is reported as explained by it (``explained_by``), not isolated.
 """
 
 from __future__ import annotations
@@ -278,7 +278,7 @@ class SensorFamily:
 
     def test(self, win: WindowSums, a_fam: float, power: bool) -> list[SensorTestResult]:
         """Each calibrated filter's sensor test, its estimates and the kind it names; then
-        the fired tests that the strongest one explains.
+        the fired tests that the leading one explains (:func:`_explained`).
 
         The family spends ``a_fam`` times the share of the fleet's filters it tests in this
         window: uniformly, or with ``power`` by :func:`core.allocation.filter_levels` at
@@ -359,12 +359,28 @@ def _kind(
     return best
 
 
+def _size(r: SensorTestResult, kind: str) -> float:
+    """The size of test ``r``'s estimate of a fault of ``kind`` [s, m or rad]."""
+    if kind == "latency":
+        return abs(r.latency)
+    if kind == "bias_psi":
+        return abs(r.bias_psi or 0.0)
+    return float(np.hypot(r.bias_x, r.bias_y))
+
+
 def _explained(results: list[SensorTestResult]) -> list[SensorTestResult]:
-    """Mark the fired tests that the strongest fired one explains (module docstring)."""
+    """Mark the fired tests that the leading fired one explains (module docstring)."""
     fired = [r for r in results if r.exceeded]
     if len(fired) < 2:
         return results
-    top = max(fired, key=lambda r: r.statistic)
+    # the faulty sensor's estimate is the fault's full size; a neighbour's is that times the
+    # share of its samples shared with it, however many samples (and so however large a
+    # statistic) it has: of the fired tests, the largest estimate of the kind the strongest
+    # names leads (on the Solent radars a neighbour with more shared ships had the larger
+    # statistic in 2 of 12 windows of a 20 s latency, and was isolated)
+    lead = max(fired, key=lambda r: r.statistic)
+    kind = lead.fault_kind
+    top = lead if kind is None else max(fired, key=lambda r: _size(r, kind))
     b_top = np.array([top.bias_x, top.bias_y])
     out = []
     for r in results:
