@@ -46,12 +46,8 @@ from scipy import special
 from scipy.linalg import qr, solve_triangular
 
 from .errors import CalibrationError, DimensionError
-from .lags import (
-    choose_lag_depth,
-    lag_products,
-    lagged_covariance,
-    window_covariance,
-)
+from .lags import lag_products, window_covariance
+from .refcov import clip_relative, lag_depth_of, make_pd, reference_covariances
 
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -84,72 +80,7 @@ def chi2_result(statistic: float, dof: int, alpha: float) -> ChiSquareResult:
     )
 
 
-# ------------------------------------------------------------------ lag structure
-def _clip_relative(s: Array, g0: Array, share: float) -> Array:
-    """``s`` with the eigenvalues of D^-1/2 s D^-1/2 (D = diag g0) raised to ``share``: every
-    direction keeps at least that share of its lag-0 variance (so every V_jj >= share g0_jj)."""
-    d = np.sqrt(np.diag(g0))
-    r = 0.5 * (s + s.T) / np.outer(d, d)
-    vals, vecs = np.linalg.eigh(r)
-    r = (vecs * np.maximum(vals, share)) @ vecs.T
-    return np.asarray(r * np.outer(d, d))
-
-
-def _make_pd(s: Array, floor: float | None = None) -> tuple[Array, bool]:
-    """Symmetrise; clip eigenvalues below ``floor`` (default 1e-10 of the largest)."""
-    s = 0.5 * (s + s.T)
-    vals, vecs = np.linalg.eigh(s)
-    if floor is None:
-        floor = 1e-10 * max(float(vals.max()), np.finfo(float).tiny)
-    if vals.min() >= floor:
-        return s, False
-    vals = np.maximum(vals, floor)
-    return (vecs * vals) @ vecs.T, True
-
-
 # ------------------------------------------------------------------ calibration
-def _reference_covariances(
-    hc: Array,
-    track: IntArray,
-    step: IntArray,
-    lag_depth: int,
-    floor: float,
-    window_steps: float | None,
-    samples_per_step: float | None,
-    var_floor: Array,
-) -> tuple[Array, Array, Array | None, bool, str]:
-    """S of a window and the long-run S of centred reference residuals ``hc`` (see
-    :func:`calibrate`; ``var_floor`` added to the lag-0 covariance), the lag products kept
-    (or None), whether S was clipped, and what was done (appended to the calibration's
-    reason)."""
-    how = ""
-    # with per-window lengths, the lag products give both the long-run S and every window's
-    gammas = None
-    if window_steps is not None and samples_per_step is not None and lag_depth > 0:
-        gammas = lag_products(hc, track, step, lag_depth)
-        gammas[0] += np.diag(var_floor)
-        g = gammas[1:].sum(axis=0)
-        s_long, reg = _make_pd(gammas[0] + g + g.T, floor)
-    else:
-        s_long, reg = _make_pd(
-            lagged_covariance(hc, track, step, lag_depth) + np.diag(var_floor), floor
-        )
-    if reg:
-        how += "; indefinite directions of S clipped"
-    s_win = s_long
-    if gammas is not None and window_steps is not None:
-        s_win, _ = _make_pd(window_covariance(gammas, window_steps), floor)
-        how += "; lags weighted 1 - m/T, T = each window's own length"
-    elif window_steps is not None and lag_depth > 0:
-        s_win, _ = _make_pd(
-            lagged_covariance(hc, track, step, lag_depth, window_steps=window_steps)
-            + np.diag(var_floor),
-            floor,
-        )
-        how += f"; lags weighted 1 - m/T for windows of T = {window_steps:.0f} steps"
-    return s_win, s_long, gammas, reg, how
-
-
 @dataclass(frozen=True)
 class Calibration:
     """Reference statistics of one monitored parameter vector (fused model or one filter)."""
@@ -164,8 +95,8 @@ class Calibration:
     s_long: Array | None = None  # long-run covariance (None: the same as s)
     # lag products Gamma_0..M (M+1, p, p): S is then taken for each window's own length
     # (window_covariance), with T = the window's samples / samples_per_step, each direction
-    # keeping at least the share ``floor`` of its lag-0 variance (_clip_relative), or, with
-    # floor = 0, every eigenvalue at least ``eig_floor`` (_make_pd)
+    # keeping at least the share ``floor`` of its lag-0 variance (clip_relative), or, with
+    # floor = 0, every eigenvalue at least ``eig_floor`` (make_pd)
     gammas: Array | None = None
     samples_per_step: float = 0.0
     floor: float = 0.0
@@ -178,25 +109,6 @@ class Calibration:
     @property
     def p(self) -> int:
         return int(self.h_mean.size)
-
-
-def _lag_depth(
-    hc: Array,
-    track: IntArray,
-    step: IntArray,
-    lag_depth: int | None,
-    max_lag: int,
-    focus: npt.ArrayLike | None,
-) -> tuple[int, str]:
-    """I and why: the configured one, else chosen from the (focus components of the)
-    centred residuals ``hc`` (:func:`fdi_service.core.lags.choose_lag_depth`)."""
-    if lag_depth is not None:
-        return lag_depth, f"fixed by configuration (I = {lag_depth})"
-    sub = hc if focus is None else hc[:, np.asarray(focus)]
-    depth, reason = choose_lag_depth(sub, track, step, max_lag=max_lag)
-    if focus is not None:
-        reason = f"on the {sub.shape[1]} tested components: {reason}"
-    return depth, reason
 
 
 def calibrate(
@@ -225,7 +137,7 @@ def calibrate(
     track, step : (n,) int arrays
         Track id (filter-and-ship) and step of each sample; lags are taken within tracks.
     lag_depth : int, optional
-        Fixed I; by default chosen from the data (:func:`choose_lag_depth`).
+        Fixed I; by default chosen from the data (:func:`fdi_service.core.lags.choose_lag_depth`).
     max_lag : int
         Largest I the data-driven choice may return.
     focus : array of int, optional
@@ -266,17 +178,10 @@ def calibrate(
         raise DimensionError(f"gram {gram.shape} does not match p = {p}")
     h_mean = h.mean(axis=0) if centre is None else np.asarray(centre, float)
     hc = h - h_mean
-    lag_depth, reason = _lag_depth(hc, track, step, lag_depth, max_lag, focus)
+    lag_depth, reason = lag_depth_of(hc, track, step, lag_depth, max_lag, focus)
     vf = np.zeros(p) if var_floor is None else np.asarray(var_floor, float)
-    s0 = hc.T @ hc / n + np.diag(vf)
-    # The truncated sum of Eq. 10.199 need not be positive definite; eigenvalues below a
-    # tenth of the smallest eigenvalue of the lag-0 covariance (positive definite) are
-    # clipped to it: those directions' long-run variance is not resolved by the data.
-    floor = 0.1 * float(np.linalg.eigvalsh(s0).min())
-    if floor <= 0:
-        raise CalibrationError("the reference primary residuals are linearly dependent")
-    s_win, s_long, gammas, reg, how = _reference_covariances(
-        hc, track, step, lag_depth, floor, window_steps, samples_per_step, vf
+    s_win, s_long, gammas, reg, floor, how = reference_covariances(
+        hc, track, step, lag_depth, window_steps, samples_per_step, vf
     )
     reason += how
     m = gram / n
@@ -394,7 +299,7 @@ def between_tracks(
     else:
         w = n_t.sum() * within
     sq = float(n_t @ n_t)
-    b, _ = _make_pd((outer - w) / sq, 0.0)
+    b, _ = make_pd((outer - w) / sq, 0.0)
     return b, sq / hc.shape[0]
 
 
@@ -447,7 +352,7 @@ def calibrate_window_lags(
         raise CalibrationError("the reference primary residuals are linearly dependent")
     share = min(1.0, float(np.sqrt(2 * max_lag / (3 * n))) / max_rel_sd)
     g = gammas[1:].sum(axis=0)
-    s_long = _clip_relative(gammas[0] + g + g.T, gammas[0], share)
+    s_long = clip_relative(gammas[0] + g + g.T, gammas[0], share)
     m = gram / n
     if np.linalg.matrix_rank(m) < p:
         raise CalibrationError(f"sensitivity matrix M has rank < p = {p}")
@@ -518,14 +423,14 @@ def window_statistics(
     elif cal.gammas is not None:
         s = window_covariance(cal.gammas, n / cal.samples_per_step)
         if cal.floor > 0:
-            s = _clip_relative(s, cal.gammas[0], cal.floor)
+            s = clip_relative(s, cal.gammas[0], cal.floor)
         else:
-            s, _ = _make_pd(s, cal.eig_floor)
+            s, _ = make_pd(s, cal.eig_floor)
     if cal.between is not None:
         s = s + (sq if sq is not None else cal.ref_sq) * cal.between
         s_long = s_long + cal.ref_sq * cal.between
     v = s + (n / cal.n) * (a.T @ s_long @ a)
-    v, _ = _make_pd(v)
+    v, _ = make_pd(v)
     return x, v, m_w
 
 

@@ -72,6 +72,7 @@ log = logging.getLogger(__name__)
 Array = npt.NDArray[np.float64]
 #: the parameters' rows: position bias east, north [m], angle bias [rad], latency [s];
 #: a filter that measures no angle has the three without it
+_PARAMS = ("bias_x", "bias_y", "bias_psi", "latency")
 _ALL = [0, 1, 2, 3]
 _NO_ANGLE = [0, 1, 3]
 #: fewest ships a filter's reference must share with others where the variance follows how
@@ -177,25 +178,18 @@ class SensorFamily:
 
     def _design_shift(self, l: int, tests: LocalTests, n: int) -> float:
         """sqrt of filter l's mean noncentrality at the design changes (:meth:`test`)."""
-        design = [self.sigma[l, 0], self.sigma[l, 0]]
-        if self.angle_w[l]:
-            design.append(self.sigma[l, 1])
-        design.append(self.ts[l])
-        shifts = tests.m * np.asarray(design)[None, :]  # column d: M delta_d
+        design = np.array([self.sigma[l, 0], self.sigma[l, 0], self.sigma[l, 1], self.ts[l]])
+        shifts = tests.m * design[self._rows(l)][None, :]  # column d: M delta_d
         lam = n * np.einsum("id,ij,jd->d", shifts, np.linalg.pinv(tests.v), shifts)
         return float(np.sqrt(np.mean(lam)))
 
     def params(self, l: int) -> list[str]:
         """Filter l's parameters, in its scores' order."""
-        return (
-            ["bias_x", "bias_y", "bias_psi", "latency"]
-            if self.angle_w[l]
-            else [
-                "bias_x",
-                "bias_y",
-                "latency",
-            ]
-        )
+        return [_PARAMS[i] for i in self._rows(l)]
+
+    def _rows(self, l: int) -> list[int]:
+        """Which of the four score rows filter l has (no angle row without an angle)."""
+        return _ALL if self.angle_w[l] else _NO_ANGLE
 
     def clear(self) -> None:
         self.cals: dict[int, Calibration] = {}
@@ -213,7 +207,7 @@ class SensorFamily:
         for l in range(self.n_filters) if filters is None else filters:
             sel = np.nonzero(ok[l])[0]
             if sel.size:
-                keep = _ALL if self.angle_w[l] else _NO_ANGLE
+                keep = self._rows(l)
                 g = _gram(rate[l, sel], wt[l, sel])
                 out[l] = (h[l, sel][:, keep], g[np.ix_(keep, keep)], r.ships[sel])
         return out

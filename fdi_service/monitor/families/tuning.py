@@ -404,7 +404,8 @@ class TuningFamily:
             stats_of[l] = LocalTests.for_window(
                 self.cals[l], win.tuning_sum[l], np.eye(p) * n, n, sq=None if tc is None else tc.sq
             )
-        mu = [self._design_shift(l, win, stats_of[l][1].v / win.tuning_n[l]) for l in ls]
+        made = {l: self._predicted(l, win) for l in ls}
+        mu = [_design_shift(made[l], stats_of[l][1].v / win.tuning_n[l]) for l in ls]
         alphas = filter_levels(mu, a_fam * len(ls) / self.n_filters, power)
         out = []
         for l, alpha in zip(ls, alphas.tolist(), strict=True):
@@ -417,7 +418,7 @@ class TuningFamily:
             out.append(
                 TuningTestResult.model_validate(
                     {
-                        **self._noise(l, win, shift, tests.v / n),
+                        **self._noise(l, made[l], shift, tests.v / n),
                         **result_fields(r),
                         "filter_id": l,
                         "size_ratio": float(np.exp(shift[0])),
@@ -454,23 +455,13 @@ class TuningFamily:
         ref = np.concatenate([total / n_ref if n_ref else means[0], np.zeros(P)])
         return pred, ref
 
-    def _design_shift(self, l: int, win: WindowSums, cov: Array) -> float:
-        """sqrt of filter l's mean noncentrality at Q x2, Q x1/2, R x2, R x1/2 (:meth:`test`);
-        NaN without twins' samples."""
-        made = self._predicted(l, win)
-        if made is None:
-            return float("nan")
-        pred = made[0][:, : cov.shape[0]]
-        f = FACTORS.size
-        rows = [1 + j * f + int(np.searchsorted(FACTORS, k)) for j in (0, 1) for k in (0.5, 2.0)]
-        g = pred[rows] - pred[0]
-        return float(np.sqrt(np.mean(np.einsum("di,ij,dj->d", g, np.linalg.pinv(cov), g))))
-
-    def _noise(self, l: int, win: WindowSums, shift: Array, cov: Array) -> dict[str, Any]:
-        """The noise twins' fit of filter l's shift (module docstring), as result fields."""
+    def _noise(
+        self, l: int, made: tuple[Array, Array] | None, shift: Array, cov: Array
+    ) -> dict[str, Any]:
+        """The noise twins' fit of filter l's shift (module docstring; ``made``: the twins'
+        predictions, :meth:`_predicted`), as result fields."""
         if l not in self.twins:
             return {"noise_note": "this filter's model kind has no noise twins"}
-        made = self._predicted(l, win)
         if made is None:
             return {"noise_note": "the noise twins have no sample past their warm-up"}
         pred, ref = made
@@ -490,3 +481,19 @@ class TuningFamily:
     def restore(self, st: dict[str, Any]) -> None:
         self.cals = st.get("tuning_cal", {})
         self.twin_ref = st.get("tuning_twin_ref", {})
+
+
+#: the twins' rows of the power levels' design: Q x1/2, Q x2, R x1/2, R x2
+_DESIGN_ROWS = [
+    1 + j * FACTORS.size + int(np.searchsorted(FACTORS, k)) for j in (0, 1) for k in (0.5, 2.0)
+]
+
+
+def _design_shift(made: tuple[Array, Array] | None, cov: Array) -> float:
+    """sqrt of a filter's mean noncentrality at Q x2, Q x1/2, R x2, R x1/2
+    (:meth:`TuningFamily.test`), from its twins' predictions ``made``; NaN without them."""
+    if made is None:
+        return float("nan")
+    pred = made[0][:, : cov.shape[0]]
+    g = pred[_DESIGN_ROWS] - pred[0]
+    return float(np.sqrt(np.mean(np.einsum("di,ij,dj->d", g, np.linalg.pinv(cov), g))))
