@@ -208,6 +208,17 @@ def _fleet_info(c: FdiClient, fleet: str) -> FleetInfo | None:
         return None
 
 
+def _service_idle(c: FdiClient) -> bool:
+    """True when the service's queue is empty and every message it received has been
+    processed or dropped (the worker pops a batch before it processes it, so an empty queue
+    alone does not say the last window is written)."""
+    try:
+        ing = c.health().ingest
+    except FdiError:
+        return False
+    return ing.queue_depth == 0 and ing.processed + ing.dropped_total >= ing.received
+
+
 def _replay_loop(
     a: argparse.Namespace, c: FdiClient, api: str, t_start: float, sim: subprocess.Popen[bytes]
 ) -> int:
@@ -250,8 +261,11 @@ def _replay_loop(
                 isolated |= fault_filter is not None and fault_filter in d.isolated[:1]
             windows = info.windows
         if sim.poll() is not None:
-            quiet += 1  # the replay has ended: let the service finish its queue
-            if quiet > 12:
+            # the replay has ended: wait until the service has taken every message it
+            # received (a fixed pause misses windows on a loaded machine), then one more poll
+            # so that the windows of the last batches are printed
+            quiet = quiet + 1 if _service_idle(c) else 0
+            if quiet > 2:
                 break
     print(
         f"\nreplay done: {windows} windows tested; API at {api}/api/v1/fleets/{a.fleet}"

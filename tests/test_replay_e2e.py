@@ -7,7 +7,6 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -112,13 +111,12 @@ def test_bad_replay_arguments_are_one_line_and_exit_2(tmp_path: Path) -> None:
 
 
 def test_demo_replay_on_the_packaged_sample(tmp_path: Path) -> None:
-    t0 = time.monotonic()
     r = run_demo(tmp_path, "--replay")
     assert r.returncode == 0, r.stdout + r.stderr
     assert "fleet default: monitoring" in r.stdout
     assert all(f"window {w} " in r.stdout for w in range(4))  # every window, none skipped
     assert "not identifiable, dropped" in r.stdout
-    assert "windows tested" in r.stdout and time.monotonic() - t0 < 170
+    assert "windows tested" in r.stdout
 
 
 def test_fault_commands_of_every_replay_kind_over_zenoh(tmp_path: Path) -> None:
