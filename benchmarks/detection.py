@@ -411,13 +411,13 @@ def _accumulate(
         return t.reshape(L, nv * m, *nom.shape[2:])
 
     hy, he, hu = tiled(r.hy, vr.hy), tiled(r.he, vr.he), tiled(r.hu, vr.hu)
-    z = tiled(mz.last_z, z_var)
+    z, hm = tiled(mz.last_z, z_var), tiled(r.hm, vr.hm).astype(bool)
     v_t = np.tile(valid[:, ships], (1, nv))
     fsel = ships[valid[faulty, ships]]
     for w, mon in mons.items():
         sums = acc[w].sums
         # every variant's ships in one set of rows, one group of m ships per variant
-        mon.fused.add_rows(mon.fused.rows(StepRows(0, 0.0, ships, v_t, hy, he, hu, z)), sums)
+        mon.fused.add_rows(mon.fused.rows(StepRows(0, 0.0, ships, v_t, hy, he, hu, z, hm)), sums)
         if fsel.size:
             zt = None if mon.cfg.bank_target == "output" else z_var[:, fsel]
             phi_b, tgt_b = body_regressors(vr.hy[:, fsel], vr.he[:, fsel], vr.hu[:, fsel], zt)

@@ -17,30 +17,45 @@ from vessel_sim.replay import AIS_SIGMA
 from .test_tuning import _replay
 
 
+def _rings(n_filters: int, n_ships: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Output and innovation histories (zero) and report flags (all set)."""
+    shape = (n_filters, n_ships, HISTORY + 1, 3)
+    return np.zeros(shape), np.zeros(shape), np.ones(shape[:3], bool)
+
+
 def test_the_scores_are_the_offset_from_the_others_and_its_along_track_part() -> None:
-    hy = np.zeros((3, 2, HISTORY + 1, 3))
+    hy, he, hm = _rings(3, 2)
     hy[:, :, :, 0] = 2.0 * np.arange(-HISTORY, 1)  # every ship moves east at 2 m/s (ts 1 s)
-    hy[2, 0, :, 0] += 9.0  # filter 2's output is off too: it does not count
-    z = np.zeros((3, 2, 3))
-    z[2, 0, 0] = 3.0  # sensor 2's report of ship 0 is 3 m east of the others'
+    hy[2, 0, :, 0] += 9.0  # filter 2's output is off too: it does not count, its reports
+    he[2, 0, :, 0] -= 9.0  # (output + innovation) are the others'
+    he[2, 0, HISTORY - 1, 0] += 3.0  # but one cycle back, 3 m east of the others'
     valid = np.array([[True, True], [True, False], [True, False]])
-    h, rate, wt, ok = sensor_rows(hy, z, valid, np.ones(3), np.zeros(3))
+    h, rate, own, wt, ok = sensor_rows(hy, he, hm, valid, np.ones(3), np.zeros(3))
     assert ok.tolist() == [[True, False], [True, False], [True, False]]  # ship 1: one filter
-    assert h[2, 0] == pytest.approx([3.0, 0.0, 0.0, -6.0])  # d = +3 m, -v.d = -2 * 3
+    assert h[2, 0] == pytest.approx([3.0, 0.0, 0.0, -6.0])  # d = +3 m, -q.d = -2 * 3
     assert h[0, 0] == pytest.approx([-1.5, 0.0, 0.0, 3.0])  # the others see half, opposite
     assert rate[2, 0] == pytest.approx([2.0, 0.0, 0.0]) and wt[2, 0] == pytest.approx([1, 1, 0])
+    # the rates are centred differences of the reports k and k-2: the offset at k-1 is
+    # in neither (the instrument q is independent of the report the score tests)
+    assert own[2, 0] == pytest.approx([2.0, 0.0, 0.0])
+    hm[1, 0, HISTORY - 2] = False  # filter 1 had no report of ship 0 two cycles back
+    h, rate, own, wt, ok = sensor_rows(hy, he, hm, valid, np.ones(3), np.zeros(3))
+    assert not ok[1, 0] and h[2, 0, 0] == pytest.approx(3.0) and h[0, 0, 0] == -3.0
 
 
 def test_an_angle_is_compared_on_the_circle_and_weighed_by_r() -> None:
-    hy = np.zeros((2, 1, HISTORY + 1, 3))
+    hy, he, hm = _rings(2, 1)
     hy[:, :, :, 2] = 0.01 * np.arange(-HISTORY, 1)  # turning at 0.01 rad/s
     hy[1, :, :, 2] += 2.0 * np.pi  # filter 1 unwrapped its track one turn further
-    z = np.zeros((2, 1, 3))
-    z[0, 0, 2], z[1, 0, 2] = np.pi - 0.01, -np.pi + 0.01 + 2.0 * np.pi  # 0.02 rad apart
-    h, rate, wt, ok = sensor_rows(hy, z, np.ones((2, 1), bool), np.ones(2), np.full(2, 100.0))
+    back = HISTORY - 1  # the scored reports, 0.02 rad apart
+    he[0, 0, back, 2] = np.pi - 0.01 - hy[0, 0, back, 2]
+    he[1, 0, back, 2] = -np.pi + 0.01 + 2.0 * np.pi - hy[1, 0, back, 2]
+    valid = np.ones((2, 1), bool)
+    h, rate, own, wt, ok = sensor_rows(hy, he, hm, valid, np.ones(2), np.full(2, 100.0))
     assert h[0, 0, 2] == pytest.approx(100.0 * -0.02) and h[1, 0, 2] == pytest.approx(2.0)
     assert rate[0, 0, 2] == pytest.approx(0.01) and wt[0, 0] == pytest.approx([1, 1, 100])
-    assert h[0, 0, 3] == pytest.approx(-100.0 * 0.01 * -0.02)  # -(v.d + w r d_psi)
+    assert own[0, 0, 2] == pytest.approx(0.01)
+    assert h[0, 0, 3] == pytest.approx(-100.0 * 0.01 * -0.02)  # -(q.d + w q_r d_psi)
 
 
 def _ships(spec: str | None, steps: int = 1400, **fleet: object) -> list:
@@ -97,12 +112,17 @@ def test_a_late_cell_sensor_is_named_as_latency() -> None:
     windows = _ships("sensor=1,kind=latency,change=2,at=800")
     post = [d for d in windows if d.window_start >= 800]
     assert post
+    missed = 0
     for d in post:
         assert d.isolated[:1] == [1] and "sensor:1:latency" in d.raised_by, d.raised_by
         s = next(s for s in d.sensor if s.filter_id == 1)
         if d.window_start >= 1000:
-            assert abs(s.latency - 2.0) < s.latency_ci
-            assert "sensor 1: reports 2 s late" in d.summary
+            # 95 % intervals: of the 5 windows, two or more miss with probability 0.023;
+            # none may be off by more than 1.5 half-widths (2.9 sigma)
+            missed += abs(s.latency - 2.0) > s.latency_ci
+            assert abs(s.latency - 2.0) < 1.5 * s.latency_ci
+            assert f"sensor 1: reports {s.latency:.2g} s late" in d.summary, d.summary
+    assert missed <= 1
 
 
 def test_one_shared_feed_leaves_the_sensor_test_uncalibrated_and_says_why() -> None:

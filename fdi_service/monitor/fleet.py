@@ -457,7 +457,9 @@ class FleetMonitor:
                     phys[l] = twin_rows
             if tuning_on:
                 self.tuning.step_twins(l, self.descriptors[l], b, idx, ns)
-            z_cur[l, idx] = self.rings.push(l, idx, k, *to_slots(b, self.descriptors[l]))
+            z_cur[l, idx] = self.rings.push(
+                l, idx, k, *to_slots(b, self.descriptors[l]), measured=b.measured_mask
+            )
             # a predict-only cycle keeps the track (its history) but is no sample
             valid[l, idx] = (
                 (self.rings.run[l, idx] > HISTORY)

@@ -35,7 +35,8 @@ class StepRows:
 
     ``ships`` (m,) are the ship slots with a sample in some filter, ``valid`` (L, m) which
     filter has one; ``hy``, ``he``, ``hu`` (L, m, HISTORY + 1, 3) the ring histories of
-    outputs, innovations and inputs, ``z`` (L, m, 3) the measurements.
+    outputs, innovations and inputs, ``hm`` (L, m, HISTORY + 1) which of those steps had a
+    report, ``z`` (L, m, 3) the measurements.
     """
 
     k: int
@@ -46,6 +47,7 @@ class StepRows:
     he: Array
     hu: Array
     z: Array
+    hm: npt.NDArray[np.bool_]
     bank: dict[int, BankRows] = field(default_factory=dict)
     phys: dict[int, PhysicalRows] = field(default_factory=dict)
 
@@ -93,4 +95,4 @@ def step_rows(
                 tgt_b[l, sel][:, bank_channels],
                 track[l, sel],
             )
-    return StepRows(k, t, ships, v, hy, he, hu, z[:, ships], bank, phys)
+    return StepRows(k, t, ships, v, hy, he, hu, z[:, ships], rings.hm[:, ships], bank, phys)

@@ -53,6 +53,8 @@ class TrackRings:
         self.he = np.zeros((n_rows, 0, HISTORY + 1, 3))
         self.hu = np.zeros((n_rows, 0, HISTORY + 1, 3))
         self.hw = np.zeros((n_rows, 0, WLAG + 1, 3))
+        #: whether each step of the ring had a report (z = y_pred + innovation is one)
+        self.hm = np.zeros((n_rows, 0, HISTORY + 1), bool)
         #: log det S of each track's latest step (the filter's own S, declared channels)
         self.logdet = np.zeros((n_rows, 0))
         self.last_step = np.zeros((n_rows, 0), np.int64)
@@ -69,6 +71,7 @@ class TrackRings:
         self.he = grow(self.he, 0.0)
         self.hu = grow(self.hu, 0.0)
         self.hw = grow(self.hw, 0.0)
+        self.hm = grow(self.hm, False)
         self.logdet = grow(self.logdet, 0.0)
         self.last_step = grow(self.last_step, -2)
         self.run = grow(self.run, 0)
@@ -76,7 +79,7 @@ class TrackRings:
     def replicate(self, row: int, n: int) -> TrackRings:
         """``n`` copies of row ``row`` (what-if variants of one filter start from its past)."""
         out = TrackRings(n)
-        for name in ("hy", "he", "hu", "hw", "logdet", "last_step", "run"):
+        for name in ("hy", "he", "hu", "hw", "hm", "logdet", "last_step", "run"):
             setattr(out, name, np.repeat(getattr(self, name)[row : row + 1], n, axis=0))
         return out
 
@@ -94,8 +97,10 @@ class TrackRings:
         innovation: Array,
         innovation_cov: Array,
         u: Array,
+        measured: npt.NDArray[np.bool_] | None = None,
     ) -> Array:
-        """Append step ``k`` of row ``row`` for the ships in slots ``idx`` (n,).
+        """Append step ``k`` of row ``row`` for the ships in slots ``idx`` (n,); ``measured``
+        (n,) says which had a report (default all).
 
         Returns the measurements z = y_pred + innovation (n, 3), heading unwrapped like the
         outputs.
@@ -104,7 +109,7 @@ class TrackRings:
         contig = self.last_step[row, sel] == k - 1
         self.run[row, sel] = np.where(contig, self.run[row, sel] + 1, 1)
         self.last_step[row, sel] = k
-        for ring in (self.hy, self.he, self.hu, self.hw):
+        for ring in (self.hy, self.he, self.hu, self.hw, self.hm):
             if isinstance(sel, slice):  # a view: shift in place (numpy buffers the overlap)
                 ring[row, sel, :-1] = ring[row, sel, 1:]
             else:
@@ -117,6 +122,7 @@ class TrackRings:
         self.hy[row, sel, HISTORY] = y
         self.he[row, sel, HISTORY] = innovation
         self.hu[row, sel, HISTORY] = u
+        self.hm[row, sel, HISTORY] = True if measured is None else measured
         self.hw[row, sel, WLAG], self.logdet[row, sel] = whiten_logdet(innovation, innovation_cov)
         return y + innovation
 

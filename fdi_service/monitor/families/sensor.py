@@ -9,24 +9,33 @@ the *reports* the filters were fed (their measurements z), not the filters' outp
 output moves with its filter's tuning too (a tracker whose process noise is ten times larger
 lags less behind a turning ship, and its neighbours would look late against it), a report
 does not. Per sample of filter l whose ship at least one other filter measured in the same
-step, with d = z_l - mean of the others' reports (x, y [m]; the angle, heading or course,
-against the others' circular mean [rad], where the filters measure one) and r = (v, omega)
-the others' mean rates from their outputs HISTORY cycles apart [m/s, rad/s] (one cycle's
-difference is noisy enough to dilute the latency's regression: errors in v),
+cycles, with d = z_l - mean of the others' reports one cycle back (x, y [m]; the angle,
+heading or course, against the others' circular mean [rad], where the filters measure one),
+r = (v, omega) the others' mean rates and q the filter's own, each the centred difference of
+the reports on either side, (z(k) - z(k-2)) / (2 Ts) [m/s, rad/s],
 
 .. math::
 
-    h = J^T W d = \begin{bmatrix} W d \\ -r^T W d \\end{bmatrix}, \\qquad
-    J^T W J = \begin{bmatrix} W & -W r \\ -r^T W & r^T W r \\end{bmatrix},
-    \\qquad J = [I \\;\\; -r],
+    h = Z^T W d = \begin{bmatrix} W d \\ -q^T W d \\end{bmatrix}, \\qquad
+    Z^T W J = \begin{bmatrix} W & -W r \\ -q^T W & q^T W r \\end{bmatrix},
+    \\qquad J = [I \\;\\; -r], \\; Z = [I \\;\\; -q],
 
-the efficient score of theta = (b_x, b_y, b_psi, tau) in E[d] = b - r tau, W = diag(1, 1,
-sigma_x^2 / sigma_psi^2) from the filter's R (the angle in position units; without an angle
-the b_psi row is left out: theta = (b_x, b_y, tau)). Calibrated on the reference as every
+an instrumental-variable score of theta = (b_x, b_y, b_psi, tau) in E[d] = b - v tau. The
+rates are the reports' differences, not the filters' velocities: a tracker's velocity is a
+shrunk estimate of the ship's (on the Solent radars its slope on the AIS speed is 0.90-0.94),
+and regressing on it read a 20 s latency as 18 s. A difference of reports is unbiased but
+noisy (a 20 m radar gives ~1.4 m/s at a 10 s cycle), and regressing on noisy rates would
+shrink tau by the same mechanism; the instrument q fixes it: its noise is the filter's own
+sensor's, independent of r's (the others' sensors), so sum q^T W r has no noise term, and it
+leaves out the report at k-1 that d tests. Measured on the Solent radars: a 20 s latency
+reads 20.0-20.5 s (+-0.5-0.7 s). W = diag(1, 1, sigma_x^2 / sigma_psi^2) comes from the
+filter's R (the angle in position units; without an angle the b_psi row is left out:
+theta = (b_x, b_y, tau)). Calibrated on the reference as every
 family (:func:`fdi_service.core.lsa.calibrate`: mean and lag covariance within tracks, the
 traffic variance where the kind's ships are unlike), the 4-dof (3-dof) global test joins the
 alarm family, and the report gives theta's estimate M^-1 (mean h - reference mean) with its
-95 % intervals. The kind is named (``bias_x``, ``bias_y``, ``bias_psi`` or ``latency``) when
+95 % intervals (of the difference of two means, the window's and the reference's: both
+errors count). The kind is named (``bias_x``, ``bias_y``, ``bias_psi`` or ``latency``) when
 one of the sub-models -- position bias only, angle bias only, latency only -- explains the
 change (its misfit, the global statistic less its sensitivity statistic, at most
 chi2(0.999) of its dof) and every other is worse by chi2_1(0.95) or more; a position bias is
@@ -42,7 +51,10 @@ in sensor c also moves the contrasts of the filters that share ships with c, by 
 share of their samples shared with c: of the fired sensor tests, the one with the largest
 estimate of the kind the strongest names leads (not the largest statistic: a neighbour with
 more shared ships may have that), and one whose estimate is opposite in sign to the leader's
-and smaller is reported as explained by it (``explained_by``), not isolated.
+and smaller is reported as explained by it (``explained_by``), not isolated. A latency's
+estimate counts with its sign: reports cannot come early, and a neighbour that shares its
+ships with the late sensor alone reads as early as that sensor reads late (on the Solent
+radars, -19 s beside +20 s), so the latest leads and every early one is explained by it.
 """
 
 from __future__ import annotations
@@ -84,18 +96,25 @@ _SEPARATION = float(stats.chi2.ppf(0.95, 1))
 
 
 def sensor_rows(
-    hy: Array, z: Array, valid: npt.NDArray[np.bool_], ts: Array, angle_w: Array
-) -> tuple[Array, Array, Array, npt.NDArray[np.bool_]]:
-    """The scores of one step (module docstring).
+    hy: Array,
+    he: Array,
+    hm: npt.NDArray[np.bool_],
+    valid: npt.NDArray[np.bool_],
+    ts: Array,
+    angle_w: Array,
+) -> tuple[Array, Array, Array, Array, npt.NDArray[np.bool_]]:
+    """The scores of one step (module docstring): the reports of one cycle back, between
+    the two whose difference gives the rates.
 
     Parameters
     ----------
-    hy : (L, m, HISTORY + 1, 3) array
-        The filters' output histories of the step's ships [m, m, rad].
-    z : (L, m, 3) array
-        Their measurements of this step [m, m, rad].
+    hy, he : (L, m, HISTORY + 1, 3) arrays
+        The filters' output and innovation histories of the step's ships (their sum is the
+        report) [m, m, rad].
+    hm : (L, m, HISTORY + 1) bool array
+        Which of those steps had a report.
     valid : (L, m) bool array
-        Which (filter, ship) samples count.
+        Which (filter, ship) samples of this step count.
     ts : (L,) array
         Each filter's cycle [s].
     angle_w : (L,) array
@@ -105,52 +124,59 @@ def sensor_rows(
     Returns
     -------
     h : (L, m, 4) array
-        The scores (d_x, d_y, w d_psi, -(v^T d + w r d_psi)) [m, m, m^2/rad, m^2/s].
+        The scores (d_x, d_y, w d_psi, -(q_v^T d + w q_r d_psi)) [m, m, m^2/rad, m^2/s].
     rate : (L, m, 3) array
-        The others' mean rates (v_x, v_y, r) [m/s, m/s, rad/s]; r is 0, and the angle is
-        left out of h, where no other filter measured the angle.
+        The others' mean rates r = (v_x, v_y, omega) [m/s, m/s, rad/s]; omega is 0, and the
+        angle is left out of h, where no other filter measured the angle.
+    own : (L, m, 3) array
+        The filter's own rates q, the instrument (0 where the angle is left out).
     weights : (L, m, 3) array
         diag W of each sample: 1, 1 and the angle's weight (0 where it is left out).
     ok : (L, m) bool array
-        The samples with at least one other filter on the same ship.
+        The samples with reports in the three cycles and at least one other filter that
+        has them too.
     """
-    w = valid.astype(float)[..., None]  # (L, m, 1)
+    z = hy[:, :, HISTORY - 2 :] + he[:, :, HISTORY - 2 :]  # the reports of k-2, k-1, k
+    use = valid & hm[:, :, HISTORY - 2 :].all(axis=-1)
+    w = use.astype(float)[..., None]  # (L, m, 1)
     cnt = w.sum(axis=0)  # (m, 1)
-    ok = valid & (cnt[None, :, 0] >= 2)
+    ok = use & (cnt[None, :, 0] >= 2)
     others = np.maximum(cnt[None] - w, 1.0)
-    y = z[:, :, :2]
+    zc = z[:, :, 1]
+    y = zc[:, :, :2]
     d_pos = y - ((w * y).sum(axis=0)[None] - w * y) / others
     # the angle against the circular mean of the others that measure one: the filters
     # unwrap it along their own tracks, which may differ by turns
     wa = w * (angle_w > 0)[:, None, None]
-    e = np.exp(1j * z[:, :, 2:3]) * wa
+    e = np.exp(1j * zc[:, :, 2:3]) * wa
     rest = e.sum(axis=0)[None] - e
     has_a = (wa.sum(axis=0)[None] - wa) > 0  # (L, m, 1): another filter measured the angle
-    d_psi = np.where(has_a, np.angle(np.exp(1j * z[:, :, 2:3]) * np.conj(rest)), 0.0)
+    d_psi = np.where(has_a, np.angle(np.exp(1j * zc[:, :, 2:3]) * np.conj(rest)), 0.0)
     d = np.concatenate([d_pos, d_psi], axis=-1)
-    hist = hy[:, :, HISTORY] - hy[:, :, 0]
-    vel = hist / (HISTORY * ts[:, None, None])
-    rate = ((w * vel).sum(axis=0)[None] - w * vel) / others
+    own = (z[:, :, 2] - z[:, :, 0]) / (2.0 * ts[:, None, None])
+    rate = ((w * own).sum(axis=0)[None] - w * own) / others
     rate[..., 2:3] = np.where(
         has_a,
-        ((wa * vel[..., 2:3]).sum(axis=0)[None] - wa * vel[..., 2:3])
+        ((wa * own[..., 2:3]).sum(axis=0)[None] - wa * own[..., 2:3])
         / np.maximum(wa.sum(axis=0)[None] - wa, 1.0),
         0.0,
     )
+    own[..., 2:3] *= has_a
     wt = np.ones(d.shape)
     wt[..., 2] = angle_w[:, None] * has_a[..., 0]
     wd = wt * d
-    h = np.concatenate([wd, -np.einsum("lmi,lmi->lm", rate, wd)[..., None]], axis=-1)
-    return np.where(ok[..., None], h, 0.0), rate, wt, ok
+    h = np.concatenate([wd, -np.einsum("lmi,lmi->lm", own, wd)[..., None]], axis=-1)
+    return np.where(ok[..., None], h, 0.0), rate, own, wt, ok
 
 
-def _gram(rate: Array, wt: Array) -> Array:
-    """Summed J^T W J (4, 4) of samples with rates (n, 3) and weights diag W (n, 3),
-    J = [I | -rate]."""
+def _gram(rate: Array, own: Array, wt: Array) -> Array:
+    """Summed Z^T W J (4, 4) of samples with rates r (n, 3), own rates q (n, 3) and
+    weights diag W (n, 3): J = [I | -r], Z = [I | -q] (module docstring)."""
     g = np.zeros((4, 4))
     g[:3, :3] = np.diag(wt.sum(axis=0))
-    g[:3, 3] = g[3, :3] = -(wt * rate).sum(axis=0)
-    g[3, 3] = float(np.einsum("ni,ni,ni->", rate, rate, wt))
+    g[:3, 3] = -(wt * rate).sum(axis=0)
+    g[3, :3] = -(wt * own).sum(axis=0)
+    g[3, 3] = float(np.einsum("ni,ni,ni->", own, rate, wt))
     return g
 
 
@@ -202,13 +228,13 @@ class SensorFamily:
         """Per filter (of ``filters``, default all), the scores (n, 4; 3 without an angle:
         d_psi left out), the summed J^T W J and the ship slots of step ``r``'s samples shared
         with another filter."""
-        h, rate, wt, ok = sensor_rows(r.hy, r.z, r.valid, self.ts, self.angle_w)
+        h, rate, own, wt, ok = sensor_rows(r.hy, r.he, r.hm, r.valid, self.ts, self.angle_w)
         out = {}
         for l in range(self.n_filters) if filters is None else filters:
             sel = np.nonzero(ok[l])[0]
             if sel.size:
                 keep = self._rows(l)
-                g = _gram(rate[l, sel], wt[l, sel])
+                g = _gram(rate[l, sel], own[l, sel], wt[l, sel])
                 out[l] = (h[l, sel][:, keep], g[np.ix_(keep, keep)], r.ships[sel])
         return out
 
@@ -300,7 +326,8 @@ class SensorFamily:
             r = tests.global_test(x, alpha)
             m_inv = np.linalg.pinv(tests.m)  # ships at rest leave the latency unidentified
             theta = m_inv @ x / np.sqrt(n)
-            half = 1.96 * np.sqrt(np.diag(m_inv @ tests.v @ m_inv.T) / n)
+            # the estimate is M^-1 (window mean - reference mean): both means' errors count
+            half = 1.96 * np.sqrt(np.diag(m_inv @ tests.v @ m_inv.T) * (1 / n + 1 / self.cals[l].n))
             names = self.params(l)
             kind = _kind(tests, x, r.statistic, theta, half, names) if r.exceeded else None
             est = dict(zip(names, theta.tolist(), strict=True))
@@ -354,9 +381,11 @@ def _kind(
 
 
 def _size(r: SensorTestResult, kind: str) -> float:
-    """The size of test ``r``'s estimate of a fault of ``kind`` [s, m or rad]."""
+    """The size of test ``r``'s estimate of a fault of ``kind`` [s, m or rad]; a latency's
+    is signed (reports cannot come early: a neighbour of a late sensor reads early, by as
+    much where it shares its ships with that sensor alone)."""
     if kind == "latency":
-        return abs(r.latency)
+        return r.latency
     if kind == "bias_psi":
         return abs(r.bias_psi or 0.0)
     return float(np.hypot(r.bias_x, r.bias_y))
@@ -380,7 +409,7 @@ def _explained(results: list[SensorTestResult]) -> list[SensorTestResult]:
     for r in results:
         b = np.array([r.bias_x, r.bias_y])
         opposite = float(b @ b_top) < 0 and float(b @ b) < float(b_top @ b_top)
-        later = (r.latency * top.latency < 0) and abs(r.latency) < abs(top.latency)
+        later = top.latency > 0 > r.latency
         turned = (
             top.fault_kind == "bias_psi"
             and r.bias_psi is not None
