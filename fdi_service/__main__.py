@@ -13,8 +13,11 @@ import contextlib
 import json
 import logging
 import secrets
+import sqlite3
 import sys
 from collections.abc import AsyncIterator, Sequence
+from pathlib import Path
+from typing import NoReturn
 
 from fastapi import FastAPI
 from pydantic import ValidationError
@@ -24,25 +27,75 @@ from .bus import ZenohBus
 from .monitor import Monitor, MonitorConfig
 from .options import ServiceOptions, add_arguments
 from .runtime import ServiceRuntime
+from .schema import check_fleet_name
 from .settings import Settings, SettingsBase
-from .store import ReportStore
+from .store import ReportStore, StoreError
 from .zenoh_config import add_zenoh_arguments, default_endpoints, zenoh_config
 
 #: GIL switch interval of the service process [s]
 SWITCH_INTERVAL = float(os.environ.get("FDI_SWITCH_INTERVAL", "0.001"))
 
 
+#: the shortest API token accepted from FDI_API_TOKEN or a token file [characters]
+MIN_TOKEN = 16
+
+
 def split_hostport(text: str) -> tuple[str, int]:
     host, _, port = text.rpartition(":")
-    if not host or not port.isdigit():
-        raise argparse.ArgumentTypeError(f"--http wants HOST:PORT, got {text!r}")
+    if not host or not port.isdigit() or not 0 <= int(port) <= 65535:
+        raise argparse.ArgumentTypeError(
+            f"--http wants HOST:PORT with a port in 0-65535, got {text!r}"
+        )
     return host, int(port)
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """argparse that says a bad value in one line (and exit 2), not the whole usage."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (--help lists the options)\n")
+
+
+def _validation_line(exc: ValidationError) -> str:
+    """A pydantic error of the settings as one line per field: its flag (or FDI_ variable),
+    the value and what is allowed."""
+    parts = []
+    for e in exc.errors():
+        name = str(e["loc"][0]) if e["loc"] else ""
+        flag = f"--{name.replace('_', '-')} (FDI_{name.upper()})" if name else "settings"
+        value = f" {e['input']}" if name and not isinstance(e["input"], dict) else ""
+        parts.append(f"{flag}{value}: {e['msg'][0].lower()}{e['msg'][1:]}")
+    return "; ".join(parts)
+
+
+def check_fleet(fleet: str) -> None:
+    """ValueError unless ``fleet`` is '*' or a fleet name (one chunk of the key space)."""
+    if fleet != "*":
+        try:
+            check_fleet_name(fleet)
+        except ValueError as exc:
+            raise ValueError(f"--fleet: {exc}, or '*' for every fleet") from None
+
+
+def check_db(db: Path) -> None:
+    """ValueError unless ``db`` names a file that is, or can become, an SQLite database."""
+    if str(db) in ("", ".") or db.is_dir():
+        raise ValueError(f"--db {str(db)!r}: a database file is needed, not a folder")
+    if db.exists():
+        try:
+            con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
+            try:
+                con.execute("PRAGMA schema_version").fetchone()
+            finally:
+                con.close()
+        except sqlite3.Error as exc:
+            raise ValueError(f"--db {str(db)!r}: not an SQLite database ({exc})") from None
 
 
 def parser() -> argparse.ArgumentParser:
     """The flags: Zenoh endpoints, ``--http``, and one per option of ServiceOptions and
     MonitorConfig (:func:`fdi_service.options.add_arguments`, grouped by family)."""
-    p = argparse.ArgumentParser(
+    p = OneLineParser(
         prog="fdi-service",
         description=__doc__,
         epilog="Every option also reads an FDI_<NAME> environment variable (e.g. FDI_ALPHA, "
@@ -75,8 +128,13 @@ def settings_from_args(argv: Sequence[str] | None = None) -> SettingsBase:
     try:
         settings = Settings(**a)
         settings.monitor_config()
-    except (ValidationError, ValueError) as exc:
-        p.error(str(exc))
+        svc = settings.service_options()
+        check_fleet(svc.fleet)
+        check_db(svc.db)
+    except ValidationError as exc:
+        p.error(_validation_line(exc))
+    except ValueError as exc:
+        p.error(" ".join(str(exc).split()))
     return settings
 
 
@@ -87,19 +145,30 @@ def api_token(settings: SettingsBase) -> str:
     a restart and the ``fdi`` CLI on this machine use the same one.
     """
     if settings.api_token is not None:
-        return settings.api_token.get_secret_value()
+        return _long_enough(settings.api_token.get_secret_value(), "FDI_API_TOKEN")
     svc = settings.service_options()
     path = svc.token_file or svc.db.parent / "api-token"
     if path.exists():
         token = path.read_text().strip()
         if token:
-            return token
+            return _long_enough(token, f"the token file {path}")
     token = secrets.token_urlsafe(32)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
     with os.fdopen(fd, "w") as f:
         f.write(token + "\n")
     print(f"fdi-service: generated API token (kept in {path}): {token}", file=sys.stderr)
+    return token
+
+
+def _long_enough(token: str, where: str) -> str:
+    """``token``, or ValueError if it is shorter than MIN_TOKEN (an empty FDI_API_TOKEN
+    would let every request through)."""
+    if len(token) < MIN_TOKEN:
+        raise ValueError(
+            f"{where} holds a token of {len(token)} characters: at least {MIN_TOKEN} are "
+            "needed (unset it to have one generated)"
+        )
     return token
 
 
@@ -137,6 +206,7 @@ def build(settings: SettingsBase) -> FastAPI:
         queue_size=svc.queue_size,
         queue_bytes=int(svc.queue_mb * (1 << 20)),
         put_timeout=svc.queue_wait,
+        max_fleets=svc.max_fleets,
     )
     bus = ZenohBus(conf, svc.fleet, runtime)
 
@@ -170,7 +240,11 @@ def main(argv: Sequence[str] | None = None) -> None:
         else logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s")
     )
     logging.basicConfig(level=svc.log_level.upper(), handlers=[handler])
-    app = build(settings)
+    try:
+        app = build(settings)
+    except (ValueError, StoreError) as exc:
+        print(f"fdi-service: error: {exc}", file=sys.stderr)
+        sys.exit(2)
     logging.getLogger(__name__).info(
         "fdi-service: fleet %s, zenoh listen %s connect %s, http %s:%d, db %s",
         svc.fleet,

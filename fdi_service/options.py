@@ -229,6 +229,13 @@ class ServiceOptions:
 
     fleet: str = option("default", "fleet to monitor ('*' = every fleet)", family="service")
     db: Path = option(Path("data/fdi.sqlite"), "SQLite file of the reports", family="service")
+    max_fleets: int = option(
+        64,
+        "most fleets known at once with --fleet '*' (monitored or waiting for their "
+        "descriptors); messages of further fleets are dropped, counted as too_many_fleets",
+        ge=1,
+        family="service",
+    )
     queue_size: int = option(10_000, "ingest queue bound", unit="messages", ge=10, family="service")
     queue_mb: float = option(
         64.0,

@@ -102,6 +102,9 @@ class ServiceRuntime:
         How long a message waits for room in a full queue [s].
     orphan_limit : int
         Estimates kept per fleet while their descriptor is missing [batches].
+    max_fleets : int
+        Most fleets known at once, monitored or waiting for descriptors; messages of
+        further fleets are dropped, counted as ``too_many_fleets``.
     on_diagnosis : callable, optional
         Called (in the worker thread) with each new diagnosis after it is stored.
     hub : EventHub, optional
@@ -117,11 +120,13 @@ class ServiceRuntime:
         queue_bytes: int = 64 << 20,
         put_timeout: float = 5.0,
         orphan_limit: int = 1_000,
+        max_fleets: int = 64,
         on_diagnosis: Callable[[Diagnosis], None] | None = None,
         hub: EventHub | None = None,
     ) -> None:
         self.monitor = monitor
         self.store = store
+        self.max_fleets = max_fleets
         self.hub = hub or EventHub()
         self.instance = f"{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
         self.counters = IngestCounters()
@@ -308,6 +313,8 @@ class ServiceRuntime:
             return
         with self._lock:
             new = d.fleet not in self.monitor.fleets
+            if not self._room_for(d.fleet):
+                return
             try:
                 self.monitor.add_descriptor(d)
             except ValueError as exc:
@@ -321,6 +328,33 @@ class ServiceRuntime:
         waiting = self._orphans.pop(d.fleet, None)
         if waiting:
             self._replay(sorted(waiting, key=lambda b: (b.step, b.filter_id)))
+
+    def _room_for(self, fleet: str) -> bool:
+        """Whether ``fleet`` is known (monitored, or its batches wait for descriptors) or
+        one more fleet keeps within ``max_fleets``; else the message is dropped and counted
+        as ``too_many_fleets``: a peer that invents fleet names must not grow the service."""
+        if fleet in self.monitor.fleets or fleet in self._orphans:
+            return True
+        if len(self.monitor.fleets.keys() | self._orphans.keys()) < self.max_fleets:
+            return True
+        self.counters.drop(
+            "too_many_fleets",
+            f"fleet {fleet}: {len(self.monitor.fleets)} fleets monitored and "
+            f"{len(self._orphans)} waiting for descriptors, at the bound of "
+            f"{self.max_fleets} (--max-fleets)",
+        )
+        return False
+
+    def _stash(self, b: EstimateArrays, r: Rejected) -> bool:
+        """Keep batch ``b`` of a fleet or filter whose descriptor has not come yet (True),
+        within the fleets' bound (:meth:`_room_for`)."""
+        if not self._room_for(b.fleet):
+            return False
+        orphans = self._orphans[b.fleet]
+        if len(orphans) == orphans.maxlen:
+            self.counters.drop(r.reason, f"{r} (more than {orphans.maxlen} waiting)")
+        orphans.append(b)
+        return True
 
     def _replay(self, batches: list[EstimateArrays]) -> None:
         """Batches that overtook their descriptors, all at once (Monitor.ingest_many).
@@ -337,10 +371,7 @@ class ServiceRuntime:
         self.counters.process(len(batches) - len(rejected))
         for b, r in rejected:
             if r.reason in ("unknown_fleet", "unknown_filter"):
-                orphans = self._orphans[b.fleet]
-                if len(orphans) == orphans.maxlen:
-                    self.counters.drop(r.reason, f"{r} (more than {orphans.maxlen} waiting)")
-                orphans.append(b)
+                self._stash(b, r)
             else:
                 self.counters.drop(r.reason, str(r))
         self._announce(diagnoses, changes)
@@ -365,11 +396,8 @@ class ServiceRuntime:
                 changes = self._commit(diagnoses)
         except Rejected as r:
             if r.reason in ("unknown_fleet", "unknown_filter"):
-                self.request_descriptor(descriptor_key(b.fleet, b.filter_id))
-                orphans = self._orphans[b.fleet]
-                if len(orphans) == orphans.maxlen:
-                    self.counters.drop(r.reason, f"{r} (more than {orphans.maxlen} waiting)")
-                orphans.append(b)
+                if self._stash(b, r):
+                    self.request_descriptor(descriptor_key(b.fleet, b.filter_id))
                 return
             self.counters.drop(r.reason, str(r))
             return

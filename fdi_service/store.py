@@ -16,7 +16,9 @@ can lose the last transactions only on an operating-system crash or power loss (
 
 from __future__ import annotations
 
+import fcntl
 import json
+import os
 import sqlite3
 import threading
 from datetime import UTC, datetime
@@ -71,6 +73,38 @@ CREATE TABLE IF NOT EXISTS config (
 """
 
 
+class StoreError(RuntimeError):
+    """The database cannot be used: held by another service, or not a database."""
+
+
+class DatabaseLock:
+    """One service per database: an exclusive ``flock`` on ``<db>.lock``, which holds the
+    holder's pid. The kernel drops it when the process ends, however it ends (``kill -9``
+    too), so a stale lock file never blocks a restart.
+    """
+
+    def __init__(self, db: Path) -> None:
+        self.path = db.with_name(db.name + ".lock")
+        self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.read(self._fd, 64).decode(errors="replace").strip() or "unknown"
+            os.close(self._fd)
+            raise StoreError(
+                f"--db {db} is in use by another fdi-service (pid {holder}; its lock "
+                f"{self.path}): one service per database"
+            ) from None
+        os.ftruncate(self._fd, 0)
+        os.write(self._fd, f"{os.getpid()}\n".encode())
+
+    def release(self) -> None:
+        if self._fd >= 0:
+            fcntl.flock(self._fd, fcntl.LOCK_UN)
+            os.close(self._fd)
+            self._fd = -1
+
+
 def _now() -> str:
     return datetime.now(UTC).isoformat()
 
@@ -84,13 +118,30 @@ class ReportStore:
         The SQLite file (its folder is created).
     durable : bool
         ``synchronous=FULL`` instead of ``NORMAL`` (survives power loss, slower writes).
+    exclusive : bool
+        Hold the file's :class:`DatabaseLock` while open (StoreError if another process
+        holds it): two services writing one file would store every window twice.
     """
 
-    def __init__(self, path: str | Path, *, durable: bool = False) -> None:
+    def __init__(self, path: str | Path, *, durable: bool = False, exclusive: bool = True) -> None:
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
         self._lock = threading.Lock()
-        self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._exclusive = DatabaseLock(self.path) if exclusive else None
+        except OSError as exc:
+            raise StoreError(f"--db {self.path}: {exc.strerror or exc}") from None
+        try:
+            self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
+            self._open(durable)
+        except (sqlite3.Error, StoreError) as exc:
+            if self._exclusive is not None:
+                self._exclusive.release()
+            if isinstance(exc, StoreError):
+                raise
+            raise StoreError(f"--db {self.path}: {exc}") from None
+
+    def _open(self, durable: bool) -> None:
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute(f"PRAGMA synchronous={'FULL' if durable else 'NORMAL'}")
         with self._lock:
@@ -98,7 +149,7 @@ class ReportStore:
             row = self._db.execute("SELECT value FROM meta WHERE key='schema'").fetchone()
             version = SCHEMA if row is None else int(row[0])
             if version > SCHEMA:
-                raise RuntimeError(f"{self.path}: schema {version}, this build knows {SCHEMA}")
+                raise StoreError(f"{self.path}: schema {version}, this build knows {SCHEMA}")
             self._db.executescript(_DDL_2)  # schema 1 -> 2 only adds tables and an index
             self._db.execute("INSERT OR REPLACE INTO meta VALUES ('schema', ?)", (str(SCHEMA),))
 
@@ -111,6 +162,8 @@ class ReportStore:
     def close(self) -> None:
         with self._lock:
             self._db.close()
+        if self._exclusive is not None:
+            self._exclusive.release()
 
     # ---------------------------------------------------------------- reports
     def add(self, d: Diagnosis) -> None:

@@ -163,11 +163,27 @@ def test_bad_input_and_fault_commands(service: Service) -> None:
             time.sleep(0.5)
             key = estimates_key("default", 1)
             for _ in range(20):
-                s.put(key, rng.bytes(int(rng.integers(0, 300))))
-            s.put(key, bytes(nan))
-            s.put(key, b"FDIE" + bytes([7, 0]) + bytes(payload[6:]))
-            s.put(estimates_key("default", 3), bytes(payload))  # key says 3, payload says 1
-            s.put("fleet/default/filters/1/descriptor", b"{not json")
+                s.put(
+                    key,
+                    rng.bytes(int(rng.integers(0, 300))),
+                    congestion_control=zenoh.CongestionControl.BLOCK,
+                )
+            s.put(key, bytes(nan), congestion_control=zenoh.CongestionControl.BLOCK)
+            s.put(
+                key,
+                b"FDIE" + bytes([7, 0]) + bytes(payload[6:]),
+                congestion_control=zenoh.CongestionControl.BLOCK,
+            )
+            s.put(
+                estimates_key("default", 3),
+                bytes(payload),
+                congestion_control=zenoh.CongestionControl.BLOCK,
+            )  # key says 3, payload says 1
+            s.put(
+                "fleet/default/filters/1/descriptor",
+                b"{not json",
+                congestion_control=zenoh.CongestionControl.BLOCK,
+            )
             time.sleep(1.0)
         h = service.get("/health").json()
         dropped = h["ingest"]["dropped"]

@@ -130,12 +130,12 @@ def _run(tmp: Path, *, fuzz: bool) -> tuple[list[dict[str, Any]], dict[str, Any]
                              for e in twin.step().estimates]
                         )  # fmt: skip
                     key, payload = _malformed(kind, rng)
-                    s.put(key, payload)
+                    s.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
                     sent[kind] += 1
                     if i % 3 == 0 and last >= 0:
                         back = int(rng.integers(0, 30)) if rng.random() < 0.9 else 200
                         for k, p in copies[max(last - back, 0)]:
-                            s.put(k, p)
+                            s.put(k, p, congestion_control=zenoh.CongestionControl.BLOCK)
                             sent["replayed"] += 1
                     time.sleep(0.0005)
 

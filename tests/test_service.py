@@ -246,14 +246,14 @@ def test_config_and_calibrate_need_the_token_and_validate(run: FaultyRun) -> Non
 
 
 def test_reads_can_require_the_token_and_the_env_token_wins(tmp_path: Path) -> None:
-    svc = start_service(tmp_path, "--protect-reads", env={"FDI_API_TOKEN": "s3cret-token"})
+    svc = start_service(tmp_path, "--protect-reads", env={"FDI_API_TOKEN": "s3cret-token-16ch"})
     try:
         assert not (tmp_path / "api-token").exists()
         assert svc.get("/health").status_code == 401
         assert httpx.get(f"{svc.api}/metrics", timeout=5).status_code == 401
-        auth = {"Authorization": "Bearer s3cret-token"}
+        auth = {"Authorization": "Bearer s3cret-token-16ch"}
         assert httpx.get(f"{svc.api}/api/v1/health", headers=auth, timeout=5).status_code == 200
-        assert svc.get("/health", token="s3cret-token").status_code == 200  # EventSource form
+        assert svc.get("/health", token="s3cret-token-16ch").status_code == 200  # EventSource form
         assert svc.get("/health", token="nope").status_code == 401
         page = httpx.get(f"{svc.api}/", timeout=5)  # the dashboard page asks for the token
         assert page.status_code == 200 and "fleet-fdi" in page.text

@@ -16,12 +16,17 @@ import threading
 from collections.abc import Sequence
 from typing import Any
 
+from fdi_service.schema import check_fleet_name
 from fdi_service.zenoh_config import add_zenoh_arguments, default_endpoints, zenoh_config
 
 from .faults import fault_command
 from .fleet import Fleet, FleetConfig
 from .mixed import MixedConfig, MixedFleet
 from .references import PATHS
+
+#: the most ships ``fleet-sim run`` simulates: each costs ~3 kB of state and buffers (a
+#: million took 3 GB before the first step); 20,000 is twice a busy coastline's traffic
+MAX_SHIPS = 20_000
 
 log = logging.getLogger("vessel_sim")
 
@@ -111,6 +116,18 @@ def _replay_parser(sub: Any) -> None:
     _session_arguments(rp)
 
 
+def _speed_and_fleet(a: argparse.Namespace) -> list[str]:
+    """What is wrong with ``--speed`` and ``--fleet`` (both commands have them)."""
+    bad = []
+    if not (0 <= a.speed < float("inf")):
+        bad.append(f"--speed must be >= 0 (0: as fast as possible), got {a.speed}")
+    try:
+        check_fleet_name(a.fleet)
+    except ValueError as exc:
+        bad.append(f"--fleet: {exc}")
+    return bad
+
+
 def _replay(a: argparse.Namespace) -> int:
     """Run ``fleet-sim replay`` (module docstring of vessel_sim.replay)."""
     from .ais import clean, read_reports
@@ -124,8 +141,7 @@ def _replay(a: argparse.Namespace) -> int:
     ]
     if a.radar_noise is not None and not (0 <= a.radar_noise < float("inf")):
         bad.append(f"--radar-noise must be >= 0, got {a.radar_noise}")
-    if not (0 <= a.speed < float("inf")):
-        bad.append(f"--speed must be >= 0, got {a.speed}")
+    bad += _speed_and_fleet(a)
     try:
         faults = [parse_replay_fault(s) for s in a.fault]
         columns = None
@@ -136,8 +152,7 @@ def _replay(a: argparse.Namespace) -> int:
     except (ValueError, OSError) as exc:
         bad.append(str(exc))
     if bad:
-        for b in bad:
-            print(f"fleet-sim replay: {b}", file=sys.stderr)
+        print(f"fleet-sim replay: {'; '.join(bad)}", file=sys.stderr)
         return 2
     cfg = ReplayConfig(
         fleet=a.fleet,
@@ -326,8 +341,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _replay(a)
     from .bus import SimulatorBus
 
-    if a.ships < 1:
-        print("fleet-sim: --ships must be >= 1", file=sys.stderr)
+    bad = []
+    if not 1 <= a.ships <= MAX_SHIPS:
+        bad.append(f"--ships must be in 1..{MAX_SHIPS}, got {a.ships}")
+    if a.steps is not None and a.steps < 1:
+        bad.append(f"--steps must be >= 1 (leave it out to run until stopped), got {a.steps}")
+    bad += _speed_and_fleet(a)
+    if bad:
+        print(f"fleet-sim: {'; '.join(bad)}", file=sys.stderr)
         return 2
     try:
         faults = [fault_command(s, a.fleet) for s in a.fault]

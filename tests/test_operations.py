@@ -1,0 +1,135 @@
+"""What the service does when it is started wrongly or pushed past its bounds, as real
+processes on loopback: a bad value is one line naming it and exit 2 (never a traceback), a
+second service on one database refuses with the first's pid, and a peer that invents fleet
+names cannot grow the service past ``--max-fleets``."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from fdi_service.schema import descriptor_key
+from fdi_service.zenoh_config import zenoh_config
+from vessel_sim.fleet import Fleet, FleetConfig
+
+from .conftest import free_port
+from .procs import ENV, start_service
+
+pytestmark = [pytest.mark.e2e]
+
+#: (arguments, environment, what the one line says)
+SERVICE_CASES = [
+    (["--stride", "0"], {}, "--stride (FDI_STRIDE) 0: input should be greater than or equal to 1"),
+    (["--alpha", "2"], {}, "--alpha (FDI_ALPHA) 2.0: input should be less than 0.5"),
+    (["--window", "10"], {}, "--window (FDI_WINDOW) 10: input should be greater than or equal"),
+    (["--http", "127.0.0.1:99999"], {}, "a port in 0-65535, got '127.0.0.1:99999'"),
+    (["--db", "{tmp}/notes.txt"], {}, "not an SQLite database (file is not a database)"),
+    (["--db", "{tmp}/corrupt.sqlite"], {}, "not an SQLite database"),
+    (["--db", "{tmp}"], {}, "a database file is needed, not a folder"),
+    (["--db", ""], {}, "a database file is needed, not a folder"),
+    (["--fleet", "a/b"], {}, "--fleet: fleet name 'a/b' must match"),
+    (["--fleet", "x*"], {}, "--fleet: fleet name 'x*' must match"),
+    (["--max-fleets", "0"], {}, "--max-fleets (FDI_MAX_FLEETS) 0: input should be greater"),
+    ([], {"FDI_API_TOKEN": ""}, "FDI_API_TOKEN holds a token of 0 characters: at least 16"),
+    ([], {"FDI_API_TOKEN": "short"}, "FDI_API_TOKEN holds a token of 5 characters"),
+    ([], {"FDI_WINDOW": "10"}, "--window (FDI_WINDOW) 10"),
+]
+
+
+def _one_line(r: subprocess.CompletedProcess[str], message: str) -> None:
+    err = r.stderr.strip()
+    assert r.returncode == 2, (r.returncode, r.stderr)
+    assert message in err and "Traceback" not in err and "\n" not in err, err
+
+
+@pytest.mark.parametrize(("args", "env", "message"), SERVICE_CASES)
+def test_a_bad_service_value_is_one_line_and_exit_2(
+    tmp_path: Path, args: list[str], env: dict[str, str], message: str
+) -> None:
+    (tmp_path / "notes.txt").write_text("not a database\n")
+    (tmp_path / "corrupt.sqlite").write_bytes(b"SQLite format 3\x00" + bytes(range(256)) * 8)
+    args = [a.replace("{tmp}", str(tmp_path)) for a in args]
+    cmd = [sys.executable, "-m", "fdi_service", "--zenoh-listen", f"tcp/127.0.0.1:{free_port()}"]
+    cmd += ["--http", f"127.0.0.1:{free_port()}"]
+    if "--db" not in args:
+        cmd += ["--db", str(tmp_path / "fdi.sqlite")]
+    r = subprocess.run(
+        [*cmd, *args], capture_output=True, text=True, timeout=60, env={**ENV, **env}
+    )
+    _one_line(r, message)
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["run", "--ships", "1000000"], "--ships must be in 1..20000, got 1000000"),
+        (["run", "--steps", "-1"], "--steps must be >= 1"),
+        (["run", "--speed", "-1"], "--speed must be >= 0 (0: as fast as possible), got -1.0"),
+        (["run", "--fault", "filter=1,param=d11,change=1%,at=inf"], "at must be finite"),
+        (["run", "--fleet", "a/b"], "--fleet: fleet name 'a/b' must match"),
+        (["replay", "--fleet", "x*"], "--fleet: fleet name 'x*' must match"),
+    ],
+)
+def test_a_bad_simulator_value_is_one_line_and_exit_2(args: list[str], message: str) -> None:
+    r = subprocess.run(
+        [sys.executable, "-m", "vessel_sim", *args, "--zenoh-connect", "tcp/127.0.0.1:9"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=ENV,
+    )
+    _one_line(r, message)
+
+
+def test_a_second_service_on_one_database_refuses_naming_the_first(tmp_path: Path) -> None:
+    first = start_service(tmp_path / "a", db=tmp_path / "shared.sqlite")
+    try:
+        r = subprocess.run(
+            [sys.executable, "-m", "fdi_service", "--db", str(tmp_path / "shared.sqlite")]
+            + ["--http", f"127.0.0.1:{free_port()}"]
+            + ["--zenoh-listen", f"tcp/127.0.0.1:{free_port()}"],
+            capture_output=True,
+            text=True,
+            timeout=60,
+            env=ENV,
+        )
+        _one_line(r, f"is in use by another fdi-service (pid {first.proc.pid};")
+        assert first.get("/health").status_code == 200  # the first is untouched
+    finally:
+        first.stop()
+    # the lock goes with its process: a restart on the file is fine
+    again = start_service(tmp_path / "b", db=tmp_path / "shared.sqlite")
+    again.stop()
+
+
+def test_invented_fleets_are_bounded_and_counted(tmp_path: Path) -> None:
+    """A peer puts the descriptors of 6 fleets into a ``--fleet '*'`` service bounded at 2:
+    two are monitored, the other fleets' 4 x 4 descriptors are dropped as too_many_fleets."""
+    import zenoh
+
+    svc = start_service(tmp_path, "--fleet", "*", "--max-fleets", "2")
+    try:
+        with zenoh.open(zenoh_config(connect=[svc.endpoint])) as s:
+            for i in range(6):
+                for d in Fleet(FleetConfig(ships=2, fleet=f"f{i}")).descriptors():
+                    s.put(
+                        descriptor_key(d.fleet, d.filter_id),
+                        d.model_dump_json(),
+                        congestion_control=zenoh.CongestionControl.BLOCK,
+                    )
+            deadline = time.monotonic() + 60
+            while time.monotonic() < deadline:
+                ing = svc.get("/health").json()["ingest"]
+                if ing["received"] >= 24 and ing["queue_depth"] == 0:
+                    break
+                time.sleep(0.2)
+        ing = svc.wait_idle()
+        assert sorted(f["fleet"] for f in svc.get("/fleets").json()) == ["f0", "f1"]
+        assert ing["dropped"].get("too_many_fleets") == 16, ing
+        assert svc.proc.poll() is None
+    finally:
+        svc.stop()
