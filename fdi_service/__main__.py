@@ -24,6 +24,7 @@ from pydantic import ValidationError
 
 from .api import create_app
 from .bus import ZenohBus
+from .httpserver import HttpLimits, serve
 from .monitor import Monitor, MonitorConfig
 from .options import ServiceOptions, add_arguments
 from .runtime import ServiceRuntime
@@ -225,8 +226,6 @@ def build(settings: SettingsBase) -> FastAPI:
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    import uvicorn
-
     settings = settings_from_args(argv)
     svc = settings.service_options()
     # the ingest worker and the HTTP server share the GIL: hand it over every 1 ms instead
@@ -254,13 +253,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         settings.http_port,
         svc.db,
     )
-    uvicorn.run(
-        app,
-        host=settings.http_host,
-        port=settings.http_port,
-        log_level="warning",
-        timeout_graceful_shutdown=3,  # open event streams never end by themselves
-    )
+    limits = HttpLimits(svc.http_max_connections, svc.http_header_timeout, svc.http_keep_alive)
+    serve(app, settings.http_host, settings.http_port, limits)
 
 
 if __name__ == "__main__":

@@ -229,6 +229,27 @@ class ServiceOptions:
 
     fleet: str = option("default", "fleet to monitor ('*' = every fleet)", family="service")
     db: Path = option(Path("data/fdi.sqlite"), "SQLite file of the reports", family="service")
+    http_max_connections: int = option(
+        256,
+        "most HTTP connections held at once; a connection beyond it is closed on accept "
+        "(lowered to the descriptor limit, ulimit -n, less 64)",
+        ge=1,
+        family="service",
+    )
+    http_header_timeout: float = option(
+        10.0,
+        "how long a client may take to send a request's headers before the connection is closed",
+        unit="s",
+        gt=0,
+        family="service",
+    )
+    http_keep_alive: float = option(
+        5.0,
+        "how long an idle kept-alive HTTP connection stays open",
+        unit="s",
+        ge=1,
+        family="service",
+    )
     max_fleets: int = option(
         64,
         "most fleets known at once with --fleet '*' (monitored or waiting for their "

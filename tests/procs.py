@@ -130,8 +130,10 @@ def start_service(
     http_port: int | None = None,
     zenoh_port: int | None = None,
     env: dict[str, str] | None = None,
+    max_files: int | None = None,
 ) -> Service:
-    """``fdi-service`` on free loopback ports (or the given ones), waiting until it answers."""
+    """``fdi-service`` on free loopback ports (or the given ones), waiting until it answers;
+    ``max_files``: its descriptor limit (``ulimit -n``)."""
     hp, zp = http_port or free_port(), zenoh_port or free_port()
     endpoint = f"tcp/127.0.0.1:{zp}"
     db = db or tmp / "fdi.sqlite"
@@ -145,6 +147,7 @@ def start_service(
         stdout=log,
         stderr=subprocess.STDOUT,
         env=ENV if env is None else {**ENV, **env},
+        preexec_fn=None if max_files is None else lambda: _limit_files(max_files),
     )
     svc = Service(f"http://127.0.0.1:{hp}", endpoint, db, proc, log, log_path)
     deadline = time.monotonic() + 30
@@ -158,6 +161,12 @@ def start_service(
     proc.wait()
     log.close()
     raise AssertionError("service did not start: " + log_path.read_text())
+
+
+def _limit_files(n: int) -> None:
+    import resource
+
+    resource.setrlimit(resource.RLIMIT_NOFILE, (n, resource.getrlimit(resource.RLIMIT_NOFILE)[1]))
 
 
 def _sim(svc: Service, *args: str, steps: int = STEPS, speed: float = 0.0) -> list[str]:

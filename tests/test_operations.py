@@ -5,6 +5,7 @@ names cannot grow the service past ``--max-fleets``."""
 
 from __future__ import annotations
 
+import socket
 import subprocess
 import sys
 import time
@@ -132,4 +133,37 @@ def test_invented_fleets_are_bounded_and_counted(tmp_path: Path) -> None:
         assert ing["dropped"].get("too_many_fleets") == 16, ing
         assert svc.proc.poll() is None
     finally:
+        svc.stop()
+
+
+def test_half_sent_requests_beyond_the_descriptor_limit_leave_the_api_answering(
+    tmp_path: Path,
+) -> None:
+    """400 connections that send half a request's headers and wait, against a service
+    whose descriptor limit is 256: the connections beyond the bound (256 - 64) are closed
+    on accept, the rest when the header timeout (2 s) passes; /health answers again, and the
+    log says both."""
+    svc = start_service(tmp_path, "--http-header-timeout", "2", max_files=256)
+    host, port = svc.api.removeprefix("http://").split(":")
+    socks: list[socket.socket] = []
+    try:
+        for _ in range(400):
+            c = socket.create_connection((host, int(port)), timeout=10)
+            c.sendall(b"GET /api/v1/health HTTP/1.1\r\nHost: x\r\n")  # no blank line: half
+            socks.append(c)
+        closed = 0
+        for c in socks:  # each is closed by the server, at once or after the timeout
+            c.settimeout(30)
+            try:
+                closed += c.recv(1) == b""
+            except ConnectionResetError:
+                closed += 1
+        assert closed == len(socks)
+        assert svc.get("/health").status_code == 200 and svc.proc.poll() is None
+        log = svc.log_path.read_text()
+        assert "lowered to 192" in log and "at the bound" in log, log
+        assert "headers took more than 2 s" in log, log
+    finally:
+        for c in socks:
+            c.close()
         svc.stop()
