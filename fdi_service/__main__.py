@@ -193,7 +193,13 @@ def build(settings: SettingsBase) -> FastAPI:
     runtime's worker) runs in the app's lifespan."""
     svc = settings.service_options()
     token = api_token(settings)
-    store = ReportStore(svc.db, durable=svc.durable)
+    store = ReportStore(
+        svc.db,
+        durable=svc.durable,
+        max_mb=svc.db_max_mb,
+        queue_writes=svc.store_queue,
+        queue_mb=svc.store_queue_mb,
+    )
     monitor = Monitor(settings.monitor_config())
     conf = zenoh_config(
         listen=settings.zenoh_listen,

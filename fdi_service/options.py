@@ -288,6 +288,25 @@ class ServiceOptions:
         "require the bearer token for reads too (mutations always need it)",
         family="service",
     )
+    db_max_mb: float | None = option(
+        None,
+        "bound of the database file (unset: none); beyond it writes wait in memory as on "
+        "a full disk",
+        unit="MiB",
+        gt=0,
+        family="service",
+    )
+    store_queue: int = option(
+        10_000,
+        "writes kept in memory while the database refuses them; beyond it (or --store-"
+        "queue-mb) the oldest reports are dropped, counted as lost",
+        unit="writes",
+        ge=1,
+        family="service",
+    )
+    store_queue_mb: float = option(
+        64.0, "byte bound of those writes", unit="MiB", gt=0, family="service"
+    )
     durable: bool = option(
         False,
         "SQLite synchronous=FULL: reports survive power loss, not only kill -9",

@@ -198,9 +198,15 @@ class ServiceRuntime:
         return fleet in self.store.fleets()
 
     def problems(self) -> list[str]:
-        """What makes the service's health degraded: fleets whose calibration failed, and
-        filters no test covers (one line each)."""
+        """What makes the service's health degraded: a store that refuses writes (or lost
+        some), fleets whose calibration failed, and filters no test covers (one line each)."""
         out: list[str] = []
+        st = self.store.status()
+        if st["error"] is not None or st["lost"]:
+            out.append(
+                f"store: {st['error'] or 'takes writes again'}; {st['queued']} writes wait in "
+                f"memory, {st['lost']} reports lost beyond the bound"
+            )
         with self._lock:
             for name, fm in sorted(self.monitor.fleets.items()):
                 if fm.phase == "calibration_failed":

@@ -198,3 +198,33 @@ def run_demo(tmp: Path, *args: str) -> subprocess.CompletedProcess[str]:
          "--db", str(tmp / "demo.sqlite"), "--deadline", "150"],
         capture_output=True, text=True, timeout=170, env=ENV, cwd=tmp,
     )  # fmt: skip
+
+
+def faulty_event(events: list[dict[str, Any]]) -> bool:
+    """Whether the event stream has said filter 2 turned faulty."""
+    return any(
+        e["event"] == "status" and e["data"]["filter_id"] == 2 and e["data"]["status"] == "faulty"
+        for e in events
+    )
+
+
+def run_faulty_sim(svc: Service, onset: float) -> SseReader:
+    """The seeded fleet (STEPS steps) with d11 +1 % in filter 2 from ``onset`` [s] through
+    ``svc``, to its end; returns the event-stream reader started when the fleet appeared
+    (it reads until filter 2 turns faulty: join it)."""
+    sim = subprocess.Popen(
+        _sim(svc, "--fault", f"filter=2,param=d11,change=1%,at={onset:g}"),
+        env=ENV,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        svc.wait_fleet()
+        sse = SseReader(f"{svc.api}/api/v1/fleets/default/events", faulty_event)
+        sse.start()
+        assert sim.wait(timeout=180) == 0
+    finally:
+        if sim.poll() is None:
+            sim.kill()
+            sim.wait()
+    return sse

@@ -6,11 +6,14 @@ names cannot grow the service past ``--max-fleets``."""
 from __future__ import annotations
 
 import socket
+import sqlite3
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
+import httpx
 import pytest
 
 from fdi_service.schema import descriptor_key
@@ -18,9 +21,10 @@ from fdi_service.zenoh_config import zenoh_config
 from vessel_sim.fleet import Fleet, FleetConfig
 
 from .conftest import free_port
-from .procs import ENV, start_service
+from .procs import ENV, STEPS, Service, SseReader, faulty_event, run_faulty_sim, start_service
 
 pytestmark = [pytest.mark.e2e]
+ONSET = 2100  # the d11 fault's start in the faulty runs [s]
 
 #: (arguments, environment, what the one line says)
 SERVICE_CASES = [
@@ -166,4 +170,100 @@ def test_half_sent_requests_beyond_the_descriptor_limit_leave_the_api_answering(
     finally:
         for c in socks:
             c.close()
+        svc.stop()
+
+
+def _faulty_run(svc: Service) -> tuple[SseReader, list[str]]:
+    """The seeded fleet with d11 +1 % in filter 2 from ONSET through ``svc`` (the SSE
+    stream read until filter 2 turns faulty; the alarm keys seen on Zenoh)."""
+    import zenoh
+
+    alarms: list[str] = []
+    with zenoh.open(zenoh_config(connect=[svc.endpoint])) as s:
+        sub = s.declare_subscriber(
+            "fdi/default/alarms/*", lambda smp: alarms.append(str(smp.key_expr))
+        )
+        sse = run_faulty_sim(svc, ONSET)
+        svc.wait_window_end(STEPS - 51)
+        sse.join(timeout=60)
+        svc.wait_idle()
+        sub.undeclare()
+    return sse, alarms
+
+
+def test_a_full_database_keeps_the_alarms_going_and_says_so(tmp_path: Path) -> None:
+    """The database bounded at 0.05 MiB (SQLite's max_page_count: a real 'database or disk
+    is full'): the alarm still goes out on Zenoh and SSE, /filters and /alarms say filter 2
+    is faulty, /health is degraded naming the error, the reads serve the windows from memory
+    and say which, and the queue bound (4 writes) counts the reports beyond it as lost."""
+    svc = start_service(tmp_path, "--db-max-mb", "0.05", "--store-queue", "4")
+    try:
+        sse, alarms = _faulty_run(svc)
+        assert faulty_event(sse.events) and "fdi/default/alarms/2" in alarms
+        filters = {f["filter_id"]: f["status"] for f in svc.get("/fleets/default/filters").json()}
+        assert filters[2] == "faulty"
+        transitions = svc.get("/fleets/default/alarms").json()
+        assert any(t["filter_id"] == 2 and t["status"] == "faulty" for t in transitions)
+        health = svc.get("/health").json()
+        store = health["store"]
+        assert health["status"] == "degraded" and "full" in store["error"], health
+        assert any(p.startswith("store: ") for p in health["problems"])
+        assert store["lost"] > 0 and store["unstored"]["default"]
+        r = svc.get("/fleets/default/reports")
+        newest = r.json()[0]["window_index"]
+        assert str(newest) in r.headers["X-FDI-Unstored"].split(",")
+        metrics = httpx.get(f"{svc.api}/metrics", timeout=5).text
+        assert f"fdi_store_lost_total {store['lost']}" in metrics
+        assert "fdi_store_queue 0" not in metrics
+    finally:
+        svc.stop()
+
+
+def test_a_locked_database_takes_every_window_in_order_when_it_is_free(tmp_path: Path) -> None:
+    """Another writer holds the database's write lock from the first window on: the windows
+    wait in memory (health degraded, 'locked'); once it lets go, every window and the
+    healthy -> faulty transition are in the file, in order, and health is ok again."""
+    svc = start_service(tmp_path)
+    holder: sqlite3.Connection | None = None
+    try:
+
+        def lock_when_monitoring() -> None:
+            nonlocal holder
+            deadline = time.monotonic() + 120
+            while time.monotonic() < deadline:
+                r = svc.get("/fleets/default/reports", limit=1)
+                if r.status_code == 200 and r.json():
+                    holder = sqlite3.connect(
+                        svc.db, isolation_level=None, timeout=30, check_same_thread=False
+                    )
+                    holder.execute("BEGIN EXCLUSIVE")
+                    return
+                time.sleep(0.1)
+
+        locker = threading.Thread(target=lock_when_monitoring, daemon=True)
+        locker.start()
+        sse, _ = _faulty_run(svc)
+        locker.join(timeout=30)
+        assert holder is not None and faulty_event(sse.events)
+        health = svc.get("/health").json()
+        assert health["status"] == "degraded" and "locked" in health["store"]["error"], health
+        queued = health["store"]["unstored"]["default"]
+        holder.execute("ROLLBACK")
+        holder.close()
+        holder = None
+        deadline = time.monotonic() + 60
+        while svc.get("/health").json()["store"]["queued"] and time.monotonic() < deadline:
+            time.sleep(0.2)
+        health = svc.get("/health").json()
+        assert health["store"]["queued"] == 0 and health["store"]["error"] is None, health
+        with sqlite3.connect(svc.db) as con:
+            windows = [r[0] for r in con.execute("SELECT window_index FROM reports ORDER BY id")]
+            faulty = con.execute(
+                "SELECT COUNT(*) FROM alarms WHERE filter_id = 2 AND status = 'faulty'"
+            ).fetchone()[0]
+        assert windows == list(range(len(windows))) and set(queued) <= set(windows)
+        assert faulty == 1
+    finally:
+        if holder is not None:
+            holder.close()
         svc.stop()

@@ -24,7 +24,7 @@ from clients.api_client import parse_metrics
 from fdi_service.schema import FilterHealth
 from fdi_service.zenoh_config import zenoh_config
 
-from .procs import ENV, STEPS, Service, SseReader, _sim, start_service
+from .procs import ENV, STEPS, Service, SseReader, _sim, run_faulty_sim, start_service
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.e2e]
 ONSET = 2100
@@ -37,13 +37,6 @@ class FaultyRun:
     health: list[FilterHealth]
     replies: dict[str, list[FilterHealth]]
     tokens: list[str]
-
-
-def _faulty_event(events: list[dict[str, Any]]) -> bool:
-    return any(
-        e["event"] == "status" and e["data"]["filter_id"] == 2 and e["data"]["status"] == "faulty"
-        for e in events
-    )
 
 
 @pytest.fixture(scope="module")
@@ -59,21 +52,7 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[FaultyRun]:
                 "fdi/default/health/*",
                 lambda smp: health.append(FilterHealth.model_validate_json(smp.payload.to_bytes())),
             )
-            sim = subprocess.Popen(
-                _sim(svc, "--fault", f"filter=2,param=d11,change=1%,at={ONSET}"),
-                env=ENV,
-                stdout=subprocess.DEVNULL,
-                stderr=subprocess.DEVNULL,
-            )
-            try:
-                svc.wait_fleet()
-                sse = SseReader(f"{svc.api}/api/v1/fleets/default/events", _faulty_event)
-                sse.start()
-                assert sim.wait(timeout=120) == 0
-            finally:
-                if sim.poll() is None:
-                    sim.kill()
-                    sim.wait()
+            sse = run_faulty_sim(svc, ONSET)
             svc.wait_window_end(STEPS - 51)
             sse.join(timeout=60)
             for sel in ("fdi/default/health/**", "fdi/default/health/1"):

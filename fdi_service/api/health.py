@@ -10,7 +10,7 @@ from fastapi.responses import PlainTextResponse
 from .. import __version__
 from ..metrics import family, label
 from ..runtime import ServiceRuntime
-from ..schema import Health, IngestInfo
+from ..schema import Health, IngestInfo, StoreInfo
 from .deps import Auth, Runtime
 
 __all__ = ["metrics_text", "router"]
@@ -37,6 +37,7 @@ def router(auth: Auth) -> APIRouter:
                 samples_per_s=rt.sample_rate.rate(),
                 samples_total=rt.sample_rate.total,
             ),
+            store=StoreInfo(**rt.store.status()),
             fleets=rt.fleet_names(),
         )
 
@@ -115,6 +116,25 @@ def _ingest_metrics(rt: ServiceRuntime, uptime: float) -> list[str]:
         "gauge",
         "Byte bound of the ingest queue.",
         [f"fdi_ingest_queue_bytes_capacity {rt.queue_bytes}"],
+    )
+    st = rt.store.status()
+    lines += family(
+        "fdi_store_errors_total",
+        "counter",
+        "Writes to the database that failed (retries included).",
+        [f"fdi_store_errors_total {st['errors']}"],
+    )
+    lines += family(
+        "fdi_store_queue",
+        "gauge",
+        "Writes waiting in memory for the database.",
+        [f"fdi_store_queue {st['queued']}"],
+    )
+    lines += family(
+        "fdi_store_lost_total",
+        "counter",
+        "Queued reports dropped beyond the store queue's bound.",
+        [f"fdi_store_lost_total {st['lost']}"],
     )
     lines += family(
         "fdi_batch_seconds",

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-from fastapi import APIRouter, HTTPException, Query
+from fastapi import APIRouter, HTTPException, Query, Response
 
 from ..schema import Transition
 from .deps import MAX_FILTER, MAX_INT, Auth, FleetPath, Runtime, Store
@@ -21,6 +21,7 @@ def router(auth: Auth) -> APIRouter:
         rt: Runtime,
         store: Store,
         fleet: FleetPath,
+        response: Response,
         limit: Annotated[int, Query(ge=1, le=10_000, description="Most reports returned")] = 100,
         since: Annotated[
             float | None, Query(description="Only windows ending after this time [s]")
@@ -32,8 +33,14 @@ def router(auth: Auth) -> APIRouter:
         ] = None,
         alarm: Annotated[bool, Query(description="Only windows with an alarm")] = False,
     ) -> list[dict[str, Any]]:
+        """Every window's report, newest first. Windows the database has not taken yet (it
+        refuses writes: /health ``store``) are returned from memory and listed in the
+        ``X-FDI-Unstored`` header."""
         if not rt.knows(fleet):
             raise HTTPException(404, f"unknown fleet {fleet!r}")
+        unstored = store.status()["unstored"].get(fleet)
+        if unstored:
+            response.headers["X-FDI-Unstored"] = ",".join(map(str, unstored))
         return store.reports(
             fleet, limit=limit, since=since, until=until, before_index=before, alarm_only=alarm
         )

@@ -199,11 +199,22 @@ def sensor_text(r: SensorTestResult) -> str:
         return f"sensor {r.filter_id}: reports {r.latency:.2g} s late (±{r.latency_ci:.2g} s)"
     if r.fault_kind == "bias_psi" and r.bias_psi is not None and r.bias_psi_ci is not None:
         deg, ci_deg = np.degrees(r.bias_psi), np.degrees(r.bias_psi_ci)
-        return f"sensor {r.filter_id}: heading bias {deg:.2g}° (±{ci_deg:.2g}°)"
+        return f"sensor {r.filter_id}: heading bias {deg:.2g}° (±{ci_deg:.2g}°)" + _mirrors(r)
     east = r.fault_kind == "bias_x"
     b, ci = (r.bias_x, r.bias_ci[0]) if east else (r.bias_y, r.bias_ci[1])
     way = ("east" if b >= 0 else "west") if east else ("north" if b >= 0 else "south")
-    return f"sensor {r.filter_id}: {abs(b):.2g} m {way} bias (±{ci:.2g} m)"
+    return f"sensor {r.filter_id}: {abs(b):.2g} m {way} bias (±{ci:.2g} m)" + _mirrors(r)
+
+
+def _mirrors(r: SensorTestResult) -> str:
+    """', or the opposite in sensor 3 (...)' where a mirrored test says it could be that."""
+    if not r.mirrored_by:
+        return ""
+    who = ", ".join(map(str, r.mirrored_by))
+    return (
+        f", or the opposite bias in sensor {who} (they share their ships: the tests cannot "
+        "tell which)"
+    )
 
 
 def detectability(physical: list[PhysicalTestResult]) -> str:

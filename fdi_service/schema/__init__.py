@@ -34,6 +34,7 @@ from .api import (
     Health,
     IngestInfo,
     ShipTrack,
+    StoreInfo,
     Tracks,
     Transition,
 )
@@ -122,6 +123,7 @@ __all__ = [
     "Grid",
     "Health",
     "IngestInfo",
+    "StoreInfo",
     "MAX_SHIPS_PER_BATCH",
     "PHYSICAL_PARAMETERS",
     "ParameterName",

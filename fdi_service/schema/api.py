@@ -38,9 +38,24 @@ class IngestInfo(BaseModel):
     samples_total: int = Field(0, description="(filter, ship) samples ingested since start")
 
 
+class StoreInfo(BaseModel):
+    error: str | None = Field(
+        None, description="The last write error while writes wait in memory (None: none wait)"
+    )
+    queued: int = Field(0, description="Writes waiting in memory for the file")
+    queued_bytes: int = Field(0, description="Their size [B]")
+    lost: int = Field(0, description="Queued reports dropped beyond the bound since start")
+    errors: int = Field(0, description="Failed writes since start, retries included")
+    unstored: dict[str, list[int]] = Field(
+        default_factory=dict, description="Per fleet, the windows only in memory"
+    )
+
+
 class Health(BaseModel):
     status: Literal["ok", "degraded"] = Field(
-        "ok", description="degraded: some fleet has filters no test covers (see problems)"
+        "ok",
+        description="degraded: the store refuses writes, or some fleet has filters no test "
+        "covers (see problems)",
     )
     problems: list[str] = Field(
         default_factory=list, description="Why the status is degraded, one line each"
@@ -49,6 +64,7 @@ class Health(BaseModel):
     instance: str = Field(description="This instance's id (its Zenoh liveliness token)")
     uptime_s: float = Field(description="Seconds since the service started [s]")
     ingest: IngestInfo
+    store: StoreInfo = Field(default_factory=StoreInfo)
     fleets: list[str]
 
 

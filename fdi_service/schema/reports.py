@@ -140,6 +140,12 @@ class SensorTestResult(FilterTestResult):
         description="A fired test that the strongest fired sensor test explains (its filter "
         "shares ships with that sensor's): not isolated",
     )
+    mirrored_by: list[int] = Field(
+        default_factory=list,
+        description="Fired tests whose bias estimate is this one's mirror within their "
+        "intervals: sensors that share their ships, so a bias of this one reads as the "
+        "opposite bias of those; the tests cannot tell which is biased",
+    )
 
 
 class ConsistencyReport(BaseModel):

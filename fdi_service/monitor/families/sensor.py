@@ -40,8 +40,8 @@ one of the sub-models -- position bias only, angle bias only, latency only -- ex
 change (its misfit, the global statistic less its sensitivity statistic, at most
 chi2(0.999) of its dof) and every other is worse by chi2_1(0.95) or more; a position bias is
 named by its larger standardised component. Measured on the ship fleet (Ts = 1 s,
-sigma_psi = 0.2 deg): a heading bias of 0.4 deg in cell 2's sensor read 0.39 deg
-(+-0.017 deg).
+sigma_psi = 0.2 deg): a heading bias of 0.4 deg in cell 2's sensor read 0.40 deg
+(+-0.019 deg).
 
 A sensor is known by the filter that uses it: in the simulator and with the replay's cell
 radars each cell's filter has its own (sensor l is filter l's). With one shared feed the
@@ -405,6 +405,7 @@ def _explained(results: list[SensorTestResult]) -> list[SensorTestResult]:
     kind = lead.fault_kind
     top = lead if kind is None else max(fired, key=lambda r: _size(r, kind))
     b_top = np.array([top.bias_x, top.bias_y])
+    mirrors = [r.filter_id for r in fired if r is not top and _mirror(r, top)]
     out = []
     for r in results:
         b = np.array([r.bias_x, r.bias_y])
@@ -423,5 +424,21 @@ def _explained(results: list[SensorTestResult]) -> list[SensorTestResult]:
             and (opposite or turned or (top.fault_kind == "latency" and later))
         ):
             r = r.model_copy(update={"explained_by": top.filter_id})
+        if r is top and mirrors:
+            r = r.model_copy(update={"mirrored_by": mirrors})
         out.append(r)
     return out
+
+
+def _mirror(r: SensorTestResult, top: SensorTestResult) -> bool:
+    """Whether ``r``'s bias estimate is the opposite of ``top``'s within their intervals
+    (a position or angle bias: a latency's sign tells the two apart)."""
+    kind = top.fault_kind
+    if kind in ("bias_x", "bias_y"):
+        d = np.array([r.bias_x + top.bias_x, r.bias_y + top.bias_y])
+        ci = np.hypot(np.array(r.bias_ci), np.array(top.bias_ci))
+        return bool(np.all(np.abs(d) <= ci)) and float(np.hypot(r.bias_x, r.bias_y)) > 0
+    if kind == "bias_psi" and r.bias_psi is not None and top.bias_psi is not None:
+        ci = float(np.hypot(r.bias_psi_ci or 0.0, top.bias_psi_ci or 0.0))
+        return abs(r.bias_psi + top.bias_psi) <= ci
+    return False
