@@ -5,6 +5,7 @@ names cannot grow the service past ``--max-fleets``."""
 
 from __future__ import annotations
 
+import signal
 import socket
 import sqlite3
 import subprocess
@@ -12,6 +13,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import httpx
 import pytest
@@ -21,7 +23,16 @@ from fdi_service.zenoh_config import zenoh_config
 from vessel_sim.fleet import Fleet, FleetConfig
 
 from .conftest import free_port
-from .procs import ENV, STEPS, Service, SseReader, faulty_event, run_faulty_sim, start_service
+from .procs import (
+    ENV,
+    STEPS,
+    Service,
+    SseReader,
+    _sim,
+    faulty_event,
+    run_faulty_sim,
+    start_service,
+)
 
 pytestmark = [pytest.mark.e2e]
 ONSET = 2100  # the d11 fault's start in the faulty runs [s]
@@ -266,4 +277,50 @@ def test_a_locked_database_takes_every_window_in_order_when_it_is_free(tmp_path:
     finally:
         if holder is not None:
             holder.close()
+        svc.stop()
+
+
+def test_kill_9_during_a_store_outage_loses_only_what_waited(tmp_path: Path) -> None:
+    """Another writer locks the database once the first windows are stored; the service
+    queues the next windows in memory and is killed with -9. What the file holds is intact
+    (windows 0..k once each, in order); the restarted service takes the file (the kernel
+    dropped the dead one's lock), resumes on its stored calibration and stores new windows
+    after k, with health ok."""
+    svc = start_service(tmp_path)
+    sim = subprocess.Popen(_sim(svc, steps=60_000, speed=300.0), env=ENV, stdout=subprocess.DEVNULL)
+    holder = None
+    try:
+        svc.wait_window_end(2049, timeout=90)  # calibrated, the first windows stored
+        holder = sqlite3.connect(svc.db, isolation_level=None, timeout=30)
+        holder.execute("BEGIN EXCLUSIVE")
+        deadline = time.monotonic() + 90
+        while not svc.get("/health").json()["store"]["queued"] and time.monotonic() < deadline:
+            time.sleep(0.2)
+        waiting = svc.get("/health").json()["store"]
+        assert waiting["queued"] and "locked" in waiting["error"], waiting
+        svc.stop(signal.SIGKILL)
+        holder.execute("ROLLBACK")
+        holder.close()
+        holder = None
+        with sqlite3.connect(svc.db) as con:
+            stored = [r[0] for r in con.execute("SELECT window_index FROM reports ORDER BY id")]
+        assert stored == list(range(len(stored))) and stored
+        port, zport = int(svc.api.rsplit(":", 1)[1]), int(svc.endpoint.rsplit(":", 1)[1])
+        svc = start_service(tmp_path, db=svc.db, http_port=port, zenoh_port=zport)
+        svc.wait_fleet(timeout=30)
+        assert svc.get("/fleets").json()[0]["state"] == "monitoring"
+        deadline = time.monotonic() + 90
+        new: list[dict[str, Any]] = []
+        while time.monotonic() < deadline and len(new) < 2:
+            now = svc.get("/fleets/default/reports", limit=1000).json()
+            new = [r for r in now if r["window_index"] > max(stored)]
+            time.sleep(0.3)
+        assert len(new) >= 2, svc.log_path.read_text()[-2000:]
+        health = svc.get("/health").json()
+        assert health["store"]["error"] is None and health["store"]["lost"] == 0, health
+    finally:
+        if holder is not None:
+            holder.close()
+        sim.kill()
+        sim.wait()
         svc.stop()
