@@ -1,0 +1,144 @@
+"""``fdi security init DIR``: a throw-away certificate authority and the Zenoh configurations
+of the secure profile (docs/operations.md, "Zenoh over TLS, with access control").
+
+It writes, with ``openssl``:
+
+- ``ca.pem``, ``ca.key`` -- the CA (keep ``ca.key`` off the hosts, or delete it once the
+  certificates are made);
+- per member (default ``fdi-service``, ``vessel-sim``, ``fdi-client``) and for the
+  ``router``: ``NAME.key`` (mode 600) and ``NAME.pem``, CN = the name, subject alternative
+  names the router's host, ``localhost`` and ``127.0.0.1``;
+- ``router.json5`` -- ``fdi-router --zenoh-config router.json5``: mutual TLS, access control
+  denying by default, the members allowed on ``fleet/**`` and ``fdi/**`` (every member may
+  also send fault commands: the profile keeps out peers without a member's certificate, not
+  one member from another's keys);
+- ``NAME.json5`` per member -- ``--zenoh-config NAME.json5`` for ``fdi-service``,
+  ``fleet-sim`` and ``fdi``.
+
+Certificates last ``--days`` (365). A peer without a certificate signed by this CA cannot
+connect; one with an unlisted common name connects but is denied every key.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+from pathlib import Path
+from typing import Any
+
+__all__ = ["DEFAULT_MEMBERS", "ACL_MESSAGES", "init"]
+
+#: the certificates made by default: the service, the simulator (or a user's publisher) and
+#: a CLI client
+DEFAULT_MEMBERS = ("fdi-service", "vessel-sim", "fdi-client")
+#: every message kind of Zenoh 1.x's access control
+ACL_MESSAGES = [
+    "put",
+    "delete",
+    "declare_subscriber",
+    "query",
+    "declare_queryable",
+    "reply",
+    "liveliness_token",
+    "declare_liveliness_subscriber",
+    "liveliness_query",
+]
+
+
+def _ssl(d: Path, *args: str) -> None:
+    r = subprocess.run(["openssl", *args], capture_output=True, text=True, cwd=d, timeout=120)
+    if r.returncode != 0:
+        raise RuntimeError(f"openssl {args[0]} failed: {r.stderr.strip().splitlines()[-1:]}")
+
+
+def _tls(d: Path, name: str, *, listen: bool) -> dict[str, Any]:
+    side = "listen" if listen else "connect"
+    return {
+        "root_ca_certificate": str(d / "ca.pem"),
+        f"{side}_private_key": str(d / f"{name}.key"),
+        f"{side}_certificate": str(d / f"{name}.pem"),
+        "enable_mtls": True,
+    }
+
+
+def router_config(d: Path, host: str, port: int, members: list[str]) -> dict[str, Any]:
+    """The router's configuration: mTLS, deny by default, the members on the fleet keys."""
+    return {
+        "mode": "router",
+        "listen": {"endpoints": [f"tls/{host}:{port}"]},
+        "scouting": {"multicast": {"enabled": False}},
+        "transport": {"link": {"tls": _tls(d, "router", listen=True)}},
+        "access_control": {
+            "enabled": True,
+            "default_permission": "deny",
+            "rules": [
+                {
+                    "id": "fleet-traffic",
+                    "permission": "allow",
+                    "flows": ["ingress", "egress"],
+                    "messages": ACL_MESSAGES,
+                    "key_exprs": ["fleet/**", "fdi/**"],
+                }
+            ],
+            "subjects": [{"id": "members", "cert_common_names": members}],
+            "policies": [{"rules": ["fleet-traffic"], "subjects": ["members"]}],
+        },
+    }
+
+
+def client_config(d: Path, name: str, host: str, port: int) -> dict[str, Any]:
+    """A member's configuration: a client of the router, with its own certificate."""
+    return {
+        "mode": "client",
+        "connect": {"endpoints": [f"tls/{host}:{port}"]},
+        "scouting": {"multicast": {"enabled": False}},
+        "transport": {"link": {"tls": _tls(d, name, listen=False)}},
+    }
+
+
+def init(
+    d: Path,
+    *,
+    members: tuple[str, ...] = DEFAULT_MEMBERS,
+    host: str = "localhost",
+    port: int = 7448,
+    days: int = 365,
+) -> list[Path]:
+    """Make the CA, the certificates and the configurations in ``d`` (module docstring);
+    returns the files written. ValueError if ``d`` already holds a CA (nothing is
+    overwritten) or openssl is missing."""
+    if shutil.which("openssl") is None:
+        raise ValueError("openssl is needed (Debian: apt-get install openssl)")
+    if not members or any(not m.replace("-", "").replace("_", "").isalnum() for m in members):
+        raise ValueError(f"--members {list(members)}: names of letters, digits, - and _")
+    d.mkdir(parents=True, exist_ok=True)
+    d = d.resolve()
+    if (d / "ca.pem").exists():
+        raise ValueError(f"{d} already holds a CA (ca.pem): choose an empty folder")
+    _ssl(d, "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key", "-out",
+         "ca.pem", "-days", str(days), "-subj", "/CN=fleet-fdi CA")  # fmt: skip
+    san = ",".join(dict.fromkeys([f"DNS:{host}", "DNS:localhost", "IP:127.0.0.1"]))
+    (d / "leaf.ext").write_text(
+        f"basicConstraints=CA:FALSE\nsubjectAltName={san}\nextendedKeyUsage=serverAuth,clientAuth\n"
+    )
+    written = [d / "ca.pem", d / "ca.key"]
+    for n in ("router", *members):
+        _ssl(d, "req", "-newkey", "rsa:2048", "-nodes", "-keyout", f"{n}.key", "-out",
+             f"{n}.csr", "-subj", f"/CN={n}")  # fmt: skip
+        _ssl(d, "x509", "-req", "-in", f"{n}.csr", "-CA", "ca.pem", "-CAkey", "ca.key",
+             "-CAcreateserial", "-out", f"{n}.pem", "-days", str(days),
+             "-extfile", "leaf.ext")  # fmt: skip
+        (d / f"{n}.csr").unlink()
+        written += [d / f"{n}.key", d / f"{n}.pem"]
+    for key in [p for p in written if p.suffix == ".key"]:
+        os.chmod(key, 0o600)
+    conf = router_config(d, host, port, list(members))
+    (d / "router.json5").write_text(json.dumps(conf, indent=2) + "\n")
+    written.append(d / "router.json5")
+    for n in members:
+        path = d / f"{n}.json5"
+        path.write_text(json.dumps(client_config(d, n, host, port), indent=2) + "\n")
+        written.append(path)
+    return written
