@@ -324,3 +324,44 @@ def test_kill_9_during_a_store_outage_loses_only_what_waited(tmp_path: Path) -> 
         sim.kill()
         sim.wait()
         svc.stop()
+
+
+@pytest.mark.parametrize(
+    ("flags", "refusal"),
+    [
+        (["--fault-injection", "off"], "this simulator runs with --fault-injection off"),
+        (["--fault-injection", "local", "--zenoh-listen", "tcp/0.0.0.0:{port}"], "beyond this"),
+        (["--fault-injection", "any", "--zenoh-listen", "tcp/0.0.0.0:{port}"], None),
+    ],
+)
+def test_who_may_send_fault_commands(tmp_path: Path, flags: list[str], refusal: str | None) -> None:
+    """``fleet-sim --fault-injection``: off refuses every fault command over Zenoh, local
+    (the default) refuses them once the simulator listens beyond loopback, any takes them;
+    a refusal is an answer (the ack says why), not a silence."""
+    svc = start_service(tmp_path)
+    flags = [f.replace("{port}", str(free_port())) for f in flags]
+    sim = subprocess.Popen(
+        _sim(svc, *flags, steps=100_000, speed=50.0),
+        env=ENV,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        svc.wait_fleet(timeout=60)
+        r = subprocess.run(
+            [sys.executable, "-m", "clients.cli", "inject", "--filter", "2", "--param", "d11"]
+            + ["--change", "1%", "--zenoh-connect", svc.endpoint, "--timeout", "20"],
+            capture_output=True,
+            text=True,
+            timeout=60,
+            env=ENV,
+        )
+        if refusal is None:
+            assert r.returncode == 0 and r.stdout.startswith("accepted: filter 2: d11"), r
+        else:
+            assert r.returncode == 1 and "fault commands refused" in r.stdout, r
+            assert refusal in r.stdout
+    finally:
+        sim.kill()
+        sim.wait()
+        svc.stop()

@@ -179,7 +179,9 @@ def _replay(a: argparse.Namespace) -> int:
         summary["dropped"] or "none",
     )
     stop = _stop_on_sigterm()
-    with SimulatorBus(_zenoh_conf(a), replay, publish_truth=False) as bus:
+    with SimulatorBus(
+        _zenoh_conf(a), replay, publish_truth=False, fault_injection=fault_refusal(a)
+    ) as bus:
         n = _publish(bus, a, replay.n_steps, stop, lambda: replay.k)
         log.info("replayed %d of %d cycles", n, replay.n_steps)
     return 0
@@ -191,6 +193,40 @@ def _zenoh_conf(a: argparse.Namespace) -> Any:
     return zenoh_config(
         listen=listen, connect=connect, file=file, mode=None if file is not None else "peer"
     )
+
+
+def fault_refusal(a: argparse.Namespace) -> str | None:
+    """Why this simulator refuses fault commands from other processes, or None.
+
+    ``--fault-injection any`` takes them from every peer that reaches it; ``off`` from none;
+    ``local`` (the default) only while every endpoint is on loopback and no configuration
+    file is given -- a simulator that joins a network (a router, another host) does not let
+    every peer there change its filters unless asked (``any``, e.g. with the secure profile,
+    whose access control then decides who may). Faults given with ``--fault`` always apply.
+    """
+    if a.fault_injection == "any":
+        return None
+    if a.fault_injection == "off":
+        return "this simulator runs with --fault-injection off"
+    listen, connect, file = default_endpoints(a, role="client")
+    if file is not None:
+        return (
+            "--fault-injection local and a --zenoh-config: the simulator may be reachable "
+            "beyond this host (--fault-injection any takes commands from every peer)"
+        )
+    remote = [e for e in [*listen, *connect] if not _loopback(e)]
+    if remote:
+        return (
+            f"--fault-injection local and endpoints beyond this host ({', '.join(remote)}); "
+            "--fault-injection any takes commands from every peer"
+        )
+    return None
+
+
+def _loopback(endpoint: str) -> bool:
+    """Whether a Zenoh endpoint (``tcp/127.0.0.1:7447``) is on loopback."""
+    host = endpoint.split("/", 1)[-1].rsplit(":", 1)[0].strip("[]")
+    return host in ("localhost", "::1") or host.startswith("127.")
 
 
 def _stop_on_sigterm() -> threading.Event:
@@ -289,8 +325,18 @@ def _run_arguments(r: argparse.ArgumentParser) -> None:
 
 
 def _session_arguments(r: argparse.ArgumentParser) -> None:
-    """The Zenoh session, the wait for the monitor and the linger of ``run`` and ``replay``."""
+    """The Zenoh session, the wait for the monitor and the linger of ``run`` and ``replay``,
+    and who may send fault commands."""
     add_zenoh_arguments(r, role="client")
+    r.add_argument(
+        "--fault-injection",
+        choices=("off", "local", "any"),
+        default="local",
+        help="who may send fault commands over Zenoh (fdi inject): nobody; local (default): "
+        "every peer while all endpoints are on loopback and no --zenoh-config is given, "
+        "nobody otherwise; any: every peer (with the secure profile its access control "
+        "decides). --fault always applies",
+    )
     r.add_argument(
         "--wait-subscribers",
         type=float,
@@ -374,7 +420,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 2
         fleet = MixedFleet(cfg, MixedConfig(hovercraft=a.hovercraft, usvs=a.usvs))
     stop = _stop_on_sigterm()
-    with SimulatorBus(_zenoh_conf(a), fleet, publish_truth=not a.no_truth) as bus:
+    with SimulatorBus(
+        _zenoh_conf(a), fleet, publish_truth=not a.no_truth, fault_injection=fault_refusal(a)
+    ) as bus:
         for cmd in faults:
             ack = bus.apply(cmd)
             if not ack.accepted:

@@ -47,9 +47,12 @@ class SimulatorBus:
         *,
         publish_truth: bool = True,
         descriptor_every: int = 200,
+        fault_injection: str | None = None,
     ) -> None:
         self.conf = conf
         self.fleet = fleet
+        #: None: fault commands are applied; else why they are refused (--fault-injection)
+        self.faults_refused = fault_injection
         self.publish_truth = publish_truth
         self.descriptor_every = descriptor_every
         self.lock = threading.Lock()  # the fleet is stepped and faulted from two threads
@@ -100,6 +103,11 @@ class SimulatorBus:
 
     def _on_fault_query(self, query: Any) -> None:
         payload = query.payload
+        if self.faults_refused is not None:
+            ack = FaultAck(accepted=False, message=f"fault commands refused: {self.faults_refused}")
+            log.warning("%s", ack.message)
+            query.reply(query.key_expr, ack.model_dump_json())
+            return
         try:
             if payload is None:
                 raise ValueError("a fault query needs a FaultCommand as JSON payload")
@@ -109,6 +117,9 @@ class SimulatorBus:
         query.reply(query.key_expr, ack.model_dump_json())
 
     def _on_fault_put(self, sample: Any) -> None:
+        if self.faults_refused is not None:
+            log.warning("fault command refused: %s", self.faults_refused)
+            return
         try:
             self.apply(FaultCommand.model_validate_json(sample.payload.to_bytes()))
         except ValidationError as exc:
