@@ -162,13 +162,13 @@ def api_token(settings: SettingsBase) -> str:
     return token
 
 
-def _long_enough(token: str, where: str) -> str:
+def _long_enough(token: str, where: str, instead: str = "unset it to have one generated") -> str:
     """``token``, or ValueError if it is shorter than MIN_TOKEN (an empty FDI_API_TOKEN
     would let every request through)."""
     if len(token) < MIN_TOKEN:
         raise ValueError(
             f"{where} holds a token of {len(token)} characters: at least {MIN_TOKEN} are "
-            "needed (unset it to have one generated)"
+            f"needed ({instead})"
         )
     return token
 
@@ -192,6 +192,10 @@ def build(settings: SettingsBase) -> FastAPI:
     """Wire monitor, store, runtime, Zenoh bus and HTTP app; the bus (and with it the
     runtime's worker) runs in the app's lifespan."""
     svc = settings.service_options()
+    read_token = None
+    if settings.api_read_token is not None:
+        secret = settings.api_read_token.get_secret_value()
+        read_token = _long_enough(secret, "FDI_API_READ_TOKEN", "or unset it")
     token = api_token(settings)
     store = ReportStore(
         svc.db,
@@ -226,8 +230,19 @@ def build(settings: SettingsBase) -> FastAPI:
             bus.stop()
             store.close()
 
+    if read_token == token:
+        raise ValueError("FDI_API_READ_TOKEN is the write token: give reads a token of their own")
+    if read_token is not None and not svc.protect_reads:
+        logging.getLogger(__name__).warning(
+            "FDI_API_READ_TOKEN is set but reads are open (--protect-reads is off)"
+        )
     return create_app(
-        runtime, store, token=token, protect_reads=svc.protect_reads, lifespan=lifespan
+        runtime,
+        store,
+        token=token,
+        protect_reads=svc.protect_reads,
+        read_token=read_token,
+        lifespan=lifespan,
     )
 
 

@@ -42,6 +42,11 @@ class SettingsBase(BaseSettings):
         description="Bearer token of the mutating endpoints; unset: read from token_file, "
         "or generated there (and printed once)",
     )
+    api_read_token: SecretStr | None = Field(
+        None,
+        description="A second bearer token that reads accept (with protect_reads) and writes "
+        "do not: for dashboards and monitoring",
+    )
 
     @model_validator(mode="after")
     def _config_file_endpoints(self) -> SettingsBase:

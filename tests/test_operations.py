@@ -53,6 +53,12 @@ SERVICE_CASES = [
     ([], {"FDI_API_TOKEN": ""}, "FDI_API_TOKEN holds a token of 0 characters: at least 16"),
     ([], {"FDI_API_TOKEN": "short"}, "FDI_API_TOKEN holds a token of 5 characters"),
     ([], {"FDI_WINDOW": "10"}, "--window (FDI_WINDOW) 10"),
+    ([], {"FDI_API_READ_TOKEN": "short"}, "FDI_API_READ_TOKEN holds a token of 5 characters"),
+    (
+        ["--protect-reads"],
+        {"FDI_API_TOKEN": "one-token-for-both", "FDI_API_READ_TOKEN": "one-token-for-both"},
+        "FDI_API_READ_TOKEN is the write token",
+    ),
 ]
 
 
@@ -364,4 +370,24 @@ def test_who_may_send_fault_commands(tmp_path: Path, flags: list[str], refusal: 
     finally:
         sim.kill()
         sim.wait()
+        svc.stop()
+
+
+def test_a_read_token_reads_and_cannot_write(tmp_path: Path) -> None:
+    """With --protect-reads and FDI_API_READ_TOKEN, reads take either token; writes only the
+    write token (a dashboard's token cannot change the service)."""
+    write, read = "the-write-token-0123", "the-read-token-0123"
+    env = {"FDI_API_TOKEN": write, "FDI_API_READ_TOKEN": read}
+    svc = start_service(tmp_path, "--protect-reads", env=env)
+    try:
+        assert svc.get("/health").status_code == 401
+        for t in (read, write):
+            assert svc.get("/health", token=t).status_code == 200
+            auth = {"Authorization": f"Bearer {t}"}
+            assert httpx.get(f"{svc.api}/metrics", headers=auth, timeout=5).status_code == 200
+        body = {"json": {"alpha": 0.02}}
+        assert svc.send("PUT", "/fleets/default/config", token=read, **body).status_code == 401
+        # the write token gets past the check (the fleet is unknown: 404, not 401)
+        assert svc.send("PUT", "/fleets/default/config", token=write, **body).status_code == 404
+    finally:
         svc.stop()

@@ -55,6 +55,7 @@ def create_app(
     *,
     token: str | None = None,
     protect_reads: bool = False,
+    read_token: str | None = None,
     lifespan: Any = None,
 ) -> FastAPI:
     """The service's FastAPI app over a (running or about to run) runtime and a report store.
@@ -66,6 +67,9 @@ def create_app(
     protect_reads : bool
         Also require the token for reads (the dashboard's page itself stays readable; it asks
         for the token).
+    read_token : str, optional
+        A second token that reads accept (with ``protect_reads``), writes not: for
+        dashboards and monitoring that must not change the service.
     """
     app = FastAPI(
         title="fleet-fdi",
@@ -75,7 +79,7 @@ def create_app(
         lifespan=lifespan,
     )
     app.state.runtime, app.state.store, app.state.started = runtime, store, time.monotonic()
-    a = auth(token, protect_reads)
+    a = auth(token, protect_reads, read_token)
     for resource in (health, fleets, filters, config, reports, events):
         app.include_router(resource.router(a))
     _document_errors(app, protect_reads=protect_reads and token is not None)

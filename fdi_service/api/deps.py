@@ -59,28 +59,35 @@ class Auth:
         self.write = write
 
 
-def auth(token: str | None, protect_reads: bool) -> Auth:
+def auth(token: str | None, protect_reads: bool, read_token: str | None = None) -> Auth:
     """Writes need ``Authorization: Bearer <token>``; reads too with ``protect_reads``
-    (``?token=`` also works on reads: EventSource cannot set headers). ``token`` None leaves
-    everything open (tests of the core only)."""
+    (``?token=`` also works on reads: EventSource cannot set headers), or ``read_token``,
+    which reads accept and writes do not. ``token`` None leaves everything open (tests of
+    the core only)."""
 
-    def check(creds: HTTPAuthorizationCredentials | None) -> None:
+    def check(creds: HTTPAuthorizationCredentials | None, accepted: tuple[str, ...]) -> None:
         if token is None:
             return
-        if creds is None or not secrets.compare_digest(creds.credentials, token):
+        given = "" if creds is None else creds.credentials
+        # every accepted token compared, in constant time each
+        ok = [secrets.compare_digest(given, t) for t in accepted]
+        if creds is None or not any(ok):
             raise HTTPException(
                 401, "a valid bearer token is needed", headers={"WWW-Authenticate": "Bearer"}
             )
 
+    writers = (token,) if token is not None else ()
+    readers = writers + ((read_token,) if read_token is not None else ())
+
     # async: a sync dependency would cost every request a hop to the thread pool
     async def need_token(creds: Creds) -> None:
-        check(creds)
+        check(creds, writers)
 
     async def need_read(creds: Creds, request: Request) -> None:
         q = request.query_params.get("token")
         if q is not None:
             creds = HTTPAuthorizationCredentials(scheme="Bearer", credentials=q)
-        check(creds)
+        check(creds, readers)
 
     async def open_read() -> None:
         """Reads are open: no security scheme in the OpenAPI document either."""
