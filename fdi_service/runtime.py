@@ -199,7 +199,8 @@ class ServiceRuntime:
 
     def problems(self) -> list[str]:
         """What makes the service's health degraded: a store that refuses writes (or lost
-        some), fleets whose calibration failed, and filters no test covers (one line each)."""
+        some), changed descriptors held, fleets whose calibration failed, and filters no test
+        covers (one line each)."""
         out: list[str] = []
         st = self.store.status()
         if st["error"] is not None or st["lost"]:
@@ -209,6 +210,11 @@ class ServiceRuntime:
             )
         with self._lock:
             for name, fm in sorted(self.monitor.fleets.items()):
+                out.extend(
+                    f"fleet {name} filter {l}: a changed descriptor ({what}, step {step}) "
+                    "waits for its source to confirm it; monitored on the calibrated one"
+                    for l, (_, step, what) in sorted(fm.pending.items())
+                )
                 if fm.phase == "calibration_failed":
                     out.append(f"fleet {name}: calibration failed: {fm.calibration_error}")
                 elif fm.unmonitored:
@@ -545,6 +551,11 @@ def _view(fm: FleetMonitor) -> FleetView:
             unmonitored={str(l): r for l, r in sorted(fm.unmonitored.items())},
             calibration_error=fm.calibration_error,
             calibration_failures=fm.calibration_failures,
+            pending_descriptors={
+                str(l): f"{what} (at step {step})"
+                for l, (_, step, what) in sorted(fm.pending.items())
+            },
+            descriptor_changes=fm.descriptor_changes,
             samples_seen=fm.samples_seen,
             windows=fm.windows_done,
             restarts=fm.restarts,

@@ -112,6 +112,14 @@ class MonitorConfig:
         ge=0,
         family="window",
     )
+    descriptor_confirm_steps: int = option(
+        100,
+        "a changed descriptor of a calibrated filter is held until its source puts it again "
+        "this many steps later (or a recalibration is asked for)",
+        unit="steps",
+        ge=0,
+        family="window",
+    )
     warmup: int = option(
         300,
         "track age before a track's samples count (at a 1 s cycle; follows longer cycles)",

@@ -115,6 +115,11 @@ class FleetMonitor:
         self.events: list[StatusChange] = []
         #: descriptors a restored calibration was made for (a different one voids it)
         self._calibrated_for: dict[int, dict[str, Any]] = {}
+        #: changed descriptors of calibrated filters not applied yet: (descriptor, the step
+        #: it came at, what changed); see add_descriptor
+        self.pending: dict[int, tuple[FilterDescriptor, int, str]] = {}
+        #: changed descriptors seen since start (applied or not)
+        self.descriptor_changes = 0
         for d in descriptors:
             self.add_descriptor(d)
 
@@ -204,8 +209,65 @@ class FleetMonitor:
 
     # ---------------------------------------------------------------- life cycle
     def add_descriptor(self, d: FilterDescriptor) -> None:
+        """Take filter d's descriptor.
+
+        Before a calibration it is taken as it comes. Once the fleet is calibrated, a
+        descriptor that differs from the one the calibration was made for is an event, not
+        an order: any peer can put one, and one put by mistake used to leave the whole fleet
+        blind for a new reference period. It is logged, counted (``descriptor_changes``) and
+        held as pending (``/fleets``, ``/health``) while the filter stays monitored on the
+        calibrated descriptor; it is applied -- and the fleet recalibrated -- when the
+        filter's own source confirms it, putting the same descriptor again at least
+        ``descriptor_confirm_steps`` steps later (sources republish theirs, the simulator
+        every 200 steps), or when a recalibration is asked for (``POST .../calibrate``).
+        The calibrated descriptor put again withdraws the pending one.
+        """
         if d.n_filters != self.n_filters or not 0 <= d.filter_id < self.n_filters:
             raise ValueError(f"descriptor of filter {d.filter_id} disagrees with the grid")
+        l, key = d.filter_id, saved.descriptor_key(d)
+        known = self._calibrated_for.get(l)
+        if known is not None and known != key:
+            held = self.pending.get(l)
+            step = self.last_processed
+            if held is None or saved.descriptor_key(held[0]) != key:
+                what = _changes(self.descriptors.get(l), d)
+                self.pending[l] = (d, step, what)
+                self.descriptor_changes += 1
+                log.warning(
+                    "fleet %s filter %d: a changed descriptor (%s) at step %d: kept on the "
+                    "calibrated one until its source puts it again after %d steps, or a "
+                    "recalibration is asked for",
+                    self.fleet,
+                    l,
+                    what,
+                    step,
+                    self.cfg.descriptor_confirm_steps,
+                )
+                return
+            if step - held[1] < self.cfg.descriptor_confirm_steps:
+                return
+            log.warning(
+                "fleet %s filter %d: the changed descriptor (%s) confirmed by its source "
+                "at step %d; calibrating anew",
+                self.fleet,
+                l,
+                held[2],
+                step,
+            )
+            self._apply_descriptor(d)
+            self.recalibrate()
+            return
+        if self.pending.pop(l, None) is not None:
+            log.warning(
+                "fleet %s filter %d: the calibrated descriptor again: the pending change is "
+                "withdrawn",
+                self.fleet,
+                l,
+            )
+        self._apply_descriptor(d)
+
+    def _apply_descriptor(self, d: FilterDescriptor) -> None:
+        """Make ``d`` filter d.filter_id's descriptor (every family's view of it)."""
         self.centres[d.filter_id] = d.cell_centre
         self.descriptors[d.filter_id] = d
         self.consistency.dims[d.filter_id] = len(d.output_channels)
@@ -221,15 +283,6 @@ class FleetMonitor:
             if family.available != avail:
                 family.available = avail
                 family.configure(self.cfg)
-        known = self._calibrated_for.get(d.filter_id)
-        if known is not None and known != saved.descriptor_key(d):
-            log.warning(
-                "fleet %s filter %d: descriptor differs from the one of the saved "
-                "calibration; calibrating anew",
-                self.fleet,
-                d.filter_id,
-            )
-            self.recalibrate()
 
     def _kind_options(self, d: FilterDescriptor) -> None:
         """Filter d's bounded-influence quantiles and traffic variance: the options', else
@@ -300,6 +353,9 @@ class FleetMonitor:
                 f"start_step {start_step} is in the past: the service keeps no raw samples; "
                 f"the next step to be processed is {nxt}"
             )
+        for d, _, _ in self.pending.values():  # asked for: the pending descriptors apply
+            self._apply_descriptor(d)
+        self.pending = {}
         self.cfg = dataclasses.replace(
             self.cfg,
             calibration_start=start_step,
@@ -355,7 +411,8 @@ class FleetMonitor:
 
         ``status`` (a saved report's) gives the filters' statuses; default healthy. Returns
         False (and changes nothing) if the state was made with other options or in another
-        format; a descriptor that later differs from the saved one starts a recalibration.
+        format; a descriptor that differs from the saved calibration's at the restore starts
+        a recalibration (one that differs later is held: :meth:`add_descriptor`).
         """
         st = saved.unpack(blob, self.cfg.calibration_key())
         if st is None:
@@ -700,3 +757,23 @@ def _grouped(fused: list[str], bank: dict[int, list[str]]) -> list[str]:
     for names, ls in by_list.items():
         out.append(f"bank filters {', '.join(map(str, ls))}: {', '.join(names)}")
     return out
+
+
+def _changes(old: FilterDescriptor | None, new: FilterDescriptor) -> str:
+    """What differs between two descriptors of a filter, in one line (at most 3 fields)."""
+    if old is None:
+        return "no earlier descriptor"
+    a, b = old.model_dump(), new.model_dump()
+    diffs = []
+    for k in sorted(set(a) | set(b)):
+        if a.get(k) == b.get(k):
+            continue
+        if isinstance(a.get(k), dict) and isinstance(b.get(k), dict):
+            diffs += [
+                f"{k}.{p} {a[k].get(p)} -> {b[k].get(p)}"
+                for p in sorted(set(a[k]) | set(b[k]))
+                if a[k].get(p) != b[k].get(p)
+            ]
+        else:
+            diffs.append(f"{k} changed")
+    return ", ".join(diffs[:3]) + (f" and {len(diffs) - 3} more" if len(diffs) > 3 else "")

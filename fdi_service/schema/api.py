@@ -79,6 +79,12 @@ class FleetInfo(BaseModel):
     )
     calibration_error: str | None = Field(None, description="Why the last calibration failed")
     calibration_failures: int = 0
+    pending_descriptors: dict[str, str] = Field(
+        default_factory=dict,
+        description="Changed descriptors of calibrated filters held until their source "
+        "confirms them, per filter: what changed and when",
+    )
+    descriptor_changes: int = Field(0, description="Changed descriptors seen since start")
     samples_seen: int
     windows: int
     restarts: int = Field(description="Times the source's step count restarted")
