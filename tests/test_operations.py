@@ -391,3 +391,51 @@ def test_a_read_token_reads_and_cannot_write(tmp_path: Path) -> None:
         assert svc.send("PUT", "/fleets/default/config", token=write, **body).status_code == 404
     finally:
         svc.stop()
+
+
+def test_a_stray_descriptor_leaves_the_fleet_monitored_and_is_said(tmp_path: Path) -> None:
+    """A peer puts filter 2's descriptor with d11 off by 0.01 % into a monitored fleet: the
+    fleet stays monitoring (windows go on), /fleets and /health say a changed descriptor is
+    held; the simulator's own republished descriptor (every 200 steps) withdraws it."""
+    import zenoh
+
+    svc = start_service(tmp_path)
+    sim = subprocess.Popen(_sim(svc, steps=60_000, speed=100.0), env=ENV, stdout=subprocess.DEVNULL)
+    try:
+        svc.wait_window_end(2049, timeout=120)  # calibrated, a window tested
+        d = Fleet(FleetConfig(ships=8, path="eight")).descriptors()[2]
+        stray = d.model_copy(
+            update={"parameters": {**d.parameters, "d11": d.parameters["d11"] * 1.0001}}
+        )
+        with zenoh.open(zenoh_config(connect=[svc.endpoint])) as s:
+            s.put(
+                descriptor_key("default", 2),
+                stray.model_dump_json(),
+                congestion_control=zenoh.CongestionControl.BLOCK,
+            )
+            deadline = time.monotonic() + 60
+            while time.monotonic() < deadline:
+                fleet = svc.get("/fleets").json()[0]
+                if fleet["pending_descriptors"]:
+                    break
+                time.sleep(0.1)
+        assert (
+            fleet["state"] == "monitoring" and "parameters.d11" in fleet["pending_descriptors"]["2"]
+        )
+        assert fleet["descriptor_changes"] == 1
+        health = svc.get("/health").json()
+        assert health["status"] == "degraded"
+        assert any("filter 2: a changed descriptor" in p for p in health["problems"]), health
+        windows = fleet["windows"]
+        deadline = time.monotonic() + 120  # the simulator republishes its own every 200 steps
+        while time.monotonic() < deadline:
+            fleet = svc.get("/fleets").json()[0]
+            if not fleet["pending_descriptors"] and fleet["windows"] > windows:
+                break
+            time.sleep(0.2)
+        assert fleet["pending_descriptors"] == {} and fleet["state"] == "monitoring", fleet
+        assert fleet["windows"] > windows
+    finally:
+        sim.kill()
+        sim.wait()
+        svc.stop()
