@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import signal
 import subprocess
 import sys
 import time
@@ -73,19 +74,25 @@ def fdi(svc: Service, *args: str, timeout: float = 60) -> subprocess.CompletedPr
 def test_watch_and_listen_follow_the_live_run(
     live: tuple[Service, subprocess.Popen[bytes]],
 ) -> None:
-    svc, _ = live
+    svc, sim = live
+    # listen until the run is over (a bound of 600 s, never reached), then Ctrl-C: a fixed
+    # --duration missed the alarm on a loaded machine, where the run takes longer
     listen = subprocess.Popen(
-        [sys.executable, "-m", "clients.cli", "listen", "--json", "--duration", "25",
+        [sys.executable, "-m", "clients.cli", "listen", "--json", "--duration", "600",
          "--zenoh-connect", svc.endpoint],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV,
     )  # fmt: skip
-    r = fdi(svc, "watch", "--json", "--count", "3", timeout=90)
+    r = fdi(svc, "watch", "--json", "--count", "3", timeout=180)
     assert r.returncode == 0, r.stderr
     events = [json.loads(line) for line in r.stdout.splitlines()]
     assert sum(e["event"] == "window" for e in events) == 3
     assert all({"id", "event", "data"} <= set(e) for e in events)
+    assert sim.wait(timeout=180) == 0
+    svc.wait_window_end(3600 - 51)
+    svc.wait_idle()
+    listen.send_signal(signal.SIGINT)
     out, err = listen.communicate(timeout=60)
-    assert listen.returncode == 0, err
+    assert listen.returncode == 130, err  # Ctrl-C: what it had it printed
     msgs = [json.loads(line) for line in out.splitlines()]
     health = [m for m in msgs if m["kind"] == "health"]
     assert {m["filter_id"] for m in health} == {0, 1, 2, 3}
