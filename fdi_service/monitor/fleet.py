@@ -13,8 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-from collections.abc import Sequence
-from typing import Any, Literal, TypeVar
+from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -29,7 +28,6 @@ from ..schema import (
     FilterDescriptor,
     FilterHealth,
     FilterStatus,
-    FilterTestResult,
     StatusChange,
 )
 from . import state as saved
@@ -37,6 +35,7 @@ from .alignment import Rejected, StepAligner
 from .channels import present_slots, to_slots
 from .config import MonitorConfig
 from .decision import decide, levels
+from .descriptors import DescriptorGate, Held
 from .families import CalibrationContext
 from .families.bank import BankFamily
 from .families.consistency import ConsistencyFamily
@@ -45,12 +44,10 @@ from .families.physical import PhysicalFamily
 from .families.sensor import SensorFamily
 from .families.tuning import TuningFamily
 from .reference import ReferenceBuffer, kept_ships
-from .results import result
+from .results import filter_health, result
 from .rows import PhysicalRows, StepRows, step_rows
 from .sums import WindowRing, WindowSums
 from .tracks import TRACK_EVERY, FusedTrackLog, ShipSlots, TrackRings
-
-R = TypeVar("R", bound=FilterTestResult)
 
 __all__ = ["FleetMonitor", "Phase"]
 
@@ -113,13 +110,8 @@ class FleetMonitor:
         self.calibration_failures = 0
         #: status changes not yet taken by the caller (see take_events)
         self.events: list[StatusChange] = []
-        #: descriptors a restored calibration was made for (a different one voids it)
-        self._calibrated_for: dict[int, dict[str, Any]] = {}
-        #: changed descriptors of calibrated filters not applied yet: (descriptor, the step
-        #: it came at, what changed); see add_descriptor
-        self.pending: dict[int, tuple[FilterDescriptor, int, str]] = {}
-        #: changed descriptors seen since start (applied or not)
-        self.descriptor_changes = 0
+        #: the descriptors the calibration was made for, and the changed ones held
+        self.gate = DescriptorGate(fleet)
         for d in descriptors:
             self.add_descriptor(d)
 
@@ -186,85 +178,35 @@ class FleetMonitor:
 
     def health(self, l: int) -> FilterHealth:
         """Filter l's status and its statistics in the latest window."""
-        d = self.latest
-
-        def pick(results: Sequence[R]) -> R | None:
-            return next((r for r in results if r.filter_id == l), None)
-
-        return FilterHealth(
-            fleet=self.fleet,
-            filter_id=l,
-            status=self.status[l],
-            cell_centre=(float(self.centres[l, 0]), float(self.centres[l, 1])),
-            window_index=None if d is None else d.window_index,
-            window_end=None if d is None else d.window_end,
-            bank=None if d is None else pick(d.bank),
-            bank_global=None if d is None else pick(d.bank_global),
-            sensitivity=None if d is None else pick(d.sensitivity),
-            minmax=None if d is None else pick(d.minmax),
-            physical=[] if d is None else [p for p in d.physical if p.filter_id == l],
-            tuning=None if d is None else pick(d.tuning),
-            sensor=None if d is None else pick(d.sensor),
-        )
+        centre = (float(self.centres[l, 0]), float(self.centres[l, 1]))
+        return filter_health(self.fleet, l, self.status[l], centre, self.latest)
 
     # ---------------------------------------------------------------- life cycle
-    def add_descriptor(self, d: FilterDescriptor) -> None:
-        """Take filter d's descriptor.
+    @property
+    def pending(self) -> dict[int, Held]:
+        """Changed descriptors of calibrated filters held (:mod:`.descriptors`)."""
+        return self.gate.pending
 
-        Before a calibration it is taken as it comes. Once the fleet is calibrated, a
-        descriptor that differs from the one the calibration was made for is an event, not
-        an order: any peer can put one, and one put by mistake used to leave the whole fleet
-        blind for a new reference period. It is logged, counted (``descriptor_changes``) and
-        held as pending (``/fleets``, ``/health``) while the filter stays monitored on the
-        calibrated descriptor; it is applied -- and the fleet recalibrated -- when the
-        filter's own source confirms it, putting the same descriptor again at least
-        ``descriptor_confirm_steps`` steps later (sources republish theirs, the simulator
-        every 200 steps), or when a recalibration is asked for (``POST .../calibrate``).
-        The calibrated descriptor put again withdraws the pending one.
-        """
+    @property
+    def descriptor_changes(self) -> int:
+        """Changed descriptors seen since start, applied or not."""
+        return self.gate.changes
+
+    def add_descriptor(self, d: FilterDescriptor) -> None:
+        """Take filter d's descriptor: applied, held, or applied with a recalibration when
+        it changes a calibrated filter and its source confirmed it (:mod:`.descriptors`)."""
         if d.n_filters != self.n_filters or not 0 <= d.filter_id < self.n_filters:
             raise ValueError(f"descriptor of filter {d.filter_id} disagrees with the grid")
-        l, key = d.filter_id, saved.descriptor_key(d)
-        known = self._calibrated_for.get(l)
-        if known is not None and known != key:
-            held = self.pending.get(l)
-            step = self.last_processed
-            if held is None or saved.descriptor_key(held[0]) != key:
-                what = _changes(self.descriptors.get(l), d)
-                self.pending[l] = (d, step, what)
-                self.descriptor_changes += 1
-                log.warning(
-                    "fleet %s filter %d: a changed descriptor (%s) at step %d: kept on the "
-                    "calibrated one until its source puts it again after %d steps, or a "
-                    "recalibration is asked for",
-                    self.fleet,
-                    l,
-                    what,
-                    step,
-                    self.cfg.descriptor_confirm_steps,
-                )
-                return
-            if step - held[1] < self.cfg.descriptor_confirm_steps:
-                return
-            log.warning(
-                "fleet %s filter %d: the changed descriptor (%s) confirmed by its source "
-                "at step %d; calibrating anew",
-                self.fleet,
-                l,
-                held[2],
-                step,
-            )
+        verdict = self.gate.offer(
+            d,
+            self.descriptors.get(d.filter_id),
+            self.last_processed,
+            self.cfg.descriptor_confirm_steps,
+        )
+        if verdict != "hold":
             self._apply_descriptor(d)
+        if verdict == "confirm":
             self.recalibrate()
-            return
-        if self.pending.pop(l, None) is not None:
-            log.warning(
-                "fleet %s filter %d: the calibrated descriptor again: the pending change is "
-                "withdrawn",
-                self.fleet,
-                l,
-            )
-        self._apply_descriptor(d)
 
     def _apply_descriptor(self, d: FilterDescriptor) -> None:
         """Make ``d`` filter d.filter_id's descriptor (every family's view of it)."""
@@ -353,9 +295,8 @@ class FleetMonitor:
                 f"start_step {start_step} is in the past: the service keeps no raw samples; "
                 f"the next step to be processed is {nxt}"
             )
-        for d, _, _ in self.pending.values():  # asked for: the pending descriptors apply
+        for d in self.gate.take_pending():  # asked for: the held descriptors apply
             self._apply_descriptor(d)
-        self.pending = {}
         self.cfg = dataclasses.replace(
             self.cfg,
             calibration_start=start_step,
@@ -364,7 +305,7 @@ class FleetMonitor:
         self.phase = "calibrating"
         self._forget_calibration()
         self.windows = self.windows.restarted(self.cfg.window, self.cfg.stride)
-        self._calibrated_for = {}
+        self.gate.calibrated_for = {}
         self._set_status(
             dict.fromkeys(range(self.n_filters), "calibrating"), summary="recalibration started"
         )
@@ -421,7 +362,7 @@ class FleetMonitor:
             family.restore(st)
         self.reference.steps = st["ref_steps"]
         self.calibration = st["calibration"]
-        self._calibrated_for = dict(st["descriptors"])
+        self.gate.calibrated_for = dict(st["descriptors"])
         self.phase = "monitoring"
         self.reference.clear()
         self.unmonitored = (
@@ -435,7 +376,7 @@ class FleetMonitor:
         self._set_status(restored, summary="calibration restored after a restart")
         for l, d in self.descriptors.items():
             key = saved.descriptor_key(d)
-            if self._calibrated_for.get(l, key) != key:
+            if self.gate.calibrated_for.get(l, key) != key:
                 self.recalibrate()
                 return False
         return True
@@ -655,7 +596,7 @@ class FleetMonitor:
         )
         self.phase = "monitoring"
         self.unmonitored, self.calibration_error = unmonitored, None
-        self._calibrated_for = {l: saved.descriptor_key(d) for l, d in self.descriptors.items()}
+        self.gate.calibrated(self.descriptors)
         status: dict[int, FilterStatus] = {
             l: "unmonitored" if l in unmonitored else "healthy" for l in range(self.n_filters)
         }
@@ -757,23 +698,3 @@ def _grouped(fused: list[str], bank: dict[int, list[str]]) -> list[str]:
     for names, ls in by_list.items():
         out.append(f"bank filters {', '.join(map(str, ls))}: {', '.join(names)}")
     return out
-
-
-def _changes(old: FilterDescriptor | None, new: FilterDescriptor) -> str:
-    """What differs between two descriptors of a filter, in one line (at most 3 fields)."""
-    if old is None:
-        return "no earlier descriptor"
-    a, b = old.model_dump(), new.model_dump()
-    diffs = []
-    for k in sorted(set(a) | set(b)):
-        if a.get(k) == b.get(k):
-            continue
-        if isinstance(a.get(k), dict) and isinstance(b.get(k), dict):
-            diffs += [
-                f"{k}.{p} {a[k].get(p)} -> {b[k].get(p)}"
-                for p in sorted(set(a[k]) | set(b[k]))
-                if a[k].get(p) != b[k].get(p)
-            ]
-        else:
-            diffs.append(f"{k} changed")
-    return ", ".join(diffs[:3]) + (f" and {len(diffs) - 3} more" if len(diffs) > 3 else "")

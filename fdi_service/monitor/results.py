@@ -1,14 +1,26 @@
-"""Test results of the core (:class:`~fdi_service.core.lsa.ChiSquareResult`) as report fields."""
+"""Test results of the core (:class:`~fdi_service.core.lsa.ChiSquareResult`) as report
+fields, and a filter's health from a window's report."""
 
 from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import TypeVar
 
 import numpy as np
 from scipy import special
 
 from ..core.lsa import ChiSquareResult
-from ..schema import FilterTestResult, TestResult
+from ..schema import Diagnosis, FilterHealth, FilterStatus, FilterTestResult, TestResult
 
-__all__ = ["chi2_logsf", "filter_result", "log_pvalue", "result", "result_fields"]
+__all__ = [
+    "chi2_logsf",
+    "filter_health",
+    "filter_result",
+    "log_pvalue",
+    "result",
+    "result_fields",
+]
+R = TypeVar("R", bound=FilterTestResult)
 
 
 def result_fields(r: ChiSquareResult) -> dict[str, float | int | bool]:
@@ -50,3 +62,33 @@ def chi2_logsf(x: float, dof: int) -> float:
     a, y = 0.5 * dof, 0.5 * x
     series = 1.0 + (a - 1) / y + (a - 1) * (a - 2) / (y * y)
     return float((a - 1) * np.log(y) - y + np.log(series) - special.gammaln(a))
+
+
+def filter_health(
+    fleet: str,
+    l: int,
+    status: FilterStatus,
+    centre: tuple[float, float],
+    d: Diagnosis | None,
+) -> FilterHealth:
+    """Filter l's status and its statistics in window report ``d`` (None: none yet);
+    ``centre`` its cell's centre [m]."""
+
+    def pick(results: Sequence[R]) -> R | None:
+        return next((r for r in results if r.filter_id == l), None)
+
+    return FilterHealth(
+        fleet=fleet,
+        filter_id=l,
+        status=status,
+        cell_centre=centre,
+        window_index=None if d is None else d.window_index,
+        window_end=None if d is None else d.window_end,
+        bank=None if d is None else pick(d.bank),
+        bank_global=None if d is None else pick(d.bank_global),
+        sensitivity=None if d is None else pick(d.sensitivity),
+        minmax=None if d is None else pick(d.minmax),
+        physical=[] if d is None else [p for p in d.physical if p.filter_id == l],
+        tuning=None if d is None else pick(d.tuning),
+        sensor=None if d is None else pick(d.sensor),
+    )
