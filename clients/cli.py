@@ -144,41 +144,9 @@ def parser() -> argparse.ArgumentParser:
     i.add_argument("--at", type=float, default=None, help="start [simulated s] (default now)")
     i.add_argument("--end", type=float, default=None, help="repair time [simulated s]")
     i.add_argument("--timeout", type=float, default=5.0)
-    se = sub.add_parser("security", help="the secure profile's certificates and configurations")
-    se_sub = se.add_subparsers(dest="security_command", required=True)
-    si = se_sub.add_parser(
-        "init",
-        help="a throw-away CA, a certificate per member and the router's and members' Zenoh "
-        "configurations (mutual TLS and access control)",
-    )
-    si.add_argument("dir", type=Path, help="an empty folder to write them to")
-    si.add_argument(
-        "--members",
-        default=",".join(security.DEFAULT_MEMBERS),
-        help="certificate common names allowed on the fleet keys (default %(default)s)",
-    )
-    si.add_argument("--host", default="localhost", help="the router's host name")
-    si.add_argument("--port", type=int, default=7448, help="the router's TLS port")
-    si.add_argument("--days", type=int, default=365, help="how long the certificates last")
+    security.add_parser(sub)
     demo.add_parser(sub, common)
     return p
-
-
-def cmd_security(a: argparse.Namespace) -> int:
-    """``fdi security init DIR`` (clients/security.py)."""
-    members = tuple(m for m in a.members.split(",") if m)
-    try:
-        files = security.init(a.dir, members=members, host=a.host, port=a.port, days=a.days)
-    except (ValueError, RuntimeError) as exc:
-        print(f"fdi security init: {exc}", file=sys.stderr)
-        return 2
-    d = files[0].parent
-    print(f"wrote {len(files)} files to {d}:")
-    print(f"  router : fdi-router --zenoh-config {d / 'router.json5'}")
-    for m in members:
-        print(f"  {m:<7}: --zenoh-config {d / (m + '.json5')}  (key {d / (m + '.key')})")
-    print(f"keep {d / 'ca.key'} off the hosts (or delete it: it only signs new certificates)")
-    return 0
 
 
 # ------------------------------------------------------------------ commands
@@ -460,7 +428,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if a.command == "scenario":
             return cmd_scenario(a)
         if a.command == "security":
-            return cmd_security(a)
+            return security.cmd_security(a)
         token = a.token or read_token(a.token_file)
         with FdiClient(a.api, token=token) as c:
             return {

@@ -21,14 +21,16 @@ connect; one with an unlisted common name connects but is denied every key.
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
-__all__ = ["DEFAULT_MEMBERS", "ACL_MESSAGES", "init"]
+__all__ = ["ACL_MESSAGES", "DEFAULT_MEMBERS", "add_parser", "cmd_security", "init"]
 
 #: the certificates made by default: the service, the simulator (or a user's publisher) and
 #: a CLI client
@@ -142,3 +144,40 @@ def init(
         path.write_text(json.dumps(client_config(d, n, host, port), indent=2) + "\n")
         written.append(path)
     return written
+
+
+def add_parser(sub: Any) -> None:
+    """The ``security`` subcommand (``init``) and its flags."""
+    se = sub.add_parser("security", help="the secure profile's certificates and configurations")
+    se_sub = se.add_subparsers(dest="security_command", required=True)
+    si = se_sub.add_parser(
+        "init",
+        help="a throw-away CA, a certificate per member and the router's and members' Zenoh "
+        "configurations (mutual TLS and access control)",
+    )
+    si.add_argument("dir", type=Path, help="an empty folder to write them to")
+    si.add_argument(
+        "--members",
+        default=",".join(DEFAULT_MEMBERS),
+        help="certificate common names allowed on the fleet keys (default %(default)s)",
+    )
+    si.add_argument("--host", default="localhost", help="the router's host name")
+    si.add_argument("--port", type=int, default=7448, help="the router's TLS port")
+    si.add_argument("--days", type=int, default=365, help="how long the certificates last")
+
+
+def cmd_security(a: argparse.Namespace) -> int:
+    """``fdi security init DIR`` (clients/security.py)."""
+    members = tuple(m for m in a.members.split(",") if m)
+    try:
+        files = init(a.dir, members=members, host=a.host, port=a.port, days=a.days)
+    except (ValueError, RuntimeError) as exc:
+        print(f"fdi security init: {exc}", file=sys.stderr)
+        return 2
+    d = files[0].parent
+    print(f"wrote {len(files)} files to {d}:")
+    print(f"  router : fdi-router --zenoh-config {d / 'router.json5'}")
+    for m in members:
+        print(f"  {m:<7}: --zenoh-config {d / (m + '.json5')}  (key {d / (m + '.key')})")
+    print(f"keep {d / 'ca.key'} off the hosts (or delete it: it only signs new certificates)")
+    return 0
