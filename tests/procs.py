@@ -116,6 +116,18 @@ class Service:
             time.sleep(0.2)
         raise AssertionError("no fleet appeared")
 
+    def windows_after(self, index: int, count: int, timeout: float) -> list[dict[str, Any]]:
+        """Wait (bounded) until ``count`` windows after window ``index`` are reported;
+        returns them (AssertionError with the log's tail if they do not come)."""
+        deadline = time.monotonic() + timeout
+        new: list[dict[str, Any]] = []
+        while time.monotonic() < deadline and len(new) < count:
+            now = self.get("/fleets/default/reports", limit=1000).json()
+            new = [r for r in now if r["window_index"] > index]
+            time.sleep(0.3)
+        assert len(new) >= count, self.log_path.read_text()[-2000:]
+        return new
+
     def stop(self, sig: int = signal.SIGTERM) -> None:
         if self.proc.poll() is None:
             self.proc.send_signal(sig)
@@ -161,6 +173,12 @@ def start_service(
     proc.wait()
     log.close()
     raise AssertionError("service did not start: " + log_path.read_text())
+
+
+def restart_service(svc: Service, tmp: Path) -> Service:
+    """A new ``fdi-service`` on the stopped (or killed) one's database and ports."""
+    port, zport = int(svc.api.rsplit(":", 1)[1]), int(svc.endpoint.rsplit(":", 1)[1])
+    return start_service(tmp, db=svc.db, http_port=port, zenoh_port=zport)
 
 
 def _limit_files(n: int) -> None:

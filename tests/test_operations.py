@@ -13,7 +13,6 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any
 
 import httpx
 import pytest
@@ -30,6 +29,7 @@ from .procs import (
     SseReader,
     _sim,
     faulty_event,
+    restart_service,
     run_faulty_sim,
     start_service,
 )
@@ -311,17 +311,10 @@ def test_kill_9_during_a_store_outage_loses_only_what_waited(tmp_path: Path) -> 
         with sqlite3.connect(svc.db) as con:
             stored = [r[0] for r in con.execute("SELECT window_index FROM reports ORDER BY id")]
         assert stored == list(range(len(stored))) and stored
-        port, zport = int(svc.api.rsplit(":", 1)[1]), int(svc.endpoint.rsplit(":", 1)[1])
-        svc = start_service(tmp_path, db=svc.db, http_port=port, zenoh_port=zport)
+        svc = restart_service(svc, tmp_path)
         svc.wait_fleet(timeout=30)
         assert svc.get("/fleets").json()[0]["state"] == "monitoring"
-        deadline = time.monotonic() + 90
-        new: list[dict[str, Any]] = []
-        while time.monotonic() < deadline and len(new) < 2:
-            now = svc.get("/fleets/default/reports", limit=1000).json()
-            new = [r for r in now if r["window_index"] > max(stored)]
-            time.sleep(0.3)
-        assert len(new) >= 2, svc.log_path.read_text()[-2000:]
+        svc.windows_after(max(stored), 2, timeout=90)
         health = svc.get("/health").json()
         assert health["store"]["error"] is None and health["store"]["lost"] == 0, health
     finally:

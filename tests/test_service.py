@@ -24,7 +24,16 @@ from clients.api_client import parse_metrics
 from fdi_service.schema import FilterHealth
 from fdi_service.zenoh_config import zenoh_config
 
-from .procs import ENV, STEPS, Service, SseReader, _sim, run_faulty_sim, start_service
+from .procs import (
+    ENV,
+    STEPS,
+    Service,
+    SseReader,
+    _sim,
+    restart_service,
+    run_faulty_sim,
+    start_service,
+)
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.e2e]
 ONSET = 2100
@@ -296,21 +305,13 @@ def test_kill_9_mid_run_while_the_simulator_keeps_publishing(tmp_path: Path) -> 
         svc.wait_window_end(2049, timeout=60)  # calibrated, the first windows tested
         returned = {r["window_index"]: r for r in svc.get("/fleets/default/reports").json()}
         svc.stop(signal.SIGKILL)  # mid-run: a window is being filled
-        port = int(svc.api.rsplit(":", 1)[1])
-        zport = int(svc.endpoint.rsplit(":", 1)[1])
-        svc = start_service(tmp_path, db=svc.db, http_port=port, zenoh_port=zport)
+        svc = restart_service(svc, tmp_path)
         stored = {r["window_index"]: r for r in svc.get("/fleets/default/reports").json()}
         assert {k: stored[k] for k in returned} == returned
         # the simulator reconnects by itself; the fleet resumes on its saved calibration
         svc.wait_fleet(timeout=30)
         assert svc.get("/fleets").json()[0]["state"] == "monitoring"
-        deadline = time.monotonic() + 60
-        new: list[dict[str, Any]] = []
-        while time.monotonic() < deadline and len(new) < 3:
-            now = svc.get("/fleets/default/reports", limit=1000).json()
-            new = [r for r in now if r["window_index"] > max(returned)]
-            time.sleep(0.3)
-        assert len(new) >= 3, svc.log_path.read_text()[-2000:]
+        new = svc.windows_after(max(returned), 3, timeout=60)
         assert not any(r["alarm"] for r in new)
         h = svc.get("/health").json()["ingest"]
         assert h["processed"] > 0 and h["dropped"].get("internal_error", 0) == 0
