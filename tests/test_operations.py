@@ -432,3 +432,50 @@ def test_a_stray_descriptor_leaves_the_fleet_monitored_and_is_said(tmp_path: Pat
         sim.kill()
         sim.wait()
         svc.stop()
+
+
+def test_a_calibration_that_cannot_succeed_is_said_everywhere(tmp_path: Path) -> None:
+    """Recorded traffic too thin to calibrate on (one ship reporting every 90 s), replayed
+    into the service as processes: the fleet says calibration_failed with the reason and
+    retries on new periods, /health is degraded, every filter is unmonitored (never healthy
+    without a test) and ``fdi filters --check`` exits 1."""
+    lines = ["mmsi,time,lat,lon,sog,cog"]
+    for t in range(0, 3000, 90):
+        lon = -1.0 + 3.0 * t / (111_320.0 * 0.643)
+        lines.append(f"1,{t},50.0,{lon:.6f},3.0,90")
+    traffic = tmp_path / "thin.csv"
+    traffic.write_text("\n".join(lines) + "\n")
+    svc = start_service(
+        tmp_path / "svc", "--fleet", "thin", "--calibration-steps", "50", "--warmup", "0",
+        "--window", "200",
+    )  # fmt: skip
+    try:
+        sim = subprocess.run(
+            [sys.executable, "-m", "vessel_sim", "replay", str(traffic), "--fleet", "thin"]
+            + ["--grid", "1x1", "--zenoh-connect", svc.endpoint, "--linger", "1"],
+            capture_output=True,
+            text=True,
+            timeout=120,
+            env=ENV,
+        )
+        assert sim.returncode == 0, sim.stderr
+        svc.wait_idle()
+        fleet = svc.get("/fleets").json()[0]
+        assert fleet["state"] == "calibration_failed" and fleet["calibration_failures"] >= 2
+        assert "too few" in fleet["calibration_error"], fleet
+        health = svc.get("/health").json()
+        assert health["status"] == "degraded"
+        assert any("calibration failed" in p for p in health["problems"]), health
+        statuses = {f["status"] for f in svc.get("/fleets/thin/filters").json()}
+        assert statuses == {"unmonitored"}
+        check = subprocess.run(
+            [sys.executable, "-m", "clients.cli", "filters", "--api", svc.api, "--fleet", "thin"]
+            + ["--check"],
+            capture_output=True,
+            text=True,
+            timeout=30,
+            env=ENV,
+        )
+        assert check.returncode == 1, check.stdout + check.stderr
+    finally:
+        svc.stop()
