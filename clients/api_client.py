@@ -33,6 +33,7 @@ from fdi_service.schema import (
     FilterHealth,
     FilterHistory,
     FleetInfo,
+    FleetNotice,
     Health,
     StatusChange,
     Tracks,
@@ -112,19 +113,21 @@ def _raise_for(r: httpx.Response) -> None:
 
 @dataclass(frozen=True)
 class ServiceEvent:
-    """One server-sent event: its id, kind (``window``, ``status``, ``alarm``) and data;
-    ``model`` is the data as its schema model where there is one."""
+    """One server-sent event: its id, kind (``window``, ``status``, ``alarm``, ``notice``)
+    and data; ``model`` is the data as its schema model where there is one."""
 
     id: int
     kind: str
     data: dict[str, Any]
 
     @property
-    def model(self) -> StatusChange | AlarmEvent | dict[str, Any]:
+    def model(self) -> StatusChange | AlarmEvent | FleetNotice | dict[str, Any]:
         if self.kind == "status":
             return StatusChange.model_validate(self.data)
         if self.kind == "alarm":
             return AlarmEvent.model_validate(self.data)
+        if self.kind == "notice":
+            return FleetNotice.model_validate(self.data)
         return self.data
 
 

@@ -170,7 +170,8 @@ def _filter_table(rows: list[FilterHealth]) -> list[str]:
         centre = f"({r.cell_centre[0]:.0f}, {r.cell_centre[1]:.0f})"
         bank = fmt_test(None if r.bank is None else r.bank.model_dump())
         win = "-" if r.window_index is None else str(r.window_index)
-        out.append(f"{r.filter_id:>6} {r.status:>11} {centre:>20} {bank:>16} {win:>7}")
+        note = "" if r.note is None else f"  {r.note}"
+        out.append(f"{r.filter_id:>6} {r.status:>11} {centre:>20} {bank:>16} {win:>7}{note}")
     return out
 
 
@@ -314,6 +315,7 @@ def cmd_listen(a: argparse.Namespace) -> int:
             a.fleet,
             on_alarm=lambda e: q.put(("alarm", e)),
             on_health=lambda h: q.put(("health", h)),
+            on_notice=lambda m: q.put(("notice", m)),
         ) as lis,
     ):
         for h in lis.current():
@@ -335,6 +337,8 @@ def cmd_listen(a: argparse.Namespace) -> int:
                     f"alarm  {msg.fleet} window {msg.window_index}: {who}: {msg.summary}",
                     flush=True,
                 )
+            elif kind == "notice":
+                print(f"notice {msg.fleet} {msg.kind}: {msg.summary}", flush=True)
             else:
                 bank = (
                     ""

@@ -22,7 +22,7 @@ from typing import Any, TypeVar
 
 from pydantic import BaseModel, ValidationError
 
-from fdi_service.schema import AlarmEvent, FilterHealth
+from fdi_service.schema import AlarmEvent, FilterHealth, FleetNotice
 
 log = logging.getLogger(__name__)
 _M = TypeVar("_M", bound=BaseModel)
@@ -37,8 +37,9 @@ class Listener:
         An open session (the caller owns it).
     fleet : str
         Fleet id, or ``*`` for every fleet.
-    on_alarm, on_health : callables, optional
-        Called with each AlarmEvent / FilterHealth (on a Zenoh thread).
+    on_alarm, on_health, on_notice : callables, optional
+        Called with each AlarmEvent / FilterHealth / FleetNotice (on ``alarms/notice``: a
+        changed descriptor, a second source) on a Zenoh thread.
 
     Attributes
     ----------
@@ -53,11 +54,13 @@ class Listener:
         *,
         on_alarm: Callable[[AlarmEvent], None] | None = None,
         on_health: Callable[[FilterHealth], None] | None = None,
+        on_notice: Callable[[FleetNotice], None] | None = None,
     ) -> None:
         self.session = session
         self.fleet = fleet
         self.on_alarm = on_alarm
         self.on_health = on_health
+        self.on_notice = on_notice
         self.invalid = 0
         self._subs: list[Any] = []
 
@@ -98,6 +101,11 @@ class Listener:
             return None
 
     def _alarm(self, sample: Any) -> None:
+        if str(sample.key_expr).endswith("/notice"):
+            n = self._parse(FleetNotice, sample)
+            if n is not None and self.on_notice is not None:
+                self.on_notice(n)
+            return
         ev = self._parse(AlarmEvent, sample)
         if ev is not None and self.on_alarm is not None:
             self.on_alarm(ev)

@@ -50,11 +50,16 @@ from fdi_service.schema import (
     descriptor_key,
     encode_estimates,
     estimates_key,
+    new_source_id,
 )
 
 
 def _now() -> float:
     return time.monotonic()
+
+
+#: the source id of this process's reporters: one publisher, whatever its filters
+PROCESS_SOURCE = new_source_id()
 
 
 class ReportError(ValueError):
@@ -79,6 +84,11 @@ class Reporter:
         also asks for it by a query) [batches].
     pace_interval : float
         Ask the service's ingest queue at most this often (0: never) [s].
+    source : int, optional
+        The source id every batch carries (default: this process's, one for all its
+        reporters). The service takes a filter's batches from one source only; another
+        source publishing the same filter is dropped and reported as a second source, and
+        takes the filter over only once the first has been silent for a while (a restart).
     """
 
     def __init__(
@@ -88,6 +98,7 @@ class Reporter:
         *,
         descriptor_every: int = 200,
         pace_interval: float = 0.5,
+        source: int | None = None,
     ) -> None:
         try:
             self.descriptor = FilterDescriptor.model_validate(
@@ -100,6 +111,7 @@ class Reporter:
         self.session = session
         self.descriptor_every = descriptor_every
         self.pace_interval = pace_interval
+        self.source = PROCESS_SOURCE if source is None else source
         self._paced_at = time.monotonic()
         self.sent = 0
         #: seconds spent waiting for the service's queue to drain
@@ -233,7 +245,7 @@ class Reporter:
             if getattr(arrays, name).shape[0] != n:
                 rows = getattr(arrays, name).shape[0]
                 raise ReportError("bad_shape", f"{name} has {rows} rows, ship_ids {n}")
-        payload = encode_estimates(arrays)
+        payload = encode_estimates(arrays, self.source)
         try:
             decode_estimates(payload)
         except DecodeError as exc:

@@ -19,6 +19,8 @@ Out (the documentation's "Zenoh key space"), through the outbox:
 
 - ``fdi/{fleet}/alarms/{filter}`` -- an AlarmEvent for every window that isolates the filter
   (``fdi/{fleet}/alarms/unisolated`` when no filter is isolated);
+- ``fdi/{fleet}/alarms/notice`` -- a FleetNotice: a changed descriptor held or confirmed, a
+  second source on a filter, a source's takeover;
 - ``fdi/{fleet}/health/{filter}`` -- the filter's FilterHealth after every window and every
   status change (the transport's queryable answers from :meth:`health_items`).
 """
@@ -44,6 +46,7 @@ from .events import EventHub
 from .ingest import TRIM_SECONDS, IngestCounters, IngestQueue, release_memory
 from .metrics import Histogram, RateWindow
 from .monitor import FleetMonitor, Monitor, MonitorConfig, Phase, Rejected
+from .monitor.sources import source_name
 from .schema import (
     AlarmEvent,
     CalibrationInfo,
@@ -53,6 +56,8 @@ from .schema import (
     FilterDescriptor,
     FilterStatus,
     FleetInfo,
+    FleetNotice,
+    OtherSourceInfo,
     StatusChange,
     alarms_key,
     decode_estimates,
@@ -142,6 +147,8 @@ class ServiceRuntime:
         #: asks the transport for the descriptors on a key expression (set by the transport)
         self.request_descriptor: Callable[[str], None] = lambda _selector: None
         self._saved_cal: dict[str, object] = {}
+        #: notices taken from the fleets under the lock, published by _announce
+        self._notices: deque[FleetNotice] = deque()
         # health of every filter as published (the queryable answers from it, never waiting
         # for the worker's lock)
         self._health: dict[str, bytes] = {}
@@ -214,6 +221,12 @@ class ServiceRuntime:
                     f"fleet {name} filter {l}: a changed descriptor ({what}, step {step}) "
                     "waits for its source to confirm it; monitored on the calibrated one"
                     for l, (_, step, what) in sorted(fm.pending.items())
+                )
+                out.extend(
+                    f"fleet {name}: a second source ({source_name(o.source)}) publishes "
+                    f"filters {sorted(o.batches)}: {o.total} batches dropped (other_source), "
+                    f"the first source kept"
+                    for o in fm.sources.active(fm.n_filters)
                 )
                 if fm.phase == "calibration_failed":
                     out.append(f"fleet {name}: calibration failed: {fm.calibration_error}")
@@ -412,6 +425,11 @@ class ServiceRuntime:
                     self.request_descriptor(descriptor_key(b.fleet, b.filter_id))
                 return
             self.counters.drop(r.reason, str(r))
+            fm = self.monitor.fleets.get(b.fleet)
+            if fm is not None and fm.notices:  # a second source: said at once
+                with self._lock:
+                    changes = self._commit([])
+                self._announce([], changes)
             return
         self._timed(t0, diagnoses, b.ship_ids.size)
         self.counters.process()
@@ -453,7 +471,12 @@ class ServiceRuntime:
             self.store.add(d)
             self.windows_total[d.fleet] += 1
         changes: list[StatusChange] = []
+        noticed: set[str] = set()
         for fleet, fm in self.monitor.fleets.items():
+            notices = fm.take_notices()
+            if notices:
+                self._notices.extend(notices)
+                noticed.add(fleet)
             ev = fm.take_events()
             for c in ev:
                 self.store.add_transition(
@@ -475,7 +498,7 @@ class ServiceRuntime:
                 )
                 self._saved_cal[fleet] = fm.calibration
                 release_memory()
-        touched = {d.fleet for d in diagnoses} | {c.fleet for c in changes}
+        touched = {d.fleet for d in diagnoses} | {c.fleet for c in changes} | noticed
         touched |= {f for f in self.monitor.fleets if (f, None) not in self._health_lists}
         for fleet in touched:
             fm = self.monitor.fleets[fleet]
@@ -501,6 +524,13 @@ class ServiceRuntime:
                 self._on_diagnosis(d)
         for c in changes:
             self.hub.publish("status", c.fleet, c)
+        notices = []
+        while self._notices:
+            notices.append(self._notices.popleft())
+        for n in notices:
+            self.hub.publish("notice", n.fleet, n)
+            if self.outbox is not None:
+                self.outbox.put(alarms_key(n.fleet, "notice"), n.model_dump_json())
         out = self.outbox
         if out is None:
             return
@@ -556,6 +586,18 @@ def _view(fm: FleetMonitor) -> FleetView:
                 for l, (_, step, what) in sorted(fm.pending.items())
             },
             descriptor_changes=fm.descriptor_changes,
+            sources={str(l): source_name(s) for l, s in sorted(fm.sources.current.items())},
+            other_sources=[
+                OtherSourceInfo(
+                    source=source_name(o.source),
+                    filters=sorted(o.batches),
+                    batches=o.total,
+                    last_step=o.last_step,
+                    active=fm.sources.is_active(o, fm.n_filters),
+                )
+                for o in sorted(fm.sources.others.values(), key=lambda o: -o.last_seen)
+            ],
+            source_takeovers=fm.sources.switches,
             samples_seen=fm.samples_seen,
             windows=fm.windows_done,
             restarts=fm.restarts,

@@ -246,3 +246,32 @@ def run_faulty_sim(svc: Service, onset: float) -> SseReader:
             sim.kill()
             sim.wait()
     return sse
+
+
+def start_thin_fleet(tmp: Path) -> Service:
+    """A service whose fleet ``thin`` cannot be calibrated: recorded traffic of one ship
+    reporting every 90 s, replayed on a 1x1 grid (its reference periods have too few
+    samples); returned once the replay is processed (the service runs: stop it)."""
+    lines = ["mmsi,time,lat,lon,sog,cog"]
+    for t in range(0, 3000, 90):
+        lon = -1.0 + 3.0 * t / (111_320.0 * 0.643)
+        lines.append(f"1,{t},50.0,{lon:.6f},3.0,90")
+    traffic = tmp / "thin.csv"
+    traffic.write_text("\n".join(lines) + "\n")
+    svc = start_service(
+        tmp / "svc", "--fleet", "thin", "--calibration-steps", "50", "--warmup", "0",
+        "--window", "200",
+    )  # fmt: skip
+    sim = subprocess.run(
+        [sys.executable, "-m", "vessel_sim", "replay", str(traffic), "--fleet", "thin"]
+        + ["--grid", "1x1", "--zenoh-connect", svc.endpoint, "--linger", "1"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=ENV,
+    )
+    if sim.returncode != 0:
+        svc.stop()
+        raise AssertionError(sim.stderr)
+    svc.wait_idle()
+    return svc

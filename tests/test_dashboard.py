@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from .procs import ENV, _sim, start_service
+from .procs import ENV, _sim, start_service, start_thin_fleet
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.e2e]
 ONSET = 2100
@@ -128,6 +128,33 @@ def test_recorded_traffic_is_drawn_on_latitude_and_longitude(tmp_path: Path) -> 
                 assert any("°N" in t and "°W" in t for t in labels), labels
                 ARTIFACTS.mkdir(exist_ok=True)
                 page.screenshot(path=str(ARTIFACTS / "dashboard-replay.png"), full_page=True)
+            finally:
+                browser.close()
+    finally:
+        svc.stop()
+
+
+def test_a_failed_calibration_is_shown_with_its_reason(tmp_path: Path) -> None:
+    """Traffic too thin to calibrate on: the page says why under "Needs attention", and
+    every filter's row says unmonitored with the reason."""
+    from playwright.sync_api import sync_playwright
+
+    svc = start_thin_fleet(tmp_path)
+    try:
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=chromium(), args=CHROMIUM_ARGS)
+            try:
+                page = browser.new_page(viewport={"width": 1280, "height": 900})
+                page.goto(f"{svc.api}/", wait_until="domcontentloaded")
+                page.wait_for_selector("#attention:not([hidden]) #problems li", timeout=30_000)
+                (line,) = page.locator("#problems li").all_text_contents()
+                assert line.startswith("calibration failed") and "too few" in line, line
+                page.wait_for_selector('#filters tr[data-status="unmonitored"]', timeout=30_000)
+                note = page.locator('#filters tr[data-filter="0"] td.note').text_content()
+                assert note and "too few" in note, note
+                assert page.locator("#state").text_content() == "calibration_failed"
+                ARTIFACTS.mkdir(exist_ok=True)
+                page.screenshot(path=str(ARTIFACTS / "dashboard-calibration.png"), full_page=True)
             finally:
                 browser.close()
     finally:

@@ -52,9 +52,13 @@ def test_a_stray_changed_descriptor_is_held_and_the_fleet_stays_monitored() -> N
     assert fm.phase == "monitoring" and list(fm.pending) == [2]
     assert "parameters.d11" in fm.pending[2][2] and fm.descriptor_changes == 1
     assert fm.descriptors[2] == calibrated  # still monitored on the calibrated descriptor
+    (notice,) = fm.take_notices()  # an event on fdi/{fleet}/alarms/notice
+    assert notice.kind == "descriptor_changed" and notice.filter_id == 2
+    assert "parameters.d11" in notice.summary
     _run(fleet, m, 50)
     m.add_descriptor(_changed(calibrated))  # again, but sooner than CONFIRM steps: held
     assert fm.phase == "monitoring" and list(fm.pending) == [2]
+    assert fm.take_notices() == []  # the same change is said once
     m.add_descriptor(calibrated)  # the calibrated one again: the change is withdrawn
     assert fm.pending == {} and fm.phase == "monitoring"
 
@@ -67,6 +71,8 @@ def test_a_changed_descriptor_confirmed_by_its_source_recalibrates() -> None:
     _run(fleet, m, CONFIRM)
     m.add_descriptor(new)  # the source puts it again, CONFIRM steps later
     assert fm.pending == {} and fm.phase == "calibrating" and fm.descriptors[2] == new
+    kinds = [n.kind for n in fm.take_notices()]
+    assert kinds == ["descriptor_changed", "descriptor_confirmed"]
 
 
 def test_a_recalibration_asked_for_applies_the_held_descriptor() -> None:

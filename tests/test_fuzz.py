@@ -16,6 +16,7 @@ import pytest
 
 from fdi_service.schema import (
     EstimateArrays,
+    decode_estimates,
     encode_estimates,
     estimates_key,
 )
@@ -35,12 +36,15 @@ COUNTS = {
     "key_mismatch": 500,  # another fleet's payload on this fleet's key
     "unknown_filter": 1000,  # filter 9 of a 2x2 grid
     "future_step": 500,  # well-formed, but steps far ahead of the stream
+    "other_source": 500,  # well-formed, from a second publisher (another source id)
     "too_large": 3,  # 10 MB, a header announcing too many ships
     "huge_random": 2,  # 10 MB of random bytes
 }
 
 
-def _valid(rng: np.random.Generator, *, fleet: str = "default", filter_id: int = 1) -> bytes:
+def _valid(
+    rng: np.random.Generator, source: int, *, fleet: str = "default", filter_id: int = 1
+) -> bytes:
     n = 3
     return encode_estimates(
         EstimateArrays(
@@ -55,17 +59,22 @@ def _valid(rng: np.random.Generator, *, fleet: str = "default", filter_id: int =
             innovation_cov=np.broadcast_to(np.eye(3), (n, 3, 3)).copy(),
             u=rng.normal(size=(n, 3)),
             z=rng.normal(size=(n, 3)),
-        )
+        ),
+        source,
     )
 
 
-def _malformed(kind: str, rng: np.random.Generator) -> tuple[str, bytes]:
+def _malformed(kind: str, rng: np.random.Generator, source: int) -> tuple[str, bytes]:
+    """A message of ``kind``; a well-formed one carries ``source``, the simulator's id (a
+    forger reads it off the wire), but ``other_source``'s."""
     key = estimates_key("default", int(rng.integers(0, 4)))
     if kind == "random":
         return key, rng.bytes(int(rng.integers(0, 300)))
     if kind == "huge_random":
         return key, rng.bytes(10 * 2**20)
-    good = bytearray(_valid(rng, filter_id=int(key.split("/")[3])))
+    if kind == "other_source":
+        return key, _valid(rng, source ^ 1, filter_id=int(key.split("/")[3]))
+    good = bytearray(_valid(rng, source, filter_id=int(key.split("/")[3])))
     if kind == "bad_version":
         good[4:6] = struct.pack("<H", 99)
     elif kind == "non_finite":
@@ -74,17 +83,17 @@ def _malformed(kind: str, rng: np.random.Generator) -> tuple[str, bytes]:
     elif kind == "bad_length":
         good = good[: -int(rng.integers(1, 100))] if rng.random() < 0.5 else good + b"\0" * 8
     elif kind == "bad_covariance":
-        bad = _valid(rng, filter_id=int(key.split("/")[3]))
+        bad = _valid(rng, source, filter_id=int(key.split("/")[3]))
         arr = bytearray(bad)
         off = len(arr) - 8 * 18 * 3 + 8 * 6  # first ship's S_xx
         arr[off : off + 8] = np.array([-1.0]).tobytes()
         good = arr
     elif kind == "key_mismatch":
-        good = bytearray(_valid(rng, fleet="ghost", filter_id=int(key.split("/")[3])))
+        good = bytearray(_valid(rng, source, fleet="ghost", filter_id=int(key.split("/")[3])))
     elif kind == "future_step":
         good[12:20] = struct.pack("<q", 10**6 + int(rng.integers(0, 10**6)))
     elif kind == "unknown_filter":
-        return estimates_key("default", 9), _valid(rng, filter_id=9)
+        return estimates_key("default", 9), _valid(rng, source, filter_id=9)
     elif kind == "too_large":
         head = struct.pack("<4sHHIqdIH", b"FDIE", 1, 0, 1, 5, 5.0, 10**7, 7)
         return key, head + rng.bytes(10 * 2**20)
@@ -101,6 +110,11 @@ def _run(tmp: Path, *, fuzz: bool) -> tuple[list[dict[str, Any]], dict[str, Any]
     try:
         with zenoh.open(zenoh_config(connect=[svc.endpoint])) as s:
             stop = threading.Event()
+            seen: list[int] = []  # the simulator's source id, as a forger reads it
+            tap = s.declare_subscriber(  # noqa: F841 -- kept for the session's life
+                estimates_key("default", 0),
+                lambda smp: seen.append(decode_estimates(smp.payload.to_bytes()).source),
+            )
             sim = subprocess.Popen(_sim(svc, steps=STEPS), env=ENV, stdout=subprocess.DEVNULL)
 
             def flood() -> None:
@@ -119,6 +133,8 @@ def _run(tmp: Path, *, fuzz: bool) -> tuple[list[dict[str, Any]], dict[str, Any]
                 while newest() < 10 and time.monotonic() < deadline:
                     time.sleep(0.05)
                 last = newest()
+                assert seen, "no batch of the simulator seen"
+                source = seen[0]
                 for i, kind in enumerate(plan):
                     if stop.is_set():
                         break
@@ -126,10 +142,10 @@ def _run(tmp: Path, *, fuzz: bool) -> tuple[list[dict[str, Any]], dict[str, Any]
                         last = newest()
                     while len(copies) <= last:
                         copies.append(
-                            [(estimates_key("default", e.filter_id), encode_estimates(e))
+                            [(estimates_key("default", e.filter_id), encode_estimates(e, source))
                              for e in twin.step().estimates]
                         )  # fmt: skip
-                    key, payload = _malformed(kind, rng)
+                    key, payload = _malformed(kind, rng, source)
                     s.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
                     sent[kind] += 1
                     if i % 3 == 0 and last >= 0:
@@ -149,7 +165,10 @@ def _run(tmp: Path, *, fuzz: bool) -> tuple[list[dict[str, Any]], dict[str, Any]
         reports = svc.wait_window_end(STEPS - 51, timeout=120)
         svc.wait_idle()
         health = svc.get("/health").json()
-        assert health["status"] == "ok" and svc.proc.poll() is None
+        assert svc.proc.poll() is None
+        # the only problem a flood may leave: its second source, if it sent the last batches
+        assert all("a second source" in p for p in health["problems"]), health
+        assert health["status"] == ("degraded" if health["problems"] else "ok")
     finally:
         svc.stop()
     return reports, health, sent
@@ -167,6 +186,7 @@ def test_malformed_messages_are_counted_and_change_nothing(tmp_path: Path) -> No
     assert drops.get("key_mismatch") == sent["key_mismatch"]
     assert drops.get("too_large") == sent["too_large"]
     assert drops.get("future_step") == sent["future_step"]
+    assert drops.get("other_source") == sent["other_source"]
     framing = sum(drops.get(k, 0) for k in ("truncated", "bad_magic", "bad_length"))
     assert framing == sent["random"] + sent["bad_length"] + sent["huge_random"]
     # unknown filter: waits (1000 at most) for a descriptor that never comes, then counted

@@ -5,6 +5,7 @@ names cannot grow the service past ``--max-fleets``."""
 
 from __future__ import annotations
 
+import json
 import signal
 import socket
 import sqlite3
@@ -13,6 +14,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import httpx
 import pytest
@@ -32,6 +34,7 @@ from .procs import (
     restart_service,
     run_faulty_sim,
     start_service,
+    start_thin_fleet,
 )
 
 pytestmark = [pytest.mark.e2e]
@@ -388,8 +391,9 @@ def test_a_read_token_reads_and_cannot_write(tmp_path: Path) -> None:
 
 def test_a_stray_descriptor_leaves_the_fleet_monitored_and_is_said(tmp_path: Path) -> None:
     """A peer puts filter 2's descriptor with d11 off by 0.01 % into a monitored fleet: the
-    fleet stays monitoring (windows go on), /fleets and /health say a changed descriptor is
-    held; the simulator's own republished descriptor (every 200 steps) withdraws it."""
+    fleet stays monitoring (windows go on), /fleets, /health, the filter's note and a notice
+    on ``fdi/default/alarms/notice`` say a changed descriptor is held; the simulator's own
+    republished descriptor (every 200 steps) withdraws it."""
     import zenoh
 
     svc = start_service(tmp_path)
@@ -400,7 +404,11 @@ def test_a_stray_descriptor_leaves_the_fleet_monitored_and_is_said(tmp_path: Pat
         stray = d.model_copy(
             update={"parameters": {**d.parameters, "d11": d.parameters["d11"] * 1.0001}}
         )
+        notices: list[str] = []
         with zenoh.open(zenoh_config(connect=[svc.endpoint])) as s:
+            s.declare_subscriber(
+                "fdi/default/alarms/notice", lambda smp: notices.append(smp.payload.to_string())
+            )
             s.put(
                 descriptor_key("default", 2),
                 stray.model_dump_json(),
@@ -409,9 +417,13 @@ def test_a_stray_descriptor_leaves_the_fleet_monitored_and_is_said(tmp_path: Pat
             deadline = time.monotonic() + 60
             while time.monotonic() < deadline:
                 fleet = svc.get("/fleets").json()[0]
-                if fleet["pending_descriptors"]:
+                if fleet["pending_descriptors"] and notices:
                     break
                 time.sleep(0.1)
+        (notice,) = (json.loads(n) for n in notices)  # an event on the alarms channel
+        assert notice["kind"] == "descriptor_changed" and notice["filter_id"] == 2, notice
+        (f2,) = [f for f in svc.get("/fleets/default/filters").json() if f["filter_id"] == 2]
+        assert f2["status"] == "healthy" and "changed descriptor held" in f2["note"], f2
         assert (
             fleet["state"] == "monitoring" and "parameters.d11" in fleet["pending_descriptors"]["2"]
         )
@@ -439,35 +451,19 @@ def test_a_calibration_that_cannot_succeed_is_said_everywhere(tmp_path: Path) ->
     into the service as processes: the fleet says calibration_failed with the reason and
     retries on new periods, /health is degraded, every filter is unmonitored (never healthy
     without a test) and ``fdi filters --check`` exits 1."""
-    lines = ["mmsi,time,lat,lon,sog,cog"]
-    for t in range(0, 3000, 90):
-        lon = -1.0 + 3.0 * t / (111_320.0 * 0.643)
-        lines.append(f"1,{t},50.0,{lon:.6f},3.0,90")
-    traffic = tmp_path / "thin.csv"
-    traffic.write_text("\n".join(lines) + "\n")
-    svc = start_service(
-        tmp_path / "svc", "--fleet", "thin", "--calibration-steps", "50", "--warmup", "0",
-        "--window", "200",
-    )  # fmt: skip
+    svc = start_thin_fleet(tmp_path)
     try:
-        sim = subprocess.run(
-            [sys.executable, "-m", "vessel_sim", "replay", str(traffic), "--fleet", "thin"]
-            + ["--grid", "1x1", "--zenoh-connect", svc.endpoint, "--linger", "1"],
-            capture_output=True,
-            text=True,
-            timeout=120,
-            env=ENV,
-        )
-        assert sim.returncode == 0, sim.stderr
-        svc.wait_idle()
         fleet = svc.get("/fleets").json()[0]
         assert fleet["state"] == "calibration_failed" and fleet["calibration_failures"] >= 2
         assert "too few" in fleet["calibration_error"], fleet
         health = svc.get("/health").json()
         assert health["status"] == "degraded"
         assert any("calibration failed" in p for p in health["problems"]), health
-        statuses = {f["status"] for f in svc.get("/fleets/thin/filters").json()}
-        assert statuses == {"unmonitored"}
+        filters = svc.get("/fleets/thin/filters").json()
+        assert {f["status"] for f in filters} == {"unmonitored"}
+        assert all("too few" in f["note"] for f in filters), filters
+        cal = svc.get("/fleets/thin/calibration")
+        assert cal.status_code == 404 and "calibration failed" in cal.json()["detail"]
         check = subprocess.run(
             [sys.executable, "-m", "clients.cli", "filters", "--api", svc.api, "--fleet", "thin"]
             + ["--check"],
@@ -477,5 +473,77 @@ def test_a_calibration_that_cannot_succeed_is_said_everywhere(tmp_path: Path) ->
             env=ENV,
         )
         assert check.returncode == 1, check.stdout + check.stderr
+        assert "unmonitored" in check.stdout and "too few" in check.stdout, check.stdout
     finally:
+        svc.stop()
+
+
+def test_a_second_simulator_on_the_fleet_is_said_and_kept_out(tmp_path: Path) -> None:
+    """A second simulator started on the same fleet name with another grid, while the first
+    is in its reference period: within a few steps /fleets names the second source and
+    /health is degraded; the event stream and Zenoh carry one second_source notice; its
+    batches are counted as other_source and logged once; the first's calibration is made on
+    its own steps (no restart) and the fleet monitors as if alone."""
+    import zenoh
+
+    svc = start_service(tmp_path)
+    first = subprocess.Popen(_sim(svc, steps=3000, speed=100.0), env=ENV, stdout=subprocess.DEVNULL)
+    second = None
+    notices: list[str] = []
+    try:
+        sse = SseReader(
+            f"{svc.api}/api/v1/fleets/default/events",
+            lambda evs: any(e["event"] == "notice" for e in evs),
+        )
+        svc.wait_fleet()
+        sse.start()
+        with zenoh.open(zenoh_config(connect=[svc.endpoint])) as s:
+            s.declare_subscriber(
+                "fdi/default/alarms/notice", lambda smp: notices.append(smp.payload.to_string())
+            )
+            second = subprocess.Popen(
+                _sim(svc, "--grid", "3x3", "--seed", "9", steps=500, speed=50.0),
+                env=ENV,
+                stdout=subprocess.DEVNULL,
+            )
+            deadline = time.monotonic() + 90
+            fleet: dict[str, Any] = {}
+            while time.monotonic() < deadline:
+                fleet = svc.get("/fleets").json()[0]
+                if fleet["other_sources"] and fleet["other_sources"][0]["active"]:
+                    break
+                time.sleep(0.1)
+            health = svc.get("/health").json()
+            (other,) = fleet["other_sources"]
+            assert other["active"] and set(other["filters"]) == {0, 1, 2, 3}, fleet
+            assert other["source"] not in fleet["sources"].values()
+            assert len(set(fleet["sources"].values())) == 1  # every filter: the first's
+            assert health["status"] == "degraded", health
+            assert any("a second source" in p for p in health["problems"]), health
+            assert health["ingest"]["dropped"].get("other_source", 0) > 0
+            sse.join(timeout=60)
+            (ev,) = [e for e in sse.events if e["event"] == "notice"]
+            assert ev["data"]["kind"] == "second_source" and ev["data"]["source"] == other["source"]
+            deadline = time.monotonic() + 30
+            while not notices and time.monotonic() < deadline:
+                time.sleep(0.1)
+            assert len(notices) == 1 and '"second_source"' in notices[0]
+        assert second.wait(timeout=120) == 0
+        assert first.poll() is None  # the second ended first: no takeover was due
+        assert first.wait(timeout=120) == 0
+        svc.wait_idle()
+        fleet = svc.get("/fleets").json()[0]
+        assert fleet["state"] == "monitoring" and fleet["windows"] >= 1, fleet
+        assert fleet["restarts"] == 0 and fleet["source_takeovers"] == 0
+        assert not fleet["other_sources"][0]["active"]  # gone: /health no longer says it
+        assert not any("a second source" in p for p in svc.get("/health").json()["problems"])
+        cal = svc.get("/fleets/default/calibration").json()
+        assert cal["reference_steps"][1] < 3000, cal
+        log = svc.log_path.read_text()
+        assert log.count("a second source") == 1, log
+    finally:
+        for p in (first, second):
+            if p is not None and p.poll() is None:
+                p.kill()
+                p.wait()
         svc.stop()

@@ -1,3 +1,4 @@
+import dataclasses
 import struct
 
 import numpy as np
@@ -40,8 +41,26 @@ def test_binary_roundtrip(rng):
         assert_array_equal(getattr(out, name), getattr(b, name))
     np.testing.assert_allclose(out.innovation_cov, b.innovation_cov, rtol=0, atol=1e-15)
     assert (out.fleet, out.filter_id, out.step, out.time) == ("north-sea_1", 3, 42, 42.0)
-    # version 2: header, 2 dimension bytes, fleet, ids and ages, 1 flag byte and 18 floats
-    assert len(encode_estimates(b)) == 34 + 2 + len("north-sea_1") + 4 * (16 + 1 + 144)
+    assert out.source == 0
+    # version 3: header, 2 dimension bytes, the source id, fleet, ids and ages, 1 flag byte
+    # and 18 floats
+    assert len(encode_estimates(b)) == 34 + 2 + 8 + len("north-sea_1") + 4 * (16 + 1 + 144)
+    assert decode_estimates(encode_estimates(b, 2**64 - 1)).source == 2**64 - 1
+    assert decode_estimates(encode_estimates(dataclasses.replace(b, source=7))).source == 7
+
+
+def test_version_2_payload_still_read(rng):
+    """Version 2 is version 3 without the source id: it reads as source 0 ("not said")."""
+    b = _batch(rng)
+    p = bytearray(encode_estimates(b, 12345))
+    v2 = bytes(p[:4]) + struct.pack("<H", 2) + bytes(p[6:36]) + bytes(p[44:])
+    out = decode_estimates(v2)
+    assert out.source == 0
+    for name in ("ship_ids", "track_age", "y_pred", "innovation", "u", "z"):
+        assert_array_equal(getattr(out, name), getattr(b, name))
+    with pytest.raises(DecodeError) as e:  # a version-3 header on a version-2 body
+        decode_estimates(bytes(p[:36]) + bytes(p[44:]))
+    assert e.value.reason == "bad_length"
 
 
 def _encode_v1(b: EstimateArrays) -> bytes:
@@ -90,7 +109,7 @@ def test_kinematic_batch_roundtrip(rng):
         measured=np.array([True, False, True]),
     )
     p = encode_estimates(b)
-    assert len(p) == 34 + 2 + len("solent") + n * (16 + 1 + 8 * (2 + 2 + 3 + 0 + 2))
+    assert len(p) == 34 + 2 + 8 + len("solent") + n * (16 + 1 + 8 * (2 + 2 + 3 + 0 + 2))
     out = decode_estimates(p)
     assert out.u.shape == (3, 0) and out.innovation_cov.shape == (3, 2, 2)
     assert_array_equal(out.measured, b.measured)
@@ -154,7 +173,7 @@ def test_fault_command_validation():
     with pytest.raises(ValueError, match="param"):
         FaultCommand(filter_id=1, param="x11", change=0.01)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="schema_version"):
-        FaultCommand(schema_version=3, filter_id=1, param="d11", change=0.01)
+        FaultCommand(schema_version=4, filter_id=1, param="d11", change=0.01)
     assert FaultCommand(schema_version=1, filter_id=1, param="d11", change=0.01).filter_id == 1
 
 

@@ -26,6 +26,7 @@ from fdi_service.schema import (
     encode_estimates,
     estimates_key,
     faults_key,
+    new_source_id,
     truth_key,
 )
 
@@ -56,6 +57,8 @@ class SimulatorBus:
         self.publish_truth = publish_truth
         self.descriptor_every = descriptor_every
         self.lock = threading.Lock()  # the fleet is stepped and faulted from two threads
+        #: this run's source id in every batch: a second simulator on the fleet is told apart
+        self.source = new_source_id()
         self._session: Any = None
         self._entities: list[Any] = []
         self._pubs: list[Any] = []
@@ -160,7 +163,7 @@ class SimulatorBus:
             with self.lock:
                 r = self.fleet.step()
             for est in r.estimates:
-                self._pubs[est.filter_id].put(encode_estimates(est))
+                self._pubs[est.filter_id].put(encode_estimates(est, self.source))
             if self.publish_truth and not isinstance(r, ReplayStep):
                 for s_id in range(self.fleet.n_vessels):
                     truth = ShipTruth(

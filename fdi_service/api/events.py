@@ -1,4 +1,5 @@
-"""``GET /fleets/{fleet}/events``: server-sent events (``window``, ``status``, ``alarm``)."""
+"""``GET /fleets/{fleet}/events``: server-sent events (``window``, ``status``, ``alarm``,
+``notice``)."""
 
 from __future__ import annotations
 
@@ -32,7 +33,8 @@ def router(auth: Auth) -> APIRouter:
         last_event_id: Annotated[int | None, Header(ge=0)] = None,
     ) -> StreamingResponse:
         """Server-sent events of the fleet: ``window`` (each report, compact), ``status``
-        (StatusChange) and ``alarm`` (AlarmEvent); ``Last-Event-ID`` resumes a stream."""
+        (StatusChange), ``alarm`` (AlarmEvent) and ``notice`` (FleetNotice: a changed
+        descriptor, a second source); ``Last-Event-ID`` resumes a stream."""
         view_of(rt, fleet)
         sub, backlog = rt.hub.subscribe(fleet, last_event_id)
 

@@ -93,6 +93,12 @@ def router(auth: Auth) -> APIRouter:
     @r.get("/{fleet}/calibration", response_model=CalibrationInfo, dependencies=[auth.read])
     def calibration(rt: Runtime, fleet: FleetPath) -> CalibrationInfo:
         v = view_of(rt, fleet)
+        if v.calibration is None and v.info.calibration_error is not None:
+            raise HTTPException(
+                404,
+                f"fleet {fleet!r}: calibration failed ({v.info.calibration_failures} times): "
+                f"{v.info.calibration_error}; a new reference period is under way",
+            )
         if v.calibration is None:
             raise HTTPException(404, f"fleet {fleet!r} is still calibrating")
         return v.calibration

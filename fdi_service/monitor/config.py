@@ -120,6 +120,15 @@ class MonitorConfig:
         ge=0,
         family="window",
     )
+    source_takeover_steps: int = option(
+        20,
+        "a second publisher of a filter's batches (another source id) is dropped as "
+        "other_source; it takes the filter over only after this many of its steps with none "
+        "from the first (a publisher that restarted)",
+        unit="steps",
+        ge=1,
+        family="window",
+    )
     warmup: int = option(
         300,
         "track age before a track's samples count (at a 1 s cycle; follows longer cycles)",

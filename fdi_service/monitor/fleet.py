@@ -28,6 +28,8 @@ from ..schema import (
     FilterDescriptor,
     FilterHealth,
     FilterStatus,
+    FleetNotice,
+    NoticeKind,
     StatusChange,
 )
 from . import state as saved
@@ -46,6 +48,7 @@ from .families.tuning import TuningFamily
 from .reference import ReferenceBuffer, kept_ships
 from .results import filter_health, result
 from .rows import PhysicalRows, StepRows, step_rows
+from .sources import SourceGate, source_name
 from .sums import WindowRing, WindowSums
 from .tracks import TRACK_EVERY, FusedTrackLog, ShipSlots, TrackRings
 
@@ -110,8 +113,12 @@ class FleetMonitor:
         self.calibration_failures = 0
         #: status changes not yet taken by the caller (see take_events)
         self.events: list[StatusChange] = []
+        #: notices not yet taken by the caller (see take_notices)
+        self.notices: list[FleetNotice] = []
         #: the descriptors the calibration was made for, and the changed ones held
         self.gate = DescriptorGate(fleet)
+        #: each filter's publisher, and the second ones seen (:mod:`.sources`)
+        self.sources = SourceGate(fleet, cfg.source_takeover_steps)
         for d in descriptors:
             self.add_descriptor(d)
 
@@ -126,6 +133,7 @@ class FleetMonitor:
         cfg = cfg.for_cycle(self.ts)
         self._cfg = cfg
         self.aligner.max_delay_steps = cfg.max_delay_steps
+        self.sources.takeover_steps = cfg.source_takeover_steps
         for family in (self.fused, self.bank):
             family.configure(cfg)
         self.physical.cfg = cfg
@@ -179,7 +187,11 @@ class FleetMonitor:
     def health(self, l: int) -> FilterHealth:
         """Filter l's status and its statistics in the latest window."""
         centre = (float(self.centres[l, 0]), float(self.centres[l, 1]))
-        return filter_health(self.fleet, l, self.status[l], centre, self.latest)
+        note = self.unmonitored.get(l)
+        if note is None and l in self.pending:
+            held = self.pending[l]
+            note = f"a changed descriptor held ({held.what}, at step {held.step})"
+        return filter_health(self.fleet, l, self.status[l], centre, self.latest, note)
 
     # ---------------------------------------------------------------- life cycle
     @property
@@ -197,6 +209,7 @@ class FleetMonitor:
         it changes a calibrated filter and its source confirmed it (:mod:`.descriptors`)."""
         if d.n_filters != self.n_filters or not 0 <= d.filter_id < self.n_filters:
             raise ValueError(f"descriptor of filter {d.filter_id} disagrees with the grid")
+        held = self.gate.changes
         verdict = self.gate.offer(
             d,
             self.descriptors.get(d.filter_id),
@@ -205,7 +218,22 @@ class FleetMonitor:
         )
         if verdict != "hold":
             self._apply_descriptor(d)
+        if self.gate.changes > held:
+            what = self.gate.pending[d.filter_id].what
+            self._notice(
+                "descriptor_changed",
+                f"filter {d.filter_id}: a changed descriptor ({what}) is held until its "
+                f"source puts it again after {self.cfg.descriptor_confirm_steps} steps; "
+                "monitored on the calibrated one",
+                d.filter_id,
+            )
         if verdict == "confirm":
+            self._notice(
+                "descriptor_confirmed",
+                f"filter {d.filter_id}: its source confirmed the changed descriptor: "
+                "applied, calibrating anew",
+                d.filter_id,
+            )
             self.recalibrate()
 
     def _apply_descriptor(self, d: FilterDescriptor) -> None:
@@ -241,6 +269,25 @@ class FleetMonitor:
         """The status changes since the last call (the caller publishes and stores them)."""
         out, self.events = self.events, []
         return out
+
+    def take_notices(self) -> list[FleetNotice]:
+        """The notices since the last call (the caller publishes them)."""
+        out, self.notices = self.notices, []
+        return out
+
+    def _notice(
+        self, kind: NoticeKind, summary: str, filter_id: int | None, source: int | None = None
+    ) -> None:
+        self.notices.append(
+            FleetNotice(
+                fleet=self.fleet,
+                kind=kind,
+                filter_id=filter_id,
+                step=self.last_processed,
+                source=None if source is None else source_name(source),
+                summary=summary,
+            )
+        )
 
     def _set_status(
         self, new: dict[int, FilterStatus], d: Diagnosis | None = None, summary: str = ""
@@ -420,12 +467,49 @@ class FleetMonitor:
                 f"inputs; the descriptor declares {list(d.output_channels)} and "
                 f"{list(d.input_channels)}",
             )
+        self._check_source(b)
         if self.aligner.accept(b):
             # the source restarted its step count (a simulator or fusion centre came back):
             # tracks start anew (their warm-up applies again); the calibration, the window
             # under way and the history are kept
             self.rings.reset()
             self.restarts += 1
+
+    def _check_source(self, b: EstimateArrays) -> None:
+        """Take only the batches of the filter's own source (:mod:`.sources`)."""
+        l, others = b.filter_id, len(self.sources.others)
+        verdict = self.sources.offer(l, b.source, b.step)
+        if verdict == "switch":
+            # a new source took the filter over: its tracks are not the old source's, and a
+            # reference period under way starts again on the new source alone
+            self.rings.reset()
+            self.restarts += 1
+            if self.phase != "monitoring":
+                self._forget_calibration()
+            self._notice(
+                "source_takeover",
+                f"filter {l}: source {source_name(b.source)} took over from a source silent "
+                f"for {self.sources.takeover_steps} of its steps; tracks restarted"
+                + ("" if self.phase == "monitoring" else ", the reference period anew"),
+                l,
+                b.source,
+            )
+            return
+        if verdict == "take":
+            return
+        if len(self.sources.others) > others:
+            self._notice(
+                "second_source",
+                f"a second source ({source_name(b.source)}) publishes batches of filter {l}, "
+                f"held by {source_name(self.sources.current[l])}: dropped as other_source",
+                l,
+                b.source,
+            )
+        raise Rejected(
+            "other_source",
+            f"{self.fleet}/{l} step {b.step}: a batch of source {source_name(b.source)}; the "
+            f"filter's source is {source_name(self.sources.current[l])}",
+        )
 
     def _flush(self) -> list[Diagnosis]:
         out: list[Diagnosis] = []

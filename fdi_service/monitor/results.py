@@ -70,9 +70,10 @@ def filter_health(
     status: FilterStatus,
     centre: tuple[float, float],
     d: Diagnosis | None,
+    note: str | None = None,
 ) -> FilterHealth:
     """Filter l's status and its statistics in window report ``d`` (None: none yet);
-    ``centre`` its cell's centre [m]."""
+    ``centre`` its cell's centre [m]; ``note`` why it is unmonitored, or what is held."""
 
     def pick(results: Sequence[R]) -> R | None:
         return next((r for r in results if r.filter_id == l), None)
@@ -91,4 +92,5 @@ def filter_health(
         physical=[] if d is None else [p for p in d.physical if p.filter_id == l],
         tuning=None if d is None else pick(d.tuning),
         sensor=None if d is None else pick(d.sensor),
+        note=note,
     )

@@ -9,7 +9,7 @@ codec), :mod:`.reports` (results, diagnosis, health), :mod:`.api` (HTTP bodies).
 
 This package is imported by ``vessel_sim`` and ``clients``; it imports nothing of theirs.
 
-Zenoh key space (versions 1 and 2, see docs/api.md):
+Zenoh key space (versions 1 to 3, see docs/api.md):
 
 - ``fleet/{fleet}/filters/{filter}/descriptor``  -- :class:`FilterDescriptor` (JSON; queryable)
 - ``fleet/{fleet}/filters/{filter}/estimates``   -- estimate batch (binary)
@@ -17,6 +17,7 @@ Zenoh key space (versions 1 and 2, see docs/api.md):
 - ``fleet/{fleet}/control/faults``               -- :class:`FaultCommand` (JSON; queryable
   replying :class:`FaultAck`)
 - ``fdi/{fleet}/alarms/{filter}``                -- :class:`AlarmEvent` (JSON)
+- ``fdi/{fleet}/alarms/notice``                  -- :class:`FleetNotice` (JSON, version 3)
 - ``fdi/services/{instance}``                    -- liveliness token of a running service
 - ``fdi/services/{instance}/ingest``             -- queryable: its ingest queue's depth and
   capacity (JSON), on which a publisher paces itself
@@ -33,6 +34,7 @@ from .api import (
     FleetInfo,
     Health,
     IngestInfo,
+    OtherSourceInfo,
     ShipTrack,
     StoreInfo,
     Tracks,
@@ -55,6 +57,7 @@ from .base import (
     health_key,
     ingest_key,
     liveliness_key,
+    new_source_id,
     parse_change,
     truth_key,
 )
@@ -89,6 +92,8 @@ from .reports import (
     Diagnosis,
     FilterHealth,
     FilterTestResult,
+    FleetNotice,
+    NoticeKind,
     PhysicalTestResult,
     SensorTestResult,
     StatusChange,
@@ -120,9 +125,12 @@ __all__ = [
     "FilterTestResult",
     "FilterWindow",
     "FleetInfo",
+    "FleetNotice",
+    "NoticeKind",
     "Grid",
     "Health",
     "IngestInfo",
+    "OtherSourceInfo",
     "StoreInfo",
     "MAX_SHIPS_PER_BATCH",
     "PHYSICAL_PARAMETERS",
@@ -146,6 +154,7 @@ __all__ = [
     "Tracks",
     "Transition",
     "alarms_key",
+    "new_source_id",
     "check_fleet_name",
     "decode_estimates",
     "descriptor_key",

@@ -13,6 +13,7 @@ __all__ = [
     "IngestInfo",
     "Health",
     "FleetInfo",
+    "OtherSourceInfo",
     "FilterWindow",
     "FilterHistory",
     "ShipTrack",
@@ -68,6 +69,18 @@ class Health(BaseModel):
     fleets: list[str]
 
 
+class OtherSourceInfo(BaseModel):
+    """A second publisher of a fleet's filters (FleetInfo.other_sources)."""
+
+    source: str = Field(description="Its id (16 hex digits)")
+    filters: list[int] = Field(description="The filters whose batches it sends")
+    batches: int = Field(description="Its batches dropped (other_source)")
+    last_step: int = Field(description="Its last step, on its own counter [steps]")
+    active: bool = Field(
+        description="Whether it publishes now (within the last source_takeover_steps steps)"
+    )
+
+
 class FleetInfo(BaseModel):
     fleet: str
     n_filters: int
@@ -85,6 +98,19 @@ class FleetInfo(BaseModel):
         "confirms them, per filter: what changed and when",
     )
     descriptor_changes: int = Field(0, description="Changed descriptors seen since start")
+    sources: dict[str, str] = Field(
+        default_factory=dict,
+        description="Each filter's source: the publisher id its batches carry (16 hex digits; "
+        "'unnamed' for version-1/2 batches)",
+    )
+    other_sources: list[OtherSourceInfo] = Field(
+        default_factory=list,
+        description="Second publishers of the fleet's filters seen since start (the 16 most "
+        "recent), newest first: their batches are dropped as other_source",
+    )
+    source_takeovers: int = Field(
+        0, description="Times a new source took a filter over from a silent one"
+    )
     samples_seen: int
     windows: int
     restarts: int = Field(description="Times the source's step count restarted")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import re
+import secrets
 from dataclasses import dataclass
 from typing import Literal
 
@@ -28,14 +29,23 @@ __all__ = [
     "health_key",
     "liveliness_key",
     "ingest_key",
+    "new_source_id",
 ]
 
 #: the version this code writes: 2 added the kinematic and linear model kinds, declared
-#: outputs and inputs, the per-ship measured flag and the grid's geodetic reference
-SCHEMA_VERSION = 2
+#: outputs and inputs, the per-ship measured flag and the grid's geodetic reference; 3 added
+#: the publisher's source id to estimate batches (a second publisher on one fleet is told
+#: apart) and the fleet notices on ``fdi/{fleet}/alarms/notice``
+SCHEMA_VERSION = 3
 #: the versions it reads (a version-1 message is a ship3dof/usv filter measuring x, y, psi
-#: with a 3-vector input every step)
-ACCEPTED_VERSIONS: tuple[int, ...] = (1, 2)
+#: with a 3-vector input every step; a version-1 or -2 batch has source 0, "not said")
+ACCEPTED_VERSIONS: tuple[int, ...] = (1, 2, 3)
+
+
+def new_source_id() -> int:
+    """A publisher's source id for its estimate batches: random, never 0 (0: not said)."""
+    return secrets.randbelow(2**63 - 1) + 1
+
 
 PHYSICAL_PARAMETERS: tuple[str, ...] = (
     "m11",

@@ -51,6 +51,13 @@ class EstimateBatch(_Message):
     step: int = Field(ge=0)
     time: float = Field(description="Simulated time of the step [s]")
     ships: list[ShipEstimate]
+    source: int = Field(
+        0,
+        ge=0,
+        lt=2**64,
+        description="The publisher's id, random per process (0: not said); batches of a "
+        "second source on the fleet are dropped as other_source",
+    )
 
     @field_validator("fleet")
     @classmethod
@@ -65,6 +72,7 @@ class EstimateArrays:
     Shapes: ``n`` ships, ``c`` declared outputs, ``q`` declared inputs; ``ship_ids (n,)``,
     ``track_age (n,)``, ``measured (n,)`` bool, ``y_pred, innovation, z (n, c)``,
     ``innovation_cov (n, c, c)``, ``u (n, q)`` (version-1 batches: c = q = 3, all measured).
+    ``source`` is the publisher's id (0: not said, as in version-1 and -2 batches).
     """
 
     fleet: str
@@ -79,6 +87,7 @@ class EstimateArrays:
     u: npt.NDArray[np.float64]
     z: npt.NDArray[np.float64]
     measured: npt.NDArray[np.bool_] | None = None
+    source: int = 0
 
     @property
     def n_outputs(self) -> int:
@@ -111,7 +120,12 @@ class EstimateArrays:
             for i in range(self.ship_ids.size)
         ]
         return EstimateBatch(
-            fleet=self.fleet, filter_id=self.filter_id, step=self.step, time=self.time, ships=ships
+            fleet=self.fleet,
+            filter_id=self.filter_id,
+            step=self.step,
+            time=self.time,
+            ships=ships,
+            source=self.source,
         )
 
     @classmethod
@@ -141,6 +155,7 @@ class EstimateArrays:
             u=col("u", q),
             z=col("z", c),
             measured=np.array([s.measured for s in m.ships], bool),
+            source=m.source,
         )
 
 
@@ -155,6 +170,7 @@ class DecodeError(ValueError):
 _MAGIC = b"FDIE"
 _HEAD = struct.Struct("<4sHHIqdIH")  # magic, version, flags, filter, step, time, n, fleet len
 _DIMS = struct.Struct("<BB")  # version 2: outputs c, inputs q
+_SOURCE = struct.Struct("<Q")  # version 3: the publisher's source id
 MAX_SHIPS_PER_BATCH = 100_000
 
 
@@ -162,15 +178,17 @@ def _floats_per_ship(c: int, q: int) -> int:
     return 3 * c + c * (c + 1) // 2 + q
 
 
-def encode_estimates(b: EstimateArrays) -> bytes:
-    """Binary form (schema version 2) of an estimate batch.
+def encode_estimates(b: EstimateArrays, source: int | None = None) -> bytes:
+    """Binary form (schema version 3) of an estimate batch.
 
     Layout (little-endian): ``<4sHHIqdIH`` header (magic ``FDIE``, schema version, flags,
-    filter id, step, time [s], n ships, fleet-name length), ``<BB`` (c outputs, q inputs), the
-    UTF-8 fleet name, ``int64[n]`` ship ids, ``int64[n]`` track ages, ``uint8[n]`` measured
-    flags, then ``float64[n, 3c + c(c+1)/2 + q]`` rows of y_pred (c), innovation (c), the upper
-    triangle of S row-wise, u (q) and z (c). Version 1 (read by :func:`decode_estimates`) had
-    c = q = 3, no dimension bytes and no flags.
+    filter id, step, time [s], n ships, fleet-name length), ``<BB`` (c outputs, q inputs),
+    ``<Q`` the publisher's source id, the UTF-8 fleet name, ``int64[n]`` ship ids,
+    ``int64[n]`` track ages, ``uint8[n]`` measured flags, then
+    ``float64[n, 3c + c(c+1)/2 + q]`` rows of y_pred (c), innovation (c), the upper triangle
+    of S row-wise, u (q) and z (c). Read by :func:`decode_estimates` also: version 2 (no
+    source id) and version 1 (c = q = 3, no dimension bytes, no flags, no source id).
+    ``source`` (default: ``b.source``) is the publisher's id (:func:`new_source_id`).
     """
     fleet = b.fleet.encode()
     n = int(b.ship_ids.size)
@@ -191,6 +209,7 @@ def encode_estimates(b: EstimateArrays) -> bytes:
         [
             head,
             _DIMS.pack(c, q),
+            _SOURCE.pack(b.source if source is None else source),
             fleet,
             np.ascontiguousarray(b.ship_ids, dtype="<i8").tobytes(),
             np.ascontiguousarray(b.track_age, dtype="<i8").tobytes(),
@@ -225,7 +244,7 @@ def _positive_definite(cov: npt.NDArray[np.float64]) -> bool:
 
 
 def decode_estimates(payload: bytes) -> EstimateArrays:
-    """Parse and validate a binary estimate batch (schema version 1 or 2).
+    """Parse and validate a binary estimate batch (schema version 1, 2 or 3).
 
     Raises
     ------
@@ -246,6 +265,7 @@ def decode_estimates(payload: bytes) -> EstimateArrays:
     if n > MAX_SHIPS_PER_BATCH:
         raise DecodeError("too_large", f"{n} ships in one batch (max {MAX_SHIPS_PER_BATCH})")
     off = _HEAD.size
+    source = 0
     if version == 1:
         c, q, flag_bytes = 3, 3, 0
     else:
@@ -253,6 +273,11 @@ def decode_estimates(payload: bytes) -> EstimateArrays:
             raise DecodeError("truncated", "no dimension bytes after the header")
         c, q = _DIMS.unpack_from(payload, off)
         off += _DIMS.size
+        if version >= 3:
+            if len(payload) < off + _SOURCE.size:
+                raise DecodeError("truncated", "no source id after the dimension bytes")
+            (source,) = _SOURCE.unpack_from(payload, off)
+            off += _SOURCE.size
         flag_bytes = n
         if not (1 <= c <= 3 and q <= 3):
             raise DecodeError("bad_dims", f"{c} outputs and {q} inputs (1-3 and 0-3 allowed)")
@@ -305,4 +330,5 @@ def decode_estimates(payload: bytes) -> EstimateArrays:
         u=rows[:, a : a + q].copy(),
         z=rows[:, a + q : a + q + c].copy(),
         measured=measured,
+        source=int(source),
     )

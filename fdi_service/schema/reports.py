@@ -20,6 +20,8 @@ __all__ = [
     "CalibrationInfo",
     "Diagnosis",
     "AlarmEvent",
+    "FleetNotice",
+    "NoticeKind",
     "StatusChange",
     "FilterHealth",
 ]
@@ -316,6 +318,32 @@ class AlarmEvent(_Message):
     summary: str
 
 
+NoticeKind = Literal[
+    "descriptor_changed", "descriptor_confirmed", "second_source", "source_takeover"
+]
+
+
+class FleetNotice(_Message):
+    """Something an operator should know that is not a fault of a filter, on
+    ``fdi/{fleet}/alarms/notice`` (Zenoh) and the event stream (SSE ``notice``).
+
+    - ``descriptor_changed``: a changed descriptor of a calibrated filter is held; the filter
+      stays monitored on the calibrated one (the Operations page, "changed descriptors");
+    - ``descriptor_confirmed``: its source put it again: applied, the fleet recalibrates;
+    - ``second_source``: a second publisher (another source id) sends a filter's batches;
+      they are dropped as ``other_source``;
+    - ``source_takeover``: a new source took a filter over from a silent one (a publisher
+      that restarted).
+    """
+
+    fleet: str
+    kind: NoticeKind
+    filter_id: int | None = Field(None, description="The filter it concerns (None: the fleet)")
+    step: int = Field(description="The fleet's last processed step when it happened [steps]")
+    source: str | None = Field(None, description="The source id concerned (16 hex digits)")
+    summary: str
+
+
 class StatusChange(_Message):
     """A filter's status changed: stored (REST ``.../alarms``), sent on the event stream
     (SSE ``status``) and reflected in ``fdi/{fleet}/health/{filter}`` on Zenoh.
@@ -352,3 +380,8 @@ class FilterHealth(BaseModel):
     physical: list[PhysicalTestResult] = Field(default_factory=list)
     tuning: TuningTestResult | None = None
     sensor: SensorTestResult | None = None
+    note: str | None = Field(
+        None,
+        description="Why the filter is unmonitored (its calibration's reason), or a changed "
+        "descriptor held for it",
+    )

@@ -130,8 +130,34 @@ function drawFilters() {
     tr.append(el("td", {}, f.bank ? f.bank.statistic.toFixed(1) : "–"));
     tr.append(el("td", {}, f.bank ? f.bank.threshold.toFixed(1) : "–"));
     tr.append(el("td", {}, f.window_index === null ? "–" : String(f.window_index)));
+    tr.append(el("td", { class: "note" }, f.note || ""));
     body.append(tr);
   }
+}
+
+// what makes the fleet's monitoring incomplete, from /fleets (the same lines as /health's
+// problems): a failed calibration, unmonitored filters, held descriptors, a second source
+function problemLines(info) {
+  const out = [];
+  if (info.calibration_error) {
+    out.push(`calibration failed (${info.calibration_failures}×): ${info.calibration_error}`);
+  }
+  for (const [l, why] of Object.entries(info.unmonitored || {})) {
+    if (!info.calibration_error) out.push(`filter ${l} unmonitored: ${why}`);
+  }
+  for (const [l, what] of Object.entries(info.pending_descriptors || {})) {
+    out.push(`filter ${l}: a changed descriptor is held (${what})`);
+  }
+  for (const o of info.other_sources || []) {
+    if (o.active) out.push(`a second source (${o.source}) publishes filters ${o.filters.join(", ")}: ${o.batches} batches dropped`);
+  }
+  return out;
+}
+
+function drawProblems() {
+  const lines = problemLines(view.info);
+  document.getElementById("attention").hidden = !lines.length;
+  document.getElementById("problems").replaceChildren(...lines.map((t) => el("li", {}, t)));
 }
 
 function addAlarm(text, status, top = true) {
@@ -187,6 +213,7 @@ async function refresh() {
   document.getElementById("state").textContent = view.info.state;
   document.getElementById("windows").textContent = `${view.info.windows} windows`;
   drawMap();
+  drawProblems();
   drawFilters();
   drawCharts();
   await drawTracks();
@@ -226,6 +253,11 @@ async function openFleet(fleet) {
     const a = JSON.parse(e.data);
     const who = a.filter_id < 0 ? "no filter isolated" : `filter ${a.filter_id} faulty`;
     addAlarm(`ALARM window ${a.window_index}: ${who} (${a.raised_by.join(", ")})`, "faulty");
+  });
+  src.addEventListener("notice", async (e) => {
+    const n = JSON.parse(e.data);
+    addAlarm(`notice: ${n.summary}`, "notice");
+    await refresh();
   });
 }
 
