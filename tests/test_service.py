@@ -343,6 +343,8 @@ def test_simulator_killed_and_restarted_mid_run_service_carries_on(tmp_path: Pat
         assert not any(r["alarm"] for r in new), (health, [r for r in new if r["alarm"]])
         fleet = svc.get("/fleets").json()[0]
         assert fleet["state"] == "monitoring" and fleet["restarts"] == 1
+        # a new run is a new source: it took every filter over from the silent one
+        assert fleet["source_takeovers"] == 4 and fleet["other_sources"] == []
         assert svc.get("/fleets/default/calibration").json() == cal  # no new reference
         assert svc.proc.poll() is None and svc.proc.pid == pid
         assert svc.get("/health").json()["ingest"]["dropped"].get("internal_error", 0) == 0

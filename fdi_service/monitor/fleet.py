@@ -483,7 +483,6 @@ class FleetMonitor:
             # a new source took the filter over: its tracks are not the old source's, and a
             # reference period under way starts again on the new source alone
             self.rings.reset()
-            self.restarts += 1
             if self.phase != "monitoring":
                 self._forget_calibration()
             self._notice(

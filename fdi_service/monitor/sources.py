@@ -13,9 +13,9 @@ A publisher that restarts comes back with a new source id and the old one falls 
 The new source takes the filter over after a run of ``takeover_steps`` of its steps (each
 within RUN_GAP of the one before) with no batch of the old source's own run in between;
 while both publish, the count starts over at every batch of the first, so a second live
-source never takes over, and batches at random steps (forged, replayed) never make a run. A takeover is reported; the fleet then
-restarts its tracks and, when the filter was in its reference period, the period starts
-anew, so that no calibration spans two sources.
+source never takes over, and batches at random steps (forged, replayed) never make a run.
+A takeover is reported; the fleet then restarts its tracks and, when the filter was in its
+reference period, the period starts anew, so that no calibration spans two sources.
 
 Each filter has its own source because the filters of one fleet may run in separate
 processes (one per cell, on separate hosts): the rule compares publishers of one filter.
