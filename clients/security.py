@@ -9,9 +9,11 @@ It writes, with ``openssl``:
   ``router``: ``NAME.key`` (mode 600) and ``NAME.pem``, CN = the name, subject alternative
   names the router's host, ``localhost`` and ``127.0.0.1``;
 - ``router.json5`` -- ``fdi-router --zenoh-config router.json5``: mutual TLS, access control
-  denying by default, the members allowed on ``fleet/**`` and ``fdi/**`` (every member may
-  also send fault commands: the profile keeps out peers without a member's certificate, not
-  one member from another's keys);
+  denying by default, every member allowed on the fleets' filter, ship and ``fdi/**`` keys;
+  the fault-command key ``fleet/*/control/**`` only to its roles: ``--operators`` (default
+  ``fdi-client``) send fault commands (query and put) and receive the acks; ``--publishers``
+  (default ``vessel-sim``) answer them (declare the queryable, receive queries and puts,
+  reply); any other member (the service) has no access to it;
 - ``NAME.json5`` per member -- ``--zenoh-config NAME.json5`` for ``fdi-service``,
   ``fleet-sim`` and ``fdi``.
 
@@ -30,11 +32,25 @@ import sys
 from pathlib import Path
 from typing import Any
 
-__all__ = ["ACL_MESSAGES", "DEFAULT_MEMBERS", "add_parser", "cmd_security", "init"]
+__all__ = [
+    "ACL_MESSAGES",
+    "DEFAULT_MEMBERS",
+    "DEFAULT_OPERATORS",
+    "DEFAULT_PUBLISHERS",
+    "add_parser",
+    "cmd_security",
+    "init",
+]
 
 #: the certificates made by default: the service, the simulator (or a user's publisher) and
 #: a CLI client
 DEFAULT_MEMBERS = ("fdi-service", "vessel-sim", "fdi-client")
+#: the members that send fault commands, and those that answer them (the simulator)
+DEFAULT_OPERATORS = ("fdi-client",)
+DEFAULT_PUBLISHERS = ("vessel-sim",)
+#: the keys every member may use, and the fault-command keys only the roles may
+TRAFFIC_KEYS = ["fleet/*/filters/**", "fleet/*/ships/**", "fdi/**"]
+CONTROL_KEYS = ["fleet/*/control/**"]
 #: every message kind of Zenoh 1.x's access control
 ACL_MESSAGES = [
     "put",
@@ -65,8 +81,67 @@ def _tls(d: Path, name: str, *, listen: bool) -> dict[str, Any]:
     }
 
 
-def router_config(d: Path, host: str, port: int, members: list[str]) -> dict[str, Any]:
-    """The router's configuration: mTLS, deny by default, the members on the fleet keys."""
+def router_config(
+    d: Path,
+    host: str,
+    port: int,
+    members: list[str],
+    operators: list[str] | None = None,
+    publishers: list[str] | None = None,
+) -> dict[str, Any]:
+    """The router's configuration: mTLS, deny by default, every member on the fleets'
+    traffic, the fault-command key to its roles only (module docstring)."""
+    ops = [m for m in (operators or []) if m in members]
+    pubs = [m for m in (publishers or []) if m in members]
+    rules: list[dict[str, Any]] = [
+        {
+            "id": "fleet-traffic",
+            "permission": "allow",
+            "flows": ["ingress", "egress"],
+            "messages": ACL_MESSAGES,
+            "key_exprs": TRAFFIC_KEYS,
+        }
+    ]
+    subjects = [{"id": "members", "cert_common_names": members}]
+    policies = [{"rules": ["fleet-traffic"], "subjects": ["members"]}]
+    if ops:  # ask (query, put) and hear the acks (reply) -- no queryable of their own
+        rules += [
+            {
+                "id": "send-faults",
+                "permission": "allow",
+                "flows": ["ingress"],
+                "messages": ["query", "put"],
+                "key_exprs": CONTROL_KEYS,
+            },
+            {
+                "id": "hear-acks",
+                "permission": "allow",
+                "flows": ["egress"],
+                "messages": ["reply", "declare_queryable"],
+                "key_exprs": CONTROL_KEYS,
+            },
+        ]
+        subjects.append({"id": "operators", "cert_common_names": ops})
+        policies.append({"rules": ["send-faults", "hear-acks"], "subjects": ["operators"]})
+    if pubs:  # answer: the queryable and subscriber, the queries and puts in, replies out
+        rules += [
+            {
+                "id": "answer-faults",
+                "permission": "allow",
+                "flows": ["ingress"],
+                "messages": ["declare_queryable", "declare_subscriber", "reply"],
+                "key_exprs": CONTROL_KEYS,
+            },
+            {
+                "id": "take-faults",
+                "permission": "allow",
+                "flows": ["egress"],
+                "messages": ["query", "put"],
+                "key_exprs": CONTROL_KEYS,
+            },
+        ]
+        subjects.append({"id": "publishers", "cert_common_names": pubs})
+        policies.append({"rules": ["answer-faults", "take-faults"], "subjects": ["publishers"]})
     return {
         "mode": "router",
         "listen": {"endpoints": [f"tls/{host}:{port}"]},
@@ -75,17 +150,9 @@ def router_config(d: Path, host: str, port: int, members: list[str]) -> dict[str
         "access_control": {
             "enabled": True,
             "default_permission": "deny",
-            "rules": [
-                {
-                    "id": "fleet-traffic",
-                    "permission": "allow",
-                    "flows": ["ingress", "egress"],
-                    "messages": ACL_MESSAGES,
-                    "key_exprs": ["fleet/**", "fdi/**"],
-                }
-            ],
-            "subjects": [{"id": "members", "cert_common_names": members}],
-            "policies": [{"rules": ["fleet-traffic"], "subjects": ["members"]}],
+            "rules": rules,
+            "subjects": subjects,
+            "policies": policies,
         },
     }
 
@@ -104,6 +171,8 @@ def init(
     d: Path,
     *,
     members: tuple[str, ...] = DEFAULT_MEMBERS,
+    operators: tuple[str, ...] = DEFAULT_OPERATORS,
+    publishers: tuple[str, ...] = DEFAULT_PUBLISHERS,
     host: str = "localhost",
     port: int = 7448,
     days: int = 365,
@@ -136,7 +205,7 @@ def init(
         written += [d / f"{n}.key", d / f"{n}.pem"]
     for key in [p for p in written if p.suffix == ".key"]:
         os.chmod(key, 0o600)
-    conf = router_config(d, host, port, list(members))
+    conf = router_config(d, host, port, list(members), list(operators), list(publishers))
     (d / "router.json5").write_text(json.dumps(conf, indent=2) + "\n")
     written.append(d / "router.json5")
     for n in members:
@@ -161,6 +230,16 @@ def add_parser(sub: Any) -> None:
         default=",".join(DEFAULT_MEMBERS),
         help="certificate common names allowed on the fleet keys (default %(default)s)",
     )
+    si.add_argument(
+        "--operators",
+        default=",".join(DEFAULT_OPERATORS),
+        help="members that may send fault commands (default %(default)s; '' none)",
+    )
+    si.add_argument(
+        "--publishers",
+        default=",".join(DEFAULT_PUBLISHERS),
+        help="members that answer fault commands: simulators (default %(default)s)",
+    )
     si.add_argument("--host", default="localhost", help="the router's host name")
     si.add_argument("--port", type=int, default=7448, help="the router's TLS port")
     si.add_argument("--days", type=int, default=365, help="how long the certificates last")
@@ -169,8 +248,18 @@ def add_parser(sub: Any) -> None:
 def cmd_security(a: argparse.Namespace) -> int:
     """``fdi security init DIR`` (clients/security.py)."""
     members = tuple(m for m in a.members.split(",") if m)
+    operators = tuple(m for m in a.operators.split(",") if m)
+    publishers = tuple(m for m in a.publishers.split(",") if m)
     try:
-        files = init(a.dir, members=members, host=a.host, port=a.port, days=a.days)
+        files = init(
+            a.dir,
+            members=members,
+            operators=operators,
+            publishers=publishers,
+            host=a.host,
+            port=a.port,
+            days=a.days,
+        )
     except (ValueError, RuntimeError) as exc:
         print(f"fdi security init: {exc}", file=sys.stderr)
         return 2
@@ -178,6 +267,7 @@ def cmd_security(a: argparse.Namespace) -> int:
     print(f"wrote {len(files)} files to {d}:")
     print(f"  router : fdi-router --zenoh-config {d / 'router.json5'}")
     for m in members:
-        print(f"  {m:<7}: --zenoh-config {d / (m + '.json5')}  (key {d / (m + '.key')})")
+        role = " [operator]" if m in operators else " [publisher]" if m in publishers else ""
+        print(f"  {m:<7}: --zenoh-config {d / (m + '.json5')}  (key {d / (m + '.key')}){role}")
     print(f"keep {d / 'ca.key'} off the hosts (or delete it: it only signs new certificates)")
     return 0

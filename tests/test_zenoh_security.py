@@ -1,7 +1,8 @@
 """Zenoh over TLS with access control, on loopback: a Python router (``fdi-router``) with
-mutual TLS and an ACL that lets only the simulator's and the service's certificates use the
-``fleet/**`` and ``fdi/**`` keys; service and simulator run as processes with the client
-configurations ``fdi security init`` writes (a throw-away CA, with openssl)."""
+mutual TLS and an ACL that lets only the members' certificates use the ``fleet/**`` and
+``fdi/**`` keys, and only the operator's send fault commands; service, simulator and CLI
+run as processes with the client configurations ``fdi security init`` writes (a throw-away
+CA, with openssl)."""
 
 from __future__ import annotations
 
@@ -20,7 +21,7 @@ from .conftest import free_port
 from .procs import ENV, _sim, start_service
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.e2e]
-MEMBERS = ("fdi-service", "vessel-sim")
+MEMBERS = ("fdi-service", "vessel-sim", "fdi-client")
 
 
 def signed_by_the_ca(d: Path, name: str, port: int) -> None:
@@ -65,10 +66,10 @@ def test_tls_router_with_access_control(tmp_path: Path) -> None:
         first = router.stdout.readline()
         assert "router ready" in first or "fdi-router" in first, first
         svc = start_service(tmp_path, "--zenoh-config", str(certs / "fdi-service.json5"))
-        sim = _sim(svc, steps=2300)
-        sim = [a for a in sim if a not in ("--zenoh-connect", svc.endpoint)]
-        sim += ["--zenoh-config", str(certs / "vessel-sim.json5")]
-        subprocess.run(sim, check=True, timeout=120, capture_output=True, env=ENV)
+        sim_args = _sim(svc, steps=2300)
+        sim_args = [a for a in sim_args if a not in ("--zenoh-connect", svc.endpoint)]
+        sim_args += ["--zenoh-config", str(certs / "vessel-sim.json5")]
+        subprocess.run(sim_args, check=True, timeout=120, capture_output=True, env=ENV)
         deadline = time.monotonic() + 30
         while time.monotonic() < deadline:
             fleets = svc.get("/fleets").json()
@@ -107,6 +108,35 @@ def test_tls_router_with_access_control(tmp_path: Path) -> None:
                 member.put(key, b"GARBAGEGARBAGE")
                 assert wait_dropped(2) == 2
         assert dropped() == 2  # the router dropped the intruder's messages
+
+        # fault commands: the operator's are answered, the service's never reach the simulator
+        sim = subprocess.Popen(
+            [*sim_args, "--fault-injection", "any", "--steps", "100000", "--speed", "20"],
+            env=ENV,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        try:
+
+            def inject(member: str) -> subprocess.CompletedProcess[str]:
+                return subprocess.run(
+                    [sys.executable, "-m", "clients.cli", "inject", "--zenoh-config",
+                     str(certs / f"{member}.json5"), "--filter", "2", "--param", "d11",
+                     "--change", "1%", "--at", "1e6", "--timeout", "5"],
+                    capture_output=True, text=True, timeout=60, env=ENV,
+                )  # fmt: skip
+
+            deadline = time.monotonic() + 60
+            op = inject("fdi-client")
+            while op.returncode != 0 and time.monotonic() < deadline:  # the simulator starts
+                op = inject("fdi-client")
+            assert op.returncode == 0 and "accepted" in op.stdout, op.stdout + op.stderr
+            for member in ("fdi-service", "vessel-sim"):  # members without the operator role
+                r = inject(member)
+                assert r.returncode == 1 and "accepted" not in r.stdout, (member, r.stdout)
+        finally:
+            sim.kill()
+            sim.wait()
 
         # no client certificate: mutual TLS refuses the connection
         no_cert = {"root_ca_certificate": str(certs / "ca.pem")}
