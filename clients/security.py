@@ -81,6 +81,17 @@ def _tls(d: Path, name: str, *, listen: bool) -> dict[str, Any]:
     }
 
 
+def _rule(rule_id: str, flows: list[str], messages: list[str], keys: list[str]) -> dict[str, Any]:
+    """One allow rule of the access control."""
+    return {
+        "id": rule_id,
+        "permission": "allow",
+        "flows": flows,
+        "messages": messages,
+        "key_exprs": keys,
+    }
+
+
 def router_config(
     d: Path,
     host: str,
@@ -93,55 +104,27 @@ def router_config(
     traffic, the fault-command key to its roles only (module docstring)."""
     ops = [m for m in (operators or []) if m in members]
     pubs = [m for m in (publishers or []) if m in members]
-    rules: list[dict[str, Any]] = [
-        {
-            "id": "fleet-traffic",
-            "permission": "allow",
-            "flows": ["ingress", "egress"],
-            "messages": ACL_MESSAGES,
-            "key_exprs": TRAFFIC_KEYS,
-        }
-    ]
+    rules = [_rule("fleet-traffic", ["ingress", "egress"], ACL_MESSAGES, TRAFFIC_KEYS)]
     subjects = [{"id": "members", "cert_common_names": members}]
     policies = [{"rules": ["fleet-traffic"], "subjects": ["members"]}]
-    if ops:  # ask (query, put) and hear the acks (reply) -- no queryable of their own
+    roles = [
+        # operators ask (query, put) and hear the acks (reply); no queryable of their own
+        ("operators", ops, ("send-faults", ["query", "put"]),
+         ("hear-acks", ["reply", "declare_queryable"])),
+        # publishers answer: the queryable and subscriber, the queries and puts in, replies out
+        ("publishers", pubs, ("answer-faults", ["declare_queryable", "declare_subscriber",
+                                                "reply"]),
+         ("take-faults", ["query", "put"])),
+    ]  # fmt: skip
+    for role, names, (in_id, in_msgs), (out_id, out_msgs) in roles:
+        if not names:
+            continue
         rules += [
-            {
-                "id": "send-faults",
-                "permission": "allow",
-                "flows": ["ingress"],
-                "messages": ["query", "put"],
-                "key_exprs": CONTROL_KEYS,
-            },
-            {
-                "id": "hear-acks",
-                "permission": "allow",
-                "flows": ["egress"],
-                "messages": ["reply", "declare_queryable"],
-                "key_exprs": CONTROL_KEYS,
-            },
+            _rule(in_id, ["ingress"], in_msgs, CONTROL_KEYS),
+            _rule(out_id, ["egress"], out_msgs, CONTROL_KEYS),
         ]
-        subjects.append({"id": "operators", "cert_common_names": ops})
-        policies.append({"rules": ["send-faults", "hear-acks"], "subjects": ["operators"]})
-    if pubs:  # answer: the queryable and subscriber, the queries and puts in, replies out
-        rules += [
-            {
-                "id": "answer-faults",
-                "permission": "allow",
-                "flows": ["ingress"],
-                "messages": ["declare_queryable", "declare_subscriber", "reply"],
-                "key_exprs": CONTROL_KEYS,
-            },
-            {
-                "id": "take-faults",
-                "permission": "allow",
-                "flows": ["egress"],
-                "messages": ["query", "put"],
-                "key_exprs": CONTROL_KEYS,
-            },
-        ]
-        subjects.append({"id": "publishers", "cert_common_names": pubs})
-        policies.append({"rules": ["answer-faults", "take-faults"], "subjects": ["publishers"]})
+        subjects.append({"id": role, "cert_common_names": names})
+        policies.append({"rules": [in_id, out_id], "subjects": [role]})
     return {
         "mode": "router",
         "listen": {"endpoints": [f"tls/{host}:{port}"]},
