@@ -82,6 +82,14 @@ def check_db(db: Path) -> None:
     """ValueError unless ``db`` names a file that is, or can become, an SQLite database."""
     if str(db) in ("", ".") or db.is_dir():
         raise ValueError(f"--db {str(db)!r}: a database file is needed, not a folder")
+    folder = db.parent if str(db.parent) else Path(".")
+    for path, what in ((db, "the file"), (folder, "its folder")):
+        # a read-only file system refuses even root (os.access answers EROFS)
+        if path.exists() and not os.access(path, os.W_OK):
+            raise ValueError(
+                f"--db {str(db)!r}: {what} is read-only; the service writes the database, "
+                "its write-ahead log and its lock file beside it"
+            )
     if db.exists():
         try:
             con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)

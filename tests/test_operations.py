@@ -6,6 +6,7 @@ names cannot grow the service past ``--max-fleets``."""
 from __future__ import annotations
 
 import json
+import os
 import signal
 import socket
 import sqlite3
@@ -547,3 +548,36 @@ def test_a_second_simulator_on_the_fleet_is_said_and_kept_out(tmp_path: Path) ->
                 p.kill()
                 p.wait()
         svc.stop()
+
+
+def test_a_read_only_database_is_refused_at_start_naming_it(tmp_path: Path) -> None:
+    """A database on a read-only file system (a read-only bind mount as root; file modes for
+    any other user) is refused in one line, exit 2, not as 'not an SQLite database'."""
+    src, ro = tmp_path / "src", tmp_path / "ro"
+    src.mkdir()
+    ro.mkdir()
+    svc = start_service(src)
+    svc.stop()  # a real database, made by the service
+    mounted = False
+    try:
+        if os.geteuid() == 0:
+            for cmd in (["mount", "--bind", str(src), str(ro)],
+                        ["mount", "-o", "remount,bind,ro", str(ro)]):  # fmt: skip
+                r = subprocess.run(cmd, capture_output=True, text=True, timeout=30)
+                assert r.returncode == 0, f"{cmd}: {r.stderr} (root needs CAP_SYS_ADMIN here)"
+                mounted = True
+            db = ro / "fdi.sqlite"
+        else:
+            db = src / "fdi.sqlite"
+            db.chmod(0o444)
+            src.chmod(0o555)
+        r = subprocess.run(
+            [sys.executable, "-m", "fdi_service", "--db", str(db), "--http",
+             f"127.0.0.1:{free_port()}", "--zenoh-listen", f"tcp/127.0.0.1:{free_port()}"],
+            capture_output=True, text=True, timeout=60, env=ENV,
+        )  # fmt: skip
+        _one_line(r, "the file is read-only; the service writes the database")
+    finally:
+        if mounted:
+            subprocess.run(["umount", str(ro)], timeout=30)
+        src.chmod(0o755)

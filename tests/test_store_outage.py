@@ -93,3 +93,29 @@ def test_a_full_file_keeps_the_bound_and_counts_what_is_beyond(tmp_path: Path) -
         assert _stored_windows(db) == []
     finally:
         store.close()
+
+
+def test_a_read_only_database_queues_the_writes_and_takes_them_later(tmp_path: Path) -> None:
+    """SQLite's own read-only error (SQLITE_READONLY), as a file that turns read-only under a
+    running service gives it. As root a mount cannot be made read-only under a writer (Linux
+    answers 'busy') and file modes do not bind root, so the test sets the connection's
+    ``query_only``: the same error code, through the same write path."""
+    db = tmp_path / "r.sqlite"
+    store = ReportStore(db)
+    try:
+        store.add(_report(0))
+        with store._lock:
+            store._db.execute("PRAGMA query_only = ON")
+        for i in range(1, 4):
+            store.add(_report(i))
+        st = store.status()
+        assert "readonly" in (st["error"] or ""), st
+        assert st["queued"] == 3 and st["lost"] == 0 and st["unstored"] == {"f": [1, 2, 3]}
+        assert [r["window_index"] for r in store.reports("f")] == [3, 2, 1, 0]
+        with store._lock:
+            store._db.execute("PRAGMA query_only = OFF")
+        _wait(lambda: store.status()["queued"] == 0)
+        assert store.status()["error"] is None
+        assert _stored_windows(db) == [0, 1, 2, 3]
+    finally:
+        store.close()
