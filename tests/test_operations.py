@@ -503,7 +503,9 @@ def test_a_second_simulator_on_the_fleet_is_said_and_kept_out(tmp_path: Path) ->
                 "fdi/default/alarms/notice", lambda smp: notices.append(smp.payload.to_string())
             )
             second = subprocess.Popen(
-                _sim(svc, "--grid", "3x3", "--seed", "9", steps=500, speed=50.0),
+                # slow (10 steps/s): the first would have to stall for 2 s of the second's
+                # steps to lose its filters, which no busy machine does
+                _sim(svc, "--grid", "3x3", "--seed", "9", steps=150, speed=10.0),
                 env=ENV,
                 stdout=subprocess.DEVNULL,
             )
