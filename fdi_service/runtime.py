@@ -595,7 +595,7 @@ def _view(fm: FleetMonitor) -> FleetView:
                     last_step=o.last_step,
                     active=fm.sources.is_active(o, fm.n_filters),
                 )
-                for o in sorted(fm.sources.others.values(), key=lambda o: -o.last_seen)
+                for o in fm.sources.newest_first()
             ],
             source_takeovers=fm.sources.switches,
             samples_seen=fm.samples_seen,

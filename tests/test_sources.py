@@ -128,5 +128,5 @@ def test_invented_source_ids_are_bounded() -> None:
     g.offer(0, A, 0)
     for k in range(1000):
         assert g.offer(0, 10_000 + k, k) == "drop"
-    assert len(g.others) == MAX_OTHERS and len(g._alone) == MAX_OTHERS
+    assert len(g.others) == MAX_OTHERS and len(g._alone[0]) == MAX_OTHERS
     assert min(g.others) == 10_000 + 1000 - MAX_OTHERS  # the most recent are kept

@@ -79,9 +79,9 @@ class SourceGate:
         self.switches = 0
         #: batches offered since start (the clock of OtherSource.last_seen)
         self.seen = 0
-        # per (filter, other source): its last step and the length of its run of steps since
-        # the filter's source last sent one of its own run
-        self._alone: dict[tuple[int, int], tuple[int, int]] = {}
+        # per filter, per other source: its last step and the length of its run of steps
+        # since the filter's source last sent one of its own run
+        self._alone: dict[int, dict[int, tuple[int, int]]] = {}
         #: each filter's source's last step
         self._last: dict[int, int] = {}
 
@@ -102,10 +102,10 @@ class SourceGate:
             last = self._last.get(filter_id)
             self._last[filter_id] = step
             if last is None or _in_run(last, step):
-                for key in [k for k in self._alone if k[0] == filter_id]:
-                    del self._alone[key]
+                self._alone.pop(filter_id, None)
             return "take"
-        last, n = self._alone.get((filter_id, source), (None, 0))
+        runs = self._alone.setdefault(filter_id, {})
+        last, n = runs.get(source, (None, 0))
         if last is None or not (_in_run(last, step) or step == last):
             n = 1
         elif step != last:
@@ -114,7 +114,7 @@ class SourceGate:
             self._take_over(filter_id, source, cur)
             self._last[filter_id] = step
             return "switch"
-        self._alone[(filter_id, source)] = (step, n)
+        runs[source] = (step, n)
         other = self.others.get(source)
         if other is None:
             if len(self.others) >= MAX_OTHERS:
@@ -135,14 +135,13 @@ class SourceGate:
 
     def _forget(self, source: int) -> None:
         del self.others[source]
-        for key in [k for k in self._alone if k[1] == source]:
-            del self._alone[key]
+        for runs in self._alone.values():
+            runs.pop(source, None)
 
     def _take_over(self, filter_id: int, source: int, old: int) -> None:
         self.current[filter_id] = source
         self.switches += 1
-        for key in [k for k in self._alone if k[0] == filter_id]:
-            del self._alone[key]
+        self._alone.pop(filter_id, None)
         other = self.others.get(source)
         if other is not None:
             other.batches.pop(filter_id, None)
@@ -162,10 +161,13 @@ class SourceGate:
         batches (``n_filters`` per step)."""
         return self.seen - other.last_seen < self.takeover_steps * max(n_filters, 1)
 
+    def newest_first(self) -> list[OtherSource]:
+        """Every other source remembered, the most recently seen first."""
+        return sorted(self.others.values(), key=lambda o: -o.last_seen)
+
     def active(self, n_filters: int) -> list[OtherSource]:
         """The other sources publishing now (:meth:`is_active`), newest first."""
-        live = [o for o in self.others.values() if self.is_active(o, n_filters)]
-        return sorted(live, key=lambda o: -o.last_seen)
+        return [o for o in self.newest_first() if self.is_active(o, n_filters)]
 
 
 def _in_run(last: int, step: int) -> bool:
