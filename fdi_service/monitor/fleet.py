@@ -3,10 +3,11 @@
 :class:`FleetMonitor` orchestrates the rooms of :mod:`fdi_service.monitor`: it aligns the
 estimate batches of every local filter per step (:mod:`.alignment`), keeps the ship slots and
 track rings (:mod:`.tracks`), builds each step's rows (:mod:`.rows`), keeps them through the
-reference period (:mod:`.reference`), calibrates the test families (:mod:`.families`) at its
-end, then adds every step to the window's sums (:mod:`.sums`) and, per window of N samples
-pooled over ships, runs the families' tests and the decision (:mod:`.decision`), returning a
-:class:`~fdi_service.schema.Diagnosis`. Its calibration is saved and restored by :mod:`.state`.
+reference period (:mod:`.reference`, :mod:`.calibration`), calibrates the test families
+(:mod:`.families`) at its end, then adds every step to the window's sums (:mod:`.sums`) and,
+per window of N samples pooled over ships, runs the families' tests and the decision
+(:mod:`.decision`), returning a :class:`~fdi_service.schema.Diagnosis`. Its calibration is
+saved and restored by :mod:`.state`.
 """
 
 from __future__ import annotations
@@ -18,8 +19,7 @@ from typing import Any, Literal
 import numpy as np
 import numpy.typing as npt
 
-from ..core.errors import CalibrationError
-from ..core.surrogate import CHANNELS, HISTORY
+from ..core.surrogate import HISTORY
 from ..models.kinds import model_kind
 from ..schema import (
     CalibrationInfo,
@@ -34,20 +34,20 @@ from ..schema import (
 )
 from . import state as saved
 from .alignment import Rejected, StepAligner
+from .calibration import add_reference
 from .channels import present_slots, to_slots
 from .config import MonitorConfig
 from .decision import decide, levels
 from .descriptors import DescriptorGate, Held
-from .families import CalibrationContext
 from .families.bank import BankFamily
 from .families.consistency import ConsistencyFamily
 from .families.fused import FusedFamily
 from .families.physical import PhysicalFamily
 from .families.sensor import SensorFamily
 from .families.tuning import TuningFamily
-from .reference import ReferenceBuffer, kept_ships
+from .reference import ReferenceBuffer
 from .results import filter_health, result
-from .rows import PhysicalRows, StepRows, step_rows
+from .rows import PhysicalRows, step_rows
 from .sources import SourceGate, source_name
 from .sums import WindowRing, WindowSums
 from .tracks import TRACK_EVERY, FusedTrackLog, ShipSlots, TrackRings
@@ -565,7 +565,7 @@ class FleetMonitor:
         )
         self.samples_seen += int(rows.valid.sum())
         if self.phase != "monitoring":
-            self._add_reference(rows)
+            add_reference(self, rows)
             return []
         win = self.windows.touch(rows.t, k)
         self.consistency.accumulate(rows, self.rings, win.consistency)
@@ -585,136 +585,6 @@ class FleetMonitor:
         d = self.diagnose(merged)
         self.fused.learn(self.fleet, d, self.reference.steps[1])
         return [d]
-
-    def _add_reference(self, rows: StepRows) -> None:
-        """Keep step ``rows`` (of a fixed subset of the ships, by ``reference_samples``) for
-        the calibration; calibrate once the reference period is complete."""
-        cfg, ref = self.cfg, self.reference
-        if ref.first is None:
-            if cfg.calibration_start is not None and rows.k < cfg.calibration_start:
-                return
-            ref.start(rows.k, rows.ships.size, cfg.calibration_steps, cfg.reference_samples)
-        ref.seen += rows.ships.size
-        keep = kept_ships(self.ship_ids[rows.ships], ref.keep_share)  # (m,)
-        self.consistency.accumulate(rows, self.rings, self.consistency.reference)
-        if cfg.fused_test:
-            self.fused.add_reference(rows, keep, ref)
-        self.bank.add_reference(rows, keep, ref)
-        self.physical.add_reference(rows, keep, ref)
-        if self.tuning_on:
-            self.tuning.add_reference(rows, self.rings, ref, cfg.warmup)
-        if self.sensor_on:
-            self.sensor.add_reference(rows, ref)
-        assert ref.first is not None
-        if rows.k - ref.first + 1 >= cfg.calibration_steps:
-            ref.steps = (ref.first, rows.k)
-            self._calibrate()
-
-    # ---------------------------------------------------------------- calibration
-    def _calibrate(self) -> None:
-        cfg, ref = self.cfg, self.reference
-        # T: the steps a window of N fused samples spans, at the reference's ships per step
-        # (all of them: ref.seen counts the samples of the ships the reference left out too)
-        t_win = cfg.window / max(ref.seen / ref.n_steps, 1e-9)
-        ctx = CalibrationContext(
-            self.fleet,
-            ref,
-            dict(lag_depth=cfg.lag_depth, max_lag=cfg.max_lag, window_steps=t_win),
-        )
-        n_ref, fused_error = ref.seen, None
-        if cfg.fused_test:
-            try:
-                n_ref = self.fused.calibrate(ctx)
-            except CalibrationError as exc:
-                fused_error = f"fused test not calibrated: {exc}"
-                log.warning("fleet %s: %s", self.fleet, fused_error)
-                self.fused.clear()
-        cal_f = self.fused.cal
-        self.fused.reset_learning()
-        lags, reasons = self.bank.calibrate(ctx)
-        armax = [
-            a
-            for l in sorted(self.bank.models)
-            if (a := self.bank.armax_check(self.fleet, l, self.descriptors.get(l), ref)) is not None
-        ]
-        phys_lags = self.physical.calibrate(ctx)
-        tuning_lags = self.tuning.calibrate(ctx) if self.tuning_on else [-1] * self.n_filters
-        if self.sensor_on:
-            self.sensor.calibrate(ctx)
-        # a filter is monitored if an alarm-family test covers it: its bank model, its twins
-        # or its tuning test
-        unmonitored = {
-            l: "; ".join(
-                [self.bank.failures.get(l, "no samples in the reference period")]
-                + ([self.tuning.failures[l]] if l in self.tuning.failures else [])
-            )
-            for l in range(self.n_filters)
-            if l not in self.bank.cals and l not in self.physical.cals and l not in self.tuning.cals
-        }
-        dropped = _grouped(self.fused.dropped, self.bank.dropped)
-        steps = ref.steps
-        ref.clear()
-        if len(unmonitored) == self.n_filters:
-            self._calibration_failed(unmonitored, fused_error)
-            return
-        self.calibration = CalibrationInfo(
-            reference_steps=steps,
-            n_samples=int(n_ref),
-            p_fused=0 if cal_f is None else cal_f.p,
-            p_bank=self.bank.p,
-            lag_depth_fused=-1 if cal_f is None else cal_f.lag_depth,
-            lag_depth_bank=lags,
-            lag_depth_physical=phys_lags,
-            lag_depth_tuning=tuning_lags,
-            sensor_untested={str(l): why for l, why in self.sensor.failures.items()},
-            lag_reason=(fused_error or "fused test off") if cal_f is None else cal_f.lag_reason,
-            lag_reason_bank=reasons,
-            window_steps=float(t_win),
-            armax=armax,
-            target=cfg.target,
-            channels=[CHANNELS[c] for c in self.fused.channels],
-            ar_basis=cfg.ar_basis,
-            dropped=dropped,
-            unmonitored={str(l): r for l, r in unmonitored.items()},
-        )
-        self.phase = "monitoring"
-        self.unmonitored, self.calibration_error = unmonitored, None
-        self.gate.calibrated(self.descriptors)
-        status: dict[int, FilterStatus] = {
-            l: "unmonitored" if l in unmonitored else "healthy" for l in range(self.n_filters)
-        }
-        self._set_status(status, summary=f"calibrated on steps {steps[0]}-{steps[1]}")
-        for l, why in sorted(unmonitored.items()):
-            log.warning("fleet %s filter %d: unmonitored: %s", self.fleet, l, why)
-        log.info(
-            "fleet %s calibrated on steps %s: fused p=%d, I=%d (%s)",
-            self.fleet,
-            steps,
-            self.calibration.p_fused,
-            self.calibration.lag_depth_fused,
-            self.calibration.lag_reason,
-        )
-
-    def _calibration_failed(self, unmonitored: dict[int, str], fused_error: str | None) -> None:
-        """No filter could be calibrated: say so once, then collect a new reference period
-        (the next steps; the options are kept)."""
-        self.calibration_failures += 1
-        reasons = sorted(set(unmonitored.values()))
-        self.calibration_error = "; ".join(([fused_error] if fused_error else []) + reasons)
-        log.warning(
-            "fleet %s: calibration %d failed (%s); collecting a new reference period",
-            self.fleet,
-            self.calibration_failures,
-            self.calibration_error,
-        )
-        self._forget_calibration()
-        self.unmonitored = unmonitored
-        self.phase = "calibration_failed"
-        self.cfg = dataclasses.replace(self.cfg, calibration_start=None)
-        self._set_status(
-            dict.fromkeys(range(self.n_filters), "unmonitored"),
-            summary=f"calibration failed: {self.calibration_error}",
-        )
 
     # ---------------------------------------------------------------- a window's tests
     def diagnose(self, win: WindowSums) -> Diagnosis:
@@ -769,15 +639,3 @@ class FleetMonitor:
         self._set_status(status, d)
         self.latest = d
         return d
-
-
-def _grouped(fused: list[str], bank: dict[int, list[str]]) -> list[str]:
-    """The dropped regressors as a few lines: the fused model's per rule, the bank's with the
-    filters that share the list ("bank filters 0, 1: x:u1_surge, ...")."""
-    out = [f"fused {x}" for x in fused]
-    by_list: dict[tuple[str, ...], list[int]] = {}
-    for l, xs in sorted(bank.items()):
-        by_list.setdefault(tuple(xs), []).append(l)
-    for names, ls in by_list.items():
-        out.append(f"bank filters {', '.join(map(str, ls))}: {', '.join(names)}")
-    return out
