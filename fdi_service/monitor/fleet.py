@@ -477,7 +477,7 @@ class FleetMonitor:
 
     def _check_source(self, b: EstimateArrays) -> None:
         """Take only the batches of the filter's own source (:mod:`.sources`)."""
-        l, others = b.filter_id, len(self.sources.others)
+        l, known = b.filter_id, b.source in self.sources.others
         verdict = self.sources.offer(l, b.source, b.step)
         if verdict == "switch":
             # a new source took the filter over: its tracks are not the old source's, and a
@@ -496,7 +496,7 @@ class FleetMonitor:
             return
         if verdict == "take":
             return
-        if len(self.sources.others) > others:
+        if not known:
             self._notice(
                 "second_source",
                 f"a second source ({source_name(b.source)}) publishes batches of filter {l}, "
