@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -47,10 +47,14 @@ from .families.sensor import SensorFamily
 from .families.tuning import TuningFamily
 from .reference import ReferenceBuffer
 from .results import filter_health, result
+from .roles import AggregatorRole, ShardRole
 from .rows import PhysicalRows, step_rows
 from .sources import SourceGate, source_name
 from .sums import WindowRing, WindowSums
 from .tracks import TRACK_EVERY, FusedTrackLog, ShipSlots, TrackRings
+
+if TYPE_CHECKING:
+    from ..cluster.partials import Partial
 
 __all__ = ["FleetMonitor", "Phase"]
 
@@ -119,6 +123,9 @@ class FleetMonitor:
         self.gate = DescriptorGate(fleet)
         #: each filter's publisher, and the second ones seen (:mod:`.sources`)
         self.sources = SourceGate(fleet, cfg.source_takeover_steps)
+        #: this monitor's part in a sharded deployment (:mod:`.roles`); None: one process
+        self.shard: ShardRole | None = None
+        self.aggregator: AggregatorRole | None = None
         for d in descriptors:
             self.add_descriptor(d)
 
@@ -188,6 +195,8 @@ class FleetMonitor:
         """Filter l's status and its statistics in the latest window."""
         centre = (float(self.centres[l, 0]), float(self.centres[l, 1]))
         note = self.unmonitored.get(l)
+        if note is None and self.latest is not None and self.latest.incomplete_shards:
+            note = self.latest.summary
         if note is None and l in self.pending:
             held = self.pending[l]
             note = f"a changed descriptor held ({held.what}, at step {held.step})"
@@ -394,7 +403,12 @@ class FleetMonitor:
             calibration=self.calibration,
         )
 
-    def restore_state(self, blob: bytes, status: dict[str, FilterStatus] | None = None) -> bool:
+    def restore_state(
+        self,
+        blob: bytes,
+        status: dict[str, FilterStatus] | None = None,
+        summary: str = "calibration restored after a restart",
+    ) -> bool:
         """Monitor with a calibration saved by :meth:`export_state`.
 
         ``status`` (a saved report's) gives the filters' statuses; default healthy. Returns
@@ -420,7 +434,7 @@ class FleetMonitor:
         restored: dict[int, FilterStatus] = dict.fromkeys(range(self.n_filters), "healthy")
         restored.update({int(k): v for k, v in (status or {}).items() if int(k) in restored})
         restored.update(dict.fromkeys(self.unmonitored, "unmonitored"))
-        self._set_status(restored, summary="calibration restored after a restart")
+        self._set_status(restored, summary=summary)
         for l, d in self.descriptors.items():
             key = saved.descriptor_key(d)
             if self.gate.calibrated_for.get(l, key) != key:
@@ -518,6 +532,8 @@ class FleetMonitor:
 
     # ---------------------------------------------------------------- one step
     def _process(self, k: int, batches: dict[int, EstimateArrays]) -> list[Diagnosis]:
+        if self.aggregator is not None and self.phase == "monitoring":
+            return []  # calibrated: the shards sum the steps (take_partial)
         nl = self.n_filters
         all_ids = np.unique(np.concatenate([b.ship_ids for b in batches.values()] + [[]]))
         self.slots.slots(all_ids.astype(np.int64))
@@ -550,6 +566,8 @@ class FleetMonitor:
         self.last_valid, self.last_z = valid, z_cur
         if k % TRACK_EVERY == 0 and t is not None:
             self.track_log.log(float(t), k, self.rings, self.ship_ids, self.centres, self.spread)
+        if self.shard is not None and not self.shard.roll(self, k):
+            return []  # a shard without the aggregator's calibration (yet)
         if not valid.any() or t is None:
             return []
         cfg = self.cfg
@@ -565,7 +583,8 @@ class FleetMonitor:
         )
         self.samples_seen += int(rows.valid.sum())
         if self.phase != "monitoring":
-            add_reference(self, rows)
+            if self.shard is None:
+                add_reference(self, rows)
             return []
         win = self.windows.touch(rows.t, k)
         self.consistency.accumulate(rows, self.rings, win.consistency)
@@ -579,12 +598,94 @@ class FleetMonitor:
             self.tuning.accumulate(rows, self.rings, win, cfg.warmup)
         if sensor_on:
             self.sensor.accumulate(rows, win)
+        if self.shard is not None:
+            return []  # the aggregator tests (ShardRole.roll hands the blocks out)
         merged = self.windows.close_if_full()
         if merged is None:
             return []
         d = self.diagnose(merged)
         self.fused.learn(self.fleet, d, self.reference.steps[1])
         return [d]
+
+    # ---------------------------------------------------------------- an aggregator's blocks
+    def take_partial(self, p: Partial) -> list[Diagnosis]:
+        """An aggregator's: a shard's sums of one block; the diagnoses of the windows the
+        blocks it completes close (:mod:`fdi_service.cluster.joiner`).
+
+        Raises
+        ------
+        Rejected
+            ``not_aggregating`` (no aggregator role), ``not_calibrated``.
+        """
+        role = self.aggregator
+        if role is None:
+            raise Rejected("not_aggregating", f"{self.fleet}: a partial, but not an aggregator")
+        if self.phase != "monitoring":
+            raise Rejected("not_calibrated", f"{self.fleet}: a partial before the calibration")
+        joiner = role.joiner or role.begin(p.block)  # a restored calibration: from now
+        try:
+            joined = joiner.offer(p)
+        except ValueError as exc:
+            raise Rejected("bad_partial", str(exc)) from None
+        return self._join(joined)
+
+    def shards_alive(self, alive: set[int]) -> list[Diagnosis]:
+        """An aggregator's: the shards whose token is up; the windows their going closes."""
+        role = self.aggregator
+        if role is None:
+            return []
+        role.alive = set(alive)
+        if role.joiner is None or self.phase != "monitoring":
+            return []
+        return self._join(role.joiner.set_alive(alive))
+
+    def _join(self, joined: list[Any]) -> list[Diagnosis]:
+        out: list[Diagnosis] = []
+        for j in joined:
+            ring = self.windows
+            ring.open = WindowSums.merged([ring.open, j.sums], 0)
+            merged = ring.close_if_full()
+            if merged is None:
+                continue
+            if merged.missing:
+                out.append(self._incomplete(merged))
+                continue
+            d = self.diagnose(merged)
+            self.fused.learn(self.fleet, d, self.reference.steps[1])
+            out.append(d)
+        return out
+
+    def _incomplete(self, win: WindowSums) -> Diagnosis:
+        """The report of a window some shard's sums are missing from: nothing is tested, the
+        filters are unmonitored for it (never reported healthy on part of the ships)."""
+        missing = sorted(win.missing)
+        n = self.aggregator.n_shards if self.aggregator is not None else 0
+        summary = (
+            f"window {win.index} incomplete: the sums of shard(s) {missing} of {n} are "
+            "missing (down, restarted or behind); not tested"
+        )
+        status: dict[int, FilterStatus] = dict.fromkeys(range(self.n_filters), "unmonitored")
+        d = Diagnosis(
+            fleet=self.fleet,
+            window_index=win.index,
+            window_start=float(win.t_start or 0.0),
+            window_end=float(win.t_end),
+            step_end=int(win.step_end),
+            n_samples=int(win.fused_n),
+            alarm=False,
+            global_=None,
+            isolated=[],
+            raised_by=[],
+            bank=[],
+            sensitivity=[],
+            minmax=[],
+            status={str(k): v for k, v in status.items()},
+            summary=summary,
+            incomplete_shards=missing,
+        )
+        self._set_status(status, d)
+        self.latest = d
+        return d
 
     # ---------------------------------------------------------------- a window's tests
     def diagnose(self, win: WindowSums) -> Diagnosis:

@@ -8,6 +8,7 @@ ring of full blocks that make up a window.
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -48,6 +49,22 @@ class TrackCounts:
             return cls(counts)
         sums = np.zeros((counts.size, h.shape[1]))
         np.add.at(sums, slots, h)
+        return cls(counts, sums)
+
+    @classmethod
+    def interleaved(cls, parts: dict[int, TrackCounts], n_shards: int) -> TrackCounts:
+        """The counts of disjoint ship sets (shards): shard j's slot i becomes slot
+        i n_shards + j, so that a ship keeps its slot from block to block while every
+        shard's ships come and go (a shard's slot i is not another's)."""
+        size = n_shards * max((p.counts.size for p in parts.values()), default=0)
+        counts = np.zeros(size, np.int64)
+        with_sums = all(p.sums is not None for p in parts.values())
+        width = next((p.sums.shape[1] for p in parts.values() if p.sums is not None), 0)
+        sums = np.zeros((size, width)) if with_sums else None
+        for j, p in parts.items():
+            counts[j : j + n_shards * p.counts.size : n_shards] = p.counts
+            if sums is not None and p.sums is not None:
+                sums[j : j + n_shards * p.counts.size : n_shards] = p.sums
         return cls(counts, sums)
 
     def __add__(self, other: TrackCounts) -> TrackCounts:
@@ -103,16 +120,52 @@ class WindowSums:
     t_start: float | None = None
     t_end: float = 0.0
     step_end: int = 0
+    #: the shards whose sums of some block are missing (an aggregator's): not tested
+    missing: frozenset[int] = frozenset()
 
     @classmethod
     def merged(cls, blocks: list[WindowSums], index: int) -> WindowSums:
         """The sums of consecutive blocks (a sliding window); all sums add."""
+        return cls._sum(blocks, index, add_to)
 
+    @classmethod
+    def joined(
+        cls, shards: dict[int, WindowSums], n_shards: int, missing: frozenset[int] = frozenset()
+    ) -> WindowSums:
+        """The sums of one block over disjoint ship sets (``shards``, by shard index): every
+        sum adds, the track counts interleave (:meth:`TrackCounts.interleaved`); ``missing``
+        names the shards absent from it."""
+        tracked = ("bank_tracks", "tuning_tracks", "sensor_tracks")
+        parts = list(shards.values())
+        out = cls._sum(parts, 0, add_to)  # its track counts are replaced below
+        for name in tracked:
+            filters = {l for p in parts for l in getattr(p, name)}
+            setattr(out, name, {
+                l: TrackCounts.interleaved(
+                    {j: getattr(p, name)[l] for j, p in shards.items() if l in getattr(p, name)},
+                    n_shards,
+                )
+                for l in sorted(filters)
+            })  # fmt: skip
+        starts = [p.t_start for p in parts if p.t_start is not None]
+        out.t_start = min(starts) if starts else None
+        out.t_end = max((p.t_end for p in parts if p.t_start is not None), default=0.0)
+        out.step_end = max((p.step_end for p in parts), default=0)
+        out.missing = out.missing | missing
+        return out
+
+    @classmethod
+    def _sum(
+        cls,
+        blocks: list[WindowSums],
+        index: int,
+        put: Callable[[dict[int, Any], int, Any], None],
+    ) -> WindowSums:
         def add(dicts: list[dict[int, Any]]) -> dict[int, Any]:
             out: dict[int, Any] = {}
             for d in dicts:
                 for k, v in d.items():
-                    add_to(out, k, v)
+                    put(out, k, v)
             return out
 
         return cls(
@@ -138,9 +191,10 @@ class WindowSums:
             sensor_gram=add([b.sensor_gram for b in blocks]),
             sensor_n=add([b.sensor_n for b in blocks]),
             sensor_tracks=add([b.sensor_tracks for b in blocks]),
-            t_start=blocks[0].t_start,
-            t_end=blocks[-1].t_end,
-            step_end=blocks[-1].step_end,
+            t_start=next((b.t_start for b in blocks if b.t_start is not None), None),
+            t_end=next((b.t_end for b in reversed(blocks) if b.t_start is not None), 0.0),
+            step_end=blocks[-1].step_end if blocks else 0,
+            missing=frozenset().union(*(b.missing for b in blocks)),
         )
 
 

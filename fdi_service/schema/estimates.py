@@ -4,6 +4,7 @@ path (:func:`encode_estimates` / :func:`decode_estimates`)."""
 from __future__ import annotations
 
 import struct
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -243,8 +244,15 @@ def _positive_definite(cov: npt.NDArray[np.float64]) -> bool:
     return True
 
 
-def decode_estimates(payload: bytes) -> EstimateArrays:
+def decode_estimates(
+    payload: bytes,
+    keep: Callable[[npt.NDArray[np.int64]], npt.NDArray[np.bool_]] | None = None,
+) -> EstimateArrays:
     """Parse and validate a binary estimate batch (schema version 1, 2 or 3).
+
+    ``keep`` (a shard's, :func:`fdi_service.cluster.shards.ShardSpec.mine`) marks the ships
+    to take from their ids: the other ships' rows are neither copied nor validated (the
+    header, the length and the ids are checked for every batch).
 
     Raises
     ------
@@ -302,6 +310,11 @@ def decode_estimates(payload: bytes) -> EstimateArrays:
         measured = flag.astype(bool)
         off += n
     rows = np.frombuffer(payload, "<f8", n * width, off).reshape(n, width)
+    if keep is not None:
+        mask = keep(ids)
+        ids, age, rows = ids[mask], age[mask], rows[mask]
+        measured = None if measured is None else measured[mask]
+        n = int(ids.size)
     if step < 0 or (n and (ids.min() < 0 or age.min() < 0)):
         raise DecodeError("bad_ids", "negative step, ship id or track age")
     # publishers send ids in order; only an unordered batch needs the sort

@@ -306,6 +306,12 @@ class Diagnosis(BaseModel):
     )
     status: dict[str, FilterStatus]
     summary: str
+    incomplete_shards: list[int] = Field(
+        default_factory=list,
+        description="A sharded deployment's: the shards whose sums are missing from this "
+        "window (down, restarted or behind); such a window is not tested and its filters "
+        "are unmonitored",
+    )
 
 
 class AlarmEvent(_Message):
@@ -316,6 +322,17 @@ class AlarmEvent(_Message):
     status: FilterStatus
     raised_by: list[str]
     summary: str
+    alarm_id: str = Field(
+        "",
+        description="fleet:window:filter ('unisolated' for -1): the same for every copy of "
+        "one alarm (a standby that takes over may put an alarm the failed aggregator put "
+        "just before it died: a subscriber keeps the first of an id)",
+    )
+
+
+def alarm_id(fleet: str, window_index: int, filter_id: int) -> str:
+    """The stable id of the alarm of ``filter_id`` (-1: unisolated) in window ``window_index``."""
+    return f"{fleet}:{window_index}:{'unisolated' if filter_id < 0 else filter_id}"
 
 
 NoticeKind = Literal[

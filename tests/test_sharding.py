@@ -1,0 +1,174 @@
+"""Shards by ship and an aggregator of their partial sums, in-process (no transport): the
+seeded ship fleet through one process, through 1 shard + aggregator and through 2 shards +
+aggregator. Disjoint ship sets add: 1 and 2 shards give the same statistics to rounding, and
+both isolate the d11 fault as the single process does."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fdi_service.cluster.joiner import BlockJoiner
+from fdi_service.cluster.partials import (
+    Partial,
+    PartialError,
+    decode_partial,
+    encode_partial,
+)
+from fdi_service.cluster.shards import ShardSpec, shard_of
+from fdi_service.cluster.signed import CalibrationMessage, SignatureError, sign, verify
+from fdi_service.monitor import Monitor, MonitorConfig
+from fdi_service.monitor.sums import TrackCounts, WindowSums
+from fdi_service.schema import Diagnosis, FaultCommand
+from vessel_sim.fleet import Fleet, FleetConfig
+
+KEY = b"a test key of at least sixteen bytes"
+BLOCK = 10
+CFG = MonitorConfig(window=1000, calibration_steps=800, warmup=300)
+
+
+def _sharded(
+    n: int, steps: int, fault_at: float | None = 1300.0
+) -> tuple[list[Diagnosis], list[Diagnosis]]:
+    """The single process's diagnoses and those of n shards + aggregator, on one run."""
+    fleet = Fleet(FleetConfig(ships=8, path="eight", seed=5))
+    if fault_at is not None:
+        fleet.inject(FaultCommand(filter_id=2, param="d11", change=0.02, at=fault_at))
+    single = Monitor(CFG)
+    agg = Monitor(CFG, aggregate=n, block_steps=BLOCK)
+    specs = [ShardSpec(j, n) for j in range(n)]
+    shards = [Monitor(CFG, shard=s, source=f"shard-{s.index}") for s in specs]
+    for m in [single, agg, *shards]:
+        for d in fleet.descriptors():
+            m.add_descriptor(d)
+    one: list[Diagnosis] = []
+    out: list[Diagnosis] = []
+    sent = False
+    for _ in range(steps):
+        for e in fleet.step().estimates:
+            one += single.ingest(e)
+            agg.ingest(e)
+            for s, m in zip(specs, shards, strict=True):
+                m.ingest(s.take(e))
+        afm = agg.fleets["default"]
+        if afm.phase == "monitoring" and not sent:
+            assert afm.aggregator is not None
+            first = afm.last_processed // BLOCK + 2
+            afm.aggregator.begin(first)
+            afm.shards_alive(set(range(n)))  # their liveliness tokens, in a deployment
+            msg = verify(KEY, sign(KEY, CalibrationMessage(
+                "default", first, BLOCK, afm.cfg.as_dict(), afm.export_state())))  # fmt: skip
+            for m in shards:
+                fm = m.fleets["default"]
+                assert fm.shard is not None and fm.shard.adopt(fm, msg)
+            sent = True
+        for m in shards:
+            fm = m.fleets["default"]
+            assert fm.shard is not None
+            for p in fm.shard.take():
+                out += afm.take_partial(decode_partial(encode_partial(p)))
+    return one, out
+
+
+@pytest.fixture(scope="module")
+def runs() -> dict[int, tuple[list[Diagnosis], list[Diagnosis]]]:
+    return {n: _sharded(n, 1800) for n in (1, 2)}
+
+
+def test_two_shards_add_up_to_one(runs):
+    _, one = runs[1]
+    _, two = runs[2]
+    assert len(one) == len(two) >= 4
+    for a, b in zip(one, two, strict=True):
+        assert (a.window_index, a.step_end, a.n_samples) == (
+            b.window_index,
+            b.step_end,
+            b.n_samples,
+        )
+        assert [r.statistic for r in a.bank] == pytest.approx(
+            [r.statistic for r in b.bank], rel=1e-8
+        )
+        assert [r.statistic for r in a.physical] == pytest.approx(
+            [r.statistic for r in b.physical], rel=1e-8, abs=1e-9
+        )
+        assert a.global_ is not None and b.global_ is not None
+        assert a.global_.statistic == pytest.approx(b.global_.statistic, rel=1e-8)
+        assert a.isolated == b.isolated and a.status == b.status
+
+
+def test_the_shards_isolate_the_fault_as_one_process_does(runs):
+    single, _ = runs[1]
+    _, two = runs[2]
+    for diags in (single, two):
+        before = [d for d in diags if d.window_end < 1300]
+        after = [d for d in diags if d.window_start >= 1300]
+        assert before and not any(d.alarm for d in before)
+        assert after and all(d.isolated[:1] == [2] for d in after)
+    # windows close on block boundaries, so they are not the single process's windows,
+    # at least N samples pooled over ships, and less than N and one block (8 ships x 10)
+    assert {d.n_samples for d in single} == {CFG.window}
+    assert all(CFG.window <= d.n_samples < CFG.window + 8 * BLOCK for d in two)
+
+
+def test_the_hash_spreads_ships_and_is_stable():
+    ids = np.arange(20_000, dtype=np.int64) * 10 + 235_000_000  # MMSI-like, last digit 0
+    counts = np.bincount(shard_of(ids, 4), minlength=4)
+    assert counts.min() > 0.23 * ids.size
+    assert shard_of(np.array([235_000_000, 2**62 - 1]), 4).tolist() == [0, 2]  # fixed forever
+    with pytest.raises(ValueError, match="K/N"):
+        ShardSpec.parse("2 of 3")
+    with pytest.raises(ValueError, match="0 .. N-1"):
+        ShardSpec.parse("3/3")
+
+
+def _block(shard: int, block: int, n: int = 2) -> Partial:
+    sums = WindowSums(fused_n=5, t_start=float(block), t_end=block + 0.5, step_end=block * 10)
+    sums.bank_tracks[0] = TrackCounts.of(np.array([0, 0, 1]))
+    return Partial("default", shard, n, block, sums, "test")
+
+
+def test_a_block_waits_for_every_shard_and_a_gone_shard_makes_it_incomplete():
+    j = BlockJoiner(2, start_block=3, alive={0, 1})
+    assert j.offer(_block(0, 2)) == [] and j.late == 1  # before the calibration's first block
+    assert j.offer(_block(0, 3)) == []  # shard 1 alive, not there yet: wait
+    (b3,) = j.offer(_block(1, 3))
+    assert b3.block == 3 and not b3.missing and b3.sums.fused_n == 10
+    # shard j's slot i is slot 2 i + j: a ship keeps its slot from block to block
+    assert b3.sums.bank_tracks[0].counts.tolist() == [2, 2, 1, 1]
+    assert j.offer(_block(0, 4)) == []
+    (b4,) = j.set_alive({0})  # shard 1 died: block 4 will never be whole
+    assert b4.missing == {1} and b4.sums.missing == {1} and j.incomplete == 1
+    (b5,) = j.offer(_block(0, 5))  # nor will the next ones
+    assert b5.missing == {1}
+    j.set_alive({0, 1})  # shard 1 back, restarted: it gives block 7 first
+    assert j.offer(_block(0, 6)) == []
+    assert [x.block for x in j.offer(_block(1, 7))] == [6]  # it moved past 6: given up
+    assert [x.block for x in j.offer(_block(0, 7))] == [7]
+
+
+def test_partials_are_data_only():
+    p = _block(1, 9)
+    back = decode_partial(encode_partial(p))
+    assert (back.shard, back.n_shards, back.block, back.source) == (1, 2, 9, "test")
+    assert back.sums.bank_tracks[0].counts.tolist() == [2, 1]
+    with pytest.raises(PartialError) as exc:
+        decode_partial(b"PK\x03\x04 not a zip")
+    assert exc.value.reason == "bad_partial"
+    bad = Partial("default", 3, 2, 0, WindowSums())
+    with pytest.raises(PartialError, match="shard 3/2"):
+        decode_partial(encode_partial(bad))
+    nan = WindowSums(fused_sum=np.array([np.nan]))
+    with pytest.raises(PartialError) as exc:
+        decode_partial(encode_partial(Partial("default", 0, 1, 0, nan)))
+    assert exc.value.reason == "non_finite"
+
+
+def test_a_calibration_is_read_only_with_the_deployment_key():
+    blob = sign(KEY, CalibrationMessage("default", 5, 10, {"alpha": 0.01}, b"state"))
+    m = verify(KEY, blob)
+    assert (m.first_block, m.block_steps, m.state) == (5, 10, b"state")
+    with pytest.raises(SignatureError, match="bad signature"):
+        verify(b"another key of sixteen bytes or more", blob)
+    tampered = blob[:-1] + b"X"
+    with pytest.raises(SignatureError, match="bad signature"):
+        verify(KEY, tampered)
