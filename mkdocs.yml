@@ -17,6 +17,7 @@ nav:
   - Running the parts: running.md
   - Zenoh and HTTP API: api.md
   - Operations: operations.md
+  - Deployment: deployment.md
   - Clients and scenarios: clients.md
   - Your trackers and recorded traffic: real-traffic.md
   - The method: method.md

@@ -25,6 +25,8 @@ from pydantic import BaseModel, ValidationError
 from fdi_service.schema import AlarmEvent, FilterHealth, FleetNotice
 
 log = logging.getLogger(__name__)
+#: alarms remembered to skip a repeat (a standby that took over puts the last ones again)
+SEEN = 4096
 _M = TypeVar("_M", bound=BaseModel)
 
 
@@ -45,6 +47,9 @@ class Listener:
     ----------
     invalid : int
         Messages on those keys that did not parse (logged, skipped).
+    repeated : int
+        Alarms skipped as repeats of one already passed on (the same ``alarm_id``: a
+        standby aggregator that took over puts the last alarms again).
     """
 
     def __init__(
@@ -59,6 +64,9 @@ class Listener:
         self.session = session
         self.fleet = fleet
         self.on_alarm = on_alarm
+        #: the ids of the last SEEN alarms (AlarmEvent.alarm_id): a repeated one is skipped
+        self._seen: dict[str, None] = {}
+        self.repeated = 0
         self.on_health = on_health
         self.on_notice = on_notice
         self.invalid = 0
@@ -107,7 +115,15 @@ class Listener:
                 self.on_notice(n)
             return
         ev = self._parse(AlarmEvent, sample)
-        if ev is not None and self.on_alarm is not None:
+        if ev is None:
+            return
+        if ev.alarm_id in self._seen:  # a standby that took over put it again
+            self.repeated += 1
+            return
+        self._seen[ev.alarm_id] = None
+        if len(self._seen) > SEEN:
+            self._seen.pop(next(iter(self._seen)))
+        if self.on_alarm is not None:
             self.on_alarm(ev)
 
     def _health(self, sample: Any) -> None:

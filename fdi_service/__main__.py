@@ -24,6 +24,10 @@ from pydantic import ValidationError
 
 from .api import create_app
 from .bus import ZenohBus
+from .cluster.election import rank_name
+from .cluster.shards import ShardSpec
+from .cluster.signed import read_key
+from .deployment import Deployment, Role
 from .httpserver import HttpLimits, serve
 from .monitor import Monitor, MonitorConfig
 from .options import ServiceOptions, add_arguments
@@ -101,6 +105,25 @@ def check_db(db: Path) -> None:
             raise ValueError(f"--db {str(db)!r}: not an SQLite database ({exc})") from None
 
 
+def role(svc: ServiceOptions) -> tuple[Role, bytes]:
+    """This process's part in a deployment and the deployment's key (ValueError naming the
+    flag that is wrong)."""
+    if svc.shard is not None and svc.aggregate:
+        raise ValueError("--shard and --aggregate: a process is one or the other")
+    if svc.shard is None and not svc.aggregate:
+        return Role("single"), b""
+    spec = None if svc.shard is None else ShardSpec.parse(svc.shard)
+    if svc.cluster_key_file is None:
+        raise ValueError(
+            "--cluster-key-file is needed with --shard and --aggregate: the calibration the "
+            "aggregator hands its shards is signed with the key every process shares"
+        )
+    key = read_key(svc.cluster_key_file)
+    if spec is not None:
+        return Role("shard", spec, spec.count), key
+    return Role("aggregator", None, svc.shards), key
+
+
 def parser() -> argparse.ArgumentParser:
     """The flags: Zenoh endpoints, ``--http``, and one per option of ServiceOptions and
     MonitorConfig (:func:`fdi_service.options.add_arguments`, grouped by family)."""
@@ -140,6 +163,7 @@ def settings_from_args(argv: Sequence[str] | None = None) -> SettingsBase:
         svc = settings.service_options()
         check_fleet(svc.fleet)
         check_db(svc.db)
+        role(svc)
     except ValidationError as exc:
         p.error(_validation_line(exc))
     except ValueError as exc:
@@ -212,7 +236,13 @@ def build(settings: SettingsBase) -> FastAPI:
         queue_writes=svc.store_queue,
         queue_mb=svc.store_queue_mb,
     )
-    monitor = Monitor(settings.monitor_config())
+    kind, key = role(svc)
+    monitor = Monitor(
+        settings.monitor_config(),
+        shard=kind.shard,
+        aggregate=kind.n_shards if kind.kind == "aggregator" else None,
+        block_steps=svc.partial_steps,
+    )
     conf = zenoh_config(
         listen=settings.zenoh_listen,
         connect=settings.zenoh_connect,
@@ -227,6 +257,11 @@ def build(settings: SettingsBase) -> FastAPI:
         put_timeout=svc.queue_wait,
         max_fleets=svc.max_fleets,
     )
+    if kind.kind != "single":
+        monitor.source = runtime.instance
+        runtime.deployment = Deployment(
+            runtime, kind, key, svc.partial_steps, rank_name(runtime.instance)
+        )
     bus = ZenohBus(conf, svc.fleet, runtime)
 
     @contextlib.asynccontextmanager

@@ -19,6 +19,14 @@ import threading
 import time
 from typing import Any
 
+from .deployment import (
+    Deployment,
+    aggregator_token,
+    calibration_key,
+    partials_key,
+    shard_token,
+    windows_key,
+)
 from .runtime import ServiceRuntime
 from .schema import ingest_key, liveliness_key
 
@@ -67,6 +75,8 @@ class ZenohBus:
             self._session.declare_queryable(ingest_key(rt.instance), self._on_ingest_query),
             self._session.liveliness().declare_token(liveliness_key(rt.instance)),
         ]
+        if rt.deployment is not None:
+            self._entities += self._cluster(rt.deployment)
         rt.outbox = self._session
         rt.request_descriptor = self._ask_descriptor
         rt.start()
@@ -89,6 +99,66 @@ class ZenohBus:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
+
+    def _cluster(self, dep: Deployment) -> list[Any]:
+        """A shard's or an aggregator's subscribers, queryable and token (:mod:`.deployment`)."""
+        import zenoh
+
+        s, f, rt = self._session, self.fleet, self.runtime
+
+        def put(key: str, body: bytes) -> None:
+            s.put(key, body, congestion_control=zenoh.CongestionControl.BLOCK)
+
+        def token(kind: str) -> Any:
+            def on(sample: Any) -> None:
+                sign = "+" if sample.kind == zenoh.SampleKind.PUT else "-"
+                rt.submit(kind + sign, str(sample.key_expr), b"")
+
+            return on
+
+        dep.put = put
+        dep.ask_calibration = self._ask_calibration
+        out = [s.declare_subscriber(calibration_key(f), lambda x: self._submit("calibration", x))]
+        role = dep.role
+        if role.shard is not None:
+            out.append(s.liveliness().declare_token(shard_token(role.shard, rt.instance)))
+            return out
+        assert dep.election is not None
+        return out + [
+            s.declare_subscriber(partials_key(f, "*"), lambda x: self._submit("partial", x)),
+            s.declare_subscriber(windows_key(f), lambda x: self._submit("window", x)),
+            s.declare_queryable(calibration_key(f), self._on_calibration_query),
+            s.liveliness().declare_subscriber("fdi/shards/*/*", token("shard"), history=True),
+            s.liveliness().declare_token(aggregator_token(dep.election.me)),
+            s.liveliness().declare_subscriber(
+                aggregator_token("*"), token("aggregator"), history=True
+            ),
+        ]
+
+    def _on_calibration_query(self, query: Any) -> None:
+        """The active aggregator answers ``fdi/{fleet}/calibration`` (Zenoh thread)."""
+        import zenoh
+
+        dep = self.runtime.deployment
+        if dep is None or not dep.active:
+            return
+        for fleet, blob in list(dep.calibrations.items()):
+            if zenoh.KeyExpr(calibration_key(fleet)).intersects(query.key_expr):
+                query.reply(calibration_key(fleet), blob)
+
+    def _ask_calibration(self, fleet: str) -> None:
+        def ask() -> None:
+            session = self._session
+            if session is None:
+                return
+            try:
+                for reply in session.get(calibration_key(fleet), timeout=5.0):
+                    if reply.ok is not None:
+                        self.runtime.submit("calibration", "", reply.ok.payload.to_bytes())
+            except Exception as exc:  # a closed session or an unreachable peer: just log it
+                log.info("calibration query of %s failed: %s", fleet, exc)
+
+        threading.Thread(target=ask, daemon=True).start()
 
     def _submit(self, kind: str, sample: Any) -> None:
         self.runtime.submit(kind, str(sample.key_expr), sample.payload.to_bytes())

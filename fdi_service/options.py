@@ -312,3 +312,30 @@ class ServiceOptions:
         "SQLite synchronous=FULL: reports survive power loss, not only kill -9",
         family="service",
     )
+    shard: str | None = option(
+        None,
+        "be shard K of N (K/N, e.g. 0/2): take the ships whose hash falls on it and hand "
+        "their sums per block to the aggregator (the Deployment page)",
+        family="service",
+    )
+    aggregate: bool = option(
+        False,
+        "aggregate the sums of --shards shards: calibrate, test, store, serve; a second "
+        "aggregator on the same traffic is a hot standby",
+        family="service",
+    )
+    shards: int = option(1, "the shards an aggregator joins", ge=1, le=1024, family="service")
+    partial_steps: int = option(
+        10,
+        "steps per block of partial sums (an aggregator's; its shards take it with the "
+        "calibration); a sharded window closes on a block's end",
+        unit="steps",
+        ge=1,
+        family="service",
+    )
+    cluster_key_file: Path | None = option(
+        None,
+        "file of the key the processes of a sharded deployment share (the calibration the "
+        "aggregator hands out is signed with it); needed with --shard and --aggregate",
+        family="service",
+    )

@@ -27,6 +27,7 @@ Out (the documentation's "Zenoh key space"), through the outbox:
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import socket
@@ -34,9 +35,9 @@ import threading
 import time
 import uuid
 from collections import defaultdict, deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from typing import Any, Protocol, TypeVar
+from typing import TYPE_CHECKING, Any, Protocol, TypeVar
 
 import numpy as np
 import numpy.typing as npt
@@ -65,6 +66,9 @@ from .schema import (
     health_key,
 )
 from .store import ReportStore
+
+if TYPE_CHECKING:
+    from .deployment import Deployment
 
 __all__ = ["FleetView", "Outbox", "ServiceRuntime", "window_event"]
 
@@ -163,6 +167,10 @@ class ServiceRuntime:
         self._orphans: dict[str, deque[EstimateArrays]] = defaultdict(
             lambda: deque(maxlen=orphan_limit)
         )
+        #: this process's part in a sharded deployment (:mod:`.deployment`); None: alone
+        self.deployment: Deployment | None = None
+        #: batches an aggregator left to its shards (calibrated fleets), not decoded
+        self.left_to_shards = 0
 
     # ---------------------------------------------------------------- lifecycle
     def start(self) -> None:
@@ -208,7 +216,7 @@ class ServiceRuntime:
         """What makes the service's health degraded: a store that refuses writes (or lost
         some), changed descriptors held, fleets whose calibration failed, and filters no test
         covers (one line each)."""
-        out: list[str] = []
+        out: list[str] = [] if self.deployment is None else self.deployment.problems()
         st = self.store.status()
         if st["error"] is not None or st["lost"]:
             out.append(
@@ -324,8 +332,10 @@ class ServiceRuntime:
             try:
                 if kind == "descriptor":
                     self._descriptor(payload)
-                else:
+                elif kind == "estimates":
                     self._estimates(key, payload)
+                elif self.deployment is not None:
+                    self.deployment.handle(kind, key, payload)
             except Exception as exc:  # the worker must survive any single bad message
                 self.counters.drop("internal_error", f"{type(exc).__name__}: {exc}")
                 log.exception("error while handling a message on %s", key)
@@ -349,6 +359,8 @@ class ServiceRuntime:
                 self._restore(self.monitor.fleets[d.fleet])
             changes = self._commit([])
         self._announce([], changes)
+        if new and self.deployment is not None:
+            self.deployment.fleet_added(d.fleet)
         self.counters.process()
         waiting = self._orphans.pop(d.fleet, None)
         if waiting:
@@ -402,8 +414,18 @@ class ServiceRuntime:
         self._announce(diagnoses, changes)
 
     def _estimates(self, key: str, payload: bytes) -> None:
+        dep = self.deployment
+        keep = None
+        if dep is not None and dep.role.shard is not None:
+            keep = dep.role.shard.mine
+        elif dep is not None and dep.role.kind == "aggregator":
+            fm = self.monitor.fleets.get(key.split("/")[1] if key.count("/") == 4 else "")
+            if fm is not None and fm.phase == "monitoring":  # read by the lock-free flag
+                self.left_to_shards += 1
+                self.counters.process()
+                return
         try:
-            b = decode_estimates(payload)
+            b = decode_estimates(payload, keep)
         except DecodeError as exc:
             self.counters.drop(exc.reason, str(exc))
             return
@@ -498,6 +520,9 @@ class ServiceRuntime:
                 )
                 self._saved_cal[fleet] = fm.calibration
                 release_memory()
+        if self.deployment is not None:
+            for fm in self.monitor.fleets.values():
+                self.deployment.committed(fm)
         touched = {d.fleet for d in diagnoses} | {c.fleet for c in changes} | noticed
         touched |= {f for f in self.monitor.fleets if (f, None) not in self._health_lists}
         for fleet in touched:
@@ -515,11 +540,38 @@ class ServiceRuntime:
                     self._health[health_key(fleet, h.filter_id)] = body
         return changes
 
+    @contextlib.contextmanager
+    def locked(self) -> Iterator[None]:
+        """The monitor's lock (the deployment's messages change the monitor under it)."""
+        with self._lock:
+            yield
+
+    def committed(self, diagnoses: list[Diagnosis]) -> None:
+        """Store and publish what a deployment's message made (diagnoses, status changes)."""
+        with self._lock:
+            changes = self._commit(diagnoses)
+        self._announce(diagnoses, changes)
+
+    def publish_health(self) -> None:
+        """Put every filter's health as last published (a standby that takes over)."""
+        out = self.outbox
+        if out is None:
+            return
+        for key, body in self.health_items():
+            out.put(key, body)
+
+    def publish_alarms(self, d: Diagnosis) -> None:
+        """Put the alarms of window ``d`` (a standby that takes over puts those the failed
+        active aggregator had not)."""
+        self._publish_alarms(d, force=True)
+
     def _announce(self, diagnoses: list[Diagnosis], changes: list[StatusChange]) -> None:
         """Publish (Zenoh, SSE) what _commit stored; outside the monitor's lock."""
         for d in diagnoses:
             self._publish_alarms(d)
             self.hub.publish("window", d.fleet, window_event(d))
+            if self.deployment is not None:
+                self.deployment.announced(d)
             if self._on_diagnosis is not None:
                 self._on_diagnosis(d)
         for c in changes:
@@ -527,12 +579,13 @@ class ServiceRuntime:
         notices = []
         while self._notices:
             notices.append(self._notices.popleft())
+        standby = self.deployment is not None and not self.deployment.active
         for n in notices:
             self.hub.publish("notice", n.fleet, n)
-            if self.outbox is not None:
+            if self.outbox is not None and not standby:
                 self.outbox.put(alarms_key(n.fleet, "notice"), n.model_dump_json())
         out = self.outbox
-        if out is None:
+        if out is None or standby:
             return
         fleets = {d.fleet for d in diagnoses} | {c.fleet for c in changes}
         with self._health_lock:
@@ -540,10 +593,11 @@ class ServiceRuntime:
         for key, body in items:
             out.put(key, body)
 
-    def _publish_alarms(self, d: Diagnosis) -> None:
+    def _publish_alarms(self, d: Diagnosis, force: bool = False) -> None:
         out = self.outbox
         if out is None or not d.alarm:
             return
+        standby = self.deployment is not None and not self.deployment.active
         for l in d.isolated:
             ev = AlarmEvent(
                 fleet=d.fleet,
@@ -554,8 +608,10 @@ class ServiceRuntime:
                 raised_by=[r for r in d.raised_by if r.endswith(f":{l}") or r == "global"],
                 summary=d.summary,
             )
-            out.put(alarms_key(d.fleet, l), ev.model_dump_json())
-            self.hub.publish("alarm", d.fleet, ev)
+            if not standby or force:
+                out.put(alarms_key(d.fleet, l), ev.model_dump_json())
+            if not force:
+                self.hub.publish("alarm", d.fleet, ev)
         if not d.isolated:
             ev = AlarmEvent(
                 fleet=d.fleet,
@@ -566,8 +622,10 @@ class ServiceRuntime:
                 raised_by=d.raised_by,
                 summary=d.summary,
             )
-            out.put(alarms_key(d.fleet, "unisolated"), ev.model_dump_json())
-            self.hub.publish("alarm", d.fleet, ev)
+            if not standby or force:
+                out.put(alarms_key(d.fleet, "unisolated"), ev.model_dump_json())
+            if not force:
+                self.hub.publish("alarm", d.fleet, ev)
 
 
 def _view(fm: FleetMonitor) -> FleetView:

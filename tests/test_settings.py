@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import tempfile
 import typing
 from pathlib import Path
 
@@ -26,6 +27,7 @@ def _other(spec: OptionSpec, second: bool = False) -> object:
         "bank_channels": (("x", "psi"), ("y",)),
         "log_level": ("DEBUG", "WARNING"),
         "fleet": ("ferries", "tugs"),
+        "shard": ("0/2", "1/2"),
     }
     if spec.name in special:
         return special[spec.name][second]
@@ -67,7 +69,14 @@ def _clean_env(monkeypatch):
 
 
 #: options whose other values need another option too
-NEEDS = {"ar_basis": {"FDI_FRAME": "earth"}}
+#: a deployment's key, for the options that make a shard or an aggregator
+KEY = Path(tempfile.gettempdir()) / "fdi-test-settings-cluster.key"
+KEY.write_text("a key of the settings test, 32 bytes\n")
+NEEDS = {
+    "ar_basis": {"FDI_FRAME": "earth"},
+    "shard": {"FDI_CLUSTER_KEY_FILE": str(KEY)},
+    "aggregate": {"FDI_CLUSTER_KEY_FILE": str(KEY)},
+}
 
 
 @pytest.mark.parametrize("spec", SPECS, ids=lambda s: s.name)

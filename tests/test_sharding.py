@@ -128,22 +128,26 @@ def _block(shard: int, block: int, n: int = 2) -> Partial:
 
 
 def test_a_block_waits_for_every_shard_and_a_gone_shard_makes_it_incomplete():
-    j = BlockJoiner(2, start_block=3, alive={0, 1})
-    assert j.offer(_block(0, 2)) == [] and j.late == 1  # before the calibration's first block
-    assert j.offer(_block(0, 3)) == []  # shard 1 alive, not there yet: wait
-    (b3,) = j.offer(_block(1, 3))
-    assert b3.block == 3 and not b3.missing and b3.sums.fused_n == 10
+    j = BlockJoiner(2, start_block=2, alive={0, 1})
+    assert j.offer(_block(0, 1)) == [] and j.late == 1  # before the calibration's first block
+    # shard 1 has not taken the calibration yet: its first block is 3; block 2 is dropped
+    assert j.offer(_block(0, 2)) == [] and j.offer(_block(0, 3)) == []
+    assert j.offer(_block(1, 3))[0].block == 3 and j.skipped == 1
+    assert j.offer(_block(0, 3)) == [] and j.late == 2
+    assert j.offer(_block(0, 4)) == []  # shard 1 alive, not there yet: wait
+    (b4,) = j.offer(_block(1, 4))
+    assert b4.block == 4 and not b4.missing and b4.sums.fused_n == 10
     # shard j's slot i is slot 2 i + j: a ship keeps its slot from block to block
-    assert b3.sums.bank_tracks[0].counts.tolist() == [2, 2, 1, 1]
-    assert j.offer(_block(0, 4)) == []
-    (b4,) = j.set_alive({0})  # shard 1 died: block 4 will never be whole
-    assert b4.missing == {1} and b4.sums.missing == {1} and j.incomplete == 1
-    (b5,) = j.offer(_block(0, 5))  # nor will the next ones
-    assert b5.missing == {1}
-    j.set_alive({0, 1})  # shard 1 back, restarted: it gives block 7 first
-    assert j.offer(_block(0, 6)) == []
-    assert [x.block for x in j.offer(_block(1, 7))] == [6]  # it moved past 6: given up
-    assert [x.block for x in j.offer(_block(0, 7))] == [7]
+    assert b4.sums.bank_tracks[0].counts.tolist() == [2, 2, 1, 1]
+    assert j.offer(_block(0, 5)) == []
+    (b5,) = j.set_alive({0})  # shard 1 died: block 5 will never be whole
+    assert b5.missing == {1} and b5.sums.missing == {1} and j.incomplete == 1
+    (b6,) = j.offer(_block(0, 6))  # nor will the next ones
+    assert b6.missing == {1}
+    j.set_alive({0, 1})  # shard 1 back, restarted: it gives block 8 first
+    assert j.offer(_block(0, 7)) == []
+    assert [x.block for x in j.offer(_block(1, 8))] == [7]  # it moved past 7: given up
+    assert [x.block for x in j.offer(_block(0, 8))] == [8]
 
 
 def test_partials_are_data_only():
@@ -152,7 +156,7 @@ def test_partials_are_data_only():
     assert (back.shard, back.n_shards, back.block, back.source) == (1, 2, 9, "test")
     assert back.sums.bank_tracks[0].counts.tolist() == [2, 1]
     with pytest.raises(PartialError) as exc:
-        decode_partial(b"PK\x03\x04 not a zip")
+        decode_partial(b"FDIP\x05\x00\x00\x00{bad}")
     assert exc.value.reason == "bad_partial"
     bad = Partial("default", 3, 2, 0, WindowSums())
     with pytest.raises(PartialError, match="shard 3/2"):
@@ -161,6 +165,8 @@ def test_partials_are_data_only():
     with pytest.raises(PartialError) as exc:
         decode_partial(encode_partial(Partial("default", 0, 1, 0, nan)))
     assert exc.value.reason == "non_finite"
+    with pytest.raises(PartialError, match="past the end"):
+        decode_partial(encode_partial(p)[:-8])
 
 
 def test_a_calibration_is_read_only_with_the_deployment_key():

@@ -10,7 +10,7 @@ from fastapi.responses import PlainTextResponse
 from .. import __version__
 from ..metrics import family, label
 from ..runtime import ServiceRuntime
-from ..schema import Health, IngestInfo, StoreInfo
+from ..schema import DeploymentInfo, Health, IngestInfo, StoreInfo
 from .deps import Auth, Runtime
 
 __all__ = ["metrics_text", "router"]
@@ -39,6 +39,9 @@ def router(auth: Auth) -> APIRouter:
             ),
             store=StoreInfo(**rt.store.status()),
             fleets=rt.fleet_names(),
+            deployment=None
+            if rt.deployment is None
+            else DeploymentInfo(**rt.deployment.describe(), left_to_shards=rt.left_to_shards),
         )
 
     @r.get("/metrics", response_class=PlainTextResponse)

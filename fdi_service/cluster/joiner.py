@@ -6,7 +6,8 @@ a later block (it never will give b: it skipped it, or it restarted after it), o
 ``max_pending`` later blocks wait behind b. An incomplete block still adds the sums of the
 shards that gave it (so that windows keep their length in samples), with the missing shards
 named: a window with such a block is not tested (:class:`~fdi_service.monitor.sums.WindowSums`
-``missing``).
+``missing``). Before the first block every shard gave after a calibration (the shards take it
+one by one), blocks given up are dropped, not joined: the windows start with the shards.
 """
 
 from __future__ import annotations
@@ -54,6 +55,9 @@ class BlockJoiner:
     done: int = -1  # the last block joined or given up
     late: int = 0  # partials of blocks already joined (or before the calibration)
     incomplete: int = 0  # blocks joined without every shard
+    #: whether some block had every shard (before it, blocks given up are dropped)
+    started: bool = False
+    skipped: int = 0  # blocks given up before the start
 
     def offer(self, p: Partial) -> list[Joined]:
         """Take shard p.shard's sums of block p.block; the blocks now joined, in order."""
@@ -86,6 +90,10 @@ class BlockJoiner:
                 break
             del self.pending[b]
             self.done = b
+            if missing and not self.started:
+                self.skipped += 1
+                continue
+            self.started = True
             if missing:
                 self.incomplete += 1
             out.append(Joined(b, WindowSums.joined(given, self.n_shards, missing), missing))

@@ -3,17 +3,18 @@
 A block is ``--partial-steps`` consecutive steps (block b holds the steps k with
 k // partial_steps == b), the same on every shard, so the aggregator adds the shards' sums
 of a block (:meth:`fdi_service.monitor.sums.WindowSums.joined`) into exactly the sums one
-process would have kept of the block. The wire form is an ``.npz`` archive read with
-``allow_pickle=False`` (arrays and one JSON member): a partial from the network is data,
-never code.
+process would have kept of the block. The wire form is data only, never code (no
+pickle): ``FDIP``, ``<I`` the length of a JSON header (the block, the scalars, and the name,
+dtype -- float64 or int64, little-endian -- and shape of every array), the header, then the
+arrays' bytes one after the other. (A first form, an ``.npz`` archive, took 5 ms per partial
+to read, most of an 8-shard aggregator's time; this one takes a few hundred microseconds.)
 """
 
 from __future__ import annotations
 
 import dataclasses
-import io
 import json
-import zipfile
+import struct
 from dataclasses import dataclass
 from typing import Any
 
@@ -27,8 +28,10 @@ from ..schema.base import check_fleet_name
 __all__ = ["PARTIAL_FORMAT", "Partial", "PartialError", "decode_partial", "encode_partial"]
 
 #: version of the partials' wire form
-PARTIAL_FORMAT = 1
-_META = "meta"
+PARTIAL_FORMAT = 2
+_MAGIC = b"FDIP"
+_LEN = struct.Struct("<I")
+_DTYPES = {"f8": np.dtype("<f8"), "i8": np.dtype("<i8")}
 #: largest partial accepted [bytes of the archive]
 MAX_PARTIAL_BYTES = 256 << 20
 _CONSISTENCY_SCALARS = ("m", "n", "nis", "sq", "sq2")
@@ -83,10 +86,15 @@ def encode_partial(p: Partial) -> bytes:
         else:
             sums[f.name] = v
     meta["sums"] = sums
-    buf = io.BytesIO()
-    arrays[_META] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
-    np.savez(buf, **arrays)  # type: ignore[arg-type]
-    return buf.getvalue()
+    blobs = []
+    listed = []
+    for name, a in arrays.items():
+        kind = "i8" if a.dtype.kind in "iub" else "f8"
+        blobs.append(np.ascontiguousarray(a, dtype=_DTYPES[kind]).tobytes())
+        listed.append([name, kind, list(a.shape)])
+    meta["arrays"] = listed
+    head = json.dumps(meta).encode()
+    return b"".join([_MAGIC, _LEN.pack(len(head)), head, *blobs])
 
 
 def _encode_dict(name: str, d: dict[int, Any], arrays: dict[str, npt.NDArray[Any]]) -> Any:
@@ -121,11 +129,14 @@ def decode_partial(payload: bytes) -> Partial:
     """
     if len(payload) > MAX_PARTIAL_BYTES:
         raise PartialError("too_large", f"{len(payload)} bytes (max {MAX_PARTIAL_BYTES})")
+    if not payload.startswith(_MAGIC) or len(payload) < len(_MAGIC) + _LEN.size:
+        raise PartialError("bad_partial", "not a partial (no FDIP header)")
     try:
-        with np.load(io.BytesIO(payload), allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-        meta = json.loads(arrays.pop(_META).tobytes())
-    except (OSError, ValueError, KeyError, zipfile.BadZipFile, UnicodeDecodeError) as exc:
+        (n,) = _LEN.unpack_from(payload, len(_MAGIC))
+        off = len(_MAGIC) + _LEN.size
+        meta = json.loads(payload[off : off + n])
+        arrays = _arrays(payload, off + n, meta["arrays"])
+    except (ValueError, KeyError, TypeError, UnicodeDecodeError) as exc:
         raise PartialError("bad_partial", f"not a partial: {exc}") from None
     try:
         if meta["format"] != PARTIAL_FORMAT:
@@ -140,6 +151,24 @@ def decode_partial(payload: bytes) -> Partial:
     except (KeyError, TypeError, ValueError, AttributeError) as exc:
         raise PartialError("bad_partial", f"malformed sums: {type(exc).__name__}: {exc}") from None
     return Partial(fleet, shard, count, block, sums, str(meta.get("source", "")))
+
+
+def _arrays(payload: bytes, off: int, listed: list[Any]) -> dict[str, npt.NDArray[Any]]:
+    """The arrays ``listed`` ([name, "f8" | "i8", shape]) read from ``payload`` at ``off``."""
+    out: dict[str, npt.NDArray[Any]] = {}
+    for name, kind, shape in listed:
+        dt = _DTYPES[kind]
+        shape = tuple(int(d) for d in shape)
+        if any(d < 0 for d in shape):
+            raise ValueError(f"{name}: shape {shape}")
+        count = int(np.prod(shape, dtype=np.int64))
+        if off + count * dt.itemsize > len(payload):
+            raise ValueError(f"{name}: past the end of the partial")
+        out[str(name)] = np.frombuffer(payload, dt, count, off).reshape(shape)
+        off += count * dt.itemsize
+    if off != len(payload):
+        raise ValueError(f"{len(payload) - off} bytes after the arrays")
+    return out
 
 
 def _float(a: npt.NDArray[Any], name: str) -> npt.NDArray[np.float64]:

@@ -52,6 +52,27 @@ class StoreInfo(BaseModel):
     )
 
 
+class DeploymentInfo(BaseModel):
+    """This process's part in a sharded deployment (the Deployment page)."""
+
+    role: Literal["shard", "aggregator"]
+    shard: str | None = Field(None, description="A shard's K/N")
+    active: bool | None = Field(
+        None, description="An aggregator's: whether it is the active one (else a standby)"
+    )
+    aggregators: list[str] = Field(
+        default_factory=list, description="The aggregators alive, oldest (the active) first"
+    )
+    shards: int | None = Field(None, description="The shards an aggregator joins")
+    shards_alive: list[int] = Field(default_factory=list, description="Those with a token")
+    partials_in: int = Field(0, description="Partials an aggregator received")
+    partials_out: int = Field(0, description="Partials a shard put")
+    takeovers: int = Field(0, description="Times this aggregator became the active one")
+    left_to_shards: int = Field(
+        0, description="Batches an aggregator left undecoded to its shards (calibrated fleets)"
+    )
+
+
 class Health(BaseModel):
     status: Literal["ok", "degraded"] = Field(
         "ok",
@@ -67,6 +88,9 @@ class Health(BaseModel):
     ingest: IngestInfo
     store: StoreInfo = Field(default_factory=StoreInfo)
     fleets: list[str]
+    deployment: DeploymentInfo | None = Field(
+        None, description="A shard's or aggregator's part (None: one process)"
+    )
 
 
 class OtherSourceInfo(BaseModel):

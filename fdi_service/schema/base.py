@@ -13,6 +13,7 @@ from pydantic import BaseModel, ConfigDict, field_validator
 __all__ = [
     "SCHEMA_VERSION",
     "ACCEPTED_VERSIONS",
+    "alarm_id",
     "OUTPUT_NAMES",
     "KindSpec",
     "KIND_SPECS",
@@ -126,6 +127,11 @@ def truth_key(fleet: str, ship: int | str) -> str:
 
 def faults_key(fleet: str) -> str:
     return f"fleet/{fleet}/control/faults"
+
+
+def alarm_id(fleet: str, window_index: int, filter_id: int) -> str:
+    """The stable id of the alarm of ``filter_id`` (-1: unisolated) in window ``window_index``."""
+    return f"{fleet}:{window_index}:{'unisolated' if filter_id < 0 else filter_id}"
 
 
 def alarms_key(fleet: str, filter_id: int | str) -> str:

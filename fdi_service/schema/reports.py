@@ -7,7 +7,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from .base import SCHEMA_VERSION, FilterStatus, _Message
+from .base import SCHEMA_VERSION, FilterStatus, _Message, alarm_id
 
 __all__ = [
     "TestResult",
@@ -322,17 +322,14 @@ class AlarmEvent(_Message):
     status: FilterStatus
     raised_by: list[str]
     summary: str
-    alarm_id: str = Field(
-        "",
-        description="fleet:window:filter ('unisolated' for -1): the same for every copy of "
-        "one alarm (a standby that takes over may put an alarm the failed aggregator put "
-        "just before it died: a subscriber keeps the first of an id)",
-    )
 
-
-def alarm_id(fleet: str, window_index: int, filter_id: int) -> str:
-    """The stable id of the alarm of ``filter_id`` (-1: unisolated) in window ``window_index``."""
-    return f"{fleet}:{window_index}:{'unisolated' if filter_id < 0 else filter_id}"
+    @property
+    def alarm_id(self) -> str:
+        """``fleet:window:filter`` (``unisolated`` for -1): the same for every copy of one
+        alarm. A standby aggregator that takes over may put an alarm the failed one put just
+        before it died; a subscriber keeps the first of an id. Derived from the fields, not
+        sent: readers of schema version 3 parse the message as before."""
+        return alarm_id(self.fleet, self.window_index, self.filter_id)
 
 
 NoticeKind = Literal[

@@ -1,0 +1,447 @@
+"""Shards by ship, the aggregator and the hot standby (issue 22): what they cost and what a
+kill -9 does, each beside the one-process baseline of the same run.
+
+1. **Throughput** (compute, no transport): the seeded fleet's batches are made and encoded
+   first; then one process monitors them all, and 2 shard processes monitor their ships at
+   once (each decodes every batch with its keep mask, validates and monitors its own ships),
+   started together. samples/s = (filter, ship) samples of the measured steps / wall time;
+   target >= 1.8x the single process on 2 cores. The Zenoh side (every shard receives every
+   batch) is not in this figure: see the failover run and the Deployment page.
+2. **Aggregator cost per window** against the number of shards (1, 2, 4, 8): the shards'
+   partials of the measured steps are decoded and joined, and every window tested, in one
+   process; the figure is its time per window over a shard's (the slowest one's) time per
+   window; target < 5 % at 8 shards, so that shards on more hosts scale linearly.
+3. **Failover**, as real processes through an ``fdi-router`` on loopback: 2 shards, an
+   active aggregator and a standby; the simulator with d11 +1 % in filter 2. The active one
+   is killed (-9) after its second window, a shard after three more windows. Figures: the
+   windows between the kill and the takeover, alarms lost and put twice (target 0 and 0),
+   whether the standby's reports are the active one's, the windows marked incomplete and
+   how many of them said a filter was healthy (target 0).
+
+    python -m benchmarks.sharding           # 1,000 ships x 4 filters, 600 measured steps
+    python -m benchmarks.sharding --quick   # 300 ships, 200 steps; the failover run (CI)
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse
+import copy
+import json
+import multiprocessing
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import httpx
+
+from fdi_service.cluster.partials import decode_partial, encode_partial
+from fdi_service.cluster.shards import ShardSpec
+from fdi_service.cluster.signed import CalibrationMessage
+from fdi_service.monitor import Monitor, MonitorConfig
+from fdi_service.schema import (
+    AlarmEvent,
+    Diagnosis,
+    FilterDescriptor,
+    decode_estimates,
+    encode_estimates,
+)
+from fdi_service.store import ReportStore
+from fdi_service.zenoh_config import zenoh_config
+from vessel_sim.fleet import Fleet, FleetConfig
+
+from .api_load import free_port, wait_http
+
+RESULTS = Path(__file__).parent / "results"
+ENV = dict(os.environ, PYTHONUNBUFFERED="1")
+BLOCK = 10
+
+
+@dataclass
+class Traffic:
+    """Encoded batches per step, the descriptors, and the monitor's options."""
+
+    steps: list[list[bytes]]
+    descriptors: list[FilterDescriptor]
+    cfg: MonitorConfig
+
+
+def traffic(ships: int, steps: int, window: int) -> Traffic:
+    """The seeded fleet on a 2 x 2 grid: a reference of 200 steps after 50 of warm-up."""
+    fleet = Fleet(FleetConfig(ships=ships, rows=2, cols=2, seed=1))
+    cfg = MonitorConfig(window=window, calibration_steps=200, warmup=50)
+    out = []
+    for k in range(steps):
+        out.append([encode_estimates(b) for b in fleet.step().estimates])
+        if (k + 1) % 200 == 0:
+            print(f"  traffic: {k + 1}/{steps} steps", flush=True)
+    return Traffic(out, fleet.descriptors(), cfg)
+
+
+def _monitor(t: Traffic, **kw: Any) -> Monitor:
+    m = Monitor(t.cfg, **kw)
+    for d in t.descriptors:
+        m.add_descriptor(d)
+    return m
+
+
+def calibrate(t: Traffic, n_shards: int) -> tuple[Monitor, CalibrationMessage, int]:
+    """An aggregator calibrated on every ship: it, its calibration, the step after it."""
+    agg = _monitor(t, aggregate=n_shards, block_steps=BLOCK)
+    fm = agg.fleets["default"]
+    for k, batches in enumerate(t.steps):
+        for p in batches:
+            agg.ingest(decode_estimates(p))
+        if fm.phase == "monitoring":
+            assert fm.aggregator is not None
+            first = fm.last_processed // BLOCK + 2
+            fm.aggregator.begin(first)
+            fm.shards_alive(set(range(n_shards)))
+            state = fm.export_state()
+            return agg, CalibrationMessage("default", first, BLOCK, fm.cfg.as_dict(), state), k + 1
+    raise RuntimeError("the aggregator did not calibrate: more steps are needed")
+
+
+def single(t: Traffic, start: int) -> tuple[float, int, int]:
+    """One process on every ship: seconds over the steps from ``start``, samples, windows."""
+    m = _monitor(t)
+    for batches in t.steps[:start]:
+        for p in batches:
+            m.ingest(decode_estimates(p))
+    n, windows = 0, 0
+    t0 = time.perf_counter()
+    for batches in t.steps[start:]:
+        for p in batches:
+            b = decode_estimates(p)
+            n += b.ship_ids.size
+            windows += len(m.ingest(b))
+    return time.perf_counter() - t0, n, windows
+
+
+def shard(
+    t: Traffic, spec: ShardSpec, msg: CalibrationMessage, start: int
+) -> tuple[float, int, list[bytes]]:
+    """Shard ``spec``: seconds over the steps from ``start``, its samples, its partials."""
+    m = _monitor(t, shard=spec, source=f"shard-{spec.index}")
+    fm = m.fleets["default"]
+    assert fm.shard is not None
+    for batches in t.steps[:start]:
+        for p in batches:
+            m.ingest(decode_estimates(p, spec.mine))
+    fm.shard.adopt(fm, msg)
+    n = 0
+    t0 = time.perf_counter()
+    for batches in t.steps[start:]:
+        for p in batches:
+            b = decode_estimates(p, spec.mine)
+            n += b.ship_ids.size
+            m.ingest(b)
+    dt = time.perf_counter() - t0
+    return dt, n, [encode_partial(p) for p in fm.shard.take()]
+
+
+_T: Traffic | None = None  # the traffic the forked workers read
+
+
+def _shard_job(args: tuple[ShardSpec, CalibrationMessage, int]) -> tuple[float, int, list[bytes]]:
+    assert _T is not None
+    return shard(_T, *args)
+
+
+@dataclass
+class Throughput:
+    single_rate: float
+    sharded_rate: float
+    ratio: float
+    single_s: float
+    sharded_wall_s: float
+    samples: int
+
+
+@dataclass
+class AggregatorCost:
+    shards: int
+    windows: int
+    aggregator_ms: float  # per window
+    shard_ms: float  # per window, the slowest shard
+    ratio: float
+
+
+def throughput(t: Traffic) -> tuple[Throughput, list[AggregatorCost]]:
+    global _T
+    _T = t
+    ctx = multiprocessing.get_context("fork")
+    agg0, msg, start = calibrate(t, 2)
+    print("  one process ...", flush=True)
+    s_single, n_single, _ = single(t, start)
+    print("  2 shards in 2 processes at once ...", flush=True)
+    with ctx.Pool(2) as pool:
+        t0 = time.perf_counter()
+        res = pool.map(_shard_job, [(ShardSpec(j, 2), msg, start) for j in (0, 1)])
+        wall = time.perf_counter() - t0
+    n_sharded = sum(r[1] for r in res)
+    tp = Throughput(
+        single_rate=n_single / s_single,
+        sharded_rate=n_sharded / wall,
+        ratio=(n_sharded / wall) / (n_single / s_single),
+        single_s=s_single,
+        sharded_wall_s=wall,
+        samples=n_single,
+    )
+    costs = []
+    for n in (1, 2, 4, 8):
+        print(f"  aggregator of {n} shard(s) ...", flush=True)
+        agg, msg_n, _ = calibrate(t, n) if n != 2 else (copy.deepcopy(agg0), msg, start)
+        with ctx.Pool(2) as pool:
+            res = pool.map(_shard_job, [(ShardSpec(j, n), msg_n, start) for j in range(n)])
+        fm = agg.fleets["default"]
+        parts = sorted(
+            (p for r in res for p in r[2]), key=lambda b: (decode_partial(b).block, len(b))
+        )
+        t0 = time.perf_counter()
+        out: list[Diagnosis] = []
+        for blob in parts:
+            out += fm.take_partial(decode_partial(blob))
+        dt = time.perf_counter() - t0
+        windows = max(len(out), 1)
+        slowest = max(r[0] for r in res)
+        costs.append(
+            AggregatorCost(
+                n, len(out), 1e3 * dt / windows, 1e3 * slowest / windows, dt / slowest
+            )  # fmt: skip
+        )
+    return tp, costs
+
+
+# ---------------------------------------------------------------- failover, as processes
+@dataclass
+class Failover:
+    takeover_windows: int  # windows the standby closed between the kill and its takeover
+    takeover_s: float
+    alarms_expected: int
+    alarms_lost: int
+    alarms_twice: int
+    reports_identical: bool
+    windows_compared: int
+    isolated_after_onset: bool
+    incomplete_windows: int
+    incomplete_said_healthy: int
+    notes: list[str] = field(default_factory=list)
+
+
+class _Proc:
+    def __init__(self, tmp: Path, name: str, *args: str) -> None:
+        self.hp = free_port()
+        self.api = f"http://127.0.0.1:{self.hp}/api/v1"
+        self.db = tmp / name / "fdi.sqlite"
+        self.db.parent.mkdir(parents=True)
+        self.log = open(tmp / f"{name}.log", "w")
+        self.p = subprocess.Popen(
+            [sys.executable, "-m", "fdi_service", "--db", str(self.db), "--http",
+             f"127.0.0.1:{self.hp}", "--log-level", "WARNING", *args],
+            stdout=self.log, stderr=subprocess.STDOUT, env=ENV,
+        )  # fmt: skip
+        wait_http(f"{self.api}/health")
+
+    def get(self, path: str) -> Any:
+        return httpx.get(f"{self.api}{path}", params={"limit": 1000}, timeout=10).json()
+
+    def reports(self) -> list[dict[str, Any]]:
+        r = httpx.get(f"{self.api}/fleets/default/reports", params={"limit": 1000}, timeout=10)
+        return list(reversed(r.json())) if r.status_code == 200 else []
+
+    def stop(self) -> None:
+        if self.p.poll() is None:
+            self.p.terminate()
+            self.p.wait(timeout=30)
+        self.log.close()
+
+
+def _until(what: str, ok: Any, timeout: float) -> Any:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        v = ok()
+        if v:
+            return v
+        time.sleep(0.2)
+    raise RuntimeError(f"{what}: not within {timeout} s")
+
+
+def failover(steps: int = 3900, onset: float = 2100.0, speed: float = 40.0) -> Failover:
+    """The run of the module docstring's point 3 (8 ships, the eight path, d11 +1 %)."""
+    import zenoh
+
+    with tempfile.TemporaryDirectory() as tmp_s:
+        tmp = Path(tmp_s)
+        key = tmp / "cluster.key"
+        key.write_text("a-benchmark-key-of-sixteen-bytes-or-more\n")
+        ep = f"tcp/127.0.0.1:{free_port()}"
+        router = subprocess.Popen(
+            [sys.executable, "-m", "fdi_service.router", "--zenoh-listen", ep],
+            env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        )  # fmt: skip
+        common = ("--cluster-key-file", str(key), "--zenoh-connect", ep,
+                  "--zenoh-listen", f"tcp/127.0.0.1:{free_port()}")  # fmt: skip
+        procs: list[_Proc] = []
+        got: list[dict[str, Any]] = []
+        sim = None
+        try:
+            time.sleep(0.5)
+            for k in (0, 1):
+                procs.append(_Proc(tmp, f"shard{k}", "--shard", f"{k}/2", *common[:4],
+                                   "--zenoh-listen", f"tcp/127.0.0.1:{free_port()}"))  # fmt: skip
+            active = _Proc(tmp, "a", "--aggregate", "--shards", "2", *common[:4])
+            procs.append(active)
+            _until("the first aggregator active",
+                   lambda: active.get("/health")["deployment"]["active"], 30)  # fmt: skip
+            standby = _Proc(tmp, "b", "--aggregate", "--shards", "2", *common[:4])
+            procs.append(standby)
+
+            def everyone() -> bool:
+                dep = standby.get("/health")["deployment"]
+                return len(dep["aggregators"]) == 2 and dep["shards_alive"] == [0, 1]
+
+            _until("every process seen", everyone, 30)
+            with zenoh.open(zenoh_config(connect=[ep])) as s:
+                sub: Any = s.declare_subscriber(
+                    "fdi/default/alarms/*", lambda x: got.append(json.loads(x.payload.to_bytes()))
+                )
+                sim = subprocess.Popen(
+                    [sys.executable, "-m", "vessel_sim", "run", "--speed", str(speed),
+                     "--steps", str(steps), "--path", "eight", "--ships", "8",
+                     "--zenoh-connect", ep,
+                     "--fault", f"filter=2,param=d11,change=1%,at={onset:g}"],
+                    env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                )  # fmt: skip
+                _until("two windows of the active aggregator", lambda: len(active.reports()) >= 2,
+                       300)  # fmt: skip
+                print("  killing the active aggregator (-9)", flush=True)
+                active.p.send_signal(signal.SIGKILL)
+                active.p.wait(timeout=15)
+                t_kill = time.monotonic()
+                at_kill = len(standby.reports())
+                _until("the standby's takeover",
+                       lambda: standby.get("/health")["deployment"]["active"], 30)  # fmt: skip
+                takeover_s = time.monotonic() - t_kill
+                at_takeover = len(standby.reports())
+                _until("three windows more", lambda: len(standby.reports()) >= at_takeover + 3,
+                       300)  # fmt: skip
+                print("  killing shard 1 (-9)", flush=True)
+                procs[1].p.send_signal(signal.SIGKILL)
+                procs[1].p.wait(timeout=15)
+                if sim.wait(timeout=600) != 0:
+                    raise RuntimeError("the simulator failed")
+                _until("an incomplete window",
+                       lambda: any(r["incomplete_shards"] for r in standby.reports()),
+                       60)  # fmt: skip
+                seen = standby.reports()
+                expected = {f"default:{r['window_index']}:{l}"
+                            for r in seen if r["alarm"] for l in r["isolated"]}  # fmt: skip
+                try:
+                    _until("every alarm at the listener",
+                           lambda: expected <= {_id(a) for a in got}, 30)  # fmt: skip
+                except RuntimeError:
+                    pass  # counted as lost below
+                sub.undeclare()
+        finally:
+            if sim is not None and sim.poll() is None:
+                sim.kill()
+                sim.wait()
+            for p in procs:
+                p.stop() if p.p.poll() is None else p.log.close()
+            router.terminate()
+            router.wait(timeout=15)
+        ours = _stored(standby.db)
+        theirs = _stored(active.db)
+    ids = [_id(a) for a in got]
+    tested = [r for r in ours if not r.incomplete_shards]
+    gone = [r for r in ours if r.incomplete_shards]
+    after = [r for r in tested if r.window_start >= onset]
+    return Failover(
+        takeover_windows=at_takeover - at_kill,
+        takeover_s=takeover_s,
+        alarms_expected=len(expected),
+        alarms_lost=len(expected - set(ids)),
+        alarms_twice=len(ids) - len(set(ids)),
+        reports_identical=[a.model_dump() for a in theirs]
+        == [b.model_dump() for b in ours[: len(theirs)]],
+        windows_compared=len(theirs),
+        isolated_after_onset=bool(after) and all(r.isolated[:1] == [2] for r in after),
+        incomplete_windows=len(gone),
+        incomplete_said_healthy=sum("healthy" in r.status.values() for r in gone),
+    )
+
+
+def _id(alarm: dict[str, Any]) -> str:
+    """An alarm's stable id (AlarmEvent.alarm_id)."""
+    return AlarmEvent.model_validate(alarm).alarm_id
+
+
+def _stored(db: Path) -> list[Diagnosis]:
+    store = ReportStore(db)
+    try:
+        return [Diagnosis.model_validate(r) for r in reversed(store.reports("default", limit=1000))]
+    finally:
+        store.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="benchmarks.sharding", description=__doc__)
+    ap.add_argument("--quick", action="store_true", help="300 ships, 200 steps measured (CI)")
+    ap.add_argument("--no-failover", action="store_true", help="skip the process run")
+    a = ap.parse_args(argv)
+    ships, measured = (300, 200) if a.quick else (1000, 600)
+    print(f"sharding: {ships} ships x 4 filters, {measured} steps measured", flush=True)
+    t = traffic(ships, 260 + measured, window=20 * ships)
+    tp, costs = throughput(t)
+    print(
+        f"throughput: one process {tp.single_rate:,.0f} samples/s; 2 shards "
+        f"{tp.sharded_rate:,.0f} samples/s = {tp.ratio:.2f}x (target >= 1.8x on 2 cores)"
+    )
+    print("aggregator per window against shards (target < 5 % of a shard's at 8):")
+    for c in costs:
+        print(
+            f"  {c.shards} shard(s): aggregator {c.aggregator_ms:7.2f} ms, slowest shard "
+            f"{c.shard_ms:8.2f} ms per window ({c.windows} windows): {100 * c.ratio:5.1f} %"
+        )
+    fo = None
+    if not a.no_failover:
+        print("failover: 2 shards, an active aggregator and a standby through a router", flush=True)
+        fo = failover()
+        print(
+            f"failover: takeover {fo.takeover_s:.1f} s after the kill, "
+            f"{fo.takeover_windows} window(s) closed before it; alarms {fo.alarms_expected} "
+            f"expected, {fo.alarms_lost} lost, {fo.alarms_twice} twice; the standby's reports "
+            f"{'are' if fo.reports_identical else 'are NOT'} the active one's "
+            f"({fo.windows_compared} windows); d11 isolated after the onset: "
+            f"{fo.isolated_after_onset}; shard killed: {fo.incomplete_windows} incomplete "
+            f"windows, {fo.incomplete_said_healthy} of them said healthy"
+        )
+    RESULTS.mkdir(exist_ok=True)
+    name = "sharding_quick.json" if a.quick else "sharding.json"
+    body = {
+        "ships": ships,
+        "measured_steps": measured,
+        "throughput": asdict(tp),
+        "aggregator": [asdict(c) for c in costs],
+        "failover": None if fo is None else asdict(fo),
+    }
+    (RESULTS / name).write_text(json.dumps(body, indent=2) + "\n")
+    ok = fo is None or (
+        fo.alarms_lost == 0 and fo.alarms_twice == 0 and fo.reports_identical
+        and fo.incomplete_said_healthy == 0 and fo.incomplete_windows > 0
+    )  # fmt: skip
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
