@@ -3,8 +3,9 @@ kill -9 does, each beside the one-process baseline of the same run.
 
 1. **Throughput** (compute, no transport): the seeded fleet's batches are made and encoded
    first; then one process monitors them all, and 2 shard processes monitor their ships at
-   once (each decodes every batch with its keep mask, validates and monitors its own ships),
-   started together. samples/s = (filter, ship) samples of the measured steps / wall time;
+   once (each decodes every batch with its keep mask, validates and monitors its own ships;
+   a barrier starts their measured steps together). samples/s = (filter, ship) samples of
+   the measured steps / the time of the slowest shard (of the one process);
    target >= 1.8x the single process on 2 cores. The Zenoh side (every shard receives every
    batch) is not in this figure: see the failover run and the Deployment page.
 2. **Aggregator cost per window** against the number of shards (1, 2, 4, 8): the shards'
@@ -128,9 +129,10 @@ def single(t: Traffic, start: int) -> tuple[float, int, int]:
 
 
 def shard(
-    t: Traffic, spec: ShardSpec, msg: CalibrationMessage, start: int
+    t: Traffic, spec: ShardSpec, msg: CalibrationMessage, start: int, barrier: Any = None
 ) -> tuple[float, int, list[bytes]]:
-    """Shard ``spec``: seconds over the steps from ``start``, its samples, its partials."""
+    """Shard ``spec``: seconds over the steps from ``start``, its samples, its partials
+    (``barrier``: waited for before the measured steps, so that shards run them at once)."""
     m = _monitor(t, shard=spec, source=f"shard-{spec.index}")
     fm = m.fleets["default"]
     assert fm.shard is not None
@@ -138,6 +140,8 @@ def shard(
         for p in batches:
             m.ingest(decode_estimates(p, spec.mine))
     fm.shard.adopt(fm, msg)
+    if barrier is not None:
+        barrier.wait()
     n = 0
     t0 = time.perf_counter()
     for batches in t.steps[start:]:
@@ -150,11 +154,12 @@ def shard(
 
 
 _T: Traffic | None = None  # the traffic the forked workers read
+_BARRIER: Any = None  # shared by the shards measured at once
 
 
 def _shard_job(args: tuple[ShardSpec, CalibrationMessage, int]) -> tuple[float, int, list[bytes]]:
     assert _T is not None
-    return shard(_T, *args)
+    return shard(_T, *args, barrier=_BARRIER)
 
 
 @dataclass
@@ -165,6 +170,10 @@ class Throughput:
     single_s: float
     sharded_wall_s: float
     samples: int
+    #: each shard's own monitoring time in the run of both at once [s]
+    shard_s: list[float] = field(default_factory=list)
+    #: shard 0's time alone, the other core idle [s]
+    shard_alone_s: float = 0.0
 
 
 @dataclass
@@ -184,11 +193,15 @@ def throughput(t: Traffic) -> tuple[Throughput, list[AggregatorCost]]:
     print("  one process ...", flush=True)
     s_single, n_single, _ = single(t, start)
     print("  2 shards in 2 processes at once ...", flush=True)
-    with ctx.Pool(2) as pool:
-        t0 = time.perf_counter()
+    global _BARRIER
+    _BARRIER = ctx.Barrier(2)
+    with ctx.Pool(2) as pool:  # forked with the barrier: both start the measured steps at once
         res = pool.map(_shard_job, [(ShardSpec(j, 2), msg, start) for j in (0, 1)])
-        wall = time.perf_counter() - t0
+    _BARRIER = None
+    wall = max(r[0] for r in res)  # both from the barrier on
     n_sharded = sum(r[1] for r in res)
+    print("  shard 0 alone ...", flush=True)
+    alone = shard(t, ShardSpec(0, 2), msg, start)[0]
     tp = Throughput(
         single_rate=n_single / s_single,
         sharded_rate=n_sharded / wall,
@@ -196,6 +209,8 @@ def throughput(t: Traffic) -> tuple[Throughput, list[AggregatorCost]]:
         single_s=s_single,
         sharded_wall_s=wall,
         samples=n_single,
+        shard_s=[r[0] for r in res],
+        shard_alone_s=alone,
     )
     costs = []
     for n in (1, 2, 4, 8):
@@ -405,7 +420,9 @@ def main(argv: list[str] | None = None) -> int:
     tp, costs = throughput(t)
     print(
         f"throughput: one process {tp.single_rate:,.0f} samples/s; 2 shards "
-        f"{tp.sharded_rate:,.0f} samples/s = {tp.ratio:.2f}x (target >= 1.8x on 2 cores)"
+        f"{tp.sharded_rate:,.0f} samples/s = {tp.ratio:.2f}x (target >= 1.8x on 2 cores); "
+        f"one process {tp.single_s:.1f} s, each shard {', '.join(f'{x:.1f}' for x in tp.shard_s)}"
+        f" s at once, shard 0 alone {tp.shard_alone_s:.1f} s"
     )
     print("aggregator per window against shards (target < 5 % of a shard's at 8):")
     for c in costs:
