@@ -12,8 +12,11 @@ kill -9 does, each beside the one-process baseline of the same run.
    partials of the measured steps are decoded and joined, and every window tested, in one
    process; the figure is its time per window over a shard's (the slowest one's) time per
    window; target < 5 % at 8 shards, so that shards on more hosts scale linearly.
-3. **Failover**, as real processes through an ``fdi-router`` on loopback: 2 shards, an
-   active aggregator and a standby; the simulator with d11 +1 % in filter 2. The active one
+3. **Failover**, as real processes on two simulated hosts: an ``fdi-router`` each (on
+   loopback, the second connected to the first), every process a Zenoh *client* of its
+   host's router, so that they meet only through the routers. Host 0: shard 0, the active
+   aggregator, the simulator (d11 +1 % in filter 2); host 1: shard 1, the standby, the
+   alarm listener. The active one
    is killed (-9) after its second window, a shard after three more windows. Figures: the
    windows between the kill and the takeover, alarms lost and put twice (target 0 and 0),
    whether the standby's reports are the active one's, the windows marked incomplete and
@@ -299,26 +302,43 @@ def failover(steps: int = 3900, onset: float = 2100.0, speed: float = 40.0) -> F
         tmp = Path(tmp_s)
         key = tmp / "cluster.key"
         key.write_text("a-benchmark-key-of-sixteen-bytes-or-more\n")
-        ep = f"tcp/127.0.0.1:{free_port()}"
-        router = subprocess.Popen(
-            [sys.executable, "-m", "fdi_service.router", "--zenoh-listen", ep],
-            env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-        )  # fmt: skip
-        common = ("--cluster-key-file", str(key), "--zenoh-connect", ep,
-                  "--zenoh-listen", f"tcp/127.0.0.1:{free_port()}")  # fmt: skip
+        # two simulated hosts: a router each (the second connected to the first), and every
+        # process a Zenoh client of its host's router: they meet only through the routers
+        eps = [f"tcp/127.0.0.1:{free_port()}" for _ in (0, 1)]
+        routers = [
+            subprocess.Popen(
+                [
+                    sys.executable,
+                    "-m",
+                    "fdi_service.router",
+                    "--zenoh-listen",
+                    eps[h],
+                    *([] if h == 0 else ["--zenoh-connect", eps[0]]),
+                ],
+                env=ENV,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+            )  # fmt: skip
+            for h in (0, 1)
+        ]
+        hosts = []
+        for h in (0, 1):
+            conf = tmp / f"host{h}.json5"
+            conf.write_text(json.dumps({"mode": "client", "connect": {"endpoints": [eps[h]]}}))
+            hosts.append(("--zenoh-config", str(conf)))
+        common = ("--cluster-key-file", str(key))
         procs: list[_Proc] = []
         got: list[dict[str, Any]] = []
         sim = None
         try:
             time.sleep(0.5)
-            for k in (0, 1):
-                procs.append(_Proc(tmp, f"shard{k}", "--shard", f"{k}/2", *common[:4],
-                                   "--zenoh-listen", f"tcp/127.0.0.1:{free_port()}"))  # fmt: skip
-            active = _Proc(tmp, "a", "--aggregate", "--shards", "2", *common[:4])
+            for k in (0, 1):  # shard 0 on host 0, shard 1 on host 1
+                procs.append(_Proc(tmp, f"shard{k}", "--shard", f"{k}/2", *common, *hosts[k]))
+            active = _Proc(tmp, "a", "--aggregate", "--shards", "2", *common, *hosts[0])
             procs.append(active)
             _until("the first aggregator active",
                    lambda: active.get("/health")["deployment"]["active"], 30)  # fmt: skip
-            standby = _Proc(tmp, "b", "--aggregate", "--shards", "2", *common[:4])
+            standby = _Proc(tmp, "b", "--aggregate", "--shards", "2", *common, *hosts[1])
             procs.append(standby)
 
             def everyone() -> bool:
@@ -326,14 +346,13 @@ def failover(steps: int = 3900, onset: float = 2100.0, speed: float = 40.0) -> F
                 return len(dep["aggregators"]) == 2 and dep["shards_alive"] == [0, 1]
 
             _until("every process seen", everyone, 30)
-            with zenoh.open(zenoh_config(connect=[ep])) as s:
+            with zenoh.open(zenoh_config(connect=[eps[1]], mode="client")) as s:
                 sub: Any = s.declare_subscriber(
                     "fdi/default/alarms/*", lambda x: got.append(json.loads(x.payload.to_bytes()))
                 )
                 sim = subprocess.Popen(
                     [sys.executable, "-m", "vessel_sim", "run", "--speed", str(speed),
-                     "--steps", str(steps), "--path", "eight", "--ships", "8",
-                     "--zenoh-connect", ep,
+                     "--steps", str(steps), "--path", "eight", "--ships", "8", *hosts[0],
                      "--fault", f"filter=2,param=d11,change=1%,at={onset:g}"],
                     env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                 )  # fmt: skip
@@ -373,8 +392,9 @@ def failover(steps: int = 3900, onset: float = 2100.0, speed: float = 40.0) -> F
                 sim.wait()
             for p in procs:
                 p.stop() if p.p.poll() is None else p.log.close()
-            router.terminate()
-            router.wait(timeout=15)
+            for r in routers:
+                r.terminate()
+                r.wait(timeout=15)
         ours = _stored(standby.db)
         theirs = _stored(active.db)
     ids = [_id(a) for a in got]
@@ -413,18 +433,23 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="benchmarks.sharding", description=__doc__)
     ap.add_argument("--quick", action="store_true", help="300 ships, 200 steps measured (CI)")
     ap.add_argument("--no-failover", action="store_true", help="skip the process run")
+    ap.add_argument("--failover-only", action="store_true", help="only the process run")
     a = ap.parse_args(argv)
     ships, measured = (300, 200) if a.quick else (1000, 600)
     print(f"sharding: {ships} ships x 4 filters, {measured} steps measured", flush=True)
-    t = traffic(ships, 260 + measured, window=20 * ships)
-    tp, costs = throughput(t)
-    print(
-        f"throughput: one process {tp.single_rate:,.0f} samples/s; 2 shards "
-        f"{tp.sharded_rate:,.0f} samples/s = {tp.ratio:.2f}x (target >= 1.8x on 2 cores); "
-        f"one process {tp.single_s:.1f} s, each shard {', '.join(f'{x:.1f}' for x in tp.shard_s)}"
-        f" s at once, shard 0 alone {tp.shard_alone_s:.1f} s"
-    )
-    print("aggregator per window against shards (target < 5 % of a shard's at 8):")
+    tp: Throughput | None = None
+    costs: list[AggregatorCost] = []
+    if not a.failover_only:
+        tp, costs = throughput(traffic(ships, 260 + measured, window=20 * ships))
+    if tp is not None:
+        shards_s = ", ".join(f"{x:.1f}" for x in tp.shard_s)
+        print(
+            f"throughput: one process {tp.single_rate:,.0f} samples/s; 2 shards "
+            f"{tp.sharded_rate:,.0f} samples/s = {tp.ratio:.2f}x (target >= 1.8x on 2 cores); "
+            f"one process {tp.single_s:.1f} s, each shard {shards_s} s at once, shard 0 alone "
+            f"{tp.shard_alone_s:.1f} s"
+        )
+        print("aggregator per window against shards (target < 5 % of a shard's at 8):")
     for c in costs:
         print(
             f"  {c.shards} shard(s): aggregator {c.aggregator_ms:7.2f} ms, slowest shard "
@@ -432,7 +457,11 @@ def main(argv: list[str] | None = None) -> int:
         )
     fo = None
     if not a.no_failover:
-        print("failover: 2 shards, an active aggregator and a standby through a router", flush=True)
+        print(
+            "failover: 2 shards, an active aggregator and a standby on two simulated hosts "
+            "(a router each; every process a client of its host's router)",
+            flush=True,
+        )
         fo = failover()
         print(
             f"failover: takeover {fo.takeover_s:.1f} s after the kill, "
@@ -445,10 +474,12 @@ def main(argv: list[str] | None = None) -> int:
         )
     RESULTS.mkdir(exist_ok=True)
     name = "sharding_quick.json" if a.quick else "sharding.json"
+    if a.failover_only or a.no_failover:
+        name = name.replace(".json", "_part.json")  # a part: the full file keeps both
     body = {
         "ships": ships,
         "measured_steps": measured,
-        "throughput": asdict(tp),
+        "throughput": None if tp is None else asdict(tp),
         "aggregator": [asdict(c) for c in costs],
         "failover": None if fo is None else asdict(fo),
     }

@@ -143,9 +143,11 @@ def start_service(
     zenoh_port: int | None = None,
     env: dict[str, str] | None = None,
     max_files: int | None = None,
+    listen: bool = True,
 ) -> Service:
     """``fdi-service`` on free loopback ports (or the given ones), waiting until it answers;
-    ``max_files``: its descriptor limit (``ulimit -n``)."""
+    ``max_files``: its descriptor limit (``ulimit -n``); ``listen`` False: no Zenoh listen
+    endpoint (a client of a router, from its ``--zenoh-config``)."""
     hp, zp = http_port or free_port(), zenoh_port or free_port()
     endpoint = f"tcp/127.0.0.1:{zp}"
     db = db or tmp / "fdi.sqlite"
@@ -155,7 +157,7 @@ def start_service(
     log = open(log_path, "w")  # closed by Service.stop
     cmd = [sys.executable, "-m", "fdi_service", "--db", str(db), "--http", f"127.0.0.1:{hp}"]
     proc = subprocess.Popen(
-        [*cmd, "--zenoh-listen", endpoint, *args],
+        [*cmd, *(["--zenoh-listen", endpoint] if listen else []), *args],
         stdout=log,
         stderr=subprocess.STDOUT,
         env=ENV if env is None else {**ENV, **env},

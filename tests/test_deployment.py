@@ -1,5 +1,7 @@
-"""A sharded deployment as real processes on loopback, connected through an ``fdi-router``:
-two shards, an active aggregator and a hot standby, the seeded fleet with d11 +1 % in filter 2.
+"""A sharded deployment as real processes on two simulated hosts (on loopback): an
+``fdi-router`` each, the second connected to the first, and every process a Zenoh client of
+its host's router, so that they meet only through the routers. Two shards, an active
+aggregator and a hot standby; the seeded fleet with d11 +1 % in filter 2.
 The active aggregator is killed (-9) mid-run: the standby takes over, no alarm is lost or put
 twice, and its reports are the ones the active one wrote; then a shard is killed: the windows
 without its ships are reported incomplete, never healthy."""
@@ -74,7 +76,7 @@ class Alarms(threading.Thread):
     def run(self) -> None:
         import zenoh
 
-        with zenoh.open(zenoh_config(connect=[self.router])) as s:
+        with zenoh.open(zenoh_config(connect=[self.router], mode="client")) as s:
             sub = s.declare_subscriber(
                 "fdi/default/alarms/*", lambda x: self.got.append(json.loads(x.payload.to_bytes()))
             )
@@ -88,25 +90,48 @@ class Alarms(threading.Thread):
 def test_two_shards_an_aggregator_and_a_standby_through_a_router(tmp_path: Path) -> None:
     key = tmp_path / "cluster.key"
     key.write_text(KEY + "\n")
-    port = free_port()
-    router_ep = f"tcp/127.0.0.1:{port}"
-    router = subprocess.Popen(
-        [sys.executable, "-m", "fdi_service.router", "--zenoh-listen", router_ep],
-        env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-    )  # fmt: skip
-    common = ("--cluster-key-file", str(key), "--zenoh-connect", router_ep)
+    eps = [f"tcp/127.0.0.1:{free_port()}" for _ in (0, 1)]
+    routers = [
+        subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "fdi_service.router",
+                "--zenoh-listen",
+                eps[h],
+                *([] if h == 0 else ["--zenoh-connect", eps[0]]),
+            ],
+            env=ENV,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )  # fmt: skip
+        for h in (0, 1)
+    ]
+    hosts = []
+    for h in (0, 1):
+        conf = tmp_path / f"host{h}.json5"
+        conf.write_text(json.dumps({"mode": "client", "connect": {"endpoints": [eps[h]]}}))
+        hosts.append(("--zenoh-config", str(conf)))
+    common = ("--cluster-key-file", str(key))
     procs: list[Service] = []
     sim = None
-    alarms = Alarms(router_ep)
+    alarms = Alarms(eps[1])
     try:
-        shards = [
-            start_service(tmp_path / f"shard{k}", "--shard", f"{k}/2", *common) for k in (0, 1)
+        shards = [  # shard 0 on host 0, shard 1 on host 1
+            start_service(
+                tmp_path / f"shard{k}", "--shard", f"{k}/2", *common, *hosts[k], listen=False
+            )  # fmt: skip
+            for k in (0, 1)
         ]
         procs += shards
-        active = start_service(tmp_path / "a", "--aggregate", "--shards", "2", *common)
+        active = start_service(
+            tmp_path / "a", "--aggregate", "--shards", "2", *common, *hosts[0], listen=False
+        )
         procs.append(active)
         _wait("the first aggregator active", lambda: _deployment(active)["active"], 30)
-        standby = start_service(tmp_path / "b", "--aggregate", "--shards", "2", *common)
+        standby = start_service(
+            tmp_path / "b", "--aggregate", "--shards", "2", *common, *hosts[1], listen=False
+        )
         procs.append(standby)
         _wait("two aggregators and two shards seen",
               lambda: len(_deployment(standby)["aggregators"]) == 2
@@ -116,7 +141,7 @@ def test_two_shards_an_aggregator_and_a_standby_through_a_router(tmp_path: Path)
         assert alarms.ready.wait(30)
         sim = subprocess.Popen(
             [sys.executable, "-m", "vessel_sim", "run", "--speed", "40", "--steps", str(STEPS),
-             "--path", "eight", "--ships", "8", "--zenoh-connect", router_ep,
+             "--path", "eight", "--ships", "8", *hosts[0],
              "--fault", f"filter=2,param=d11,change=1%,at={ONSET}"],
             env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
         )  # fmt: skip
@@ -160,8 +185,9 @@ def test_two_shards_an_aggregator_and_a_standby_through_a_router(tmp_path: Path)
                 p.stop()
             elif not p.log.closed:
                 p.log.close()
-        router.terminate()
-        router.wait(timeout=15)
+        for r in routers:
+            r.terminate()
+            r.wait(timeout=15)
     alarms.join(timeout=10)
 
     reports = _reports_of(standby.db)
