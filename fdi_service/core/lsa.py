@@ -538,7 +538,10 @@ class LocalTests:
 
     @cached_property
     def _q_all(self) -> Array:
-        return self._basis(self._mt)
+        if self._mt.size == 0:
+            return self._basis(self._mt)
+        q, _, _, rank = self._pivoted  # the basis of _basis, from the QR minmax_tests shares
+        return np.asarray(q[:, :rank])
 
     @classmethod
     def for_window(
@@ -613,6 +616,51 @@ class LocalTests:
         c = np.asarray(cols)
         xc = x[c]
         return self._result(float(xc @ np.linalg.solve(self.v[np.ix_(c, c)], xc)), c.size, alpha)
+
+    @cached_property
+    def _pivoted(self) -> tuple[Array, Array, npt.NDArray[np.intp], int]:
+        """The column-pivoted QR of the whitened M, Q (p, p'), R (p', p'), the pivots and
+        the rank (the rule of :meth:`_basis`)."""
+        a = self._mt
+        q, r, piv = qr(a, mode="economic", pivoting=True)
+        d = np.abs(np.diag(r))
+        eps = np.finfo(float).eps
+        rank = int(np.sum(d > d[0] * max(a.shape) * eps)) if d.size and d[0] > 0 else 0
+        return q, r, piv, rank
+
+    def minmax_tests(
+        self, x: Array, col_sets: list[npt.NDArray[np.intp]], alpha: float
+    ) -> list[ChiSquareResult]:
+        """The min-max test (Eq. 10.212) of each column set, from one factorisation.
+
+        :meth:`minmax_test` projects out the other columns with a QR of M_t[:, rest] per
+        set: O(L p^3) for L sets, the cost that stopped the fused tests at 4 x 4 grids (a
+        6 x 6 window took ~30 GFlop). Where the whitened M has full column rank the same
+        statistic follows from the least-squares fit of all parameters at once (Frisch-
+        Waugh-Lovell): with A = M_t, G = A^T A and theta_hat = G^-1 A^T y (y the whitened X),
+        the component of A_c orthogonal to the other columns, a, has a^T a =
+        [(G^-1)_cc]^-1 and a^T y = [(G^-1)_cc]^-1 theta_hat_c, so the statistic is
+        theta_hat_c^T [(G^-1)_cc]^-1 theta_hat_c on |c| degrees of freedom. With
+        A P = Q R (pivoted), theta_hat[P] = R^-1 Q^T y and G^-1 = P R^-1 R^-T P^T: one QR
+        and one triangular inverse, O(p^3) for every set together. A rank-deficient M
+        falls back to :meth:`minmax_test` per set (its bases handle the deficiency).
+        """
+        q, r, piv, rank = self._pivoted
+        if rank < r.shape[0]:
+            return [self.minmax_test(x, c, alpha) for c in col_sets]
+        y = self._whiten(x)
+        theta = np.empty(r.shape[0])
+        theta[piv] = solve_triangular(r, q.T @ y)
+        w = solve_triangular(r, np.eye(r.shape[0]))  # R^-1 (upper)
+        at = np.empty_like(w)
+        at[piv] = w  # rows of P R^-1: G^-1 = at at^T
+        out = []
+        for c in col_sets:
+            c = np.asarray(c)
+            gc = at[c] @ at[c].T
+            tc = theta[c]
+            out.append(self._result(float(tc @ np.linalg.solve(gc, tc)), c.size, alpha))
+        return out
 
     def minmax_test(self, x: Array, cols: npt.ArrayLike, alpha: float) -> ChiSquareResult:
         """Min-max test for the subset ``cols``, robust to the other parameters, Eq. 10.212."""

@@ -39,6 +39,8 @@ import numpy as np
 import numpy.typing as npt
 import scipy.linalg as sla
 
+from . import blocks
+from .blocks import block_gram, rule_table
 from .errors import CalibrationError, DimensionError
 from .fusion import output_centre_gradient, weights
 
@@ -351,12 +353,19 @@ class FusedSurrogate:
 
     @property
     def kept(self) -> npt.NDArray[np.intp] | None:
-        """Flat indices of the tested parameters (consequents, then centres); None: all."""
+        """Flat indices of the tested parameters (consequents, then centres); None: all.
+
+        A rule none of whose consequents the reference identified (a cell no ship of the
+        reference crossed: the edge cells of a large grid) loses its centre too: its
+        gradient is zero on every reference sample, and kept it made the reference's
+        primary residuals linearly dependent, so the fused test of the whole grid failed
+        to calibrate (seen on 8 x 8).
+        """
         if self.keep is None or self.keep.all():
             return None
-        return np.concatenate(
-            [np.flatnonzero(self.keep), self.theta.size + np.arange(self.centres.size)]
-        )
+        seen = self.keep.any(axis=(0, 2))  # (L,): rules with a consequent identified
+        centres = self.theta.size + np.arange(self.centres.size).reshape(-1, 2)[seen].ravel()
+        return np.concatenate([np.flatnonzero(self.keep), centres])
 
     @property
     def p(self) -> int:
@@ -414,13 +423,21 @@ class FusedSurrogate:
         p = self.p
         h = np.empty((n, p))
         gram = np.zeros((p, p))
+        table = self.block_table() if p >= blocks.BLOCK_SUMS_FROM else None
         for a in range(0, n, _chunk_rows(phi)):
             b = min(n, a + _chunk_rows(phi))
             yts, g = self.gradient(phi[a:b], base[a:b], w[a:b], pos[a:b])
             h[a:b] = np.matmul((yts - target[a:b])[:, None, :], g)[:, 0]
-            g2 = g.reshape(-1, p)
-            gram += g2.T @ g2
+            if table is None:
+                g2 = g.reshape(-1, p)
+                gram += g2.T @ g2
+            else:  # a sample's gradient lives in its rules' columns (core.blocks)
+                gram += block_gram(g, w[a:b], table)
         return h, gram
+
+    def block_table(self) -> npt.NDArray[np.intp]:
+        """Each rule's columns, padded (:func:`fdi_service.core.blocks.rule_table`)."""
+        return rule_table([self.rule_columns(l) for l in range(self.n_rules)], self.p)
 
 
 def fit_fused(

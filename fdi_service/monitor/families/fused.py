@@ -19,6 +19,8 @@ from typing import Any, Literal
 import numpy as np
 import numpy.typing as npt
 
+from ...core import blocks
+from ...core.blocks import block_gram, block_outer
 from ...core.lsa import (
     Calibration,
     ChiSquareResult,
@@ -90,6 +92,7 @@ class FusedFamily:
     def __init__(self, cfg: MonitorConfig, centres: Array, spread: float) -> None:
         #: the output slots every filter of the fleet measures (FleetMonitor sets them)
         self.available = [0, 1, 2]
+        self._table: tuple[Any, npt.NDArray[np.intp]] | None = None
         self.configure(cfg)
         self.centres = centres  # (L, 2), filled in as descriptors come
         self.spread = spread
@@ -192,20 +195,31 @@ class FusedFamily:
         yts, g_all = self.model.gradient(rows.phi, rows.base, rows.w, rows.pos)
         res_all = yts - rows.target
         m = g_all.shape[0] // len(wins)
+        table = self._blocks(g_all.shape[2])
         for i, win in enumerate(wins):
             g, res = g_all[i * m : (i + 1) * m], res_all[i * m : (i + 1) * m]
+            w = rows.w[i * m : (i + 1) * m]
             g2 = g.reshape(-1, g.shape[2])  # (n C, p): the sums as BLAS products
-            gf = g2.T @ g2
+            gf = g2.T @ g2 if table is None else block_gram(g, w, table)
             if self.own_s:
                 hrow = np.matmul(res[:, None, :], g)[:, 0]  # (m, p)
                 hf = hrow.sum(axis=0)
-                of = hrow.T @ hrow
+                of = hrow.T @ hrow if table is None else block_outer(hrow, w, table)
                 win.fused_outer = of if win.fused_outer is None else win.fused_outer + of
             else:
                 hf = res.reshape(-1) @ g2
             win.fused_sum = hf if win.fused_sum is None else win.fused_sum + hf
             win.fused_gram = gf if win.fused_gram is None else win.fused_gram + gf
             win.fused_n += g.shape[0]
+
+    def _blocks(self, p: int) -> npt.NDArray[np.intp] | None:
+        """The rules' column table for the block sums (:mod:`fdi_service.core.blocks`)
+        where p is large enough for them to beat the dense BLAS products; else None."""
+        if p < blocks.BLOCK_SUMS_FROM or self.model is None:
+            return None
+        if self._table is None or self._table[0] is not self.model:
+            self._table = (self.model, self.model.block_table())
+        return self._table[1]
 
     # ---------------------------------------------------------------- a window
     def test(self, win: WindowSums, alpha_global: float, alpha_iso: float) -> FusedOutcome:
@@ -251,10 +265,11 @@ class FusedFamily:
             g = chi2_result(stat, g.dof, g.alpha)
             out.null = "empirical"
         out.global_ = g
-        for l in out.rules:
-            cols = np.searchsorted(keep, cols_of[l])
+        sets = [np.searchsorted(keep, cols_of[l]) for l in out.rules]
+        for l, cols in zip(out.rules, sets, strict=True):
             out.sensitivity.append(filter_result(tests.sensitivity_test(xk, cols, alpha_iso), l))
-            out.minmax.append(filter_result(tests.minmax_test(xk, cols, alpha_iso), l))
+        for l, mm in zip(out.rules, tests.minmax_tests(xk, sets, alpha_iso), strict=True):
+            out.minmax.append(filter_result(mm, l))
         return out
 
     def learn(self, fleet: str, d: Diagnosis, ref_end: int) -> None:
