@@ -601,70 +601,36 @@ class FleetMonitor:
         if self.shard is not None:
             return []  # the aggregator tests (ShardRole.roll hands the blocks out)
         merged = self.windows.close_if_full()
-        if merged is None:
-            return []
-        d = self.diagnose(merged)
-        self.fused.learn(self.fleet, d, self.reference.steps[1])
-        return [d]
+        return [] if merged is None else [self.tested(merged)]
 
     # ---------------------------------------------------------------- an aggregator's blocks
     def take_partial(self, p: Partial) -> list[Diagnosis]:
-        """An aggregator's: a shard's sums of one block; the diagnoses of the windows the
-        blocks it completes close (:mod:`fdi_service.cluster.joiner`).
+        """An aggregator's: a shard's sums of one block; the diagnoses of the windows it
+        closes (:meth:`.roles.AggregatorRole.take`).
 
         Raises
         ------
         Rejected
-            ``not_aggregating`` (no aggregator role), ``not_calibrated``.
+            ``not_aggregating`` (no aggregator role), ``not_calibrated``, ``bad_partial``.
         """
-        role = self.aggregator
-        if role is None:
+        if self.aggregator is None:
             raise Rejected("not_aggregating", f"{self.fleet}: a partial, but not an aggregator")
-        if self.phase != "monitoring":
-            raise Rejected("not_calibrated", f"{self.fleet}: a partial before the calibration")
-        joiner = role.joiner or role.begin(p.block)  # a restored calibration: from now
-        try:
-            joined = joiner.offer(p)
-        except ValueError as exc:
-            raise Rejected("bad_partial", str(exc)) from None
-        return self._join(joined)
+        return self.aggregator.take(self, p)
 
     def shards_alive(self, alive: set[int]) -> list[Diagnosis]:
         """An aggregator's: the shards whose token is up; the windows their going closes."""
-        role = self.aggregator
-        if role is None:
-            return []
-        role.alive = set(alive)
-        if role.joiner is None or self.phase != "monitoring":
-            return []
-        return self._join(role.joiner.set_alive(alive))
+        return [] if self.aggregator is None else self.aggregator.set_alive(self, alive)
 
-    def _join(self, joined: list[Any]) -> list[Diagnosis]:
-        out: list[Diagnosis] = []
-        for j in joined:
-            ring = self.windows
-            ring.open = WindowSums.merged([ring.open, j.sums], 0)
-            merged = ring.close_if_full()
-            if merged is None:
-                continue
-            if merged.missing:
-                out.append(self._incomplete(merged))
-                continue
-            d = self.diagnose(merged)
-            self.fused.learn(self.fleet, d, self.reference.steps[1])
-            out.append(d)
-        return out
+    # ---------------------------------------------------------------- a window's tests
+    def tested(self, win: WindowSums) -> Diagnosis:
+        """:meth:`diagnose` a closed window, and count it towards the fused test's factor."""
+        d = self.diagnose(win)
+        self.fused.learn(self.fleet, d, self.reference.steps[1])
+        return d
 
-    def _incomplete(self, win: WindowSums) -> Diagnosis:
-        """The report of a window some shard's sums are missing from: nothing is tested, the
-        filters are unmonitored for it (never reported healthy on part of the ships)."""
-        missing = sorted(win.missing)
-        n = self.aggregator.n_shards if self.aggregator is not None else 0
-        summary = (
-            f"window {win.index} incomplete: the sums of shard(s) {missing} of {n} are "
-            "missing (down, restarted or behind); not tested"
-        )
-        status: dict[int, FilterStatus] = dict.fromkeys(range(self.n_filters), "unmonitored")
+    def report(self, win: WindowSums, status: dict[int, FilterStatus], **fields: Any) -> Diagnosis:
+        """Window ``win``'s report with the filters' ``status`` and the ``fields`` of its
+        tests; it is the latest, and its status changes are events."""
         d = Diagnosis(
             fleet=self.fleet,
             window_index=win.index,
@@ -672,22 +638,13 @@ class FleetMonitor:
             window_end=float(win.t_end),
             step_end=int(win.step_end),
             n_samples=int(win.fused_n),
-            alarm=False,
-            global_=None,
-            isolated=[],
-            raised_by=[],
-            bank=[],
-            sensitivity=[],
-            minmax=[],
             status={str(k): v for k, v in status.items()},
-            summary=summary,
-            incomplete_shards=missing,
+            **fields,
         )
         self._set_status(status, d)
         self.latest = d
         return d
 
-    # ---------------------------------------------------------------- a window's tests
     def diagnose(self, win: WindowSums) -> Diagnosis:
         """The tests and the decision of one window's sums (also the latest diagnosis)."""
         cfg = self.cfg
@@ -711,13 +668,9 @@ class FleetMonitor:
             l: "unmonitored" if l in self.unmonitored else st for l, st in dec.status.items()
         }
         g = fused.global_
-        d = Diagnosis(
-            fleet=self.fleet,
-            window_index=win.index,
-            window_start=float(win.t_start or 0.0),
-            window_end=float(win.t_end),
-            step_end=int(win.step_end),
-            n_samples=int(win.fused_n),
+        return self.report(
+            win,
+            status,
             alarm=dec.alarm,
             global_=None if g is None else result(g),
             fused_scale=self.fused.scale if g is not None else None,
@@ -734,9 +687,5 @@ class FleetMonitor:
             physical=physical,
             tuning=tuning,
             sensor=sensor,
-            status={str(k): v for k, v in status.items()},
             summary=dec.summary,
         )
-        self._set_status(status, d)
-        self.latest = d
-        return d

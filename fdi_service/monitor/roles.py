@@ -14,11 +14,13 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 from ..cluster.shards import ShardSpec
+from ..schema import Diagnosis, FilterStatus
+from .alignment import Rejected
 from .config import MonitorConfig
 from .sums import WindowSums
 
 if TYPE_CHECKING:  # the cluster's modules build on .sums: imported where used
-    from ..cluster.joiner import BlockJoiner
+    from ..cluster.joiner import BlockJoiner, Joined
     from ..cluster.partials import Partial
     from ..cluster.signed import CalibrationMessage
     from .fleet import FleetMonitor
@@ -92,3 +94,54 @@ class AggregatorRole:
 
         self.joiner = BlockJoiner(self.n_shards, first_block, alive=set(self.alive))
         return self.joiner
+
+    def take(self, fm: FleetMonitor, p: Partial) -> list[Diagnosis]:
+        """Shard p.shard's sums of a block; the diagnoses of the windows the blocks it
+        completes close (Rejected: ``not_calibrated``, ``bad_partial``)."""
+        if fm.phase != "monitoring":
+            raise Rejected("not_calibrated", f"{fm.fleet}: a partial before the calibration")
+        joiner = self.joiner or self.begin(p.block)  # a restored calibration: from now
+        try:
+            joined = joiner.offer(p)
+        except ValueError as exc:
+            raise Rejected("bad_partial", str(exc)) from None
+        return self._windows(fm, joined)
+
+    def set_alive(self, fm: FleetMonitor, alive: set[int]) -> list[Diagnosis]:
+        """The shards whose token is up; the diagnoses of the windows their going closes."""
+        self.alive = set(alive)
+        if self.joiner is None or fm.phase != "monitoring":
+            return []
+        return self._windows(fm, self.joiner.set_alive(alive))
+
+    def _windows(self, fm: FleetMonitor, joined: list[Joined]) -> list[Diagnosis]:
+        """Add joined blocks to the fleet's window ring; the windows they close, tested, or
+        reported incomplete where a shard's sums are missing."""
+        out = []
+        for j in joined:
+            ring = fm.windows
+            ring.open = WindowSums.merged([ring.open, j.sums], 0)
+            merged = ring.close_if_full()
+            if merged is not None:
+                out.append(self._incomplete(fm, merged) if merged.missing else fm.tested(merged))
+        return out
+
+    def _incomplete(self, fm: FleetMonitor, win: WindowSums) -> Diagnosis:
+        """The report of a window some shard's sums are missing from: nothing is tested, the
+        filters are unmonitored for it (never reported healthy on part of the ships)."""
+        missing = sorted(win.missing)
+        status: dict[int, FilterStatus] = dict.fromkeys(range(fm.n_filters), "unmonitored")
+        return fm.report(
+            win,
+            status,
+            alarm=False,
+            global_=None,
+            isolated=[],
+            raised_by=[],
+            bank=[],
+            sensitivity=[],
+            minmax=[],
+            summary=f"window {win.index} incomplete: the sums of shard(s) {missing} of "
+            f"{self.n_shards} are missing (down, restarted or behind); not tested",
+            incomplete_shards=missing,
+        )

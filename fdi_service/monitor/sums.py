@@ -137,7 +137,12 @@ class WindowSums:
         names the shards absent from it."""
         tracked = ("bank_tracks", "tuning_tracks", "sensor_tracks")
         parts = list(shards.values())
-        out = cls._sum(parts, 0, add_to)  # its track counts are replaced below
+
+        def sums_only(out: dict[int, Any], key: int, value: Any) -> None:
+            if not isinstance(value, TrackCounts):  # those interleave, below
+                add_to(out, key, value)
+
+        out = cls._sum(parts, 0, sums_only)
         for name in tracked:
             filters = {l for p in parts for l in getattr(p, name)}
             setattr(out, name, {

@@ -244,6 +244,28 @@ def _positive_definite(cov: npt.NDArray[np.float64]) -> bool:
     return True
 
 
+def _dims_and_source(payload: bytes, version: int, n: int) -> tuple[int, int, int, int, int]:
+    """What follows the header, by schema version: outputs c, inputs q, the bytes of the
+    measured flags, the source id, and the offset after them (DecodeError: truncated,
+    bad_dims)."""
+    off = _HEAD.size
+    if version == 1:
+        return 3, 3, 0, 0, off
+    if len(payload) < off + _DIMS.size:
+        raise DecodeError("truncated", "no dimension bytes after the header")
+    c, q = _DIMS.unpack_from(payload, off)
+    off += _DIMS.size
+    source = 0
+    if version >= 3:
+        if len(payload) < off + _SOURCE.size:
+            raise DecodeError("truncated", "no source id after the dimension bytes")
+        (source,) = _SOURCE.unpack_from(payload, off)
+        off += _SOURCE.size
+    if not (1 <= c <= 3 and q <= 3):
+        raise DecodeError("bad_dims", f"{c} outputs and {q} inputs (1-3 and 0-3 allowed)")
+    return c, q, n, source, off
+
+
 def decode_estimates(
     payload: bytes,
     keep: Callable[[npt.NDArray[np.int64]], npt.NDArray[np.bool_]] | None = None,
@@ -272,23 +294,7 @@ def decode_estimates(
         )
     if n > MAX_SHIPS_PER_BATCH:
         raise DecodeError("too_large", f"{n} ships in one batch (max {MAX_SHIPS_PER_BATCH})")
-    off = _HEAD.size
-    source = 0
-    if version == 1:
-        c, q, flag_bytes = 3, 3, 0
-    else:
-        if len(payload) < off + _DIMS.size:
-            raise DecodeError("truncated", "no dimension bytes after the header")
-        c, q = _DIMS.unpack_from(payload, off)
-        off += _DIMS.size
-        if version >= 3:
-            if len(payload) < off + _SOURCE.size:
-                raise DecodeError("truncated", "no source id after the dimension bytes")
-            (source,) = _SOURCE.unpack_from(payload, off)
-            off += _SOURCE.size
-        flag_bytes = n
-        if not (1 <= c <= 3 and q <= 3):
-            raise DecodeError("bad_dims", f"{c} outputs and {q} inputs (1-3 and 0-3 allowed)")
+    c, q, flag_bytes, source, off = _dims_and_source(payload, version, n)
     width = _floats_per_ship(c, q)
     expected = off + flen + 16 * n + flag_bytes + 8 * width * n
     if len(payload) != expected:
