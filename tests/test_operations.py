@@ -102,6 +102,7 @@ def test_a_bad_service_value_is_one_line_and_exit_2(
         (["run", "--fault", "filter=1,param=d11,change=1%,at=inf"], "at must be finite"),
         (["run", "--fleet", "a/b"], "--fleet: fleet name 'a/b' must match"),
         (["replay", "--fleet", "x*"], "--fleet: fleet name 'x*' must match"),
+        (["replay", "--descriptor-every", "0"], "--descriptor-every must be >= 1, got 0"),
     ],
 )
 def test_a_bad_simulator_value_is_one_line_and_exit_2(args: list[str], message: str) -> None:
@@ -398,11 +399,20 @@ def test_a_stray_descriptor_leaves_the_fleet_monitored_and_is_said(tmp_path: Pat
     """A peer puts filter 2's descriptor with d11 off by 0.01 % into a monitored fleet: the
     fleet stays monitoring (windows go on), /fleets, /health, the filter's note and a notice
     on ``fdi/default/alarms/notice`` say a changed descriptor is held; the simulator's own
-    republished descriptor (every 200 steps) withdraws it."""
+    republished descriptor (every 2,000 steps here) withdraws it.
+
+    The stray is put just after the simulator's own descriptor has been taken (the service's
+    steps have passed it), so that the checks have the ~1,950 steps before the next one; with
+    the default 200 steps (2 s at speed 100) a busy machine read /health after the
+    withdrawal."""
     import zenoh
 
     svc = start_service(tmp_path)
-    sim = subprocess.Popen(_sim(svc, steps=60_000, speed=100.0), env=ENV, stdout=subprocess.DEVNULL)
+    sim = subprocess.Popen(
+        _sim(svc, "--descriptor-every", "2000", steps=60_000, speed=100.0),
+        env=ENV,
+        stdout=subprocess.DEVNULL,
+    )
     try:
         svc.wait_window_end(2049, timeout=120)  # calibrated, a window tested
         d = Fleet(FleetConfig(ships=8, path="eight")).descriptors()[2]
@@ -410,10 +420,18 @@ def test_a_stray_descriptor_leaves_the_fleet_monitored_and_is_said(tmp_path: Pat
             update={"parameters": {**d.parameters, "d11": d.parameters["d11"] * 1.0001}}
         )
         notices: list[str] = []
+        own = threading.Event()
         with zenoh.open(zenoh_config(connect=[svc.endpoint])) as s:
             s.declare_subscriber(
                 "fdi/default/alarms/notice", lambda smp: notices.append(smp.payload.to_string())
             )
+            s.declare_subscriber(descriptor_key("default", 2), lambda smp: own.set())
+            assert own.wait(90), "the simulator did not put its descriptor again"
+            seen = svc.get("/fleets").json()[0]["last_step"]
+            deadline = time.monotonic() + 60
+            while svc.get("/fleets").json()[0]["last_step"] < seen + 50:
+                assert time.monotonic() < deadline, "the service's steps did not go on"
+                time.sleep(0.1)
             s.put(
                 descriptor_key("default", 2),
                 stray.model_dump_json(),
@@ -425,6 +443,7 @@ def test_a_stray_descriptor_leaves_the_fleet_monitored_and_is_said(tmp_path: Pat
                 if fleet["pending_descriptors"] and notices:
                     break
                 time.sleep(0.1)
+            health = svc.get("/health").json()
         (notice,) = (json.loads(n) for n in notices)  # an event on the alarms channel
         assert notice["kind"] == "descriptor_changed" and notice["filter_id"] == 2, notice
         (f2,) = [f for f in svc.get("/fleets/default/filters").json() if f["filter_id"] == 2]
@@ -433,7 +452,6 @@ def test_a_stray_descriptor_leaves_the_fleet_monitored_and_is_said(tmp_path: Pat
             fleet["state"] == "monitoring" and "parameters.d11" in fleet["pending_descriptors"]["2"]
         )
         assert fleet["descriptor_changes"] == 1
-        health = svc.get("/health").json()
         assert health["status"] == "degraded"
         assert any("filter 2: a changed descriptor" in p for p in health["problems"]), health
         windows = fleet["windows"]

@@ -121,6 +121,8 @@ def _speed_and_fleet(a: argparse.Namespace) -> list[str]:
     bad = []
     if not (0 <= a.speed < float("inf")):
         bad.append(f"--speed must be >= 0 (0: as fast as possible), got {a.speed}")
+    if a.descriptor_every < 1:
+        bad.append(f"--descriptor-every must be >= 1, got {a.descriptor_every}")
     try:
         check_fleet_name(a.fleet)
     except ValueError as exc:
@@ -180,7 +182,11 @@ def _replay(a: argparse.Namespace) -> int:
     )
     stop = _stop_on_sigterm()
     with SimulatorBus(
-        _zenoh_conf(a), replay, publish_truth=False, fault_injection=fault_refusal(a)
+        _zenoh_conf(a),
+        replay,
+        publish_truth=False,
+        descriptor_every=a.descriptor_every,
+        fault_injection=fault_refusal(a),
     ) as bus:
         n = _publish(bus, a, replay.n_steps, stop, lambda: replay.k)
         log.info("replayed %d of %d cycles", n, replay.n_steps)
@@ -352,6 +358,14 @@ def _session_arguments(r: argparse.ArgumentParser) -> None:
         help="keep the session open this long after the last step: Zenoh has no flush, and a "
         "closing session drops what a slower subscriber has not taken yet (default 3)",
     )
+    r.add_argument(
+        "--descriptor-every",
+        type=int,
+        default=200,
+        metavar="STEPS",
+        help="put every filter's descriptor again every STEPS steps (default 200); a monitor "
+        "that holds a changed descriptor from another peer withdraws it when this one comes",
+    )
     r.add_argument("--log-level", default="INFO")
 
 
@@ -421,7 +435,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         fleet = MixedFleet(cfg, MixedConfig(hovercraft=a.hovercraft, usvs=a.usvs))
     stop = _stop_on_sigterm()
     with SimulatorBus(
-        _zenoh_conf(a), fleet, publish_truth=not a.no_truth, fault_injection=fault_refusal(a)
+        _zenoh_conf(a),
+        fleet,
+        publish_truth=not a.no_truth,
+        descriptor_every=a.descriptor_every,
+        fault_injection=fault_refusal(a),
     ) as bus:
         for cmd in faults:
             ack = bus.apply(cmd)
