@@ -164,6 +164,13 @@ def test_partials_are_data_only():
     nan = WindowSums(fused_sum=np.array([np.nan]))
     with pytest.raises(PartialError) as exc:
         decode_partial(encode_partial(Partial("default", 0, 1, 0, nan)))
+    assert exc.value.reason == "non_finite" and "fused_sum" in str(exc.value)
+    # the float arrays are checked as one run: the one with the inf is still named, behind
+    # the track counts (integers) and other float arrays
+    inf = _block(1, 9).sums
+    inf.bank_sum = {0: np.zeros(3), 2: np.array([1.0, np.inf])}
+    with pytest.raises(PartialError, match="NaN or inf in bank_sum/2") as exc:
+        decode_partial(encode_partial(Partial("default", 1, 2, 9, inf)))
     assert exc.value.reason == "non_finite"
     with pytest.raises(PartialError, match="past the end"):
         decode_partial(encode_partial(p)[:-8])

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import struct
 from dataclasses import dataclass
 from typing import Any
@@ -88,7 +89,8 @@ def encode_partial(p: Partial) -> bytes:
     meta["sums"] = sums
     blobs = []
     listed = []
-    for name, a in arrays.items():
+    # the float arrays first, so that the reader checks them as one run (_arrays)
+    for name, a in sorted(arrays.items(), key=lambda kv: kv[1].dtype.kind in "iub"):
         kind = "i8" if a.dtype.kind in "iub" else "f8"
         blobs.append(np.ascontiguousarray(a, dtype=_DTYPES[kind]).tobytes())
         listed.append([name, kind, list(a.shape)])
@@ -136,6 +138,8 @@ def decode_partial(payload: bytes) -> Partial:
         off = len(_MAGIC) + _LEN.size
         meta = json.loads(payload[off : off + n])
         arrays = _arrays(payload, off + n, meta["arrays"])
+    except PartialError:
+        raise
     except (ValueError, KeyError, TypeError, UnicodeDecodeError) as exc:
         raise PartialError("bad_partial", f"not a partial: {exc}") from None
     try:
@@ -154,28 +158,48 @@ def decode_partial(payload: bytes) -> Partial:
 
 
 def _arrays(payload: bytes, off: int, listed: list[Any]) -> dict[str, npt.NDArray[Any]]:
-    """The arrays ``listed`` ([name, "f8" | "i8", shape]) read from ``payload`` at ``off``."""
+    """The arrays ``listed`` ([name, "f8" | "i8", shape]) read from ``payload`` at ``off``;
+    the float ones are checked finite here, each run of adjacent ones in one pass (the
+    writer puts them all first: one pass; a check per array was a third of the read).
+
+    Raises
+    ------
+    PartialError
+        ``non_finite``, naming the first array with a NaN or an inf.
+    ValueError
+        A shape, a size or a kind that does not fit the payload.
+    """
     out: dict[str, npt.NDArray[Any]] = {}
+    runs: list[list[Any]] = []  # [start byte, end byte, names] of adjacent float arrays
     for name, kind, shape in listed:
         dt = _DTYPES[kind]
         shape = tuple(int(d) for d in shape)
         if any(d < 0 for d in shape):
             raise ValueError(f"{name}: shape {shape}")
-        count = int(np.prod(shape, dtype=np.int64))
-        if off + count * dt.itemsize > len(payload):
+        end = off + math.prod(shape) * dt.itemsize
+        if end > len(payload):
             raise ValueError(f"{name}: past the end of the partial")
-        out[str(name)] = np.frombuffer(payload, dt, count, off).reshape(shape)
-        off += count * dt.itemsize
+        out[str(name)] = np.frombuffer(payload, dt, math.prod(shape), off).reshape(shape)
+        if kind == "f8":
+            if runs and runs[-1][1] == off:
+                runs[-1][1] = end
+                runs[-1][2].append(str(name))
+            else:
+                runs.append([off, end, [str(name)]])
+        off = end
     if off != len(payload):
         raise ValueError(f"{len(payload) - off} bytes after the arrays")
+    for start, end, names in runs:
+        if not np.isfinite(np.frombuffer(payload, "<f8", (end - start) // 8, start)).all():
+            bad = next(n for n in names if not np.isfinite(out[n]).all())
+            raise PartialError("non_finite", f"NaN or inf in {bad}")
     return out
 
 
 def _float(a: npt.NDArray[Any], name: str) -> npt.NDArray[np.float64]:
+    """A float array of the partial (checked finite by :func:`_arrays`)."""
     if a.dtype.kind not in "fiu":
         raise PartialError("bad_partial", f"{name}: dtype {a.dtype}")
-    if not np.isfinite(a).all():
-        raise PartialError("non_finite", f"NaN or inf in {name}")
     return a.astype(np.float64, copy=False)
 
 

@@ -42,10 +42,39 @@ def whiten(innovation: Array, cov: Array) -> Array:
 
 
 def whiten_logdet(innovation: Array, cov: Array) -> tuple[Array, Array]:
-    """w = L^-1 e (n, m) and log det S (n,) from one Cholesky factor S = L L^T."""
-    chol = np.linalg.cholesky(cov)
-    w = np.linalg.solve(chol, innovation[..., None])[..., 0]
-    return w, 2.0 * np.log(np.diagonal(chol, axis1=-2, axis2=-1)).sum(axis=-1)
+    """w = L^-1 e (..., m) and log det S (...) from one Cholesky factor S = L L^T.
+
+    For m = 3 (a pose: every ship filter's outputs) the factor and the forward substitution
+    are written out over the stack: ``np.linalg`` on a stack of 3 x 3 matrices (a Cholesky,
+    then a general solve of the triangle) took 90 us at 143 ships, this 25 us; a tenth of a
+    shard's step. Equal to it to rounding (1e-14).
+
+    Raises
+    ------
+    numpy.linalg.LinAlgError
+        Where some S is not positive definite.
+    """
+    if cov.shape[-1] != 3:
+        chol = np.linalg.cholesky(cov)
+        w = np.linalg.solve(chol, innovation[..., None])[..., 0]
+        return w, 2.0 * np.log(np.diagonal(chol, axis1=-2, axis2=-1)).sum(axis=-1)
+    f = cov.reshape(*cov.shape[:-2], 9)
+    a, b, c, d, g, h = f[..., 0], f[..., 3], f[..., 6], f[..., 4], f[..., 7], f[..., 8]
+    with np.errstate(divide="ignore", invalid="ignore"):  # a zero pivot: raised below
+        l00 = np.sqrt(np.maximum(a, 0.0))
+        l10, l20 = b / l00, c / l00
+        d11 = d - l10 * l10
+        l11 = np.sqrt(np.maximum(d11, 0.0))
+        l21 = (g - l20 * l10) / l11
+        d22 = h - l20 * l20 - l21 * l21
+    if not bool(np.minimum(np.minimum(a, d11), d22).min(initial=1.0) > 0):  # NaN: False
+        raise np.linalg.LinAlgError("Matrix is not positive definite")
+    l22 = np.sqrt(d22)
+    w = np.empty(np.broadcast_shapes(innovation.shape, cov.shape[:-1]))
+    w[..., 0] = innovation[..., 0] / l00
+    w[..., 1] = (innovation[..., 1] - l10 * w[..., 0]) / l11
+    w[..., 2] = (innovation[..., 2] - l20 * w[..., 0] - l21 * w[..., 1]) / l22
+    return w, np.log(a) + np.log(d11) + np.log(d22)
 
 
 @dataclass

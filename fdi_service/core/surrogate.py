@@ -532,7 +532,12 @@ def rotate_to_body(psi: Array, v: Array) -> Array:
     heading first keeps the chapter's structure (7 consequents per rule and channel) and
     removes that residual. ``psi`` [rad] broadcasts against ``v[..., 0]``.
     """
-    c, s = np.cos(psi), np.sin(psi)
+    return turned(np.cos(psi), np.sin(psi), v)
+
+
+def turned(c: Array, s: Array, v: Array) -> Array:
+    """:func:`rotate_to_body` with the heading's cosine ``c`` and sine ``s`` given (one pair
+    serves every vector of a heading: the trigonometry was a third of the rotations' cost)."""
     out = v.copy()
     out[..., 0] = c * v[..., 0] + s * v[..., 1]
     out[..., 1] = -s * v[..., 0] + c * v[..., 1]
@@ -572,22 +577,19 @@ def body_regressors(hy: Array, he: Array, hu: Array, z: Array | None = None) -> 
     phi : (..., 3, 20) array
     target : (..., 3) array
     """
-    psi = hy[..., :, 2]
+    k = 4
+    cos, sin = np.cos(hy[..., 1:k, 2]), np.sin(hy[..., 1:k, 2])  # the headings at k-3 .. k-1
+
+    def rot(j: int, v: Array) -> Array:  # R(psi(j))^T v
+        return turned(cos[..., j - 1], sin[..., j - 1], v)
 
     def beta(j: int) -> Array:
-        return rotate_to_body(psi[..., j - 1], hy[..., j, :] - hy[..., j - 1, :])
+        return rot(j - 1, hy[..., j, :] - hy[..., j - 1, :])
 
-    k = 4
-    target = beta(k) if z is None else rotate_to_body(psi[..., k - 1], z - hy[..., k - 1, :])
+    target = beta(k) if z is None else rot(k - 1, z - hy[..., k - 1, :])
     b1, b2 = beta(k - 1), beta(k - 2)
-    u1, u2 = (
-        rotate_to_body(psi[..., k - 1], hu[..., k - 1, :]),
-        rotate_to_body(psi[..., k - 2], hu[..., k - 2, :]),
-    )
-    e1, e2 = (
-        rotate_to_body(psi[..., k - 1], he[..., k - 1, :]),
-        rotate_to_body(psi[..., k - 2], he[..., k - 2, :]),
-    )
+    u1, u2 = rot(k - 1, hu[..., k - 1, :]), rot(k - 2, hu[..., k - 2, :])
+    e1, e2 = rot(k - 1, he[..., k - 1, :]), rot(k - 2, he[..., k - 2, :])
     r1 = b1[..., 2:3]
     # the frame turns: by the yaw increment between samples, and by the heading correction
     # K eps_psi of the measurement update (the filter moves along its posterior heading)
@@ -668,9 +670,10 @@ def fused_rows(
         # one frame per ship: the fuzzy-weighted (circular) mean of the filters' headings
         psi_c = np.angle(np.einsum("ml,lm->m", w, np.exp(1j * hy[:, :, HISTORY - 1, 2])))
         ref = hy[:, :, HISTORY - 1 : HISTORY, :]
+        cos, sin = np.cos(psi_c)[None, :, None], np.sin(psi_c)[None, :, None]
 
         def rot(a: Array) -> Array:
-            return rotate_to_body(psi_c[None, :, None], a)
+            return turned(cos, sin, a)
 
         phi_all, base_all = regressors(
             rot(hy[:, :, :HISTORY, :] - ref),
@@ -678,7 +681,7 @@ def fused_rows(
             rot(he[:, :, HISTORY - 1 : HISTORY, :])[:, :, 0],
             "increments",
         )
-        tgt_src = rotate_to_body(psi_c[None, :], tgt_src - ref[:, :, 0])
+        tgt_src = turned(cos[..., 0], sin[..., 0], tgt_src - ref[:, :, 0])
     else:
         phi_all, base_all = regressors(
             hy[:, :, :HISTORY, :], hu[:, :, HISTORY - 1, :], he[:, :, HISTORY - 1, :], basis

@@ -220,6 +220,33 @@ def encode_estimates(b: EstimateArrays, source: int | None = None) -> bytes:
     )
 
 
+def _cov_columns(c: int) -> npt.NDArray[np.intp]:
+    """The row columns of a batch that make S (n, c, c) row-major: S[i, j] is the upper
+    triangle's entry (min(i, j), max(i, j)), which follows the 2c columns of y_pred and e."""
+    iu = {(int(i), int(j)): k for k, (i, j) in enumerate(zip(*np.triu_indices(c), strict=True))}
+    return np.array([2 * c + iu[min(i, j), max(i, j)] for i in range(c) for j in range(c)], np.intp)
+
+
+_COV_COLUMNS = {c: _cov_columns(c) for c in (1, 2, 3)}
+#: fleet names already checked, by their bytes (a publisher sends the same one every batch)
+_FLEETS: dict[bytes, str] = {}
+
+
+def _fleet_name(raw: bytes) -> str:
+    """The batch's fleet name, checked (DecodeError ``bad_fleet``); the names seen are kept
+    (at most 1,024), so that a batch costs a dict look-up, not a decode and a regex."""
+    name = _FLEETS.get(raw)
+    if name is not None:
+        return name
+    try:
+        name = check_fleet_name(raw.decode())
+    except (UnicodeDecodeError, ValueError) as exc:
+        raise DecodeError("bad_fleet", str(exc)) from None
+    if len(_FLEETS) < 1024:
+        _FLEETS[bytes(raw)] = name
+    return name
+
+
 def _positive_definite(cov: npt.NDArray[np.float64]) -> bool:
     """Whether every matrix of the (n, c, c) stack is positive definite (c <= 3: Sylvester's
     leading minors in closed form; larger: a Cholesky per stack)."""
@@ -236,7 +263,7 @@ def _positive_definite(cov: npt.NDArray[np.float64]) -> bool:
         a, b, e = cov[:, 0, 0], cov[:, 0, 1], cov[:, 0, 2]
         d, f, g = cov[:, 1, 1], cov[:, 1, 2], cov[:, 2, 2]
         m3 = a * (d * g - f * f) - b * (b * g - f * e) + e * (b * f - d * e)
-        return bool((m1 > 0).all() and (m2 > 0).all() and (m3 > 0).all())
+        return bool(np.minimum(np.minimum(m1, m2), m3).min() > 0)  # NaN: False
     try:
         np.linalg.cholesky(cov)
     except np.linalg.LinAlgError:
@@ -299,10 +326,7 @@ def decode_estimates(
     expected = off + flen + 16 * n + flag_bytes + 8 * width * n
     if len(payload) != expected:
         raise DecodeError("bad_length", f"{len(payload)} bytes, header implies {expected}")
-    try:
-        fleet = check_fleet_name(payload[off : off + flen].decode())
-    except (UnicodeDecodeError, ValueError) as exc:
-        raise DecodeError("bad_fleet", str(exc)) from None
+    fleet = _fleet_name(payload[off : off + flen])
     off += flen
     ids = np.frombuffer(payload, "<i8", n, off).astype(np.int64)
     off += 8 * n
@@ -328,11 +352,8 @@ def decode_estimates(
         raise DecodeError("bad_ids", "duplicate ship id in one batch")
     if not (np.isfinite(rows).all() and np.isfinite(time)):
         raise DecodeError("non_finite", "NaN or inf in the batch")
-    triu = np.triu_indices(c)
-    nt = triu[0].size
-    cov = np.empty((n, c, c))
-    cov[:, triu[0], triu[1]] = rows[:, 2 * c : 2 * c + nt]
-    cov[:, triu[1], triu[0]] = rows[:, 2 * c : 2 * c + nt]
+    nt = c * (c + 1) // 2
+    cov = rows[:, _COV_COLUMNS[c]].reshape(n, c, c)  # one gather of the upper triangle
     if n and not _positive_definite(cov):
         raise DecodeError("bad_covariance", "innovation covariance not positive definite")
     a = 2 * c + nt

@@ -1,6 +1,7 @@
 """Consistency tests on synthetic innovations with known covariances (seeded Monte Carlo)."""
 
 import numpy as np
+import pytest
 from numpy.testing import assert_allclose
 
 from fdi_service.core.consistency import (
@@ -8,6 +9,7 @@ from fdi_service.core.consistency import (
     ConsistencySums,
     consistency_tests,
     whiten,
+    whiten_logdet,
 )
 
 
@@ -29,6 +31,35 @@ def _sums(e, cov):
     idx = np.arange(len(e))[:, None] - lags
     s.add(e, w, w[np.maximum(idx, 0)], idx >= 0)
     return s
+
+
+@pytest.mark.parametrize("m", [1, 2, 3, 4])
+@pytest.mark.parametrize("shape", [(50,), (3, 7), (0,)])
+def test_whitening_is_the_cholesky_factor_s(rng, m, shape):
+    """The written-out 3 x 3 factor (and the np.linalg path of other sizes) is L^-1 e and
+    log det S of np.linalg, over any stack, with scales as unlike as metres and radians."""
+    a = rng.normal(size=(*shape, m, m))
+    cov = a @ np.swapaxes(a, -1, -2) + 0.1 * np.eye(m)
+    cov[..., 0, :] *= 100.0
+    cov[..., :, 0] *= 100.0
+    cov[..., -1, :] *= 1e-3
+    cov[..., :, -1] *= 1e-3
+    e = rng.normal(size=(*shape, m))
+    w, logdet = whiten_logdet(e, cov)
+    chol = np.linalg.cholesky(cov)
+    assert_allclose(w, np.linalg.solve(chol, e[..., None])[..., 0], rtol=1e-10, atol=1e-12)
+    assert_allclose(logdet, np.linalg.slogdet(cov)[1], rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("zero", [0, 1, 2])
+def test_whitening_refuses_a_covariance_that_is_not_positive_definite(zero):
+    cov = np.repeat(np.eye(3)[None], 4, axis=0)
+    cov[2, zero, zero] = 0.0
+    with pytest.raises(np.linalg.LinAlgError):
+        whiten_logdet(np.zeros((4, 3)), cov)
+    cov[2, zero, zero] = np.nan
+    with pytest.raises(np.linalg.LinAlgError):
+        whiten_logdet(np.zeros((4, 3)), cov)
 
 
 def test_whiten_inverts_the_covariance(rng):
