@@ -12,6 +12,9 @@ kill -9 does, each beside the one-process baseline of the same run.
    partials of the measured steps are decoded and joined, and every window tested, in one
    process; the figure is its time per window over a shard's (the slowest one's) time per
    window; target < 5 % at 8 shards, so that shards on more hosts scale linearly.
+   The same with the fleet growing with the shards (``--per-shard`` ships each, 1,250:
+   10,000 ships on 8 shards, the coastline of issue 22): each shard as loaded as the
+   others, which is how hosts are added.
 3. **Failover**, as real processes on two simulated hosts: an ``fdi-router`` each (on
    loopback, the second connected to the first), every process a Zenoh *client* of its
    host's router, so that they meet only through the routers. Host 0: shard 0, the active
@@ -37,36 +40,27 @@ import argparse
 import copy
 import json
 import multiprocessing
-import signal
-import subprocess
-import sys
 import tempfile
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-import httpx
-
 from fdi_service.cluster.partials import decode_partial, encode_partial
-from fdi_service.cluster.shards import ShardSpec
+from fdi_service.cluster.shards import ShardSpec, shard_of
 from fdi_service.cluster.signed import CalibrationMessage
 from fdi_service.monitor import Monitor, MonitorConfig
 from fdi_service.schema import (
-    AlarmEvent,
     Diagnosis,
     FilterDescriptor,
     decode_estimates,
     encode_estimates,
 )
-from fdi_service.store import ReportStore
-from fdi_service.zenoh_config import zenoh_config
 from vessel_sim.fleet import Fleet, FleetConfig
 
-from .api_load import free_port, wait_http
+from .deployment import alarm_id, drill
 
 RESULTS = Path(__file__).parent / "results"
-ENV = dict(os.environ, PYTHONUNBUFFERED="1")
 BLOCK = 10
 
 
@@ -219,25 +213,52 @@ def throughput(t: Traffic) -> tuple[Throughput, list[AggregatorCost]]:
     for n in (1, 2, 4, 8):
         print(f"  aggregator of {n} shard(s) ...", flush=True)
         agg, msg_n, _ = calibrate(t, n) if n != 2 else (copy.deepcopy(agg0), msg, start)
-        with ctx.Pool(2) as pool:
-            res = pool.map(_shard_job, [(ShardSpec(j, n), msg_n, start) for j in range(n)])
-        fm = agg.fleets["default"]
-        parts = sorted(
-            (p for r in res for p in r[2]), key=lambda b: (decode_partial(b).block, len(b))
-        )
-        t0 = time.perf_counter()
-        out: list[Diagnosis] = []
-        for blob in parts:
-            out += fm.take_partial(decode_partial(blob))
-        dt = time.perf_counter() - t0
-        windows = max(len(out), 1)
-        slowest = max(r[0] for r in res)
-        costs.append(
-            AggregatorCost(
-                n, len(out), 1e3 * dt / windows, 1e3 * slowest / windows, dt / slowest
-            )  # fmt: skip
-        )
+        costs.append(aggregator_cost(agg, msg_n, start, n, ctx))
     return tp, costs
+
+
+def aggregator_cost(
+    agg: Monitor, msg: CalibrationMessage, start: int, n: int, ctx: Any
+) -> AggregatorCost:
+    """Shards 0 .. n-1 of ``_T`` (two at a time) from ``start``, then their partials joined and
+    tested by the calibrated aggregator ``agg``: its time per window and the slowest
+    shard's."""
+    with ctx.Pool(2) as pool:
+        res = pool.map(_shard_job, [(ShardSpec(j, n), msg, start) for j in range(n)])
+    fm = agg.fleets["default"]
+    parts = sorted((p for r in res for p in r[2]), key=lambda b: (decode_partial(b).block, len(b)))
+    t0 = time.perf_counter()
+    out: list[Diagnosis] = []
+    for blob in parts:
+        out += fm.take_partial(decode_partial(blob))
+    dt = time.perf_counter() - t0
+    windows = max(len(out), 1)
+    slowest = max(r[0] for r in res)
+    return AggregatorCost(n, len(out), 1e3 * dt / windows, 1e3 * slowest / windows, dt / slowest)
+
+
+def coastline(per_shard: int, counts: tuple[int, ...], steps: int) -> list[AggregatorCost]:
+    """The aggregator's cost per window when the fleet grows with the shards, ``per_shard``
+    ships each (a coastline's hosts, each loaded alike): the fleet of N shards is the ships
+    of the largest one whose hash modulo max(counts) is below N, windows of ~20 steps."""
+    global _T
+    top = max(counts)
+    full = traffic(per_shard * top, steps, window=20 * per_shard * top)
+    ctx = multiprocessing.get_context("fork")
+    out = []
+    for n in counts:
+        print(f"  {n} shard(s) of {per_shard} ships ...", flush=True)
+
+        def keep(ids: Any, n: int = n) -> Any:
+            return shard_of(ids, top) < n
+
+        sub = [[encode_estimates(decode_estimates(p, keep)) for p in b] for b in full.steps]
+        cfg = MonitorConfig(window=20 * per_shard * n, calibration_steps=200, warmup=50)
+        _T = Traffic(sub, full.descriptors, cfg)
+        agg, msg, start = calibrate(_T, n)
+        out.append(aggregator_cost(agg, msg, start, n, ctx))
+    _T = None
+    return out
 
 
 # ---------------------------------------------------------------- failover, as processes
@@ -256,177 +277,29 @@ class Failover:
     notes: list[str] = field(default_factory=list)
 
 
-class _Proc:
-    def __init__(self, tmp: Path, name: str, *args: str) -> None:
-        self.hp = free_port()
-        self.api = f"http://127.0.0.1:{self.hp}/api/v1"
-        self.db = tmp / name / "fdi.sqlite"
-        self.db.parent.mkdir(parents=True)
-        self.log = open(tmp / f"{name}.log", "w")
-        self.p = subprocess.Popen(
-            [sys.executable, "-m", "fdi_service", "--db", str(self.db), "--http",
-             f"127.0.0.1:{self.hp}", "--log-level", "WARNING", *args],
-            stdout=self.log, stderr=subprocess.STDOUT, env=ENV,
-        )  # fmt: skip
-        wait_http(f"{self.api}/health")
-
-    def get(self, path: str) -> Any:
-        return httpx.get(f"{self.api}{path}", params={"limit": 1000}, timeout=10).json()
-
-    def reports(self) -> list[dict[str, Any]]:
-        r = httpx.get(f"{self.api}/fleets/default/reports", params={"limit": 1000}, timeout=10)
-        return list(reversed(r.json())) if r.status_code == 200 else []
-
-    def stop(self) -> None:
-        if self.p.poll() is None:
-            self.p.terminate()
-            self.p.wait(timeout=30)
-        self.log.close()
-
-
-def _until(what: str, ok: Any, timeout: float) -> Any:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        v = ok()
-        if v:
-            return v
-        time.sleep(0.2)
-    raise RuntimeError(f"{what}: not within {timeout} s")
-
-
 def failover(steps: int = 3900, onset: float = 2100.0, speed: float = 40.0) -> Failover:
-    """The run of the module docstring's point 3 (8 ships, the eight path, d11 +1 %)."""
-    import zenoh
-
-    with tempfile.TemporaryDirectory() as tmp_s:
-        tmp = Path(tmp_s)
-        key = tmp / "cluster.key"
-        key.write_text("a-benchmark-key-of-sixteen-bytes-or-more\n")
-        # two simulated hosts: a router each (the second connected to the first), and every
-        # process a Zenoh client of its host's router: they meet only through the routers
-        eps = [f"tcp/127.0.0.1:{free_port()}" for _ in (0, 1)]
-        routers = [
-            subprocess.Popen(
-                [
-                    sys.executable,
-                    "-m",
-                    "fdi_service.router",
-                    "--zenoh-listen",
-                    eps[h],
-                    *([] if h == 0 else ["--zenoh-connect", eps[0]]),
-                ],
-                env=ENV,
-                stdout=subprocess.DEVNULL,
-                stderr=subprocess.DEVNULL,
-            )  # fmt: skip
-            for h in (0, 1)
-        ]
-        hosts = []
-        for h in (0, 1):
-            conf = tmp / f"host{h}.json5"
-            conf.write_text(json.dumps({"mode": "client", "connect": {"endpoints": [eps[h]]}}))
-            hosts.append(("--zenoh-config", str(conf)))
-        common = ("--cluster-key-file", str(key))
-        procs: list[_Proc] = []
-        got: list[dict[str, Any]] = []
-        sim = None
-        try:
-            time.sleep(0.5)
-            for k in (0, 1):  # shard 0 on host 0, shard 1 on host 1
-                procs.append(_Proc(tmp, f"shard{k}", "--shard", f"{k}/2", *common, *hosts[k]))
-            active = _Proc(tmp, "a", "--aggregate", "--shards", "2", *common, *hosts[0])
-            procs.append(active)
-            _until("the first aggregator active",
-                   lambda: active.get("/health")["deployment"]["active"], 30)  # fmt: skip
-            standby = _Proc(tmp, "b", "--aggregate", "--shards", "2", *common, *hosts[1])
-            procs.append(standby)
-
-            def everyone() -> bool:
-                dep = standby.get("/health")["deployment"]
-                return len(dep["aggregators"]) == 2 and dep["shards_alive"] == [0, 1]
-
-            _until("every process seen", everyone, 30)
-            with zenoh.open(zenoh_config(connect=[eps[1]], mode="client")) as s:
-                sub: Any = s.declare_subscriber(
-                    "fdi/default/alarms/*", lambda x: got.append(json.loads(x.payload.to_bytes()))
-                )
-                sim = subprocess.Popen(
-                    [sys.executable, "-m", "vessel_sim", "run", "--speed", str(speed),
-                     "--steps", str(steps), "--path", "eight", "--ships", "8", *hosts[0],
-                     "--fault", f"filter=2,param=d11,change=1%,at={onset:g}"],
-                    env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                )  # fmt: skip
-                _until("two windows of the active aggregator", lambda: len(active.reports()) >= 2,
-                       300)  # fmt: skip
-                print("  killing the active aggregator (-9)", flush=True)
-                active.p.send_signal(signal.SIGKILL)
-                active.p.wait(timeout=15)
-                t_kill = time.monotonic()
-                at_kill = len(standby.reports())
-                _until("the standby's takeover",
-                       lambda: standby.get("/health")["deployment"]["active"], 30)  # fmt: skip
-                takeover_s = time.monotonic() - t_kill
-                at_takeover = len(standby.reports())
-                _until("three windows more", lambda: len(standby.reports()) >= at_takeover + 3,
-                       300)  # fmt: skip
-                print("  killing shard 1 (-9)", flush=True)
-                procs[1].p.send_signal(signal.SIGKILL)
-                procs[1].p.wait(timeout=15)
-                if sim.wait(timeout=600) != 0:
-                    raise RuntimeError("the simulator failed")
-                _until("an incomplete window",
-                       lambda: any(r["incomplete_shards"] for r in standby.reports()),
-                       60)  # fmt: skip
-                seen = standby.reports()
-                expected = {f"default:{r['window_index']}:{l}"
-                            for r in seen if r["alarm"] for l in r["isolated"]}  # fmt: skip
-                try:
-                    _until("every alarm at the listener",
-                           lambda: expected <= {_id(a) for a in got}, 30)  # fmt: skip
-                except RuntimeError:
-                    pass  # counted as lost below
-                sub.undeclare()
-        finally:
-            if sim is not None and sim.poll() is None:
-                sim.kill()
-                sim.wait()
-            for p in procs:
-                p.stop() if p.p.poll() is None else p.log.close()
-            for r in routers:
-                r.terminate()
-                r.wait(timeout=15)
-        ours = _stored(standby.db)
-        theirs = _stored(active.db)
-    ids = [_id(a) for a in got]
-    tested = [r for r in ours if not r.incomplete_shards]
-    gone = [r for r in ours if r.incomplete_shards]
+    """The run of the module docstring's point 3 (:func:`benchmarks.deployment.drill`: 8
+    ships, the eight path, d11 +1 %), summed up."""
+    with tempfile.TemporaryDirectory() as tmp:
+        run = drill(Path(tmp), steps=steps, onset=onset, speed=speed)
+    ids = [alarm_id(a) for a in run.got]
+    tested = [r for r in run.standby if not r.incomplete_shards]
+    gone = [r for r in run.standby if r.incomplete_shards]
     after = [r for r in tested if r.window_start >= onset]
     return Failover(
-        takeover_windows=at_takeover - at_kill,
-        takeover_s=takeover_s,
-        alarms_expected=len(expected),
-        alarms_lost=len(expected - set(ids)),
+        takeover_windows=run.windows_at_takeover - run.windows_at_kill,
+        takeover_s=run.takeover_s,
+        alarms_expected=len(run.expected),
+        alarms_lost=len(run.expected - set(ids)),
         alarms_twice=len(ids) - len(set(ids)),
-        reports_identical=[a.model_dump() for a in theirs]
-        == [b.model_dump() for b in ours[: len(theirs)]],
-        windows_compared=len(theirs),
+        reports_identical=[a.model_dump() for a in run.active]
+        == [b.model_dump() for b in run.standby[: len(run.active)]],
+        windows_compared=len(run.active),
         isolated_after_onset=bool(after) and all(r.isolated[:1] == [2] for r in after),
         incomplete_windows=len(gone),
         incomplete_said_healthy=sum("healthy" in r.status.values() for r in gone),
+        notes=run.notes,
     )
-
-
-def _id(alarm: dict[str, Any]) -> str:
-    """An alarm's stable id (AlarmEvent.alarm_id)."""
-    return AlarmEvent.model_validate(alarm).alarm_id
-
-
-def _stored(db: Path) -> list[Diagnosis]:
-    store = ReportStore(db)
-    try:
-        return [Diagnosis.model_validate(r) for r in reversed(store.reports("default", limit=1000))]
-    finally:
-        store.close()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -434,8 +307,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="300 ships, 200 steps measured (CI)")
     ap.add_argument("--no-failover", action="store_true", help="skip the process run")
     ap.add_argument("--failover-only", action="store_true", help="only the process run")
+    ap.add_argument(
+        "--per-shard",
+        type=int,
+        default=None,
+        metavar="SHIPS",
+        help="ships per shard of the coastline run (default 1,250: 10,000 ships on 8 "
+        "shards; --quick 40; 0 skips it)",
+    )
     a = ap.parse_args(argv)
     ships, measured = (300, 200) if a.quick else (1000, 600)
+    per_shard = a.per_shard if a.per_shard is not None else (40 if a.quick else 1250)
     print(f"sharding: {ships} ships x 4 filters, {measured} steps measured", flush=True)
     tp: Throughput | None = None
     costs: list[AggregatorCost] = []
@@ -454,6 +336,17 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"  {c.shards} shard(s): aggregator {c.aggregator_ms:7.2f} ms, slowest shard "
             f"{c.shard_ms:8.2f} ms per window ({c.windows} windows): {100 * c.ratio:5.1f} %"
+        )
+    coast: list[AggregatorCost] = []
+    if not a.failover_only and per_shard > 0:
+        print(f"coastline: shards of {per_shard} ships each, the fleet growing with them")
+        coast = coastline(per_shard, (1, 2, 4, 8), 460)
+        print("aggregator per window, each shard as loaded (the fleet grows with the shards):")
+    for c in coast:
+        print(
+            f"  {c.shards} shard(s), {c.shards * per_shard:,} ships: aggregator "
+            f"{c.aggregator_ms:7.2f} ms, slowest shard {c.shard_ms:8.2f} ms per window "
+            f"({c.windows} windows): {100 * c.ratio:5.1f} %"
         )
     fo = None
     if not a.no_failover:
@@ -481,6 +374,8 @@ def main(argv: list[str] | None = None) -> int:
         "measured_steps": measured,
         "throughput": None if tp is None else asdict(tp),
         "aggregator": [asdict(c) for c in costs],
+        "coastline_per_shard": per_shard,
+        "coastline": [asdict(c) for c in coast],
         "failover": None if fo is None else asdict(fo),
     }
     (RESULTS / name).write_text(json.dumps(body, indent=2) + "\n")
