@@ -25,8 +25,11 @@ test-deps:
 	  $$S apt-get update -q && DEBIAN_FRONTEND=noninteractive \
 	  $$S apt-get install -y -q --no-install-recommends chromium openssl; }
 
+# the tests run in TEST_WORKERS processes (pytest-xdist, a test module per worker): most of
+# their time is spent waiting on simulators paced in real time; TEST_WORKERS=0 runs them in one
+TEST_WORKERS ?= 4
 test: $(STAMP) test-deps
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist loadscope
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

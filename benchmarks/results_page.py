@@ -137,7 +137,86 @@ def render() -> str:
     out += ["## Scaling (`python -m benchmarks.scaling`)", ""]
     for key, title in (("ships", "by fleet size"), ("grid", "by grid size")):
         out += [f"### {title.capitalize()}", "", *_table(FLEET_HEAD, _fleet_rows(sc[key]))]
+    out += _sharding(_load("sharding.json"))
+    out += _large_grids(_load("large_grids.json"))
     return "\n".join(out).rstrip() + "\n"
+
+
+def _agg_rows(rows: list[dict[str, Any]], per_shard: int | None = None) -> list[list[object]]:
+    return [
+        [
+            c["shards"],
+            *([] if per_shard is None else [f"{c['shards'] * per_shard:,}"]),
+            c["windows"],
+            f"{c['aggregator_ms']:.1f}",
+            f"{c['shard_ms']:.1f}",
+            f"{100 * c['ratio']:.1f} %",
+        ]
+        for c in rows
+    ]
+
+
+def _sharding(sh: dict[str, Any]) -> list[str]:
+    """The sharding benchmark's section: throughput, the aggregator's cost, the failover."""
+    tp, fo = sh["throughput"], sh["failover"]
+    head = ["shards", "windows", "aggregator [ms/window]", "slowest shard [ms/window]", "ratio"]
+    out = [
+        "## Shards, aggregator and standby (`python -m benchmarks.sharding`)",
+        "",
+        f"{sh['ships']:,} ships x 4 filters, {sh['measured_steps']} measured steps. One process "
+        f"{tp['single_rate']:,.0f} samples/s ({tp['single_s']:.1f} s); 2 shards "
+        f"{tp['sharded_rate']:,.0f} samples/s = {tp['ratio']:.2f}x (each shard "
+        + ", ".join(f"{x:.1f}" for x in tp["shard_s"])
+        + f" s at once, shard 0 alone {tp['shard_alone_s']:.1f} s).",
+        "",
+        "The aggregator's cost per window, the fleet fixed:",
+        "",
+        *_table(head, _agg_rows(sh["aggregator"])),
+    ]
+    if sh.get("coastline"):
+        n = sh["coastline_per_shard"]
+        out += [
+            f"The fleet growing with the shards, {n:,} ships each:",
+            "",
+            *_table([*head[:1], "ships", *head[1:]], _agg_rows(sh["coastline"], n)),
+        ]
+    if fo is not None:
+        out += [
+            f"Failover: takeover {fo['takeover_s']:.1f} s after the kill -9, "
+            f"{fo['takeover_windows']} window(s) closed before it; alarms "
+            f"{fo['alarms_expected']} expected, {fo['alarms_lost']} lost, "
+            f"{fo['alarms_twice']} put twice; the standby's reports "
+            f"{'equal' if fo['reports_identical'] else 'differ from'} the active one's "
+            f"({fo['windows_compared']} windows); after a shard's kill -9, "
+            f"{fo['incomplete_windows']} windows incomplete, "
+            f"{fo['incomplete_said_healthy']} of them with a healthy filter.",
+            "",
+        ]
+    return out
+
+
+def _large_grids(rows: list[dict[str, Any]]) -> list[str]:
+    """The fused tests on large grids, per mode (now, blocks, before issue 22)."""
+    return [
+        "## Large grids (`python -m benchmarks.large_grids`)",
+        "",
+        *_table(
+            ["grid", "p", "mode", "ships", "s/window", "sums [s]", "tests [s]", "peak [MB]"],
+            [
+                [
+                    f"{r['grid']}x{r['grid']}",
+                    f"{r['p_fused']:,}",
+                    r["mode"],
+                    r["ships"],
+                    f"{r['window_s']:.2f}",
+                    f"{r['sums_s']:.2f}",
+                    f"{r['tests_s']:.2f}",
+                    f"{r['peak_mb']:,.0f}",
+                ]
+                for r in rows
+            ],
+        ),
+    ]
 
 
 def main(argv: list[str] | None = None) -> int:
