@@ -69,6 +69,26 @@ class DrillRun:
     shard_gone_after: int
     notes: list[str] = field(default_factory=list)
 
+    @property
+    def ids(self) -> list[str]:
+        """The ids of the alarm copies the listener got, in their order."""
+        return [alarm_id(a) for a in self.got]
+
+    @property
+    def tested(self) -> list[Diagnosis]:
+        """The standby's windows that were tested (every shard's sums in)."""
+        return [r for r in self.standby if not r.incomplete_shards]
+
+    @property
+    def incomplete(self) -> list[Diagnosis]:
+        """The standby's windows some shard's sums were missing from."""
+        return [r for r in self.standby if r.incomplete_shards]
+
+    @property
+    def after_onset(self) -> list[Diagnosis]:
+        """The tested windows that start at or after the fault's onset."""
+        return [r for r in self.tested if r.window_start >= self.onset]
+
 
 def alarm_id(alarm: dict[str, Any]) -> str:
     """An alarm's stable id (:attr:`fdi_service.schema.AlarmEvent.alarm_id`)."""

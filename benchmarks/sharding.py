@@ -58,7 +58,7 @@ from fdi_service.schema import (
 )
 from vessel_sim.fleet import Fleet, FleetConfig
 
-from .deployment import alarm_id, drill
+from .deployment import drill
 
 RESULTS = Path(__file__).parent / "results"
 BLOCK = 10
@@ -282,10 +282,7 @@ def failover(steps: int = 3900, onset: float = 2100.0, speed: float = 40.0) -> F
     ships, the eight path, d11 +1 %), summed up."""
     with tempfile.TemporaryDirectory() as tmp:
         run = drill(Path(tmp), steps=steps, onset=onset, speed=speed)
-    ids = [alarm_id(a) for a in run.got]
-    tested = [r for r in run.standby if not r.incomplete_shards]
-    gone = [r for r in run.standby if r.incomplete_shards]
-    after = [r for r in tested if r.window_start >= onset]
+    ids, gone, after = run.ids, run.incomplete, run.after_onset
     return Failover(
         takeover_windows=run.windows_at_takeover - run.windows_at_kill,
         takeover_s=run.takeover_s,

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from benchmarks.deployment import alarm_id, drill
+from benchmarks.deployment import drill
 
 pytestmark = [pytest.mark.e2e]
 ONSET = 2100.0  # the d11 fault's start [s]
@@ -30,18 +30,17 @@ def test_two_shards_an_aggregator_and_a_standby_through_a_router(tmp_path: Path)
     ]
     for a, b in zip(theirs, reports, strict=False):
         assert a.model_dump() == b.model_dump()
-    tested = [r for r in reports if not r.incomplete_shards]
-    after = [r for r in tested if r.window_start >= ONSET]
+    after = run.after_onset
     assert after and all(r.isolated[:1] == [2] for r in after), [r.summary for r in reports]
-    assert not any(r.alarm for r in tested if r.window_end < ONSET)
+    assert not any(r.alarm for r in run.tested if r.window_end < ONSET)
     # the windows after the shard's death are incomplete: not tested, no filter healthy
-    gone = [r for r in reports if r.incomplete_shards]
+    gone = run.incomplete
     assert gone and all(r.window_index > run.shard_gone_after - 2 for r in gone)
     for r in gone:
         assert r.incomplete_shards == [1] and not r.alarm
         assert set(r.status.values()) == {"unmonitored"}
     # every alarm of every window reached the listener once: none lost, none twice
-    ids = [alarm_id(a) for a in run.got]
+    ids = run.ids
     assert len(ids) == len(set(ids)), ids
     assert run.expected == {
         f"default:{r.window_index}:{l}" for r in reports if r.alarm for l in r.isolated

@@ -116,8 +116,9 @@ def _replay_parser(sub: Any) -> None:
     _session_arguments(rp)
 
 
-def _speed_and_fleet(a: argparse.Namespace) -> list[str]:
-    """What is wrong with ``--speed`` and ``--fleet`` (both commands have them)."""
+def _shared_values(a: argparse.Namespace) -> list[str]:
+    """What is wrong with ``--speed``, ``--fleet`` and ``--descriptor-every`` (both commands
+    have them)."""
     bad = []
     if not (0 <= a.speed < float("inf")):
         bad.append(f"--speed must be >= 0 (0: as fast as possible), got {a.speed}")
@@ -143,7 +144,7 @@ def _replay(a: argparse.Namespace) -> int:
     ]
     if a.radar_noise is not None and not (0 <= a.radar_noise < float("inf")):
         bad.append(f"--radar-noise must be >= 0, got {a.radar_noise}")
-    bad += _speed_and_fleet(a)
+    bad += _shared_values(a)
     try:
         faults = [parse_replay_fault(s) for s in a.fault]
         columns = None
@@ -406,7 +407,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         bad.append(f"--ships must be in 1..{MAX_SHIPS}, got {a.ships}")
     if a.steps is not None and a.steps < 1:
         bad.append(f"--steps must be >= 1 (leave it out to run until stopped), got {a.steps}")
-    bad += _speed_and_fleet(a)
+    bad += _shared_values(a)
     if bad:
         print(f"fleet-sim: {'; '.join(bad)}", file=sys.stderr)
         return 2

@@ -64,11 +64,5 @@ def block_gram(g: Array, w: Array, table: IntArray) -> Array:
 
 def block_outer(h: Array, w: Array, table: IntArray) -> Array:
     """sum over ships of h h^T, (p, p), for rows h (m, p) with the sparsity of
-    :func:`block_gram`."""
-    m, p = h.shape
-    out = np.zeros((p, p))
-    for idx, cols in _groups(w, table):
-        cols = cols[cols < p]
-        sub = h[idx][:, cols]
-        out[np.ix_(cols, cols)] += sub.T @ sub
-    return out
+    :func:`block_gram` (which it is, with one channel)."""
+    return block_gram(h[:, None, :], w, table)

@@ -3,6 +3,7 @@ path (:func:`encode_estimates` / :func:`decode_estimates`)."""
 
 from __future__ import annotations
 
+import functools
 import struct
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -228,23 +229,17 @@ def _cov_columns(c: int) -> npt.NDArray[np.intp]:
 
 
 _COV_COLUMNS = {c: _cov_columns(c) for c in (1, 2, 3)}
-#: fleet names already checked, by their bytes (a publisher sends the same one every batch)
-_FLEETS: dict[bytes, str] = {}
 
 
+@functools.lru_cache(maxsize=1024)
 def _fleet_name(raw: bytes) -> str:
-    """The batch's fleet name, checked (DecodeError ``bad_fleet``); the names seen are kept
-    (at most 1,024), so that a batch costs a dict look-up, not a decode and a regex."""
-    name = _FLEETS.get(raw)
-    if name is not None:
-        return name
+    """The batch's fleet name, checked (DecodeError ``bad_fleet``, not cached); a publisher
+    sends the same one every batch, so the names seen are kept and a batch costs a look-up,
+    not a decode and a regex."""
     try:
-        name = check_fleet_name(raw.decode())
+        return check_fleet_name(raw.decode())
     except (UnicodeDecodeError, ValueError) as exc:
         raise DecodeError("bad_fleet", str(exc)) from None
-    if len(_FLEETS) < 1024:
-        _FLEETS[bytes(raw)] = name
-    return name
 
 
 def _positive_definite(cov: npt.NDArray[np.float64]) -> bool:
@@ -326,7 +321,7 @@ def decode_estimates(
     expected = off + flen + 16 * n + flag_bytes + 8 * width * n
     if len(payload) != expected:
         raise DecodeError("bad_length", f"{len(payload)} bytes, header implies {expected}")
-    fleet = _fleet_name(payload[off : off + flen])
+    fleet = _fleet_name(bytes(payload[off : off + flen]))
     off += flen
     ids = np.frombuffer(payload, "<i8", n, off).astype(np.int64)
     off += 8 * n
