@@ -25,9 +25,10 @@ test-deps:
 	  $$S apt-get update -q && DEBIAN_FRONTEND=noninteractive \
 	  $$S apt-get install -y -q --no-install-recommends chromium openssl; }
 
-# the tests run in TEST_WORKERS processes (pytest-xdist, a test module per worker): most of
-# their time is spent waiting on simulators paced in real time; TEST_WORKERS=0 runs them in one
-TEST_WORKERS ?= 4
+# TEST_WORKERS=4 runs the tests in 4 processes (pytest-xdist, a test module per worker); the
+# default, 0, runs them in this one: on 2 cores 4 workers starved services past the tests'
+# 5 s HTTP timeouts (2 of 450 failed in a clean-clone CI run)
+TEST_WORKERS ?= 0
 test: $(STAMP) test-deps
 	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist loadscope
 
