@@ -4,21 +4,22 @@ against the dense path of before, in the same run.
 The fused TS-ARMAX model has p = 23 L parameters on the ship model (L rules, 3 channels, 7
 consequents and 2 centre coordinates each). Two costs grew faster than L:
 
-- a step's sums J^T J and H H^T, O(n C p^2) dense: now block by block
-  (:mod:`fdi_service.core.blocks`), O(n C (r k)^2), r the rules a ship has;
+- a step's sums J^T J and H H^T, O(n C p^2) dense, and its gradient, O(n C p): now in each
+  ship's own rules (:mod:`fdi_service.core.blocks`), O(n C (R k)^2), R the rules a ship
+  has, k = 23;
 - a window's min-max tests, a QR of the other columns per rule, O(L p^3): now one pivoted
   QR and one triangular inverse for every rule (``LocalTests.minmax_tests``), O(p^3).
 
 Each point is a fresh process (its peak RSS is the point's memory): the seeded fleet on a
 g x g grid, 4 ships per cell, a reference of 150 steps after 30 of warm-up, windows of
 N = 20 steps x ships, through the service's monitor in-process; the calibration is timed
-apart, then the first windows. Modes: *now* (the defaults: one factorisation for the
-min-max tests, the step sums block by block from ``BLOCK_SUMS_FROM`` parameters), *blocks*
-(the step sums block by block whatever p) and *before* (the code before: dense products and
-the min-max test per rule, ``LocalTests.minmax_test``).
+apart, then the first windows. Modes: *now* (the monitor as it is) and *before* (the code
+before issue 22: the step's gradient as dense rows and its sums as dense products over all
+p columns, and the min-max test per rule, ``LocalTests.minmax_test``; the calibration is
+the same in both). Each grid's windows must have the same statistics in both modes.
 
-    python -m benchmarks.large_grids           # 4 x 4, 6 x 6, 8 x 8; every mode
-    python -m benchmarks.large_grids --quick   # 3 x 3 and 4 x 4, now and before (CI)
+    python -m benchmarks.large_grids           # 4 x 4, 6 x 6, 8 x 8; both modes
+    python -m benchmarks.large_grids --quick   # 4 x 4 and 6 x 6, now and before (CI)
 """
 
 from __future__ import annotations
@@ -44,7 +45,7 @@ RESULTS = Path(__file__).parent / "results"
 class Point:
     grid: int
     p_fused: int
-    mode: str  # "now", "blocks" (the step sums forced block by block) or "before"
+    mode: str  # "now" or "before" (module docstring)
     ships: int
     calibration_s: float
     windows: int
@@ -57,21 +58,34 @@ class Point:
 
 def _point(grid: int, mode: str, windows: int, out: Any) -> None:
     """One point, in a fresh process (the result goes on ``out``)."""
-    from fdi_service.core import blocks
+    import numpy as np
+
     from fdi_service.core.lsa import LocalTests
     from fdi_service.monitor import Monitor, MonitorConfig
     from fdi_service.monitor.families import fused
     from vessel_sim.fleet import Fleet, FleetConfig
 
-    if mode == "blocks":
-        blocks.BLOCK_SUMS_FROM = 1
     if mode == "before":
-        blocks.BLOCK_SUMS_FROM = 10**9
 
         def per_set(self: Any, x: Any, sets: Any, alpha: float) -> Any:
             return [self.minmax_test(x, c, alpha) for c in sets]
 
+        def dense_rows(self: Any, rows: Any, wins: Any) -> None:
+            (win,) = wins
+            yts, g = self.model.gradient(rows.phi, rows.base, rows.w, rows.pos)
+            res = yts - rows.target
+            g2 = g.reshape(-1, g.shape[2])
+            hrow = np.matmul(res[:, None, :], g)[:, 0]
+            parts = {"fused_sum": hrow.sum(axis=0), "fused_gram": g2.T @ g2}
+            if self.own_s:
+                parts["fused_outer"] = hrow.T @ hrow
+            for name, a in parts.items():
+                old = getattr(win, name)
+                setattr(win, name, a if old is None else old + a)
+            win.fused_n += g.shape[0]
+
         LocalTests.minmax_tests = per_set  # type: ignore[method-assign,assignment]
+        fused.FusedFamily.add_rows = dense_rows  # type: ignore[method-assign]
     spent = {"sums": 0.0, "tests": 0.0}
 
     def timed(name: str, f: Any) -> Any:
@@ -134,13 +148,13 @@ def point(grid: int, mode: str, windows: int) -> Point:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="benchmarks.large_grids", description=__doc__)
-    ap.add_argument("--quick", action="store_true", help="3 x 3 and 4 x 4, both paths (CI)")
+    ap.add_argument("--quick", action="store_true", help="4 x 4 and 6 x 6, both modes (CI)")
     ap.add_argument("--windows", type=int, default=2, help="windows measured per point")
     a = ap.parse_args(argv)
     plan = (
-        [(3, "now"), (3, "before"), (4, "now"), (4, "before")]
+        [(4, "now"), (4, "before"), (6, "now"), (6, "before")]
         if a.quick
-        else [(g, m) for g in (4, 6, 8) for m in ("now", "blocks", "before")]
+        else [(g, m) for g in (4, 6, 8) for m in ("now", "before")]
     )
     points = []
     for grid, mode in plan:
@@ -157,17 +171,15 @@ def main(argv: list[str] | None = None) -> int:
     ok = True
     for g in sorted({r.grid for r in points}):
         pair = {r.mode: r for r in points if r.grid == g}
-        for other in ("blocks", "before"):
-            if "now" not in pair or other not in pair:
-                continue
-            b, d = pair["now"], pair[other]
-            same = all(
+        if "now" in pair and "before" in pair:
+            b, d = pair["now"], pair["before"]
+            same = len(b.statistics) == len(d.statistics) and all(
                 abs(x - y) <= 1e-6 * max(abs(y), 1.0)
-                for x, y in zip(b.statistics, d.statistics, strict=False)
+                for x, y in zip(b.statistics, d.statistics, strict=True)
             )
             ok &= same
             print(
-                f"{g} x {g}: now against {other}: {d.window_s / b.window_s:.1f}x faster per window "
+                f"{g} x {g}: now against before: {d.window_s / b.window_s:.1f}x faster per window "
                 f"(tests {d.tests_s / max(b.tests_s, 1e-9):.1f}x, sums "
                 f"{d.sums_s / max(b.sums_s, 1e-9):.1f}x); the same statistics: {same}"
             )

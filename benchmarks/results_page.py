@@ -196,7 +196,7 @@ def _sharding(sh: dict[str, Any]) -> list[str]:
 
 
 def _large_grids(rows: list[dict[str, Any]]) -> list[str]:
-    """The fused tests on large grids, per mode (now, blocks, before issue 22)."""
+    """The fused tests on large grids, per mode (now, before issue 22)."""
     return [
         "## Large grids (`python -m benchmarks.large_grids`)",
         "",

@@ -1,68 +1,116 @@
-"""The fused model's sums of gradient products, block by block (large grids).
+"""The fused model's gradients and sums in each ship's own rules (large grids).
 
 A ship's samples weigh only the rules of the filters that track it (the masked TS weights,
-:func:`fdi_service.core.fusion.weights`): its gradient of the fused output, and its primary
-residual, are exactly zero in the columns of every other rule. So sum_k J_k^T J_k and
-sum_k H_k H_k^T are block-sparse: rule l meets rule l' only where some ship is weighed by
-both. The dense products cost O(n C p^2) per step, p = 23 L on the ship model's 3 channels
-(p = 1,472 on an 8 x 8 grid: 650 MFlop for 100 ships); these cost one BLAS product per set of rules
-that weigh some ships, over that set's r k columns (r the rules, k a rule's columns): the
-sets are few (the ships of one stretch of sea share one) and r does not grow with L. The
-result is the dense product's, to rounding.
+:func:`fdi_service.core.fusion.weights`): its gradient of the fused output (Eq. 10.216),
+and its primary residual (Eq. 10.193), are exactly zero in the columns of every other rule.
+So they are kept *compact*: per ship, its R active rules (``w > 0``, ascending, padded with
+the rule index L) and each rule's k = 7 C + 2 local columns (consequents channel by
+channel, then the centre), an (n, C, R, k) array instead of (n, C, p), p = 23 L on the
+ship model's 3 channels. A :class:`RuleLayout` maps a rule's local columns to the tested
+parameters, the untested ones (and the padding rule) to a sink column p that is dropped.
+
+The step sums sum_k J_k^T J_k and sum_k H_k H_k^T are then block-sparse: rule l meets rule
+l' only where some ship is weighed by both. :func:`compact_gram` adds them with one BLAS
+product per set of rules that weigh some ships, over that set's R k columns: the sets are
+few (the ships of one stretch of sea share one; 36 for 256 ships on an 8 x 8 grid) and R
+does not grow with L, so a step costs O(n C (R k)^2), linear in the ships, where the dense
+products cost O(n C p^2), and forming the dense gradient O(n C p). The result is the dense
+product's, to rounding.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["BLOCK_SUMS_FROM", "block_gram", "block_outer", "rule_table"]
+__all__ = ["RuleLayout", "active_rules", "compact_gram", "compact_sum", "scatter"]
 
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.intp]
-#: fused parameters from which the sums are made block by block; below, the dense BLAS
-#: products are faster: measured so up to 8 x 8 (p = 1,104: 1.41 s against 0.91 s per
-#: window, benchmarks.large_grids), where a ship of the simulator is weighed by about half
-#: the rules of its neighbourhood. Read at each call (a benchmark or test sets it).
-BLOCK_SUMS_FROM = 2000
 
 
-def rule_table(columns: list[IntArray], p: int) -> IntArray:
-    """Each rule's columns, (L, k_max), padded with ``p`` (a zero column appended)."""
-    k = max((c.size for c in columns), default=0)
-    out = np.full((len(columns), k), p, dtype=np.intp)
-    for l, c in enumerate(columns):
-        out[l, : c.size] = c
-    return out
+@dataclass(frozen=True)
+class RuleLayout:
+    """Where each rule's local columns sit among the p tested parameters.
+
+    ``table[l, j]`` is the column of rule l's local column j, or p where that parameter is
+    not tested (dropped consequents, the centre of a rule no reference ship crossed);
+    ``table[L]`` is the padding rule's, all p. ``scale[l, j]`` divides the gradient there
+    (the parameter's RMS scale; 1 at the sink).
+    """
+
+    table: IntArray  # (L + 1, k)
+    scale: Array  # (L + 1, k)
+    p: int
+
+    @property
+    def n_rules(self) -> int:
+        return int(self.table.shape[0] - 1)
 
 
-def _groups(w: Array, table: IntArray) -> list[tuple[IntArray, IntArray]]:
-    """The ships by the set of rules that weigh them: (ships, the set's columns)."""
+def active_rules(w: Array) -> IntArray:
+    """Each ship's rules with a positive weight, ascending, padded with L: (n, R), R the
+    most any ship has (at least 1)."""
+    n, nl = w.shape
     act = w > 0
-    sets, inverse = np.unique(act, axis=0, return_inverse=True)
-    inverse = inverse.ravel()
-    out = []
-    for i, rules in enumerate(sets):
-        if not rules.any():
+    r = max(int(act.sum(axis=1).max(initial=0)), 1)
+    # ascending rule index first, the padding (L) last: a stable sort of the keys
+    keys = np.where(act, np.arange(nl), nl)
+    return np.sort(keys, axis=1)[:, :r].astype(np.intp)
+
+
+def scatter(values: Array, rules: IntArray, layout: RuleLayout) -> Array:
+    """Compact values (n, ..., R, k) as dense rows (n, ..., p): zero outside the rules."""
+    n, r = rules.shape
+    lead = values.shape[1:-2]
+    cols = layout.table[rules].reshape(n, 1, r * values.shape[-1])
+    flat = values.reshape(n, -1, r * values.shape[-1])
+    out = np.zeros((n, flat.shape[1], layout.p + 1))
+    np.put_along_axis(out, np.broadcast_to(cols, flat.shape), flat, axis=2)
+    return out[..., : layout.p].reshape(n, *lead, layout.p)
+
+
+def compact_sum(values: Array, rules: IntArray, layout: RuleLayout) -> Array:
+    """sum over ships of compact rows (n, R, k), as a dense (p,) vector."""
+    cols = layout.table[rules].ravel()
+    total = np.bincount(cols, weights=values.ravel(), minlength=layout.p + 1)
+    return np.asarray(total[: layout.p], dtype=np.float64)
+
+
+def compact_gram(g: Array, rules: IntArray, layout: RuleLayout, out: Array) -> Array:
+    """Add sum over ships and channels of g^T g to ``out`` (p, p), in place, for compact
+    gradients g (n, C, R, k) of the ships' ``rules`` (n, R): one BLAS product per set of
+    rules that weigh some ships, added with one unbuffered ``np.add.at`` (on an 8 x 8 grid
+    3x faster than a ``np.ix_`` assignment, whose scattered reads and writes dominated).
+    ``out`` must be C-contiguous and writable. Returns ``out``."""
+    if not (out.flags.c_contiguous and out.flags.writeable):
+        raise ValueError("compact_gram adds in place: out must be C-contiguous and writable")
+    n, c, r, k = g.shape
+    if n == 0:
+        return out
+    flat = g.reshape(n, c, r * k)
+    p = layout.p
+    dest = out.reshape(-1)  # a view: out is contiguous
+    for rule_set, ships in _sets(rules):
+        cols = layout.table[rule_set].ravel()
+        live = cols < p
+        if not live.any():
             continue
-        out.append((np.flatnonzero(inverse == i), table[rules].ravel()))  # padded with p
+        sub = flat if ships is None else flat[ships]
+        sub = (sub if live.all() else sub[:, :, live]).reshape(-1, int(live.sum()))
+        at = cols[live]
+        np.add.at(dest, (at[:, None] * p + at[None, :]).ravel(), (sub.T @ sub).ravel())
     return out
 
 
-def block_gram(g: Array, w: Array, table: IntArray) -> Array:
-    """sum over ships and channels of g^T g, (p, p), for gradients g (m, C, p) that vanish
-    outside the columns of each ship's rules (``w`` (m, L) > 0; ``table`` from
-    :func:`rule_table`): one BLAS product per set of rules that weigh some ships."""
-    m, c, p = g.shape
-    out = np.zeros((p, p))
-    for idx, cols in _groups(w, table):
-        cols = cols[cols < p]
-        sub = g[idx][:, :, cols].reshape(-1, cols.size)
-        out[np.ix_(cols, cols)] += sub.T @ sub
-    return out
-
-
-def block_outer(h: Array, w: Array, table: IntArray) -> Array:
-    """sum over ships of h h^T, (p, p), for rows h (m, p) with the sparsity of
-    :func:`block_gram` (which it is, with one channel)."""
-    return block_gram(h[:, None, :], w, table)
+def _sets(rules: IntArray) -> list[tuple[IntArray, IntArray | None]]:
+    """The ships by their set of rules: (the set, its ships; None: every ship)."""
+    if (rules == rules[0]).all():  # one set (small grids: every ship takes every rule)
+        return [(rules[0], None)]
+    sets, inverse = np.unique(rules, axis=0, return_inverse=True)
+    inverse = inverse.ravel()
+    order = np.argsort(inverse, kind="stable")
+    bounds = np.searchsorted(inverse[order], np.arange(sets.shape[0] + 1))
+    return [(sets[i], order[bounds[i] : bounds[i + 1]]) for i in range(sets.shape[0])]

@@ -95,12 +95,13 @@ def output_centre_gradient(pos: Array, centres: Array, spread: float, w: Array) 
     ----------
     pos : (n, 2) array
         Antecedent positions [m].
-    centres : (L, 2) array
-        Rule centres [m].
+    centres : (L, 2) or (n, L, 2) array
+        Rule centres [m]; (n, L, 2): each ship's own rules (those it is weighed by, as
+        :func:`fdi_service.core.blocks.active_rules` lists them).
     spread : float
         Membership spread v [m].
     w : (n, L) array
-        Weights at ``pos`` (from :func:`weights`).
+        Weights at ``pos`` (from :func:`weights`), of the rules of ``centres``.
 
     Returns
     -------
@@ -108,7 +109,7 @@ def output_centre_gradient(pos: Array, centres: Array, spread: float, w: Array) 
         :math:`w_l \\cdot 2 (p_d - c_{d,l}) / v^2` [1/m]; multiply by
         :math:`(\\bar y_l - \\hat y)` to get the gradient.
     """
-    d = pos[:, None, :] - centres[None, :, :]
+    d = pos[:, None, :] - (centres if centres.ndim == 3 else centres[None, :, :])
     return w[:, :, None] * 2.0 * d / spread**2
 
 

@@ -39,8 +39,7 @@ import numpy as np
 import numpy.typing as npt
 import scipy.linalg as sla
 
-from . import blocks
-from .blocks import block_gram, rule_table
+from .blocks import RuleLayout, active_rules, compact_gram, compact_sum, scatter
 from .errors import CalibrationError, DimensionError
 from .fusion import output_centre_gradient, weights
 
@@ -391,53 +390,94 @@ class FusedSurrogate:
         ybar = base + np.einsum("nlcq,clq->nlc", phi, self.theta)
         return ybar, np.einsum("nl,nlc->nc", w, ybar)
 
-    def gradient(self, phi: Array, base: Array, w: Array, pos: Array) -> tuple[Array, Array]:
-        """TS output (n, C) and its gradient w.r.t. the scaled theta, (n, C, p)."""
-        n, nl, c, q = phi.shape
-        ybar, yts = self.evaluate(phi, base, w)
-        g_cons = np.zeros((n, c, c, nl, q))
-        idx = np.arange(c)
-        g_cons[:, idx, idx] = np.moveaxis(w[:, :, None, None] * phi, 2, 1)
-        gc = output_centre_gradient(pos, self.centres, self.spread, w)  # (n, L, 2)
-        g_cen = gc[:, None, :, :] * (ybar - yts[:, None, :]).transpose(0, 2, 1)[..., None]
-        g = np.concatenate([g_cons.reshape(n, c, -1), g_cen.reshape(n, c, -1)], axis=2)
+    def layout(self) -> RuleLayout:
+        """Where each rule's local columns (its consequents channel by channel, then its
+        centre) sit among the tested parameters (:class:`fdi_service.core.blocks.RuleLayout`)."""
+        c, nl, q = self.theta.shape
+        k = c * q + 2
+        flat = np.empty((nl + 1, k), np.intp)
+        cons = np.arange(c * nl * q).reshape(c, nl, q)
+        flat[:nl, : c * q] = cons.transpose(1, 0, 2).reshape(nl, c * q)
+        flat[:nl, c * q :] = self.theta.size + np.arange(2 * nl).reshape(nl, 2)
+        scale = np.ones((nl + 1, k))
+        scale[:nl] = self.scale[flat[:nl]]
         kept = self.kept
+        p = self.p
+        table = np.full((nl + 1, k), p, np.intp)
         if kept is None:
-            return yts, g / self.scale
-        return yts, g[:, :, kept] / self.scale[kept]
+            table[:nl] = flat[:nl]
+        else:
+            pos = np.searchsorted(kept, flat[:nl])
+            hit = kept[np.minimum(pos, kept.size - 1)] == flat[:nl]
+            table[:nl] = np.where(hit, pos, p)
+        return RuleLayout(table=table, scale=scale, p=p)
+
+    def compact_gradient(
+        self, phi: Array, base: Array, w: Array, pos: Array, layout: RuleLayout | None = None
+    ) -> tuple[Array, Array, npt.NDArray[np.intp]]:
+        """TS output (n, C) and its gradient w.r.t. the scaled theta in each ship's own
+        rules, (n, C, R, k) over the ships' active rules (n, R) (:mod:`fdi_service.core.blocks`;
+        ``layout`` from :meth:`layout`, made if None): Eqs. 10.216 and 10.217, the latter as
+        corrected in :func:`fdi_service.core.fusion.output_centre_gradient`.
+
+        Consequent (channel c', rule l, j): w_l phi_{l,c,j} where c' = c, else 0; centre
+        (l, d): the factor of ``output_centre_gradient`` times (ybar_{l,c} - y_TS,c).
+        """
+        lay = self.layout() if layout is None else layout
+        n, nl, c, q = phi.shape
+        rules = active_rules(w)
+        if 2 * rules.shape[1] > nl:
+            # a ship has most of the rules (small grids): every ship takes them all, one
+            # set (core.blocks), no gathers; a rule that does not weigh it has a zero
+            # gradient, as the padding has
+            rules = np.broadcast_to(np.arange(nl, dtype=np.intp), (n, nl))
+            wr, phr, cen = w, phi, self.centres
+            ybar = base + np.einsum("nlcq,clq->nlc", phi, self.theta)
+        else:
+            at = np.minimum(rules, nl - 1)  # the padding reads rule L - 1 and weighs it 0
+            rows = np.arange(n)[:, None]
+            wr = np.where(rules < nl, w[rows, at], 0.0)  # (n, R)
+            phr = phi[rows, at]  # (n, R, C, q)
+            theta = self.theta.transpose(1, 0, 2)[at]  # (n, R, C, q)
+            ybar = base[rows, at] + np.einsum("nrcq,nrcq->nrc", phr, theta)
+            cen = self.centres[at]
+        yts = np.einsum("nr,nrc->nc", wr, ybar)
+        gc = output_centre_gradient(pos, cen, self.spread, wr)  # (n, R, 2)
+        g = np.zeros((n, c, rules.shape[1], c * q + 2))
+        wphi = wr[:, :, None, None] * phr  # (n, R, C, q)
+        for i in range(c):
+            g[:, i, :, i * q : (i + 1) * q] = wphi[:, :, i, :]
+            g[:, i, :, c * q :] = gc * (ybar[:, :, i] - yts[:, None, i])[..., None]
+        return yts, g / lay.scale[rules][:, None], rules
+
+    def gradient(self, phi: Array, base: Array, w: Array, pos: Array) -> tuple[Array, Array]:
+        """TS output (n, C) and its gradient w.r.t. the scaled theta, (n, C, p): the dense
+        rows of :meth:`compact_gradient`."""
+        lay = self.layout()
+        yts, g, rules = self.compact_gradient(phi, base, w, pos, lay)
+        return yts, scatter(g, rules, lay)
 
     def primary(self, phi: Array, base: Array, w: Array, pos: Array, target: Array) -> Array:
         """Primary residual H (n, p) of Eq. 10.193 with e = y_TS - target."""
-        yts, g = self.gradient(phi, base, w, pos)
-        return np.einsum("nc,ncp->np", yts - target, g)
+        return self.primary_and_gram(phi, base, w, pos, target)[0]
 
     def primary_and_gram(
         self, phi: Array, base: Array, w: Array, pos: Array, target: Array
     ) -> tuple[Array, Array]:
-        """H (n, p) as :meth:`primary` and sum_k J_k^T J_k (p, p), in row chunks.
-
-        The gradient of a chunk is (rows, C, p) plus a (rows, C, C, L, q) temporary: formed
-        for all n reference samples at once (16 filters, n = 100,000) they took 1.7 GB.
-        """
+        """H (n, p) as :meth:`primary` and sum_k J_k^T J_k (p, p), in row chunks, each
+        from its compact gradient (:mod:`fdi_service.core.blocks`)."""
         n = phi.shape[0]
-        p = self.p
-        h = np.empty((n, p))
-        gram = np.zeros((p, p))
-        table = self.block_table() if p >= blocks.BLOCK_SUMS_FROM else None
-        for a in range(0, n, _chunk_rows(phi)):
-            b = min(n, a + _chunk_rows(phi))
-            yts, g = self.gradient(phi[a:b], base[a:b], w[a:b], pos[a:b])
-            h[a:b] = np.matmul((yts - target[a:b])[:, None, :], g)[:, 0]
-            if table is None:
-                g2 = g.reshape(-1, p)
-                gram += g2.T @ g2
-            else:  # a sample's gradient lives in its rules' columns (core.blocks)
-                gram += block_gram(g, w[a:b], table)
+        lay = self.layout()
+        h = np.empty((n, lay.p))
+        gram = np.zeros((lay.p, lay.p))
+        step = _chunk_rows(phi)
+        for a in range(0, n, step):
+            b = min(n, a + step)
+            yts, g, rules = self.compact_gradient(phi[a:b], base[a:b], w[a:b], pos[a:b], lay)
+            hr = np.einsum("nc,ncrk->nrk", yts - target[a:b], g)
+            h[a:b] = scatter(hr, rules, lay)
+            compact_gram(g, rules, lay, gram)
         return h, gram
-
-    def block_table(self) -> npt.NDArray[np.intp]:
-        """Each rule's columns, padded (:func:`fdi_service.core.blocks.rule_table`)."""
-        return rule_table([self.rule_columns(l) for l in range(self.n_rules)], self.p)
 
 
 def fit_fused(
@@ -479,11 +519,12 @@ def fit_fused(
         scale=np.ones(c * nl * q + 2 * nl),
     )
     # the RMS of every gradient column, over the samples in chunks (see primary_and_gram)
+    lay = provisional.layout()
     sq = np.zeros(provisional.scale.size)
     for i0 in range(0, n, _chunk_rows(phi)):
         sl = slice(i0, min(n, i0 + _chunk_rows(phi)))
-        _, g = provisional.gradient(phi[sl], base[sl], w[sl], pos[sl])
-        sq += np.einsum("ncp,ncp->p", g, g)
+        _, g, rules = provisional.compact_gradient(phi[sl], base[sl], w[sl], pos[sl], lay)
+        sq += compact_sum(np.einsum("ncrk,ncrk->nrk", g, g), rules, lay)
     scale = _scale_from_mean_square(sq / (n * c))
     return FusedSurrogate(
         theta=provisional.theta,

@@ -19,8 +19,7 @@ from typing import Any, Literal
 import numpy as np
 import numpy.typing as npt
 
-from ...core import blocks
-from ...core.blocks import block_gram, block_outer
+from ...core.blocks import RuleLayout, compact_gram, compact_sum
 from ...core.lsa import (
     Calibration,
     ChiSquareResult,
@@ -52,6 +51,18 @@ __all__ = ["FusedFamily", "FusedOutcome", "learning_ratio", "validation_ratio"]
 
 log = logging.getLogger(__name__)
 Array = npt.NDArray[np.float64]
+
+
+def _added(total: Array | None, a: Array) -> Array:
+    return a if total is None else total + a
+
+
+def _zeros(a: Array | None, p: int) -> Array:
+    """``a`` to add a (p, p) sum to in place (copied if it is a read-only or strided
+    view), or a new zero one."""
+    if a is None:
+        return np.zeros((p, p))
+    return a if a.flags.c_contiguous and a.flags.writeable else np.array(a)
 
 
 def validation_ratio(d: Diagnosis) -> float | None:
@@ -92,7 +103,7 @@ class FusedFamily:
     def __init__(self, cfg: MonitorConfig, centres: Array, spread: float) -> None:
         #: the output slots every filter of the fleet measures (FleetMonitor sets them)
         self.available = [0, 1, 2]
-        self._table: tuple[Any, npt.NDArray[np.intp]] | None = None
+        self._lay: tuple[FusedSurrogate, RuleLayout] | None = None
         self.configure(cfg)
         self.centres = centres  # (L, 2), filled in as descriptors come
         self.spread = spread
@@ -190,36 +201,33 @@ class FusedFamily:
     def add_rows(self, rows: FusedRows, wins: list[WindowSums]) -> None:
         """Add fused rows to windows: the rows are ``len(wins)`` equal consecutive groups
         of ships, the g-th group's sums go to ``wins[g]`` (one group: a step of the fleet;
-        several: what-if variants of it, as the detection benchmark runs them)."""
+        several: what-if variants of it, as the detection benchmark runs them). The sums
+        are made in each ship's own rules (:mod:`fdi_service.core.blocks`)."""
         assert self.model is not None
-        yts, g_all = self.model.gradient(rows.phi, rows.base, rows.w, rows.pos)
+        lay = self._layout()
+        yts, g_all, rules_all = self.model.compact_gradient(
+            rows.phi, rows.base, rows.w, rows.pos, lay
+        )
         res_all = yts - rows.target
         m = g_all.shape[0] // len(wins)
-        table = self._blocks(g_all.shape[2])
         for i, win in enumerate(wins):
-            g, res = g_all[i * m : (i + 1) * m], res_all[i * m : (i + 1) * m]
-            w = rows.w[i * m : (i + 1) * m]
-            g2 = g.reshape(-1, g.shape[2])  # (n C, p): the sums as BLAS products
-            gf = g2.T @ g2 if table is None else block_gram(g, w, table)
+            part = slice(i * m, (i + 1) * m)
+            g, res, rules = g_all[part], res_all[part], rules_all[part]
+            hrow = np.einsum("nc,ncrk->nrk", res, g)  # (m, R, k): each ship's H
+            win.fused_sum = _added(win.fused_sum, compact_sum(hrow, rules, lay))
+            win.fused_gram = compact_gram(g, rules, lay, _zeros(win.fused_gram, lay.p))
             if self.own_s:
-                hrow = np.matmul(res[:, None, :], g)[:, 0]  # (m, p)
-                hf = hrow.sum(axis=0)
-                of = hrow.T @ hrow if table is None else block_outer(hrow, w, table)
-                win.fused_outer = of if win.fused_outer is None else win.fused_outer + of
-            else:
-                hf = res.reshape(-1) @ g2
-            win.fused_sum = hf if win.fused_sum is None else win.fused_sum + hf
-            win.fused_gram = gf if win.fused_gram is None else win.fused_gram + gf
+                win.fused_outer = compact_gram(
+                    hrow[:, None], rules, lay, _zeros(win.fused_outer, lay.p)
+                )
             win.fused_n += g.shape[0]
 
-    def _blocks(self, p: int) -> npt.NDArray[np.intp] | None:
-        """The rules' column table for the block sums (:mod:`fdi_service.core.blocks`)
-        where p is large enough for them to beat the dense BLAS products; else None."""
-        if p < blocks.BLOCK_SUMS_FROM or self.model is None:
-            return None
-        if self._table is None or self._table[0] is not self.model:
-            self._table = (self.model, self.model.block_table())
-        return self._table[1]
+    def _layout(self) -> RuleLayout:
+        """The model's rule layout, made once per model."""
+        assert self.model is not None
+        if self._lay is None or self._lay[0] is not self.model:
+            self._lay = (self.model, self.model.layout())
+        return self._lay[1]
 
     # ---------------------------------------------------------------- a window
     def test(self, win: WindowSums, alpha_global: float, alpha_iso: float) -> FusedOutcome:
