@@ -21,6 +21,7 @@ product's, to rounding.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import numpy.typing as npt
@@ -48,6 +49,14 @@ class RuleLayout:
     @property
     def n_rules(self) -> int:
         return int(self.table.shape[0] - 1)
+
+    @cached_property
+    def dense_order(self) -> IntArray:
+        """The local columns of all L rules, flattened (L k,), that give the p tested
+        parameters in their order."""
+        cols = self.table[:-1].ravel()
+        live = np.flatnonzero(cols < self.p)
+        return live[np.argsort(cols[live], kind="stable")]
 
 
 def active_rules(w: Array) -> IntArray:
@@ -93,7 +102,12 @@ def compact_gram(g: Array, rules: IntArray, layout: RuleLayout, out: Array) -> A
     flat = g.reshape(n, c, r * k)
     p = layout.p
     dest = out.reshape(-1)  # a view: out is contiguous
-    for rule_set, ships in _sets(rules):
+    sets = _sets(rules)
+    if len(sets) == 1 and r == layout.n_rules:  # every ship has every rule: dense product
+        sub = flat.reshape(n * c, r * k)[:, layout.dense_order]
+        out += sub.T @ sub
+        return out
+    for rule_set, ships in sets:
         cols = layout.table[rule_set].ravel()
         live = cols < p
         if not live.any():

@@ -431,7 +431,7 @@ class FusedSurrogate:
             # set (core.blocks), no gathers; a rule that does not weigh it has a zero
             # gradient, as the padding has
             rules = np.broadcast_to(np.arange(nl, dtype=np.intp), (n, nl))
-            wr, phr, cen = w, phi, self.centres
+            wr, phr, cen, scale = w, phi, self.centres, lay.scale[:nl]
             ybar = base + np.einsum("nlcq,clq->nlc", phi, self.theta)
         else:
             at = np.minimum(rules, nl - 1)  # the padding reads rule L - 1 and weighs it 0
@@ -440,7 +440,7 @@ class FusedSurrogate:
             phr = phi[rows, at]  # (n, R, C, q)
             theta = self.theta.transpose(1, 0, 2)[at]  # (n, R, C, q)
             ybar = base[rows, at] + np.einsum("nrcq,nrcq->nrc", phr, theta)
-            cen = self.centres[at]
+            cen, scale = self.centres[at], lay.scale[rules]
         yts = np.einsum("nr,nrc->nc", wr, ybar)
         gc = output_centre_gradient(pos, cen, self.spread, wr)  # (n, R, 2)
         g = np.zeros((n, c, rules.shape[1], c * q + 2))
@@ -448,7 +448,7 @@ class FusedSurrogate:
         for i in range(c):
             g[:, i, :, i * q : (i + 1) * q] = wphi[:, :, i, :]
             g[:, i, :, c * q :] = gc * (ybar[:, :, i] - yts[:, None, i])[..., None]
-        return yts, g / lay.scale[rules][:, None], rules
+        return yts, g / scale[..., None, :, :], rules
 
     def gradient(self, phi: Array, base: Array, w: Array, pos: Array) -> tuple[Array, Array]:
         """TS output (n, C) and its gradient w.r.t. the scaled theta, (n, C, p): the dense

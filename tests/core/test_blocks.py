@@ -73,9 +73,13 @@ def test_the_compact_gradient_is_the_derivative_of_the_ts_output(rng):
         assert_allclose(g[:, :, j], (out(xp) - out(xm)) / (2 * h), rtol=1e-5, atol=1e-8)
 
 
-@pytest.mark.parametrize("dropped", [False, True])
-def test_the_compact_sums_are_the_dense_products(rng, dropped):
+@pytest.mark.parametrize(
+    ("dropped", "every_rule"), [(False, False), (True, False), (False, True), (True, True)]
+)
+def test_the_compact_sums_are_the_dense_products(rng, dropped, every_rule):
     phi, base, pos, w, _ = _data(rng)
+    if every_rule:  # every filter tracks every ship: one set of rules, the dense product
+        w = weights(pos, CENTRES, SPREAD)
     keep = None
     if dropped:  # some consequents not tested, and rule 3 untested altogether
         keep = rng.uniform(size=(3, 25, 7)) > 0.2
@@ -84,7 +88,7 @@ def test_the_compact_sums_are_the_dense_products(rng, dropped):
     lay = sur.layout()
     assert lay.p == sur.p
     yts, g, rules = sur.compact_gradient(phi, base, w, pos, lay)
-    assert rules.shape[1] < 25 // 2  # the compact path, not every rule
+    assert rules.shape[1] == 25 if every_rule else rules.shape[1] < 25 // 2
     dense = scatter(g, rules, lay)
     yd, gd = sur.gradient(phi, base, w, pos)
     assert_allclose(dense, gd)
