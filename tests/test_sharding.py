@@ -28,56 +28,61 @@ CFG = MonitorConfig(window=1000, calibration_steps=800, warmup=300)
 
 
 def _sharded(
-    n: int, steps: int, fault_at: float | None = 1300.0
-) -> tuple[list[Diagnosis], list[Diagnosis]]:
-    """The single process's diagnoses and those of n shards + aggregator, on one run."""
+    counts: tuple[int, ...], steps: int, fault_at: float | None = 1300.0
+) -> tuple[list[Diagnosis], dict[int, list[Diagnosis]]]:
+    """On one run: the single process's diagnoses, and those of n shards + aggregator for
+    each n in ``counts``."""
     fleet = Fleet(FleetConfig(ships=8, path="eight", seed=5))
     if fault_at is not None:
         fleet.inject(FaultCommand(filter_id=2, param="d11", change=0.02, at=fault_at))
     single = Monitor(CFG)
-    agg = Monitor(CFG, aggregate=n, block_steps=BLOCK)
-    specs = [ShardSpec(j, n) for j in range(n)]
-    shards = [Monitor(CFG, shard=s, source=f"shard-{s.index}") for s in specs]
-    for m in [single, agg, *shards]:
+    aggs = {n: Monitor(CFG, aggregate=n, block_steps=BLOCK) for n in counts}
+    specs = {n: [ShardSpec(j, n) for j in range(n)] for n in counts}
+    shards = {
+        n: [Monitor(CFG, shard=s, source=f"shard-{s.index}") for s in specs[n]] for n in counts
+    }
+    for m in [single, *aggs.values(), *(m for n in counts for m in shards[n])]:
         for d in fleet.descriptors():
             m.add_descriptor(d)
     one: list[Diagnosis] = []
-    out: list[Diagnosis] = []
-    sent = False
+    out: dict[int, list[Diagnosis]] = {n: [] for n in counts}
+    sent: set[int] = set()
     for _ in range(steps):
         for e in fleet.step().estimates:
             one += single.ingest(e)
-            agg.ingest(e)
-            for s, m in zip(specs, shards, strict=True):
-                m.ingest(s.take(e))
-        afm = agg.fleets["default"]
-        if afm.phase == "monitoring" and not sent:
-            assert afm.aggregator is not None
-            first = afm.last_processed // BLOCK + 2
-            afm.aggregator.begin(first)
-            afm.shards_alive(set(range(n)))  # their liveliness tokens, in a deployment
-            msg = verify(KEY, sign(KEY, CalibrationMessage(
-                "default", first, BLOCK, afm.cfg.as_dict(), afm.export_state())))  # fmt: skip
-            for m in shards:
+            for n in counts:
+                aggs[n].ingest(e)
+                for s, m in zip(specs[n], shards[n], strict=True):
+                    m.ingest(s.take(e))
+        for n in counts:
+            afm = aggs[n].fleets["default"]
+            if afm.phase == "monitoring" and n not in sent:
+                assert afm.aggregator is not None
+                first = afm.last_processed // BLOCK + 2
+                afm.aggregator.begin(first)
+                afm.shards_alive(set(range(n)))  # their liveliness tokens, in a deployment
+                msg = verify(KEY, sign(KEY, CalibrationMessage(
+                    "default", first, BLOCK, afm.cfg.as_dict(), afm.export_state())))  # fmt: skip
+                for m in shards[n]:
+                    fm = m.fleets["default"]
+                    assert fm.shard is not None and fm.shard.adopt(fm, msg)
+                sent.add(n)
+            for m in shards[n]:
                 fm = m.fleets["default"]
-                assert fm.shard is not None and fm.shard.adopt(fm, msg)
-            sent = True
-        for m in shards:
-            fm = m.fleets["default"]
-            assert fm.shard is not None
-            for p in fm.shard.take():
-                out += afm.take_partial(decode_partial(encode_partial(p)))
+                assert fm.shard is not None
+                for p in fm.shard.take():
+                    out[n] += afm.take_partial(decode_partial(encode_partial(p)))
     return one, out
 
 
 @pytest.fixture(scope="module")
-def runs() -> dict[int, tuple[list[Diagnosis], list[Diagnosis]]]:
-    return {n: _sharded(n, 1800) for n in (1, 2)}
+def runs() -> tuple[list[Diagnosis], dict[int, list[Diagnosis]]]:
+    """One fleet run: the single process, 1 shard + aggregator, 2 shards + aggregator."""
+    return _sharded((1, 2), 1800)
 
 
 def test_two_shards_add_up_to_one(runs):
-    _, one = runs[1]
-    _, two = runs[2]
+    one, two = runs[1][1], runs[1][2]
     assert len(one) == len(two) >= 4
     for a, b in zip(one, two, strict=True):
         assert (a.window_index, a.step_end, a.n_samples) == (
@@ -97,8 +102,7 @@ def test_two_shards_add_up_to_one(runs):
 
 
 def test_the_shards_isolate_the_fault_as_one_process_does(runs):
-    single, _ = runs[1]
-    _, two = runs[2]
+    single, two = runs[0], runs[1][2]
     for diags in (single, two):
         before = [d for d in diags if d.window_end < 1300]
         after = [d for d in diags if d.window_start >= 1300]
