@@ -167,8 +167,17 @@ def _sharding(sh: dict[str, Any]) -> list[str]:
         f"{tp['single_rate']:,.0f} samples/s ({tp['single_s']:.1f} s); 2 shards "
         f"{tp['sharded_rate']:,.0f} samples/s = {tp['ratio']:.2f}x (each shard "
         + ", ".join(f"{x:.1f}" for x in tp["shard_s"])
-        + f" s at once, shard 0 alone {tp['shard_alone_s']:.1f} s).",
+        + f" s at once, shard 0 alone {tp['shard_alone_s']:.1f} s"
+        + (f"; ships per shard {tp['shard_ships']}" if tp.get("shard_ships") else "")
+        + ").",
         "",
+        *(
+            f"- {x['ships']:,} ships: one process {x['single_rate']:,.0f} samples/s, 2 shards "
+            f"{x['sharded_rate']:,.0f} samples/s = {x['ratio']:.2f}x (ships per shard "
+            f"{x['shard_ships']})."
+            for x in sh.get("throughput_fleets", [])
+        ),
+        *([""] if sh.get("throughput_fleets") else []),
         "The aggregator's cost per window, the fleet fixed:",
         "",
         *_table(head, _agg_rows(sh["aggregator"])),

@@ -7,7 +7,11 @@ kill -9 does, each beside the one-process baseline of the same run.
    a barrier starts their measured steps together). samples/s = (filter, ship) samples of
    the measured steps / the time of the slowest shard (of the one process);
    target >= 1.8x the single process on 2 cores. The Zenoh side (every shard receives every
-   batch) is not in this figure: see the failover run and the Deployment page.
+   batch) is not in this figure: see the failover run and the Deployment page. The same
+   for larger fleets (``--fleets``, default 2,000 ships): a step has a fixed cost (every
+   batch decoded, the numpy calls per filter) that each shard pays whole, so the ratio
+   grows with the ships per shard; and the stable hash need not split the ships evenly
+   (each figure gives its split).
 2. **Aggregator cost per window** against the number of shards (1, 2, 4, 8): the shards'
    partials of the measured steps are decoded and joined, and every window tested, in one
    process; the figure is its time per window over a shard's (the slowest one's) time per
@@ -25,7 +29,8 @@ kill -9 does, each beside the one-process baseline of the same run.
    whether the standby's reports are the active one's, the windows marked incomplete and
    how many of them said a filter was healthy (target 0).
 
-    python -m benchmarks.sharding           # 1,000 ships x 4 filters, 600 measured steps
+    python -m benchmarks.sharding           # 1,000 ships x 4 filters, 600 measured steps;
+                                            # then 2,000 ships (--fleets) for the throughput
     python -m benchmarks.sharding --quick   # 300 ships, 200 steps; the failover run (CI)
 """
 
@@ -45,6 +50,8 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from fdi_service.cluster.partials import decode_partial, encode_partial
 from fdi_service.cluster.shards import ShardSpec, shard_of
@@ -171,6 +178,9 @@ class Throughput:
     shard_s: list[float] = field(default_factory=list)
     #: shard 0's time alone, the other core idle [s]
     shard_alone_s: float = 0.0
+    #: the fleet's ships, and each shard's (by the stable hash)
+    ships: int = 0
+    shard_ships: list[int] = field(default_factory=list)
 
 
 @dataclass
@@ -183,9 +193,22 @@ class AggregatorCost:
 
 
 def throughput(t: Traffic) -> tuple[Throughput, list[AggregatorCost]]:
+    """The throughput of 1 and 2 shards on ``t``, and the aggregator's cost per window."""
+    ctx = multiprocessing.get_context("fork")
+    tp, agg0, msg, start = rates(t, ctx)
+    costs = []
+    for n in (1, 2, 4, 8):
+        print(f"  aggregator of {n} shard(s) ...", flush=True)
+        agg, msg_n, _ = calibrate(t, n) if n != 2 else (copy.deepcopy(agg0), msg, start)
+        costs.append(aggregator_cost(agg, msg_n, start, n, ctx))
+    return tp, costs
+
+
+def rates(t: Traffic, ctx: Any) -> tuple[Throughput, Monitor, CalibrationMessage, int]:
+    """One process, then 2 shards at once, then shard 0 alone, on ``t``'s measured steps;
+    the aggregator calibrated for 2 shards, its calibration and the first measured step."""
     global _T
     _T = t
-    ctx = multiprocessing.get_context("fork")
     agg0, msg, start = calibrate(t, 2)
     print("  one process ...", flush=True)
     s_single, n_single, _ = single(t, start)
@@ -199,6 +222,7 @@ def throughput(t: Traffic) -> tuple[Throughput, list[AggregatorCost]]:
     n_sharded = sum(r[1] for r in res)
     print("  shard 0 alone ...", flush=True)
     alone = shard(t, ShardSpec(0, 2), msg, start)[0]
+    ids = np.unique(np.concatenate([decode_estimates(p).ship_ids for p in t.steps[start]]))
     tp = Throughput(
         single_rate=n_single / s_single,
         sharded_rate=n_sharded / wall,
@@ -208,13 +232,10 @@ def throughput(t: Traffic) -> tuple[Throughput, list[AggregatorCost]]:
         samples=n_single,
         shard_s=[r[0] for r in res],
         shard_alone_s=alone,
+        ships=int(ids.size),
+        shard_ships=np.bincount(shard_of(ids, 2), minlength=2).tolist(),
     )
-    costs = []
-    for n in (1, 2, 4, 8):
-        print(f"  aggregator of {n} shard(s) ...", flush=True)
-        agg, msg_n, _ = calibrate(t, n) if n != 2 else (copy.deepcopy(agg0), msg, start)
-        costs.append(aggregator_cost(agg, msg_n, start, n, ctx))
-    return tp, costs
+    return tp, agg0, msg, start
 
 
 def aggregator_cost(
@@ -312,8 +333,20 @@ def main(argv: list[str] | None = None) -> int:
         help="ships per shard of the coastline run (default 1,250: 10,000 ships on 8 "
         "shards; --quick 40; 0 skips it)",
     )
+    ap.add_argument(
+        "--fleets",
+        default=None,
+        metavar="SHIPS,...",
+        help="larger fleets whose throughput alone is measured too (default 2000; --quick "
+        "none; '' none)",
+    )
     a = ap.parse_args(argv)
     ships, measured = (300, 200) if a.quick else (1000, 600)
+    spec = a.fleets if a.fleets is not None else ("" if a.quick else "2000")
+    try:
+        fleets = [int(x) for x in spec.split(",") if x.strip()]
+    except ValueError:
+        ap.error(f"--fleets: {spec!r} is not a comma-separated list of ship counts")
     per_shard = a.per_shard if a.per_shard is not None else (40 if a.quick else 1250)
     print(f"sharding: {ships} ships x 4 filters, {measured} steps measured", flush=True)
     tp: Throughput | None = None
@@ -328,11 +361,27 @@ def main(argv: list[str] | None = None) -> int:
             f"one process {tp.single_s:.1f} s, each shard {shards_s} s at once, shard 0 alone "
             f"{tp.shard_alone_s:.1f} s"
         )
+        print(f"  ships per shard (the stable hash): {tp.shard_ships}")
         print("aggregator per window against shards (target < 5 % of a shard's at 8):")
     for c in costs:
         print(
             f"  {c.shards} shard(s): aggregator {c.aggregator_ms:7.2f} ms, slowest shard "
             f"{c.shard_ms:8.2f} ms per window ({c.windows} windows): {100 * c.ratio:5.1f} %"
+        )
+    larger: list[Throughput] = []
+    for n in fleets if not a.failover_only else []:
+        print(f"throughput of {n:,} ships x 4 filters, {measured} steps measured", flush=True)
+        big, *_ = rates(
+            traffic(n, 260 + measured, window=20 * n), multiprocessing.get_context("fork")
+        )
+        larger.append(big)
+        print(
+            f"  {n:,} ships: one process {big.single_rate:,.0f} samples/s; 2 shards "
+            f"{big.sharded_rate:,.0f} samples/s = {big.ratio:.2f}x; ships per shard "
+            f"{big.shard_ships}; one process {big.single_s:.1f} s, each shard "
+            + ", ".join(f"{x:.1f}" for x in big.shard_s)
+            + " s at once",
+            flush=True,
         )
     coast: list[AggregatorCost] = []
     if not a.failover_only and per_shard > 0:
@@ -370,6 +419,7 @@ def main(argv: list[str] | None = None) -> int:
         "ships": ships,
         "measured_steps": measured,
         "throughput": None if tp is None else asdict(tp),
+        "throughput_fleets": [asdict(x) for x in larger],
         "aggregator": [asdict(c) for c in costs],
         "coastline_per_shard": per_shard,
         "coastline": [asdict(c) for c in coast],
