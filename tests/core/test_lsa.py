@@ -30,6 +30,7 @@ from fdi_service.core.lsa import (
     window_own_covariance,
     window_statistics,
 )
+from fdi_service.core.refcov import make_pd
 
 
 def _ar1(rng, n, p, rho, chol):
@@ -435,3 +436,22 @@ def test_a_variance_floor_calibrates_a_residual_the_reference_shows_constant() -
     assert cal.s[1, 1] == pytest.approx(1e-4) and cal.s[0, 0] == pytest.approx(
         np.var(h[:, 0]), rel=1e-6
     )
+
+
+def test_make_pd_keeps_a_positive_definite_matrix_and_clips_the_rest(rng):
+    a = rng.normal(size=(30, 30))
+    pd = a @ a.T + 0.1 * np.eye(30)
+    asym = pd + 1e-9 * rng.normal(size=(30, 30))  # symmetrised, then kept as it is
+    kept, clipped = make_pd(asym)
+    assert not clipped and np.array_equal(kept, 0.5 * (asym + asym.T))
+    vals, vecs = np.linalg.eigh(pd)
+    vals[:3] = [-1.0, 0.0, 1e-14 * vals.max()]  # below the default floor (1e-10 of the top)
+    low = (vecs * vals) @ vecs.T
+    fixed, clipped = make_pd(low)
+    assert clipped
+    got = np.linalg.eigvalsh(fixed)
+    assert got.min() == pytest.approx(1e-10 * vals.max(), rel=1e-4)
+    assert np.allclose(got[3:], np.sort(vals)[3:], rtol=1e-9)
+    # an explicit floor: eigenvalues at or above it are kept
+    assert make_pd(pd, float(np.linalg.eigvalsh(pd).min()) * 0.5)[1] is False
+    assert make_pd(pd, float(np.linalg.eigvalsh(pd).min()) * 2.0)[1] is True
