@@ -51,9 +51,10 @@ import numpy as np
 import numpy.typing as npt
 from scipy import stats
 
+from fdi_service.core.body_frame import body_regressors
 from fdi_service.core.consistency import WHITENESS_LAGS, ConsistencySums
 from fdi_service.core.null import LearnedNull
-from fdi_service.core.surrogate import HISTORY, body_regressors
+from fdi_service.core.surrogate import HISTORY
 from fdi_service.models.kalman import GridKalmanFilters
 from fdi_service.models.twins import score
 from fdi_service.monitor import (

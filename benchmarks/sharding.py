@@ -320,7 +320,28 @@ def failover(steps: int = 3900, onset: float = 2100.0, speed: float = 40.0) -> F
     )
 
 
-def main(argv: list[str] | None = None) -> int:
+def larger_fleets(fleets: list[int], measured: int) -> list[Throughput]:
+    """The throughput alone (:func:`rates`) of each fleet of ``fleets`` ships, said as it
+    comes."""
+    out = []
+    for n in fleets:
+        print(f"throughput of {n:,} ships x 4 filters, {measured} steps measured", flush=True)
+        big, *_ = rates(
+            traffic(n, 260 + measured, window=20 * n), multiprocessing.get_context("fork")
+        )
+        out.append(big)
+        print(
+            f"  {n:,} ships: one process {big.single_rate:,.0f} samples/s; 2 shards "
+            f"{big.sharded_rate:,.0f} samples/s = {big.ratio:.2f}x; ships per shard "
+            f"{big.shard_ships}; one process {big.single_s:.1f} s, each shard "
+            + ", ".join(f"{x:.1f}" for x in big.shard_s)
+            + " s at once",
+            flush=True,
+        )
+    return out
+
+
+def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="benchmarks.sharding", description=__doc__)
     ap.add_argument("--quick", action="store_true", help="300 ships, 200 steps measured (CI)")
     ap.add_argument("--no-failover", action="store_true", help="skip the process run")
@@ -340,6 +361,11 @@ def main(argv: list[str] | None = None) -> int:
         help="larger fleets whose throughput alone is measured too (default 2000; --quick "
         "none; '' none)",
     )
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = _parser()
     a = ap.parse_args(argv)
     ships, measured = (300, 200) if a.quick else (1000, 600)
     spec = a.fleets if a.fleets is not None else ("" if a.quick else "2000")
@@ -368,21 +394,7 @@ def main(argv: list[str] | None = None) -> int:
             f"  {c.shards} shard(s): aggregator {c.aggregator_ms:7.2f} ms, slowest shard "
             f"{c.shard_ms:8.2f} ms per window ({c.windows} windows): {100 * c.ratio:5.1f} %"
         )
-    larger: list[Throughput] = []
-    for n in fleets if not a.failover_only else []:
-        print(f"throughput of {n:,} ships x 4 filters, {measured} steps measured", flush=True)
-        big, *_ = rates(
-            traffic(n, 260 + measured, window=20 * n), multiprocessing.get_context("fork")
-        )
-        larger.append(big)
-        print(
-            f"  {n:,} ships: one process {big.single_rate:,.0f} samples/s; 2 shards "
-            f"{big.sharded_rate:,.0f} samples/s = {big.ratio:.2f}x; ships per shard "
-            f"{big.shard_ships}; one process {big.single_s:.1f} s, each shard "
-            + ", ".join(f"{x:.1f}" for x in big.shard_s)
-            + " s at once",
-            flush=True,
-        )
+    larger = [] if a.failover_only else larger_fleets(fleets, measured)
     coast: list[AggregatorCost] = []
     if not a.failover_only and per_shard > 0:
         print(f"coastline: shards of {per_shard} ships each, the fleet growing with them")

@@ -40,6 +40,7 @@ import numpy.typing as npt
 import scipy.linalg as sla
 
 from .blocks import RuleLayout, active_rules, compact_gram, compact_sum, scatter
+from .body_frame import turned
 from .errors import CalibrationError, DimensionError
 from .fusion import output_centre_gradient, weights
 
@@ -48,6 +49,8 @@ Basis = Literal["increments", "levels"]
 
 CHANNELS: tuple[str, ...] = ("x", "y", "psi")
 N_CONSEQUENTS = 7
+#: the names of the fused model's consequents per rule and channel (regressors)
+CONSEQUENTS: tuple[str, ...] = ("ar1", "ar2", "ar3", "u_1", "u_2", "u_3", "eps")
 HISTORY = 4  # past outputs needed per sample: y(k-4) ... y(k-1)
 
 
@@ -457,15 +460,12 @@ class FusedSurrogate:
         yts, g, rules = self.compact_gradient(phi, base, w, pos, lay)
         return yts, scatter(g, rules, lay)
 
-    def primary(self, phi: Array, base: Array, w: Array, pos: Array, target: Array) -> Array:
-        """Primary residual H (n, p) of Eq. 10.193 with e = y_TS - target."""
-        return self.primary_and_gram(phi, base, w, pos, target)[0]
-
     def primary_and_gram(
         self, phi: Array, base: Array, w: Array, pos: Array, target: Array
     ) -> tuple[Array, Array]:
-        """H (n, p) as :meth:`primary` and sum_k J_k^T J_k (p, p), in row chunks, each
-        from its compact gradient (:mod:`fdi_service.core.blocks`)."""
+        """The primary residual H (n, p) of Eq. 10.193 with e = y_TS - target, and
+        sum_k J_k^T J_k (p, p), in row chunks, each from its compact gradient
+        (:mod:`fdi_service.core.blocks`)."""
         n = phi.shape[0]
         lay = self.layout()
         h = np.empty((n, lay.p))
@@ -533,121 +533,6 @@ def fit_fused(
         scale=scale,
         keep=None if keep.all() else keep,
     )
-
-
-# ------------------------------------------------------------------ body-frame bank model
-N_BODY = 28
-#: the names of the body-frame bank model's regressors (body_regressors): increments beta,
-#: inputs u and innovations e at k-1, k-2 (surge, sway, yaw), then the turning-frame terms
-BODY_REGRESSORS: tuple[str, ...] = (
-    *(
-        f"{v}_{a}"
-        for v in ("beta1", "beta2", "u1", "u2", "e1", "e2")
-        for a in ("surge", "sway", "yaw")
-    ),
-    "yaw1*sway1",
-    "-yaw1*surge1",
-    "surge1*e1_yaw",
-    "sway1*e1_yaw",
-    "surge1*e2_yaw",
-    "sway1*e2_yaw",
-    "yaw1*u1_surge",
-    "yaw1*u1_sway",
-    "yaw1*e1_surge",
-    "yaw1*e1_sway",
-)
-#: the names of the fused model's consequents per rule and channel (regressors)
-CONSEQUENTS: tuple[str, ...] = ("ar1", "ar2", "ar3", "u_1", "u_2", "u_3", "eps")
-
-
-def rotate_to_body(psi: Array, v: Array) -> Array:
-    """R(psi)^T v for the plane part of (..., 3) vectors (heading component unchanged).
-
-    Why the fused model is by default written in the body frame: the local filters' dynamics
-    are time-invariant in the ship's body frame but their earth-frame coefficients turn with
-    the heading (m11 != m22, d11/m11 != d22/m22), so a constant-coefficient earth-frame ARMAX
-    (the chapter's, Eq. 10.177) leaves a slowly varying deterministic residual. Summed over a
-    window of N samples it grows like N, not sqrt(N), and swamps the test: on the
-    figure-eight the earth-frame fused global statistic ran at 10-50 times its chi-square
-    threshold with no fault. Rotating increments, inputs and innovations into the ship's
-    heading first keeps the chapter's structure (7 consequents per rule and channel) and
-    removes that residual. ``psi`` [rad] broadcasts against ``v[..., 0]``.
-    """
-    return turned(np.cos(psi), np.sin(psi), v)
-
-
-def turned(c: Array, s: Array, v: Array) -> Array:
-    """:func:`rotate_to_body` with the heading's cosine ``c`` and sine ``s`` given (one pair
-    serves every vector of a heading: the trigonometry was a third of the rotations' cost)."""
-    out = v.copy()
-    out[..., 0] = c * v[..., 0] + s * v[..., 1]
-    out[..., 1] = -s * v[..., 0] + c * v[..., 1]
-    return out
-
-
-def body_regressors(hy: Array, he: Array, hu: Array, z: Array | None = None) -> tuple[Array, Array]:
-    """Regressors and target of a local filter's own-output model in its body frame.
-
-    The local KF of the ship (Eqs. 10.161-10.162) is linear and time-invariant in the body
-    frame (M nu_dot + D nu = R^T u); in the earth frame its coefficients turn with the heading,
-    which a constant-coefficient ARMAX cannot follow (a deterministic residual some 100 times
-    larger than the effect of a 1 % parameter change). So the bank model works on the output
-    increments rotated into the filter's own predicted heading:
-
-    .. math::
-
-        \\beta(j) = R(\\hat\\psi(j-1))^T (\\hat y(j) - \\hat y(j-1)),
-
-    predicting beta(k) (surge, sway, yaw increments) from beta(k-1), beta(k-2), the body-frame
-    inputs R^T u*(k-1), R^T u*(k-2), the body-frame innovations at k-1, k-2 (18 linear terms:
-    the exact ARMAX of a 2nd-order channel with innovation feedback, Eq. 10.168) and 10
-    bilinear terms of the turning frame (yaw increment times plane increment, input and
-    innovation; plane increment times heading innovation): 28 regressors shared by the three
-    outputs. The bilinear terms cut the fault-free residual of the sway channel by 3.7x and
-    of surge by 1.4x on the figure-eight.
-
-    Parameters
-    ----------
-    hy, he, hu : (..., 5, 3) arrays
-        Outputs y_pred, innovations and earth-frame inputs at k-4 ... k [m, rad, N, N m].
-    z : (..., 3) array, optional
-        Measurement at k (unwrapped heading); if given, the target is the measured increment.
-
-    Returns
-    -------
-    phi : (..., 3, 20) array
-    target : (..., 3) array
-    """
-    k = 4
-    cos, sin = np.cos(hy[..., 1:k, 2]), np.sin(hy[..., 1:k, 2])  # the headings at k-3 .. k-1
-
-    def rot(j: int, v: Array) -> Array:  # R(psi(j))^T v
-        return turned(cos[..., j - 1], sin[..., j - 1], v)
-
-    def beta(j: int) -> Array:
-        return rot(j - 1, hy[..., j, :] - hy[..., j - 1, :])
-
-    target = beta(k) if z is None else rot(k - 1, z - hy[..., k - 1, :])
-    b1, b2 = beta(k - 1), beta(k - 2)
-    u1, u2 = rot(k - 1, hu[..., k - 1, :]), rot(k - 2, hu[..., k - 2, :])
-    e1, e2 = rot(k - 1, he[..., k - 1, :]), rot(k - 2, he[..., k - 2, :])
-    r1 = b1[..., 2:3]
-    # the frame turns: by the yaw increment between samples, and by the heading correction
-    # K eps_psi of the measurement update (the filter moves along its posterior heading)
-    turn = np.concatenate(
-        [
-            r1 * b1[..., 1:2],
-            -r1 * b1[..., 0:1],
-            b1[..., 0:2] * e1[..., 2:3],
-            b1[..., 0:2] * e2[..., 2:3],
-            r1 * u1[..., 0:2],
-            r1 * e1[..., 0:2],
-        ],
-        axis=-1,
-    )
-    reg = np.concatenate([b1, b2, u1, u2, e1, e2, turn], axis=-1)
-    phi = np.broadcast_to(reg[..., None, :], (*reg.shape[:-1], 3, N_BODY)).copy()
-    return phi, target
 
 
 # ------------------------------------------------------------------ rows of one step

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
-from ..core.surrogate import body_regressors
+from ..core.body_frame import body_regressors
 from .tracks import TrackRings
 
 __all__ = ["TRACK_STRIDE", "BankRows", "PhysicalRows", "StepRows", "step_rows"]

@@ -4,17 +4,16 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
+from fdi_service.core.body_frame import body_regressors, rotate_to_body
 from fdi_service.core.fusion import weights
 from fdi_service.core.surrogate import (
     FusedSurrogate,
-    body_regressors,
     clip_radius,
     clip_scores,
     cross_fitted_primary,
     fit_fused,
     fit_local,
     regressors,
-    rotate_to_body,
 )
 
 CENTRES = np.array([[-500.0, -500.0], [500.0, -500.0], [-500.0, 500.0], [500.0, 500.0]])

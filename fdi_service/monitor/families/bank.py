@@ -19,19 +19,17 @@ import numpy.typing as npt
 from scipy import special
 
 from ...core.armax import exact_armax, steady_state_gain
+from ...core.body_frame import BODY_REGRESSORS, N_BODY, rotate_to_body
 from ...core.errors import CalibrationError
 from ...core.lsa import Calibration, LocalTests, calibrate, cap_tracks
 from ...core.surrogate import (
-    BODY_REGRESSORS,
     CHANNELS,
     HISTORY,
-    N_BODY,
     LocalSurrogate,
     channel_indices,
     clip_radius,
     cross_fitted_primary,
     fit_local,
-    rotate_to_body,
 )
 from ...models.kinds import model_kind
 from ...schema import ArmaxCheck, FilterDescriptor, FilterTestResult
