@@ -161,7 +161,18 @@ def _positions(
     when ``kept`` is None)."""
     if kept is None:
         return cols
-    return np.searchsorted(kept, cols[np.isin(cols, kept)]).astype(np.intp)
+    at = _position_or(kept, cols, -1)
+    return at[at >= 0]
+
+
+def _position_or(
+    kept: npt.NDArray[np.intp], cols: npt.NDArray[np.intp], dropped: int
+) -> npt.NDArray[np.intp]:
+    """Positions among the ``kept`` flat indices (sorted) of ``cols``, ``dropped`` where a
+    column is not kept (any shape)."""
+    pos = np.searchsorted(kept, cols)
+    hit = kept[np.minimum(pos, kept.size - 1)] == cols if kept.size else np.zeros(cols.shape, bool)
+    return np.where(hit, pos, dropped).astype(np.intp)
 
 
 def _fit_kept(
@@ -407,12 +418,7 @@ class FusedSurrogate:
         kept = self.kept
         p = self.p
         table = np.full((nl + 1, k), p, np.intp)
-        if kept is None:
-            table[:nl] = flat[:nl]
-        else:
-            pos = np.searchsorted(kept, flat[:nl])
-            hit = kept[np.minimum(pos, kept.size - 1)] == flat[:nl]
-            table[:nl] = np.where(hit, pos, p)
+        table[:nl] = flat[:nl] if kept is None else _position_or(kept, flat[:nl], p)
         return RuleLayout(table=table, scale=scale, p=p)
 
     def compact_gradient(
