@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import re
 from dataclasses import dataclass
 from typing import Any
@@ -31,6 +32,14 @@ def shard_of(ship_ids: npt.NDArray[np.integer[Any]], n: int) -> npt.NDArray[np.i
     return (x % np.uint64(n)).astype(np.int64)
 
 
+@functools.lru_cache(maxsize=256)
+def _mine(ids: bytes, index: int, count: int) -> npt.NDArray[np.bool_]:
+    """:meth:`ShardSpec.mine` of the int64 ids ``ids`` (their bytes: the cache's key)."""
+    out = shard_of(np.frombuffer(ids, np.int64), count) == index
+    out.flags.writeable = False
+    return out
+
+
 @dataclass(frozen=True)
 class ShardSpec:
     """Shard ``index`` of ``count`` (``--shard K/N``: K in 0 .. N-1)."""
@@ -51,8 +60,9 @@ class ShardSpec:
         return cls(int(m.group(1)), int(m.group(2)))
 
     def mine(self, ship_ids: npt.NDArray[np.int64]) -> npt.NDArray[np.bool_]:
-        """Which of ``ship_ids`` this shard takes."""
-        return shard_of(ship_ids, self.count) == self.index
+        """Which of ``ship_ids`` this shard takes (read-only: a filter's batches bring the
+        same ids step after step, and their answer is kept)."""
+        return _mine(np.ascontiguousarray(ship_ids, np.int64).tobytes(), self.index, self.count)
 
     def take(self, b: EstimateArrays) -> EstimateArrays:
         """The rows of batch ``b`` of this shard's ships (what a shard's decoder keeps)."""

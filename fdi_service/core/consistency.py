@@ -77,6 +77,48 @@ def whiten_logdet(innovation: Array, cov: Array) -> tuple[Array, Array]:
     return w, np.log(a) + np.log(d11) + np.log(d22)
 
 
+@dataclass(frozen=True)
+class StepTotals:
+    """The sums :class:`ConsistencySums` keeps, of one step, per row of a stack (a local
+    filter each): samples n (L,), NIS (L,) [-], whitened sum (L, m) [-], squared innovation
+    and its square (L,) [m^2, m^4], lag counts and products (L, J) [-]."""
+
+    n: npt.NDArray[np.int64]
+    nis: Array
+    w_sum: Array
+    sq: Array
+    sq2: Array
+    lag_n: Array
+    lag_sum: Array
+
+
+def step_totals(
+    innovation: Array,
+    w: Array,
+    w_lagged: Array,
+    lag_ok: npt.NDArray[np.bool_],
+    valid: npt.NDArray[np.bool_] | None = None,
+) -> StepTotals:
+    """The sums of a step's samples for every row at once: raw innovations (L, n, m),
+    whitened (L, n, m), whitened at k - j for each lag (L, n, J, m), which of those exist
+    (L, n, J); ``valid`` (L, n) which samples count (default all; the others' values must
+    be finite, they are multiplied by zero). One pass over the stack instead of one per
+    filter: the step's cost is numpy's per-call overhead at a shard's size."""
+    v = np.ones(innovation.shape[:2]) if valid is None else valid.astype(float)
+    ok = lag_ok if valid is None else lag_ok & valid[..., None]
+    q = np.einsum("lnm,lnm->ln", innovation, innovation) * v
+    prod = np.einsum("lnm,lnjm->lnj", w, w_lagged) * ok
+    return StepTotals(
+        n=v.sum(axis=1).astype(np.int64),
+        nis=np.einsum("ln,lnm,lnm->l", v, w, w),
+        w_sum=np.einsum("ln,lnm->lm", v, w),
+        sq=q.sum(axis=1),
+        sq2=np.einsum("ln,ln->l", q, q),
+        lag_n=ok.sum(axis=1).astype(float),
+        lag_sum=prod.sum(axis=1),
+    )
+
+
 @dataclass
 class ConsistencySums:
     """Running sums of one filter's innovations over a window."""
@@ -95,15 +137,18 @@ class ConsistencySums:
     ) -> None:
         """Add samples: raw innovations (n, m), whitened (n, m), whitened at k - j for each lag
         (n, J, m) and which of those exist (n, J)."""
-        self.n += innovation.shape[0]
-        self.nis += float(np.sum(w * w))
-        self.w_sum = self.w_sum + w.sum(axis=0)
-        q = np.einsum("nm,nm->n", innovation, innovation)
-        self.sq += float(q.sum())
-        self.sq2 += float(q @ q)
-        prod = np.einsum("nm,njm->nj", w, w_lagged) * lag_ok
-        self.lag_n = self.lag_n + lag_ok.sum(axis=0)
-        self.lag_sum = self.lag_sum + prod.sum(axis=0)
+        t = step_totals(innovation[None], w[None], w_lagged[None], lag_ok[None])
+        self.add_totals(t, 0)
+
+    def add_totals(self, t: StepTotals, row: int) -> None:
+        """Add row ``row`` of :func:`step_totals`."""
+        self.n += int(t.n[row])
+        self.nis += float(t.nis[row])
+        self.w_sum = self.w_sum + t.w_sum[row]
+        self.sq += float(t.sq[row])
+        self.sq2 += float(t.sq2[row])
+        self.lag_n = self.lag_n + t.lag_n[row]
+        self.lag_sum = self.lag_sum + t.lag_sum[row]
 
     def __add__(self, other: ConsistencySums) -> ConsistencySums:
         return ConsistencySums(

@@ -51,7 +51,7 @@ from .roles import AggregatorRole, ShardRole
 from .rows import PhysicalRows, step_rows
 from .sources import SourceGate, source_name
 from .sums import WindowRing, WindowSums
-from .tracks import TRACK_EVERY, FusedTrackLog, ShipSlots, TrackRings
+from .tracks import TRACK_EVERY, FusedTrackLog, PushItem, ShipSlots, TrackRings
 
 if TYPE_CHECKING:
     from ..cluster.partials import Partial
@@ -536,27 +536,35 @@ class FleetMonitor:
             return []  # calibrated: the shards sum the steps (take_partial)
         nl = self.n_filters
         all_ids = np.unique(np.concatenate([b.ship_ids for b in batches.values()] + [[]]))
-        self.slots.slots(all_ids.astype(np.int64))
+        all_ids = all_ids.astype(np.int64)
+        all_slots = self.slots.slots(all_ids)
         ns = self.ship_ids.size
         valid = np.zeros((nl, ns), bool)
         z_cur = np.zeros((nl, ns, 3))
         phys: dict[int, PhysicalRows] = {}
         t = None
         tuning_on, sensor_on = self.tuning_on, self.sensor_on
+        pushed: list[PushItem] = []
         for l, b in batches.items():
             t = b.time
             if b.ship_ids.size == 0:
                 continue
-            idx = self.slots.slots(b.ship_ids)
+            # where every filter tracks every ship (cells that overlap) a batch's ids are
+            # the step's: their slots are known
+            same = b.ship_ids.size == all_ids.size and np.array_equal(b.ship_ids, all_ids)
+            idx = all_slots if same else self.slots.slots(b.ship_ids)
             if self.cfg.physical:
                 twin_rows = self.physical.step(l, self.descriptors[l], b, idx, ns)
                 if twin_rows is not None:
                     phys[l] = twin_rows
             if tuning_on:
                 self.tuning.step_twins(l, self.descriptors[l], b, idx, ns)
-            z_cur[l, idx] = self.rings.push(
-                l, idx, k, *to_slots(b, self.descriptors[l]), measured=b.measured_mask
-            )
+            pushed.append((l, idx, *to_slots(b, self.descriptors[l]), b.measured))
+        # the rings of every filter at once (TrackRings.push_rows: one block where the
+        # filters track the same ships)
+        for (l, idx, *_), z in zip(pushed, self.rings.push_rows(pushed, k), strict=True):
+            b = batches[l]
+            z_cur[l, idx] = z
             # a predict-only cycle keeps the track (its history) but is no sample
             valid[l, idx] = (
                 (self.rings.run[l, idx] > HISTORY)

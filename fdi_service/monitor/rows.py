@@ -9,6 +9,7 @@ rows come from the twins (:meth:`~fdi_service.monitor.families.physical.Physical
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -17,7 +18,7 @@ import numpy.typing as npt
 from ..core.body_frame import body_regressors
 from .tracks import TrackRings
 
-__all__ = ["TRACK_STRIDE", "BankRows", "PhysicalRows", "StepRows", "step_rows"]
+__all__ = ["TRACK_STRIDE", "BankRows", "BankStack", "PhysicalRows", "StepRows", "step_rows"]
 
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -27,6 +28,19 @@ TRACK_STRIDE = 10_000_019
 BankRows = tuple[Array, Array, Array, IntArray]
 #: one filter's physical rows of a step: scores H (n, P), sum G^T S^-1 G (P, P), ship slots
 PhysicalRows = tuple[Array, Array, IntArray]
+
+
+@dataclass(frozen=True)
+class BankStack:
+    """Every filter's bank rows of a step over the step's m ships, whether they count or
+    not (:attr:`StepRows.valid`): regressors (L, m, C, 28), base (L, m, C), target (L, m, C),
+    track ids (L, m). The bank sums the filters of one model shape as one stack
+    (:meth:`fdi_service.monitor.families.bank.BankFamily.accumulate`)."""
+
+    phi: Array
+    base: Array
+    target: Array
+    track: IntArray
 
 
 @dataclass
@@ -48,8 +62,20 @@ class StepRows:
     hu: Array
     z: Array
     hm: npt.NDArray[np.bool_]
-    bank: dict[int, BankRows] = field(default_factory=dict)
+    bank_stack: BankStack | None = None
     phys: dict[int, PhysicalRows] = field(default_factory=dict)
+
+    @functools.cached_property
+    def bank(self) -> dict[int, BankRows]:
+        """Each filter's bank rows of the samples that count (from :attr:`bank_stack`)."""
+        st, out = self.bank_stack, dict[int, BankRows]()
+        if st is None:
+            return out
+        for l in range(self.valid.shape[0]):
+            sel = np.nonzero(self.valid[l])[0]
+            if sel.size:
+                out[l] = (st.phi[l, sel], st.base[l, sel], st.target[l, sel], st.track[l, sel])
+        return out
 
 
 def step_rows(
@@ -85,14 +111,7 @@ def step_rows(
     base_b = np.zeros_like(tgt_b)
     n_filters = valid.shape[0]
     track = (np.arange(n_filters)[:, None] * TRACK_STRIDE + ships[None, :]).astype(np.int64)
-    bank: dict[int, BankRows] = {}
-    for l in range(n_filters):
-        sel = np.nonzero(v[l])[0]
-        if sel.size:
-            bank[l] = (
-                phi_b[l, sel][:, bank_channels],
-                base_b[l, sel][:, bank_channels],
-                tgt_b[l, sel][:, bank_channels],
-                track[l, sel],
-            )
-    return StepRows(k, t, ships, v, hy, he, hu, z[:, ships], rings.hm[:, ships], bank, phys)
+    if list(bank_channels) != list(range(phi_b.shape[2])):
+        phi_b, base_b, tgt_b = (a[:, :, bank_channels] for a in (phi_b, base_b, tgt_b))
+    stack = BankStack(phi_b, base_b, tgt_b, track)
+    return StepRows(k, t, ships, v, hy, he, hu, z[:, ships], rings.hm[:, ships], stack, phys)

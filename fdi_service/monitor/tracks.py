@@ -17,11 +17,24 @@ from ..core.consistency import WHITENESS_LAGS, whiten_logdet
 from ..core.fusion import weights, wrap_angle
 from ..core.surrogate import HISTORY
 
-__all__ = ["TRACK_EVERY", "TRACK_STEPS", "WLAG", "FusedTrackLog", "ShipSlots", "TrackRings"]
+__all__ = [
+    "TRACK_EVERY",
+    "TRACK_STEPS",
+    "WLAG",
+    "FusedTrackLog",
+    "PushItem",
+    "ShipSlots",
+    "TrackRings",
+]
 
 _G = TypeVar("_G", bound=np.generic)
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
+#: one row's batch for :meth:`TrackRings.push_rows`: row, slots, y_pred, innovation,
+#: innovation_cov, u, measured (None: every ship had a report)
+PushItem = tuple[
+    int, npt.NDArray[np.intp], Array, Array, Array, Array, npt.NDArray[np.bool_] | None
+]
 #: the whitened-innovation ring's depth: the largest whiteness lag
 WLAG = max(WHITENESS_LAGS)
 #: the fused track of every ship is kept every TRACK_EVERY steps, TRACK_STEPS records
@@ -105,26 +118,92 @@ class TrackRings:
         Returns the measurements z = y_pred + innovation (n, 3), heading unwrapped like the
         outputs.
         """
-        sel = _as_slice(idx)
-        contig = self.last_step[row, sel] == k - 1
-        self.run[row, sel] = np.where(contig, self.run[row, sel] + 1, 1)
-        self.last_step[row, sel] = k
+        return self.push_rows([(row, idx, y_pred, innovation, innovation_cov, u, measured)], k)[0]
+
+    def push_rows(self, items: list[PushItem], k: int) -> list[Array]:
+        """:meth:`push` of several rows' batches of step ``k`` (row, slots, y_pred,
+        innovation, innovation_cov, u, measured), in any order; their z, in that order.
+
+        Consecutive rows whose batches cover the same slots (every filter of a cell layout
+        whose cells overlap tracks the same ships) are shifted and whitened as one block:
+        a step costs numpy's per-call overhead once, not once per filter.
+        """
+        order = sorted(range(len(items)), key=lambda i: items[i][0])
+        out: list[Array] = [np.zeros((0, 3))] * len(items)
+        i = 0
+        while i < len(order):
+            first = items[order[i]]
+            sel = _as_slice(first[1])
+            j = i + 1
+            while (
+                j < len(order)
+                and items[order[j]][0] == items[order[j - 1]][0] + 1
+                and _same_slots(sel, items[order[j]][1])
+            ):
+                j += 1
+            block = [items[o] for o in order[i:j]]
+            rows = slice(first[0], first[0] + j - i)
+            n = first[1].size
+            measured = [np.ones(n, bool) if it[6] is None else it[6] for it in block]
+            z = self._push_block(
+                rows,
+                sel,
+                k,
+                np.stack([it[2] for it in block]),
+                np.stack([it[3] for it in block]),
+                np.stack([it[4] for it in block]),
+                np.stack([it[5] for it in block]),
+                np.stack(measured),
+            )
+            for g, o in enumerate(order[i:j]):
+                out[o] = z[g]
+            i = j
+        return out
+
+    def _push_block(
+        self,
+        rows: slice,
+        sel: slice | npt.NDArray[np.intp],
+        k: int,
+        y_pred: Array,
+        innovation: Array,
+        innovation_cov: Array,
+        u: Array,
+        measured: npt.NDArray[np.bool_],
+    ) -> Array:
+        """Append step k for rows ``rows`` on slots ``sel``: arrays (G, n, ...) over the
+        G rows; z (G, n, 3)."""
+        contig = self.last_step[rows, sel] == k - 1
+        self.run[rows, sel] = np.where(contig, self.run[rows, sel] + 1, 1)
+        self.last_step[rows, sel] = k
         for ring in (self.hy, self.he, self.hu, self.hw, self.hm):
             if isinstance(sel, slice):  # a view: shift in place (numpy buffers the overlap)
-                ring[row, sel, :-1] = ring[row, sel, 1:]
+                ring[rows, sel, :-1] = ring[rows, sel, 1:]
             else:
-                r = ring[row, idx]
-                r[:, :-1] = r[:, 1:]
-                ring[row, idx] = r
+                r = ring[rows, sel]
+                r[:, :, :-1] = r[:, :, 1:]
+                ring[rows, sel] = r
         y = y_pred.copy()
-        prev_psi = self.hy[row, sel, HISTORY - 1, 2]
-        y[:, 2] = np.where(contig, prev_psi + wrap_angle(y[:, 2] - prev_psi), y[:, 2])
-        self.hy[row, sel, HISTORY] = y
-        self.he[row, sel, HISTORY] = innovation
-        self.hu[row, sel, HISTORY] = u
-        self.hm[row, sel, HISTORY] = True if measured is None else measured
-        self.hw[row, sel, WLAG], self.logdet[row, sel] = whiten_logdet(innovation, innovation_cov)
+        prev_psi = self.hy[rows, sel, HISTORY - 1, 2]
+        y[..., 2] = np.where(contig, prev_psi + wrap_angle(y[..., 2] - prev_psi), y[..., 2])
+        self.hy[rows, sel, HISTORY] = y
+        self.he[rows, sel, HISTORY] = innovation
+        self.hu[rows, sel, HISTORY] = u
+        self.hm[rows, sel, HISTORY] = measured
+        self.hw[rows, sel, WLAG], self.logdet[rows, sel] = whiten_logdet(innovation, innovation_cov)
         return y + innovation
+
+
+def _same_slots(sel: slice | npt.NDArray[np.intp], idx: npt.NDArray[np.intp]) -> bool:
+    """Whether slots ``idx`` are ``sel`` (a run of slots or an index array)."""
+    if isinstance(sel, slice):
+        return (
+            idx.size == sel.stop - sel.start
+            and bool(idx.size)
+            and int(idx[0]) == sel.start
+            and isinstance(_as_slice(idx), slice)
+        )
+    return sel.shape == idx.shape and bool(np.array_equal(sel, idx))
 
 
 class ShipSlots:

@@ -194,8 +194,67 @@ class BankFamily:
         )
 
     def accumulate(self, r: StepRows, win: WindowSums) -> None:
-        for l, (ph, ba, tg, tr) in r.bank.items():
-            self.add_rows(l, ph, ba, tg, win, tr)
+        stacked = self._stackable(r)
+        if stacked:
+            self._add_stack(stacked, r, win)
+        for l, (ph, ba, tg, tr) in r.bank.items() if len(stacked) < len(r.bank) else ():
+            if l not in stacked:
+                self.add_rows(l, ph, ba, tg, win, tr)
+
+    def _stackable(self, r: StepRows) -> list[int]:
+        """The filters of step ``r`` whose sums :meth:`_add_stack` makes as one stack: a
+        calibrated model with every regressor kept, no bounded influence and no counts per
+        track, and a sample in the step (the others go through :meth:`add_rows`)."""
+        if r.bank_stack is None:
+            return []
+        out, shape = [], None
+        has = r.valid.any(axis=1)
+        for l in np.flatnonzero(has).tolist():
+            sur = self.models.get(l)
+            if (
+                sur is None
+                or sur.kept is not None
+                or sur.scale.shape != sur.theta.shape
+                or sur.clip is not None
+                or self.cals[l].between is not None
+                or self.track_clip_of.get(l, 1.0) < 1.0
+            ):
+                continue
+            if shape is None:
+                shape = sur.theta.shape
+            if sur.theta.shape == shape:
+                out.append(l)
+        return out
+
+    def _add_stack(self, group: list[int], r: StepRows, win: WindowSums) -> None:
+        """:meth:`add_rows` of the filters ``group`` at once, on the step's stacked rows
+        with the samples that do not count weighted by zero: a step costs numpy's per-call
+        overhead once, not once per filter (equal to it to rounding)."""
+        st = r.bank_stack
+        assert st is not None
+        every = group == list(range(r.valid.shape[0]))
+        pick = slice(None) if every else np.array(group)
+        phi, base, target = st.phi[pick], st.base[pick], st.target[pick]
+        v = r.valid[pick]
+        theta = np.stack([self.models[l].theta for l in group])  # (G, C, q)
+        scale = np.stack([self.models[l].scale for l in group])
+        g_n, _, c, q = phi.shape
+        every_sample = bool(v.all())  # the usual step: nothing to weigh by zero
+        ps = phi / scale[:, None]
+        e = base + np.einsum("gnij,gij->gni", phi, theta) - target
+        e = e if every_sample else e * v[..., None]
+        hb = np.einsum("gni,gniq->giq", e, ps).reshape(g_n, c * q)
+        psv = ps if every_sample else ps * v[..., None, None]
+        blocks = np.matmul(psv.transpose(0, 2, 3, 1), ps.transpose(0, 2, 1, 3))  # (G, C, q, q)
+        full = np.zeros((g_n, c, q, c, q))
+        for i in range(c):
+            full[:, i, :, i, :] = blocks[:, i]
+        gb = full.reshape(g_n, c * q, c * q)
+        counts = v.sum(axis=1)
+        for g, l in enumerate(group):
+            add_to(win.bank_sum, l, hb[g])
+            add_to(win.bank_gram, l, gb[g])
+            add_to(win.bank_n, l, int(counts[g]))
 
     def add_rows(
         self,

@@ -8,7 +8,12 @@ from typing import Any
 
 import numpy as np
 
-from ...core.consistency import WHITENESS_LAGS, ConsistencySums, consistency_tests
+from ...core.consistency import (
+    WHITENESS_LAGS,
+    ConsistencySums,
+    consistency_tests,
+    step_totals,
+)
 from ...core.lsa import chi2_result
 from ...core.surrogate import HISTORY
 from ...schema import ConsistencyReport
@@ -34,18 +39,14 @@ class ConsistencyFamily:
 
     def accumulate(self, r: StepRows, rings: TrackRings, sums: dict[int, ConsistencySums]) -> None:
         """Add step ``r``'s innovations to ``sums`` (the reference's or a window's)."""
-        run = rings.run[:, r.ships]
-        for l in range(r.valid.shape[0]):
-            sel = np.nonzero(r.valid[l])[0]
-            if sel.size:
-                hw = rings.hw[l, r.ships[sel]]
-                lagged = hw[:, WLAG - _LAGS]
-                # a lag counts where the track ran that long and was measured then (a
-                # predict-only cycle's whitened innovation is exactly zero)
-                ok = (run[l, sel, None] > _LAGS) & np.any(lagged != 0.0, axis=-1)
-                sums.setdefault(l, ConsistencySums(m=self.dims.get(l, 3))).add(
-                    r.he[l, sel, HISTORY], hw[:, WLAG], lagged, ok
-                )
+        hw = rings.hw[:, r.ships]  # (L, m, WLAG + 1, 3)
+        lagged = hw[:, :, WLAG - _LAGS]
+        # a lag counts where the track ran that long and was measured then (a predict-only
+        # cycle's whitened innovation is exactly zero)
+        ok = (rings.run[:, r.ships, None] > _LAGS) & np.any(lagged != 0.0, axis=-1)
+        t = step_totals(r.he[:, :, HISTORY], hw[:, :, WLAG], lagged, ok, r.valid)
+        for l in np.flatnonzero(t.n).tolist():
+            sums.setdefault(l, ConsistencySums(m=self.dims.get(l, 3))).add_totals(t, l)
 
     def test(self, sums: dict[int, ConsistencySums], alpha: float) -> list[ConsistencyReport]:
         out = []
