@@ -5,7 +5,8 @@ kill -9 does, each beside the one-process baseline of the same run.
    first; then one process monitors them all, and 2 shard processes monitor their ships at
    once (each decodes every batch with its keep mask, validates and monitors its own ships;
    a barrier starts their measured steps together). samples/s = (filter, ship) samples of
-   the measured steps / the time of the slowest shard (of the one process);
+   the measured steps / the time of the slowest shard (of the one process), each side's
+   best of 3 rounds taken in turn (the machine's neighbours slow a run by 10-30 %);
    target >= 1.8x the single process on 2 cores. The Zenoh side (every shard receives every
    batch) is not in this figure: see the failover run and the Deployment page. The same
    for larger fleets (``--fleets``, default 2,000 ships): a step has a fixed cost (every
@@ -69,6 +70,8 @@ from .deployment import drill
 
 RESULTS = Path(__file__).parent / "results"
 BLOCK = 10
+#: rounds of the one process and the 2 shards in turn; each side's best is its figure
+ROUNDS = 3
 
 
 @dataclass
@@ -181,6 +184,9 @@ class Throughput:
     #: the fleet's ships, and each shard's (by the stable hash)
     ships: int = 0
     shard_ships: list[int] = field(default_factory=list)
+    #: every round's time of the one process, and of the 2 shards at once (the slower) [s]
+    single_rounds_s: list[float] = field(default_factory=list)
+    sharded_rounds_s: list[float] = field(default_factory=list)
 
 
 @dataclass
@@ -204,22 +210,33 @@ def throughput(t: Traffic) -> tuple[Throughput, list[AggregatorCost]]:
     return tp, costs
 
 
-def rates(t: Traffic, ctx: Any) -> tuple[Throughput, Monitor, CalibrationMessage, int]:
-    """One process, then 2 shards at once, then shard 0 alone, on ``t``'s measured steps;
-    the aggregator calibrated for 2 shards, its calibration and the first measured step."""
+def rates(
+    t: Traffic, ctx: Any, rounds: int = ROUNDS
+) -> tuple[Throughput, Monitor, CalibrationMessage, int]:
+    """One process, then 2 shards at once, ``rounds`` times in turn, then shard 0 alone, on
+    ``t``'s measured steps; the aggregator calibrated for 2 shards, its calibration and the
+    first measured step. Each side's figure is its best round: the machine's neighbours
+    slow a run by 10-30 %, and taking turns gives both sides the same chances."""
     global _T
     _T = t
     agg0, msg, start = calibrate(t, 2)
-    print("  one process ...", flush=True)
-    s_single, n_single, _ = single(t, start)
-    print("  2 shards in 2 processes at once ...", flush=True)
     global _BARRIER
-    _BARRIER = ctx.Barrier(2)
-    with ctx.Pool(2) as pool:  # forked with the barrier: both start the measured steps at once
-        res = pool.map(_shard_job, [(ShardSpec(j, 2), msg, start) for j in (0, 1)])
-    _BARRIER = None
-    wall = max(r[0] for r in res)  # both from the barrier on
-    n_sharded = sum(r[1] for r in res)
+    singles: list[float] = []
+    runs: list[list[float]] = []
+    n_single = n_sharded = 0
+    for i in range(rounds):
+        print(f"  round {i + 1}/{rounds}: one process ...", flush=True)
+        s_single, n_single, _ = single(t, start)
+        singles.append(s_single)
+        print(f"  round {i + 1}/{rounds}: 2 shards in 2 processes at once ...", flush=True)
+        _BARRIER = ctx.Barrier(2)
+        with ctx.Pool(2) as pool:  # forked with the barrier: both start the steps at once
+            res = pool.map(_shard_job, [(ShardSpec(j, 2), msg, start) for j in (0, 1)])
+        _BARRIER = None
+        runs.append([r[0] for r in res])  # both from the barrier on
+        n_sharded = sum(r[1] for r in res)
+    best = min(range(rounds), key=lambda i: max(runs[i]))
+    wall, s_single = max(runs[best]), min(singles)
     print("  shard 0 alone ...", flush=True)
     alone = shard(t, ShardSpec(0, 2), msg, start)[0]
     ids = np.unique(np.concatenate([decode_estimates(p).ship_ids for p in t.steps[start]]))
@@ -230,8 +247,10 @@ def rates(t: Traffic, ctx: Any) -> tuple[Throughput, Monitor, CalibrationMessage
         single_s=s_single,
         sharded_wall_s=wall,
         samples=n_single,
-        shard_s=[r[0] for r in res],
+        shard_s=runs[best],
         shard_alone_s=alone,
+        single_rounds_s=singles,
+        sharded_rounds_s=[max(r) for r in runs],
         ships=int(ids.size),
         shard_ships=np.bincount(shard_of(ids, 2), minlength=2).tolist(),
     )
@@ -388,6 +407,13 @@ def main(argv: list[str] | None = None) -> int:
             f"{tp.shard_alone_s:.1f} s"
         )
         print(f"  ships per shard (the stable hash): {tp.shard_ships}")
+        print(
+            "  every round, one process / 2 shards [s]: "
+            + ", ".join(
+                f"{a:.1f} / {b:.1f}"
+                for a, b in zip(tp.single_rounds_s, tp.sharded_rounds_s, strict=True)
+            )
+        )
         print("aggregator per window against shards (target < 5 % of a shard's at 8):")
     for c in costs:
         print(

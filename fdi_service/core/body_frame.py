@@ -120,5 +120,5 @@ def body_regressors(hy: Array, he: Array, hu: Array, z: Array | None = None) -> 
         axis=-1,
     )
     reg = np.concatenate([b1, b2, u1, u2, e1, e2, turn], axis=-1)
-    phi = np.broadcast_to(reg[..., None, :], (*reg.shape[:-1], 3, N_BODY)).copy()
+    phi = np.repeat(reg[..., None, :], 3, axis=-2)  # the same regressors for each output
     return phi, target

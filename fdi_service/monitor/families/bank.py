@@ -197,9 +197,10 @@ class BankFamily:
         stacked = self._stackable(r)
         if stacked:
             self._add_stack(stacked, r, win)
-        for l, (ph, ba, tg, tr) in r.bank.items() if len(stacked) < len(r.bank) else ():
-            if l not in stacked:
-                self.add_rows(l, ph, ba, tg, win, tr)
+        if len(stacked) < int(r.valid.any(axis=1).sum()):  # the others, filter by filter
+            for l, (ph, ba, tg, tr) in r.bank.items():
+                if l not in stacked:
+                    self.add_rows(l, ph, ba, tg, win, tr)
 
     def _stackable(self, r: StepRows) -> list[int]:
         """The filters of step ``r`` whose sums :meth:`_add_stack` makes as one stack: a
