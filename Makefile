@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-dev
 
-.PHONY: demo test lint docs clean test-deps
+.PHONY: demo test test-slow test-all lint docs clean test-deps
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -25,12 +25,23 @@ test-deps:
 	  $$S apt-get update -q && DEBIAN_FRONTEND=noninteractive \
 	  $$S apt-get install -y -q --no-install-recommends chromium openssl; }
 
+# `make test` leaves out the tests marked slow: the long real-process drills (tens of
+# seconds each, paced by the simulator: the two-host failover, the scenario runner, the
+# replays of recorded traffic, kill -9 and restart); `make test-slow` runs those alone,
+# `make test-all` every test. CI runs test and test-slow.
 # TEST_WORKERS=4 runs the tests in 4 processes (pytest-xdist, a test module per worker); the
 # default, 0, runs them in this one: on 2 cores 4 workers starved services past the tests'
 # 5 s HTTP timeouts (2 of 450 failed in a clean-clone CI run)
 TEST_WORKERS ?= 0
+PYTEST := $(BIN)/python -m pytest -n $(TEST_WORKERS) --dist loadscope
 test: $(STAMP) test-deps
-	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist loadscope
+	$(PYTEST) -m "not slow"
+
+test-slow: $(STAMP) test-deps
+	$(PYTEST) -m slow
+
+test-all: $(STAMP) test-deps
+	$(PYTEST)
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

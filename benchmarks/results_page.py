@@ -156,6 +156,18 @@ def _agg_rows(rows: list[dict[str, Any]], per_shard: int | None = None) -> list[
     ]
 
 
+def _rounds(tp: dict[str, Any]) -> str:
+    """The rounds of a throughput figure, where it has them (each side's best is its figure)."""
+    single, sharded = tp.get("single_rounds_s") or [], tp.get("sharded_rounds_s") or []
+    if not single:
+        return ""
+    each = ", ".join(f"{a:.1f} / {b:.1f}" for a, b in zip(single, sharded, strict=True))
+    return (
+        f" Each side's best of {len(single)} rounds in turn; every round, one process / "
+        f"2 shards [s]: {each}."
+    )
+
+
 def _sharding(sh: dict[str, Any]) -> list[str]:
     """The sharding benchmark's section: throughput, the aggregator's cost, the failover."""
     tp, fo = sh["throughput"], sh["failover"]
@@ -169,12 +181,13 @@ def _sharding(sh: dict[str, Any]) -> list[str]:
         + ", ".join(f"{x:.1f}" for x in tp["shard_s"])
         + f" s at once, shard 0 alone {tp['shard_alone_s']:.1f} s"
         + (f"; ships per shard {tp['shard_ships']}" if tp.get("shard_ships") else "")
-        + ").",
+        + ")."
+        + _rounds(tp),
         "",
         *(
             f"- {x['ships']:,} ships: one process {x['single_rate']:,.0f} samples/s, 2 shards "
             f"{x['sharded_rate']:,.0f} samples/s = {x['ratio']:.2f}x (ships per shard "
-            f"{x['shard_ships']})."
+            f"{x['shard_ships']})." + _rounds(x)
             for x in sh.get("throughput_fleets", [])
         ),
         *([""] if sh.get("throughput_fleets") else []),

@@ -71,6 +71,7 @@ def fdi(svc: Service, *args: str, timeout: float = 60) -> subprocess.CompletedPr
     )  # fmt: skip
 
 
+@pytest.mark.slow
 def test_watch_and_listen_follow_the_live_run(
     live: tuple[Service, subprocess.Popen[bytes]],
 ) -> None:
@@ -179,6 +180,7 @@ def test_cli_commands(done: Service) -> None:
     assert r.returncode == 1 and "401" in r.stderr
 
 
+@pytest.mark.slow
 def test_scenarios_pass_and_fail_with_clear_messages(tmp_path: Path) -> None:
     report = tmp_path / "report.json"
     wrong = tmp_path / "wrong.toml"
@@ -207,6 +209,7 @@ def test_scenarios_pass_and_fail_with_clear_messages(tmp_path: Path) -> None:
     assert [c["passed"] for c in wrong_checks] == [True, False, True]
 
 
+@pytest.mark.slow
 def test_scenario_attached_to_a_running_service(tmp_path: Path) -> None:
     svc = start_service(tmp_path)
     sim = subprocess.Popen(

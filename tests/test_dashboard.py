@@ -92,6 +92,7 @@ def test_faulty_cell_turns_red_and_the_alarm_appears(tmp_path: Path) -> None:
         svc.stop()
 
 
+@pytest.mark.slow
 def test_recorded_traffic_is_drawn_on_latitude_and_longitude(tmp_path: Path) -> None:
     """A replay's grid has a geodetic reference: the page draws the cells and tracks on the
     chart (the API gives their latitudes and longitudes) and labels the corners in degrees."""

@@ -15,7 +15,7 @@ import pytest
 
 from benchmarks.deployment import drill
 
-pytestmark = [pytest.mark.e2e]
+pytestmark = [pytest.mark.e2e, pytest.mark.slow]
 ONSET = 2100.0  # the d11 fault's start [s]
 
 

@@ -101,6 +101,7 @@ def test_d11_fault_in_filter_2_is_isolated(service: Service) -> None:
     assert r.returncode == 0 and len(r.stdout.strip().splitlines()) == 3
 
 
+@pytest.mark.slow
 def test_fault_free_run_raises_no_alarm(service: Service) -> None:
     subprocess.run(_sim(service), check=True, timeout=120, capture_output=True, env=ENV)
     reports = service.wait_window_end(STEPS - 51)
@@ -208,6 +209,7 @@ def test_bad_input_and_fault_commands(service: Service) -> None:
         sim.wait(timeout=15)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("vessels", ["ships", "mixed"])
 def test_demo_isolates_the_injected_fault(tmp_path: Path, vessels: str) -> None:
     r = run_demo(tmp_path, "--exit-after-diagnosis", "--vessels", vessels)

@@ -44,11 +44,13 @@ def test_filterpy_cv_is_the_builtin_tracker() -> None:
     _same_batches("filterpy_cv", 509)
 
 
+@pytest.mark.slow
 def test_stonesoup_cv_is_the_builtin_tracker() -> None:
     pytest.importorskip("stonesoup")
     _same_batches("stonesoup_cv", 120)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("module, cycles", [("filterpy_cv", None), ("stonesoup_cv", 300)])
 def test_sdk_examples_end_to_end(tmp_path: Path, module: str, cycles: int | None) -> None:
     """Through Zenoh and the service: the windows' bank and tuning statistics are those of

@@ -174,6 +174,7 @@ def _run(tmp: Path, *, fuzz: bool) -> tuple[list[dict[str, Any]], dict[str, Any]
     return reports, health, sent
 
 
+@pytest.mark.slow
 def test_malformed_messages_are_counted_and_change_nothing(tmp_path: Path) -> None:
     clean, _, _ = _run(tmp_path / "clean", fuzz=False)
     fuzzed, health, sent = _run(tmp_path / "fuzzed", fuzz=True)

@@ -70,6 +70,7 @@ def test_missing_filter_does_not_stall(small):
     assert fm.phase == "calibrating"
 
 
+@pytest.mark.slow
 def test_calibrates_and_tests_out_of_order_batches(small):
     fleet, mon = small
     fleet.inject(FaultCommand(filter_id=1, param="d11", change=0.02, at=1500))
@@ -120,6 +121,7 @@ def test_restarted_source_resumes(small):
     assert fm.last_processed >= 20 - 1 - fm.cfg.max_delay_steps
 
 
+@pytest.mark.slow
 def test_sliding_windows_agree_with_tumbling_ones():
     """A sliding window that coincides with a tumbling one gives the same statistics."""
     out = {}
@@ -142,6 +144,7 @@ def test_sliding_windows_agree_with_tumbling_ones():
         Monitor(MonitorConfig(window=1200, stride=500)).add_descriptor(fleet.descriptors()[0])
 
 
+@pytest.mark.slow
 def test_physical_parameter_test_names_the_parameter():
     """Twins of each filter: the d11 test of the faulty filter fires and estimates ~ +2 %."""
     fleet = Fleet(FleetConfig(ships=6, path="eight", seed=5))
@@ -252,6 +255,7 @@ def test_steps_wait_for_a_filter_whose_descriptor_is_late():
     assert rejected == [] and fm.last_processed == 19
 
 
+@pytest.mark.slow
 def test_fused_test_off_keeps_the_alarm_family_and_a_capped_reference_keeps_whole_tracks():
     fleet = Fleet(FleetConfig(ships=8, path="eight", seed=5))
     fleet.inject(FaultCommand(filter_id=2, param="d11", change=0.02, at=1300))
@@ -302,6 +306,7 @@ def _eight(cfg, steps):
     return fleet, mon, _run(fleet, mon, steps)
 
 
+@pytest.mark.slow
 def test_fused_test_is_validated_before_it_may_raise_alarms():
     cfg = MonitorConfig(
         window=1200,
@@ -351,6 +356,7 @@ def test_fused_test_is_validated_before_it_may_raise_alarms():
     assert learned.log_sum == pytest.approx(np.log(ratios).sum())
 
 
+@pytest.mark.slow
 def test_target_f_takes_its_p_value_from_the_learned_null(capsys):
     """With target F (as with Z) the fused global test's p-value is the predictive t tail of the
     validation and learning windows' log t / dof (core.null), reported as the chi2(dof)
@@ -400,6 +406,7 @@ def test_fused_null_options_are_checked(field, value):
         MonitorConfig(**{field: value})
 
 
+@pytest.mark.slow
 def test_fused_tests_leave_out_the_rules_a_window_barely_visits(capsys):
     cfg = MonitorConfig(window=1200, calibration_steps=800, warmup=300, fused_validation_steps=0)
     _, mon, diags = _eight(cfg, 1700)

@@ -185,6 +185,7 @@ def test_ship_slots_never_move_when_ships_come_later() -> None:
         slots.find(np.array([4]))
 
 
+@pytest.mark.slow
 def test_ct_trackers_and_a_linear_filter_are_monitored() -> None:
     """Kind ct (coordinated turn, EKF) calibrates on real traffic; the CV tracker declared
     as kind linear (its F, H and Q written out) is monitored exactly as kind cv."""

@@ -15,6 +15,7 @@ from .procs import ENV, _sim, start_service
 pytestmark = [pytest.mark.zenoh, pytest.mark.e2e]
 
 
+@pytest.mark.slow
 def test_no_request_makes_the_server_fail(tmp_path: Path) -> None:
     exe = shutil.which("schemathesis", path=str(Path(sys.executable).parent))
     assert exe is not None, "schemathesis is in the dev extra"

@@ -217,6 +217,7 @@ def _faulty_run(svc: Service) -> tuple[SseReader, list[str]]:
     return sse, alarms
 
 
+@pytest.mark.slow
 def test_a_full_database_keeps_the_alarms_going_and_says_so(tmp_path: Path) -> None:
     """The database bounded at 0.05 MiB (SQLite's max_page_count: a real 'database or disk
     is full'): the alarm still goes out on Zenoh and SSE, /filters and /alarms say filter 2
@@ -245,6 +246,7 @@ def test_a_full_database_keeps_the_alarms_going_and_says_so(tmp_path: Path) -> N
         svc.stop()
 
 
+@pytest.mark.slow
 def test_a_locked_database_takes_every_window_in_order_when_it_is_free(tmp_path: Path) -> None:
     """Another writer holds the database's write lock from the first window on: the windows
     wait in memory (health degraded, 'locked'); once it lets go, every window and the
@@ -295,6 +297,7 @@ def test_a_locked_database_takes_every_window_in_order_when_it_is_free(tmp_path:
         svc.stop()
 
 
+@pytest.mark.slow
 def test_kill_9_during_a_store_outage_loses_only_what_waited(tmp_path: Path) -> None:
     """Another writer locks the database once the first windows are stored; the service
     queues the next windows in memory and is killed with -9. What the file holds is intact
@@ -395,6 +398,7 @@ def test_a_read_token_reads_and_cannot_write(tmp_path: Path) -> None:
         svc.stop()
 
 
+@pytest.mark.slow
 def test_a_stray_descriptor_leaves_the_fleet_monitored_and_is_said(tmp_path: Path) -> None:
     """A peer puts filter 2's descriptor with d11 off by 0.01 % into a monitored fleet: the
     fleet stays monitoring (windows go on), /fleets, /health, the filter's note and a notice
@@ -501,6 +505,7 @@ def test_a_calibration_that_cannot_succeed_is_said_everywhere(tmp_path: Path) ->
         svc.stop()
 
 
+@pytest.mark.slow
 def test_a_second_simulator_on_the_fleet_is_said_and_kept_out(tmp_path: Path) -> None:
     """A second simulator started on the same fleet name with another grid, while the first
     is in its reference period: within a few steps /fleets names the second source and

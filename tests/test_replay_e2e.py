@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from .procs import ENV, run_demo, start_service
 
@@ -30,6 +31,7 @@ def _traffic(path: Path) -> None:
     path.write_text("\n".join(lines) + "\n")
 
 
+@pytest.mark.slow
 def test_replay_into_the_service_says_what_it_cannot_test(tmp_path: Path) -> None:
     svc = start_service(tmp_path / "svc", "--fleet", "coast", "--window", "500")
     try:
@@ -110,6 +112,7 @@ def test_bad_replay_arguments_are_one_line_and_exit_2(tmp_path: Path) -> None:
         assert r.returncode == 2 and message in r.stderr and "Traceback" not in r.stderr
 
 
+@pytest.mark.slow
 def test_demo_replay_on_the_packaged_sample(tmp_path: Path) -> None:
     r = run_demo(tmp_path, "--replay")
     assert r.returncode == 0, r.stdout + r.stderr
@@ -119,6 +122,7 @@ def test_demo_replay_on_the_packaged_sample(tmp_path: Path) -> None:
     assert "windows tested" in r.stdout
 
 
+@pytest.mark.slow
 def test_fault_commands_of_every_replay_kind_over_zenoh(tmp_path: Path) -> None:
     """``fdi inject`` to a running replay: a tracker's Q and a sensor's bias are accepted and
     said with their unit; a ship-model parameter is refused with the forms that exist; a

@@ -57,6 +57,7 @@ def test_reporter_rejects_what_the_service_would_drop() -> None:
         rep.publish(5, 5.0, **_batch())
 
 
+@pytest.mark.slow
 def test_filterpy_cell_is_monitored_like_the_simulators_filters(tmp_path: Path) -> None:
     svc = start_service(tmp_path)
     try:

@@ -76,6 +76,7 @@ def _ships(spec: str | None, steps: int = 1400, **fleet: object) -> list:
     return out
 
 
+@pytest.mark.slow
 def test_a_heading_bias_in_a_cell_sensor_is_isolated_named_and_sized() -> None:
     """2 sigma_psi (0.4 deg) in cell 2's heading reports: the 4-dof sensor test of a ship
     filter (it measures psi) names bias_psi and holds the size in its interval."""
@@ -108,6 +109,7 @@ def test_a_biased_cell_sensor_is_isolated_named_and_sized() -> None:
             assert not d.alarm
 
 
+@pytest.mark.slow
 def test_a_late_cell_sensor_is_named_as_latency() -> None:
     windows = _ships("sensor=1,kind=latency,change=2,at=800")
     post = [d for d in windows if d.window_start >= 800]

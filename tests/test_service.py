@@ -258,6 +258,7 @@ def test_reads_can_require_the_token_and_the_env_token_wins(tmp_path: Path) -> N
     assert svc.token == first and first not in svc.log_path.read_text()
 
 
+@pytest.mark.slow
 def test_kill_9_loses_no_report_and_monitoring_resumes(tmp_path: Path) -> None:
     svc = start_service(tmp_path)
     steps = 2800  # reference 300-1799, then 4 windows of 250 steps
@@ -296,6 +297,7 @@ def test_kill_9_loses_no_report_and_monitoring_resumes(tmp_path: Path) -> None:
         svc.stop()
 
 
+@pytest.mark.slow
 def test_kill_9_mid_run_while_the_simulator_keeps_publishing(tmp_path: Path) -> None:
     svc = start_service(tmp_path)
     # the simulator runs until the test stops it: it must still be publishing when the
@@ -321,6 +323,7 @@ def test_kill_9_mid_run_while_the_simulator_keeps_publishing(tmp_path: Path) -> 
         svc.stop()
 
 
+@pytest.mark.slow
 def test_simulator_killed_and_restarted_mid_run_service_carries_on(tmp_path: Path) -> None:
     svc = start_service(tmp_path)
     pid = svc.proc.pid

@@ -75,11 +75,18 @@ def monitoring():
     return fm, r
 
 
-def _masked(r):
-    """``r`` with some samples that do not count."""
+def _masked(r, sparse=False):
+    """``r`` with some samples that do not count (``sparse``: most of them, as on a large
+    grid, where the families go filter by filter)."""
     valid = r.valid.copy()
-    valid[1, 0] = valid[2, -1] = valid[3, 1:3] = False
-    return dataclasses.replace(r, valid=valid)
+    if sparse:
+        valid[:, 2:] = False
+        valid[0, 4] = True
+    else:
+        valid[1, 0] = valid[2, -1] = valid[3, 1:3] = False
+    out = dataclasses.replace(r, valid=valid)
+    assert out.dense is not sparse
+    return out
 
 
 def _sums_equal(a: WindowSums, b: WindowSums) -> None:
@@ -104,6 +111,7 @@ def test_bank_sums_of_the_stack_equal_the_filters_one_by_one(monitoring, mixed, 
         bank.models[1] = dataclasses.replace(sur, keep=keep)
     stacked = bank._stackable(r)
     assert stacked == ([0, 2, 3] if mixed else [0, 1, 2, 3])
+    assert bank._stackable(_masked(r, sparse=True)) == []  # filter by filter
     a, b = WindowSums(), WindowSums()
     bank.accumulate(r, a)
     for l, (ph, ba, tg, tr) in r.bank.items():
@@ -113,9 +121,10 @@ def test_bank_sums_of_the_stack_equal_the_filters_one_by_one(monitoring, mixed, 
         assert a.bank_sum[1].size == b.bank_sum[1].size == bank.models[1].p
 
 
-def test_consistency_sums_of_the_stack_equal_the_filters_one_by_one(monitoring):
+@pytest.mark.parametrize("sparse", [False, True])
+def test_consistency_sums_of_the_stack_equal_the_filters_one_by_one(monitoring, sparse):
     fm, r = monitoring
-    r = _masked(r)
+    r = _masked(r, sparse)
     stacked: dict[int, ConsistencySums] = {}
     fm.consistency.accumulate(r, fm.rings, stacked)
     lags = np.array([1, 2, 5, 10])

@@ -179,7 +179,10 @@ def test_the_ship_models_run_the_tuning_test_only_when_asked() -> None:
     assert on.unmonitored == {}
 
 
-@pytest.mark.parametrize(("kind", "change"), [("r_scale", 0.25), ("q_scale", 10.0)])
+@pytest.mark.parametrize(
+    ("kind", "change"),
+    [("r_scale", 0.25), pytest.param("q_scale", 10.0, marks=pytest.mark.slow)],
+)
 def test_a_ship_filters_noise_is_named_and_sized(kind: str, change: float) -> None:
     """On the simulator's ship fleet (the compiled EKF's noise twins), R x0.25 or Q x10 in
     filter 1 after the reference: raised as that kind, the factor's interval holding the

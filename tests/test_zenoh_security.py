@@ -38,6 +38,7 @@ def signed_by_the_ca(d: Path, name: str, port: int) -> None:
     (d / f"{name}.json5").write_text(json.dumps(client_config(d, name, "localhost", port)))
 
 
+@pytest.mark.slow
 def test_tls_router_with_access_control(tmp_path: Path) -> None:
     import zenoh
 

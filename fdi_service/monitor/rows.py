@@ -18,12 +18,24 @@ import numpy.typing as npt
 from ..core.body_frame import body_regressors
 from .tracks import TrackRings
 
-__all__ = ["TRACK_STRIDE", "BankRows", "BankStack", "PhysicalRows", "StepRows", "step_rows"]
+__all__ = [
+    "STACK_DENSITY",
+    "TRACK_STRIDE",
+    "BankRows",
+    "BankStack",
+    "PhysicalRows",
+    "StepRows",
+    "step_rows",
+]
 
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 #: track id of (filter l, ship slot s) in the bank's rows: l * TRACK_STRIDE + s
 TRACK_STRIDE = 10_000_019
+#: the share of a step's (filter, ship) pairs with a sample above which the families sum the
+#: filters as one stack (StepRows.dense); below it a stack would mostly add zeros (a ship of
+#: an 8 x 8 grid is in 9 of the 64 filters' cells), and they go filter by filter
+STACK_DENSITY = 0.5
 #: one filter's bank rows of a step: regressors (n, C, 20), base (n, C), target (n, C), track
 BankRows = tuple[Array, Array, Array, IntArray]
 #: one filter's physical rows of a step: scores H (n, P), sum G^T S^-1 G (P, P), ship slots
@@ -64,6 +76,11 @@ class StepRows:
     hm: npt.NDArray[np.bool_]
     bank_stack: BankStack | None = None
     phys: dict[int, PhysicalRows] = field(default_factory=dict)
+
+    @functools.cached_property
+    def dense(self) -> bool:
+        """Whether most (filter, ship) pairs of the step have a sample (STACK_DENSITY)."""
+        return bool(self.valid.mean() >= STACK_DENSITY) if self.valid.size else False
 
     @functools.cached_property
     def bank(self) -> dict[int, BankRows]:

@@ -138,7 +138,7 @@ class TrackRings:
             while (
                 j < len(order)
                 and items[order[j]][0] == items[order[j - 1]][0] + 1
-                and _same_slots(sel, items[order[j]][1])
+                and (items[order[j]][1] is first[1] or _same_slots(sel, items[order[j]][1]))
             ):
                 j += 1
             block = [items[o] for o in order[i:j]]
@@ -149,11 +149,11 @@ class TrackRings:
                 rows,
                 sel,
                 k,
-                np.stack([it[2] for it in block]),
-                np.stack([it[3] for it in block]),
-                np.stack([it[4] for it in block]),
-                np.stack([it[5] for it in block]),
-                np.stack(measured),
+                _stacked([it[2] for it in block]),
+                _stacked([it[3] for it in block]),
+                _stacked([it[4] for it in block]),
+                _stacked([it[5] for it in block]),
+                _stacked(measured),
             )
             for g, o in enumerate(order[i:j]):
                 out[o] = z[g]
@@ -192,6 +192,11 @@ class TrackRings:
         self.hm[rows, sel, HISTORY] = measured
         self.hw[rows, sel, WLAG], self.logdet[rows, sel] = whiten_logdet(innovation, innovation_cov)
         return y + innovation
+
+
+def _stacked(arrays: list[npt.NDArray[_G]]) -> npt.NDArray[_G]:
+    """``np.stack(arrays)``; one array as a view with a leading axis of 1 (no copy)."""
+    return arrays[0][None] if len(arrays) == 1 else np.stack(arrays)
 
 
 def _same_slots(sel: slice | npt.NDArray[np.intp], idx: npt.NDArray[np.intp]) -> bool:

@@ -205,8 +205,9 @@ class BankFamily:
     def _stackable(self, r: StepRows) -> list[int]:
         """The filters of step ``r`` whose sums :meth:`_add_stack` makes as one stack: a
         calibrated model with every regressor kept, no bounded influence and no counts per
-        track, and a sample in the step (the others go through :meth:`add_rows`)."""
-        if r.bank_stack is None:
+        track, and a sample in the step, where most filters have most ships
+        (:attr:`StepRows.dense`); the others go through :meth:`add_rows`."""
+        if r.bank_stack is None or not r.dense:
             return []
         out, shape = [], None
         has = r.valid.any(axis=1)

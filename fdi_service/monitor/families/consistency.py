@@ -7,6 +7,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from ...core.consistency import (
     WHITENESS_LAGS,
@@ -39,14 +40,26 @@ class ConsistencyFamily:
 
     def accumulate(self, r: StepRows, rings: TrackRings, sums: dict[int, ConsistencySums]) -> None:
         """Add step ``r``'s innovations to ``sums`` (the reference's or a window's)."""
-        hw = rings.hw[:, r.ships]  # (L, m, WLAG + 1, 3)
-        lagged = hw[:, :, WLAG - _LAGS]
-        # a lag counts where the track ran that long and was measured then (a predict-only
-        # cycle's whitened innovation is exactly zero)
-        ok = (rings.run[:, r.ships, None] > _LAGS) & np.any(lagged != 0.0, axis=-1)
-        t = step_totals(r.he[:, :, HISTORY], hw[:, :, WLAG], lagged, ok, r.valid)
-        for l in np.flatnonzero(t.n).tolist():
-            sums.setdefault(l, ConsistencySums(m=self.dims.get(l, 3))).add_totals(t, l)
+        # (filter rows, ship slots, which samples count (None: all), filter ids)
+        parts: list[tuple[slice, npt.NDArray[np.intp], npt.NDArray[np.bool_] | None, list[int]]]
+        if r.dense:  # every filter in one pass
+            parts = [(slice(None), r.ships, r.valid, list(range(r.valid.shape[0])))]
+        else:  # filter by filter, the samples that count only
+            parts = []
+            for l in np.flatnonzero(r.valid.any(axis=1)).tolist():
+                sel = np.nonzero(r.valid[l])[0]
+                parts.append((slice(l, l + 1), r.ships[sel], None, [l]))
+        for rows, ships, valid, filters in parts:
+            hw = rings.hw[rows, ships]  # (G, m, WLAG + 1, 3)
+            lagged = hw[:, :, WLAG - _LAGS]
+            # a lag counts where the track ran that long and was measured then (a
+            # predict-only cycle's whitened innovation is exactly zero)
+            ok = (rings.run[rows, ships, None] > _LAGS) & np.any(lagged != 0.0, axis=-1)
+            e = rings.he[rows, ships, HISTORY]
+            t = step_totals(e, hw[:, :, WLAG], lagged, ok, valid)
+            for g, l in enumerate(filters):
+                if t.n[g]:
+                    sums.setdefault(l, ConsistencySums(m=self.dims.get(l, 3))).add_totals(t, g)
 
     def test(self, sums: dict[int, ConsistencySums], alpha: float) -> list[ConsistencyReport]:
         out = []
