@@ -140,6 +140,7 @@ def test_one_shared_feed_leaves_the_sensor_test_uncalibrated_and_says_why() -> N
     assert all("share one feed" in why for why in cal.sensor_untested.values())
 
 
+@pytest.mark.slow
 def test_a_cell_radars_bias_is_found_on_recorded_traffic() -> None:
     sigma = float(np.hypot(AIS_SIGMA, 20.0))  # the replay's AIS sigma and the radars'
     _, windows = _replay(20.0, f"sensor=2,kind=bias_x,change={2 * sigma:.3g},at=2400")

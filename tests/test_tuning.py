@@ -99,7 +99,10 @@ def test_the_tuning_test_runs_where_the_reference_holds_enough_ships() -> None:
     assert health.tuning is not None and health.tuning.filter_id == 2
 
 
-@pytest.mark.parametrize("radar", [None, 20.0], ids=["shared AIS", "radars"])
+@pytest.mark.parametrize(
+    "radar",
+    [pytest.param(None, id="shared AIS", marks=pytest.mark.slow), pytest.param(20.0, id="radars")],
+)
 def test_a_tenfold_process_noise_in_one_tracker_is_found(radar: float | None) -> None:
     _, windows = _replay(radar, "filter=2,param=accel_psd,change=x10,at=2400")
     post = [d for d in windows if d.window_start >= 2400]
@@ -124,10 +127,10 @@ def test_a_tenfold_process_noise_in_one_tracker_is_found(radar: float | None) ->
     ("radar", "kind", "factor"),
     [
         (None, "q_scale", 10.0),
-        (None, "q_scale", 0.1),
+        pytest.param(None, "q_scale", 0.1, marks=pytest.mark.slow),
         (None, "r_scale", 4.0),
-        (None, "r_scale", 0.25),
-        (20.0, "r_scale", 0.25),
+        pytest.param(None, "r_scale", 0.25, marks=pytest.mark.slow),
+        pytest.param(20.0, "r_scale", 0.25, marks=pytest.mark.slow),
     ],
     ids=["shared Qx10", "shared Qx0.1", "shared Rx4", "shared Rx0.25", "radars Rx0.25"],
 )
@@ -179,10 +182,8 @@ def test_the_ship_models_run_the_tuning_test_only_when_asked() -> None:
     assert on.unmonitored == {}
 
 
-@pytest.mark.parametrize(
-    ("kind", "change"),
-    [("r_scale", 0.25), pytest.param("q_scale", 10.0, marks=pytest.mark.slow)],
-)
+@pytest.mark.slow
+@pytest.mark.parametrize(("kind", "change"), [("r_scale", 0.25), ("q_scale", 10.0)])
 def test_a_ship_filters_noise_is_named_and_sized(kind: str, change: float) -> None:
     """On the simulator's ship fleet (the compiled EKF's noise twins), R x0.25 or Q x10 in
     filter 1 after the reference: raised as that kind, the factor's interval holding the

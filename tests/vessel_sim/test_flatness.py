@@ -68,6 +68,7 @@ def test_singularity_guard():
         ctrl.control(x, CIRCLE(0.0), 0.01)
 
 
+@pytest.mark.slow
 def test_dfnkf_estimates_and_compensates_a_yaw_disturbance():
     """A yaw-moment disturbance: the DFNKF sees it in the flat coordinates, and compensating
     with its estimate cuts the tracking error."""
@@ -87,7 +88,9 @@ def test_dfnkf_estimates_and_compensates_a_yaw_disturbance():
     assert np.sqrt(np.mean(err**2)) < 0.5 * signal  # the estimate follows the disturbance
 
 
-@pytest.mark.parametrize("system", ["ship-pf", "usv-hinf", "hovercraft-flat"])
+@pytest.mark.parametrize(
+    "system", [pytest.param("ship-pf", marks=pytest.mark.slow), "usv-hinf", "hovercraft-flat"]
+)
 def test_fleet_sim_plot_writes_pngs(tmp_path, system):
     import subprocess
     import sys

@@ -91,6 +91,7 @@ def test_positioning_tracks_and_estimates_the_disturbance(kind):
     assert np.all(np.abs(d_err) < 0.2 * np.abs(cfg.disturbance))
 
 
+@pytest.mark.slow
 def test_grid_particle_filters_publish_consistent_estimates():
     """Healthy PF local filters: NIS near 3 and prediction error near the KF's."""
     from vessel_sim.fleet import Fleet, FleetConfig
