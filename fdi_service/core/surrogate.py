@@ -259,6 +259,36 @@ class LocalSurrogate:
         return h if self.clip is None else clip_scores(h, *self.clip)
 
 
+def stacked_sums(
+    models: list[LocalSurrogate],
+    phi: Array,
+    base: Array,
+    target: Array,
+    valid: npt.NDArray[np.bool_],
+) -> tuple[Array, Array]:
+    """``primary(...).sum(axis=0)`` and :meth:`LocalSurrogate.gram` of G models at once,
+    on stacked rows phi (G, n, C, q), base and target (G, n, C), ``valid`` (G, n) which
+    rows count (the others weigh zero; their values must be finite). Every model keeps all
+    its consequents and has no bounded influence, and all have one shape (C, q). Returns
+    H sums (G, C q) and Gram matrices (G, C q, C q), equal to the per-model ones to
+    rounding: one pass instead of one per model, where numpy's per-call overhead is the
+    cost."""
+    theta = np.stack([m.theta for m in models])  # (G, C, q)
+    scale = np.stack([m.scale for m in models])
+    g_n, _, c, q = phi.shape
+    every = bool(valid.all())  # the usual step: nothing to weigh by zero
+    ps = phi / scale[:, None]
+    e = base + np.einsum("gnij,gij->gni", phi, theta) - target
+    e = e if every else e * valid[..., None]
+    hb = np.einsum("gni,gniq->giq", e, ps).reshape(g_n, c * q)
+    psv = ps if every else ps * valid[..., None, None]
+    blocks = np.matmul(psv.transpose(0, 2, 3, 1), ps.transpose(0, 2, 1, 3))  # (G, C, q, q)
+    full = np.zeros((g_n, c, q, c, q))
+    for i in range(c):
+        full[:, i, :, i, :] = blocks[:, i]
+    return hb, full.reshape(g_n, c * q, c * q)
+
+
 def clip_radius(h: Array, quantile: float) -> tuple[Array, float]:
     """W = (H^T H / n)^+ of reference scores H (n, p) and the ``quantile`` of their norms
     sqrt(h W h^T): the radius beyond which :func:`clip_scores` shrinks a sample's score."""

@@ -30,6 +30,7 @@ from ...core.surrogate import (
     clip_radius,
     cross_fitted_primary,
     fit_local,
+    stacked_sums,
 )
 from ...models.kinds import model_kind
 from ...schema import ArmaxCheck, FilterDescriptor, FilterTestResult
@@ -238,20 +239,8 @@ class BankFamily:
         pick = slice(None) if every else np.array(group)
         phi, base, target = st.phi[pick], st.base[pick], st.target[pick]
         v = r.valid[pick]
-        theta = np.stack([self.models[l].theta for l in group])  # (G, C, q)
-        scale = np.stack([self.models[l].scale for l in group])
-        g_n, _, c, q = phi.shape
-        every_sample = bool(v.all())  # the usual step: nothing to weigh by zero
-        ps = phi / scale[:, None]
-        e = base + np.einsum("gnij,gij->gni", phi, theta) - target
-        e = e if every_sample else e * v[..., None]
-        hb = np.einsum("gni,gniq->giq", e, ps).reshape(g_n, c * q)
-        psv = ps if every_sample else ps * v[..., None, None]
-        blocks = np.matmul(psv.transpose(0, 2, 3, 1), ps.transpose(0, 2, 1, 3))  # (G, C, q, q)
-        full = np.zeros((g_n, c, q, c, q))
-        for i in range(c):
-            full[:, i, :, i, :] = blocks[:, i]
-        gb = full.reshape(g_n, c * q, c * q)
+        models = [self.models[l] for l in group]
+        hb, gb = stacked_sums(models, phi, base, target, v)
         counts = v.sum(axis=1)
         for g, l in enumerate(group):
             add_to(win.bank_sum, l, hb[g])
