@@ -9,8 +9,9 @@ Host 0 runs shard 0, the active aggregator and the simulator (the seeded 8-ship 
 figure-eight, d11 +1 % in filter 2 from ``onset``); host 1 runs shard 1, the standby and an
 alarm listener (every copy put, and what :class:`clients.listener.Listener` passes on). The
 active aggregator is killed (-9) after its second window, shard 1 three windows after the
-takeover. Every wait is bounded; a wait that fails raises :class:`DrillError` with the tails
-of the processes' logs.
+takeover. The simulator may cut its batches in slices (``slices``), one per shard: each shard
+then subscribes to its own slice. Every wait is bounded; a wait that fails raises
+:class:`DrillError` with the tails of the processes' logs.
 """
 
 from __future__ import annotations
@@ -67,6 +68,11 @@ class DrillRun:
     takeover_s: float
     #: the last window the standby had reported when shard 1 was killed
     shard_gone_after: int
+    #: the publisher's slices per batch (1: whole batches)
+    slices: int = 1
+    #: estimate batches' payload bytes received by shard 0, shard 1 and the standby (which
+    #: subscribes to every batch) when shard 1 was killed [B]
+    received_bytes: dict[str, int] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
 
     @property
@@ -112,8 +118,11 @@ class _Proc:
         )  # fmt: skip
         wait_http(f"{self.api}/health")
 
+    def health(self) -> dict[str, Any]:
+        return dict(httpx.get(f"{self.api}/health", timeout=10).json())
+
     def deployment(self) -> dict[str, Any]:
-        return dict(httpx.get(f"{self.api}/health", timeout=10).json()["deployment"])
+        return dict(self.health()["deployment"])
 
     def reports(self) -> list[dict[str, Any]]:
         r = httpx.get(f"{self.api}/fleets/default/reports", params={"limit": 1000}, timeout=10)
@@ -169,10 +178,13 @@ def drill(
     steps: int = 3900,
     onset: float = 2100.0,
     speed: float = 40.0,
+    slices: int = 1,
     say: Callable[[str], None] = print,
 ) -> DrillRun:
     """Run the drill of the module docstring in the empty folder ``work`` (its databases,
-    configurations and logs stay there); ``say`` gets a line at each stage."""
+    configurations and logs stay there); ``say`` gets a line at each stage. With ``slices``
+    2 the simulator cuts its batches in 2 slices (``--slices 2``): each shard subscribes to
+    its own."""
     key = work / "cluster.key"
     key.write_text(KEY + "\n")
     eps = [f"tcp/127.0.0.1:{free_port()}" for _ in (0, 1)]
@@ -234,7 +246,7 @@ def drill(
             raise DrillError("the alarm listener did not open its session")
         sim = subprocess.Popen(
             [sys.executable, "-m", "vessel_sim", "run", "--speed", str(speed), "--steps",
-             str(steps), "--path", "eight", "--ships", "8", *hosts[0],
+             str(steps), "--path", "eight", "--ships", "8", "--slices", str(slices), *hosts[0],
              "--fault", f"filter=2,param=d11,change=1%,at={onset:g}"],
             env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
         )  # fmt: skip
@@ -248,6 +260,8 @@ def drill(
         at_takeover = len(standby.reports())
         until("three windows more", lambda: len(standby.reports()) >= at_takeover + 3, 300)
         shard_gone_after = max(r["window_index"] for r in standby.reports())
+        received = {p.name: int(p.health()["ingest"]["estimate_bytes"]) for p in procs[:2]}
+        received["standby"] = int(standby.health()["ingest"]["estimate_bytes"])
         say("  killing shard 1 (-9)")
         procs[1].kill()
         if sim.wait(timeout=600) != 0:
@@ -287,5 +301,7 @@ def drill(
         windows_at_takeover=at_takeover,
         takeover_s=takeover_s,
         shard_gone_after=shard_gone_after,
+        slices=slices,
+        received_bytes=received,
         notes=notes,
     )

@@ -168,6 +168,19 @@ def _rounds(tp: dict[str, Any]) -> str:
     )
 
 
+def _slices(tp: dict[str, Any]) -> str:
+    """The estimate bytes a shard receives, whole batches against sliced ones, where said."""
+    per = tp.get("slice_bytes_per_step") or []
+    if not per:
+        return ""
+    return (
+        f" Estimate bytes per step a shard receives: {tp['whole_bytes_per_step'] / 1e3:,.0f} kB "
+        "of whole batches, "
+        + " / ".join(f"{x / 1e3:,.0f}" for x in per)
+        + " kB of its slice when the publisher cuts them in 2 (`--slices 2`)."
+    )
+
+
 def _sharding(sh: dict[str, Any]) -> list[str]:
     """The sharding benchmark's section: throughput, the aggregator's cost, the failover."""
     tp, fo = sh["throughput"], sh["failover"]
@@ -182,7 +195,8 @@ def _sharding(sh: dict[str, Any]) -> list[str]:
         + f" s at once, shard 0 alone {tp['shard_alone_s']:.1f} s"
         + (f"; ships per shard {tp['shard_ships']}" if tp.get("shard_ships") else "")
         + ")."
-        + _rounds(tp),
+        + _rounds(tp)
+        + _slices(tp),
         "",
         *(
             f"- {x['ships']:,} ships: one process {x['single_rate']:,.0f} samples/s, 2 shards "

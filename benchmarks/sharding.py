@@ -63,6 +63,7 @@ from fdi_service.schema import (
     FilterDescriptor,
     decode_estimates,
     encode_estimates,
+    split_slices,
 )
 from vessel_sim.fleet import Fleet, FleetConfig
 
@@ -187,6 +188,10 @@ class Throughput:
     #: every round's time of the one process, and of the 2 shards at once (the slower) [s]
     single_rounds_s: list[float] = field(default_factory=list)
     sharded_rounds_s: list[float] = field(default_factory=list)
+    #: estimate bytes per step a shard receives: whole batches (every shard all of them),
+    #: and each shard's slice when the publisher cuts them in 2 (``--slices 2``) [B]
+    whole_bytes_per_step: float = 0.0
+    slice_bytes_per_step: list[float] = field(default_factory=list)
 
 
 @dataclass
@@ -240,6 +245,7 @@ def rates(
     print("  shard 0 alone ...", flush=True)
     alone = shard(t, ShardSpec(0, 2), msg, start)[0]
     ids = np.unique(np.concatenate([decode_estimates(p).ship_ids for p in t.steps[start]]))
+    whole, per_slice = slice_bytes(t, start)
     tp = Throughput(
         single_rate=n_single / s_single,
         sharded_rate=n_sharded / wall,
@@ -253,8 +259,23 @@ def rates(
         sharded_rounds_s=[max(r) for r in runs],
         ships=int(ids.size),
         shard_ships=np.bincount(shard_of(ids, 2), minlength=2).tolist(),
+        whole_bytes_per_step=whole,
+        slice_bytes_per_step=per_slice,
     )
     return tp, agg0, msg, start
+
+
+def slice_bytes(t: Traffic, start: int, slices: int = 2) -> tuple[float, list[float]]:
+    """The estimate bytes per step from ``start``: of the whole batches, and of each slice
+    when every batch is cut in ``slices`` (what shard K of ``slices`` then receives) [B]."""
+    steps = t.steps[start:]
+    whole = sum(len(p) for b in steps for p in b) / len(steps)
+    per = np.zeros(slices)
+    for b in steps:
+        for p in b:
+            for part in split_slices(decode_estimates(p), slices):
+                per[part.slice_index] += len(encode_estimates(part))
+    return whole, (per / len(steps)).tolist()
 
 
 def aggregator_cost(
@@ -407,6 +428,12 @@ def main(argv: list[str] | None = None) -> int:
             f"{tp.shard_alone_s:.1f} s"
         )
         print(f"  ships per shard (the stable hash): {tp.shard_ships}")
+        print(
+            f"  estimate bytes per step each shard receives: whole batches "
+            f"{tp.whole_bytes_per_step / 1e3:,.0f} kB; cut in 2 slices (--slices 2) "
+            + " / ".join(f"{x / 1e3:,.0f}" for x in tp.slice_bytes_per_step)
+            + " kB"
+        )
         print(
             "  every round, one process / 2 shards [s]: "
             + ", ".join(

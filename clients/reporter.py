@@ -43,6 +43,7 @@ import numpy.typing as npt
 from pydantic import ValidationError
 
 from fdi_service.schema import (
+    MAX_SLICES,
     DecodeError,
     EstimateArrays,
     FilterDescriptor,
@@ -51,6 +52,7 @@ from fdi_service.schema import (
     encode_estimates,
     estimates_key,
     new_source_id,
+    split_slices,
 )
 
 
@@ -89,6 +91,12 @@ class Reporter:
         reporters). The service takes a filter's batches from one source only; another
         source publishing the same filter is dropped and reported as a second source, and
         takes the filter over only once the first has been silent for a while (a restart).
+    slices : int
+        Cut every batch in this many slices of ships (schema version 4,
+        ``fdi_service.schema.split_slices``), each on its own key
+        (``.../estimates/{slices}/{s}``), so that shard K of a service sharded ``slices``
+        ways (``fdi-service --shard K/N``, N = slices) receives slice K only (default 1:
+        whole batches).
     """
 
     def __init__(
@@ -99,7 +107,11 @@ class Reporter:
         descriptor_every: int = 200,
         pace_interval: float = 0.5,
         source: int | None = None,
+        slices: int = 1,
     ) -> None:
+        if not 1 <= slices <= MAX_SLICES:
+            raise ValueError(f"slices {slices}: 1 to {MAX_SLICES}")
+        self.slices = slices
         try:
             self.descriptor = FilterDescriptor.model_validate(
                 descriptor.model_dump() if isinstance(descriptor, FilterDescriptor) else descriptor
@@ -117,7 +129,7 @@ class Reporter:
         #: seconds spent waiting for the service's queue to drain
         self.paused = 0.0
         self._body = self.descriptor.model_dump_json()
-        self._pub: Any = None
+        self._pubs: list[Any] = []  # one per slice
         self._queryable: Any = None
 
     @property
@@ -139,19 +151,22 @@ class Reporter:
         import zenoh
 
         key = descriptor_key(self.fleet, self.filter_id)
-        self._pub = self.session.declare_publisher(
-            estimates_key(self.fleet, self.filter_id),
-            congestion_control=zenoh.CongestionControl.BLOCK,
-            reliability=zenoh.Reliability.RELIABLE,
-        )
+        self._pubs = [
+            self.session.declare_publisher(
+                estimates_key(self.fleet, self.filter_id, k, self.slices),
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                reliability=zenoh.Reliability.RELIABLE,
+            )
+            for k in range(self.slices)
+        ]
         self._queryable = self.session.declare_queryable(key, self._on_query)
         self.announce()
 
     def close(self) -> None:
-        for e in (self._pub, self._queryable):
+        for e in [*self._pubs, self._queryable]:
             if e is not None:
                 e.undeclare()
-        self._pub = self._queryable = None
+        self._pubs, self._queryable = [], None
 
     def announce(self) -> None:
         """Put the descriptor (the service also gets it by querying)."""
@@ -256,14 +271,18 @@ class Reporter:
         self, step: int, time: float, *arrays: npt.ArrayLike, **named: npt.ArrayLike
     ) -> None:
         """Check and send one step's batch (arguments as :meth:`batch`)."""
-        if self._pub is None:
+        if not self._pubs:
             raise RuntimeError("Reporter not started (use it as a context manager)")
         payload = self.batch(step, time, *arrays, **named)
         now = _now()
         if self.pace_interval and now - self._paced_at >= self.pace_interval:
             self._paced_at = now
             self.pace()
-        self._pub.put(payload)
+        if self.slices == 1:
+            self._pubs[0].put(payload)
+        else:  # every slice, empty ones too: the service knows the step's slices complete
+            for part in split_slices(decode_estimates(payload), self.slices):
+                self._pubs[part.slice_index].put(encode_estimates(part, self.source))
         self.sent += 1
         if self.sent % self.descriptor_every == 0:
             self.announce()

@@ -1,7 +1,8 @@
 """Zenoh side of the service: subscribe and hand the raw messages to the runtime; publish what
 it gives out; answer health queries; announce the service.
 
-In: ``fleet/{fleet}/filters/*/estimates`` and ``.../descriptor`` (and the descriptors' queryable,
+In: ``fleet/{fleet}/filters/*/estimates`` (and its slices, ``.../estimates/{S}/{s}``; a
+shard K of N only slice K of N) and ``.../descriptor`` (and the descriptors' queryable,
 asked when estimates come without one). Out (:class:`~fdi_service.runtime.ServiceRuntime`
 decides what): ``fdi/{fleet}/alarms/{filter}``, ``fdi/{fleet}/health/{filter}``; a queryable on
 ``fdi/{fleet}/health/**`` answered from the published health; a liveliness token
@@ -19,6 +20,7 @@ import threading
 import time
 from typing import Any
 
+from .cluster.shards import ShardSpec
 from .deployment import (
     Deployment,
     aggregator_token,
@@ -28,13 +30,23 @@ from .deployment import (
     windows_key,
 )
 from .runtime import ServiceRuntime
-from .schema import ingest_key, liveliness_key
+from .schema import estimates_key, ingest_key, liveliness_key
 
-__all__ = ["ZenohBus"]
+__all__ = ["ZenohBus", "estimate_subscriptions"]
 
 log = logging.getLogger(__name__)
 #: least time between two queries for the same descriptor [s]
 ASK_EVERY = 5.0
+
+
+def estimate_subscriptions(fleet: str, shard: ShardSpec | None) -> list[str]:
+    """The key expressions a service subscribes to for ``fleet``'s estimate batches: every
+    batch and every slice of one (``fleet/{fleet}/filters/*/estimates/**``); shard K of N
+    the whole batches and slice K of N only, so that the routers send it none of the other
+    shards' slices (a publisher's ``--slices N``)."""
+    if shard is None or shard.count == 1:
+        return [f"{estimates_key(fleet, '*')}/**"]
+    return [estimates_key(fleet, "*"), estimates_key(fleet, "*", shard.index, shard.count)]
 
 
 class ZenohBus:
@@ -65,8 +77,11 @@ class ZenohBus:
         self._session = zenoh.open(self.conf)
         f, rt = self.fleet, self.runtime
         self._entities = [
-            self._session.declare_subscriber(
-                f"fleet/{f}/filters/*/estimates", lambda s: self._submit("estimates", s)
+            *(
+                self._session.declare_subscriber(key, lambda s: self._submit("estimates", s))
+                for key in estimate_subscriptions(
+                    f, None if rt.deployment is None else rt.deployment.role.shard
+                )
             ),
             self._session.declare_subscriber(
                 f"fleet/{f}/filters/*/descriptor", lambda s: self._submit("descriptor", s)

@@ -34,13 +34,17 @@ class IngestCounters:
     def __init__(self) -> None:
         self._lock = threading.Lock()
         self.received = 0
+        #: payload bytes of the estimate batches received (what the transport brought)
+        self.estimate_bytes = 0
         self.processed = 0
         self.dropped: dict[str, int] = defaultdict(int)
         self._logged: set[str] = set()
 
-    def receive(self) -> None:
+    def receive(self, estimate_bytes: int = 0) -> None:
+        """One message received; ``estimate_bytes``: its payload's, if an estimate batch."""
         with self._lock:
             self.received += 1
+            self.estimate_bytes += estimate_bytes
 
     def process(self, n: int = 1) -> None:
         with self._lock:
@@ -58,6 +62,7 @@ class IngestCounters:
         with self._lock:
             return {
                 "received": self.received,
+                "estimate_bytes": self.estimate_bytes,
                 "processed": self.processed,
                 "dropped": dict(self.dropped),
                 "dropped_total": sum(self.dropped.values()),

@@ -63,6 +63,7 @@ from .schema import (
     alarms_key,
     decode_estimates,
     descriptor_key,
+    estimates_key,
     health_key,
 )
 from .store import ReportStore
@@ -196,7 +197,7 @@ class ServiceRuntime:
     def submit(self, kind: str, key: str, payload: bytes) -> None:
         """Queue one raw message (``kind`` "estimates" or "descriptor", its key); called on a
         transport's threads. Waits for room up to the put timeout, else counts an overload."""
-        self.counters.receive()
+        self.counters.receive(len(payload) if kind == "estimates" else 0)
         if not self._q.put((kind, key, payload), len(payload), self._put_timeout):
             self.counters.drop("overload", f"ingest queue full for {self._put_timeout} s")
 
@@ -235,6 +236,13 @@ class ServiceRuntime:
                     f"filters {sorted(o.batches)}: {o.total} batches dropped (other_source), "
                     f"the first source kept"
                     for o in fm.sources.active(fm.n_filters)
+                )
+                out.extend(
+                    f"fleet {name} filter {l}: its batches come in {count} slices; the shards "
+                    f"take slice K of {fm.aggregator.n_shards} and get none of them (publish "
+                    f"with --slices {fm.aggregator.n_shards}, or unsliced)"
+                    for l, count in sorted(fm.slices_mismatch.items())
+                    if fm.aggregator is not None
                 )
                 if fm.phase == "calibration_failed":
                     out.append(f"fleet {name}: calibration failed: {fm.calibration_error}")
@@ -419,19 +427,28 @@ class ServiceRuntime:
         if dep is not None and dep.role.shard is not None:
             keep = dep.role.shard.mine
         elif dep is not None and dep.role.kind == "aggregator":
-            fm = self.monitor.fleets.get(key.split("/")[1] if key.count("/") == 4 else "")
+            parts = key.split("/")
+            fm = self.monitor.fleets.get(parts[1] if len(parts) in (5, 7) else "")
             if fm is not None and fm.phase == "monitoring":  # read by the lock-free flag
                 self.left_to_shards += 1
                 self.counters.process()
+                count = int(parts[5]) if len(parts) == 7 and parts[5].isdigit() else 1
+                if parts[3].isdigit() and (int(parts[3]) in fm.slices_mismatch) != (
+                    count not in (1, dep.role.n_shards)
+                ):  # the slicing's verdict changes (rare): under the lock
+                    with self._lock:
+                        fm.note_slicing(int(parts[3]), count)
+                        changes = self._commit([])
+                    self._announce([], changes)
                 return
         try:
             b = decode_estimates(payload, keep)
         except DecodeError as exc:
             self.counters.drop(exc.reason, str(exc))
             return
-        parts = key.split("/")
-        if len(parts) != 5 or parts[1] != b.fleet or parts[3] != str(b.filter_id):
-            self.counters.drop("key_mismatch", f"payload of {b.fleet}/{b.filter_id} on {key}")
+        if key != estimates_key(b.fleet, b.filter_id, b.slice_index, b.slice_count):
+            what = f"{b.fleet}/{b.filter_id} slice {b.slice_index} of {b.slice_count}"
+            self.counters.drop("key_mismatch", f"payload of {what} on {key}")
             return
         self._ingest(b)
 
@@ -659,6 +676,8 @@ def _view(fm: FleetMonitor) -> FleetView:
             samples_seen=fm.samples_seen,
             windows=fm.windows_done,
             restarts=fm.restarts,
+            partial_batches=fm.aligner.partial,
+            slices_mismatch={str(l): n for l, n in sorted(fm.slices_mismatch.items())},
             last_step=fm.last_processed,
         ),
         phase=fm.phase,

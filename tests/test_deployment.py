@@ -1,8 +1,9 @@
 """A sharded deployment as real processes on two simulated hosts (on loopback): an
 ``fdi-router`` each, the second connected to the first, and every process a Zenoh client of
 its host's router, so that they meet only through the routers. Two shards, an active
-aggregator and a hot standby; the seeded fleet with d11 +1 % in filter 2
-(:func:`benchmarks.deployment.drill`, the layout the sharding benchmark measures).
+aggregator and a hot standby; the seeded fleet with d11 +1 % in filter 2, its batches cut in
+2 slices of ships, one per shard (:func:`benchmarks.deployment.drill`, the layout the
+sharding benchmark measures; the benchmark's run sends whole batches).
 The active aggregator is killed (-9) mid-run: the standby takes over, no alarm is lost or put
 twice, and its reports are the ones the active one wrote; then a shard is killed: the windows
 without its ships are reported incomplete, never healthy."""
@@ -20,8 +21,14 @@ ONSET = 2100.0  # the d11 fault's start [s]
 
 
 def test_two_shards_an_aggregator_and_a_standby_through_a_router(tmp_path: Path) -> None:
-    run = drill(tmp_path, steps=3900, onset=ONSET, speed=40.0, say=lambda _: None)
+    run = drill(tmp_path, steps=3900, onset=ONSET, speed=40.0, slices=2, say=lambda _: None)
     reports, theirs = run.standby, run.active
+    # the simulator cut its batches in 2 slices: each shard received its own slice only (the
+    # hash puts 7 of the ships 0-7 in slice 0), the standby both; whole batches would have
+    # brought each shard all of the standby's bytes
+    got = run.received_bytes
+    assert 0 < got["shard1"] < 0.3 * got["standby"], got
+    assert got["shard0"] + got["shard1"] < 1.05 * got["standby"], got
     # the standby took over before a window closed without an active aggregator's alarms
     assert run.windows_at_takeover - run.windows_at_kill <= 1, run
     # the standby wrote every window the active one did, the same

@@ -6,6 +6,7 @@ import pytest
 from numpy.testing import assert_array_equal
 
 from fdi_service.schema import (
+    MAX_SLICES,
     PHYSICAL_PARAMETERS,
     DecodeError,
     EstimateArrays,
@@ -14,6 +15,9 @@ from fdi_service.schema import (
     Grid,
     decode_estimates,
     encode_estimates,
+    merge_slices,
+    ship_slice,
+    split_slices,
 )
 
 
@@ -42,24 +46,39 @@ def test_binary_roundtrip(rng):
     np.testing.assert_allclose(out.innovation_cov, b.innovation_cov, rtol=0, atol=1e-15)
     assert (out.fleet, out.filter_id, out.step, out.time) == ("north-sea_1", 3, 42, 42.0)
     assert out.source == 0
-    # version 3: header, 2 dimension bytes, the source id, fleet, ids and ages, 1 flag byte
-    # and 18 floats
-    assert len(encode_estimates(b)) == 34 + 2 + 8 + len("north-sea_1") + 4 * (16 + 1 + 144)
+    # version 4: header, 2 dimension bytes, the source id, the slice, fleet, ids and ages,
+    # 1 flag byte and 18 floats
+    assert len(encode_estimates(b)) == 34 + 2 + 8 + 4 + len("north-sea_1") + 4 * (16 + 1 + 144)
+    assert (out.slice_index, out.slice_count) == (0, 1)
     assert decode_estimates(encode_estimates(b, 2**64 - 1)).source == 2**64 - 1
     assert decode_estimates(encode_estimates(dataclasses.replace(b, source=7))).source == 7
+
+
+def test_version_3_payload_still_read(rng):
+    """Version 3 is version 4 without the slice: it reads as the whole batch (0 of 1)."""
+    b = _batch(rng)
+    p = bytearray(encode_estimates(dataclasses.replace(b, slice_index=0, slice_count=1), 99))
+    v3 = bytes(p[:4]) + struct.pack("<H", 3) + bytes(p[6:44]) + bytes(p[48:])
+    out = decode_estimates(v3)
+    assert (out.source, out.slice_index, out.slice_count) == (99, 0, 1)
+    for name in ("ship_ids", "track_age", "y_pred", "innovation", "u", "z"):
+        assert_array_equal(getattr(out, name), getattr(b, name))
+    with pytest.raises(DecodeError) as e:  # a version-4 header on a version-3 body
+        decode_estimates(bytes(p[:44]) + bytes(p[48:]))
+    assert e.value.reason in ("bad_slice", "bad_length")
 
 
 def test_version_2_payload_still_read(rng):
     """Version 2 is version 3 without the source id: it reads as source 0 ("not said")."""
     b = _batch(rng)
     p = bytearray(encode_estimates(b, 12345))
-    v2 = bytes(p[:4]) + struct.pack("<H", 2) + bytes(p[6:36]) + bytes(p[44:])
+    v2 = bytes(p[:4]) + struct.pack("<H", 2) + bytes(p[6:36]) + bytes(p[48:])
     out = decode_estimates(v2)
     assert out.source == 0
     for name in ("ship_ids", "track_age", "y_pred", "innovation", "u", "z"):
         assert_array_equal(getattr(out, name), getattr(b, name))
     with pytest.raises(DecodeError) as e:  # a version-3 header on a version-2 body
-        decode_estimates(bytes(p[:36]) + bytes(p[44:]))
+        decode_estimates(bytes(p[:4]) + struct.pack("<H", 3) + bytes(p[6:36]) + bytes(p[48:]))
     assert e.value.reason == "bad_length"
 
 
@@ -109,7 +128,7 @@ def test_kinematic_batch_roundtrip(rng):
         measured=np.array([True, False, True]),
     )
     p = encode_estimates(b)
-    assert len(p) == 34 + 2 + 8 + len("solent") + n * (16 + 1 + 8 * (2 + 2 + 3 + 0 + 2))
+    assert len(p) == 34 + 2 + 8 + 4 + len("solent") + n * (16 + 1 + 8 * (2 + 2 + 3 + 0 + 2))
     out = decode_estimates(p)
     assert out.u.shape == (3, 0) and out.innovation_cov.shape == (3, 2, 2)
     assert_array_equal(out.measured, b.measured)
@@ -129,6 +148,46 @@ def test_json_model_roundtrip(rng):
     m = b.to_model()
     back = EstimateArrays.from_model(type(m).model_validate_json(m.model_dump_json()))
     assert_array_equal(back.y_pred, b.y_pred)
+
+
+def test_slices_split_and_merge(rng):
+    """A batch cut in slices by ship_slice: each slice holds its ships, travels as version
+    4, and the merged slices are the batch again; a slice that holds another slice's ship,
+    or a count out of range, is a bad_slice."""
+    b = dataclasses.replace(_batch(rng, 40), measured=rng.random(40) < 0.7)
+    parts = split_slices(b, 3)
+    assert [p.slice_index for p in parts] == [0, 1, 2]
+    assert sum(p.ship_ids.size for p in parts) == 40
+    for p in parts:
+        assert (ship_slice(p.ship_ids, 3) == p.slice_index).all()
+    wire = [decode_estimates(encode_estimates(p)) for p in parts]
+    assert [(w.slice_index, w.slice_count) for w in wire] == [(0, 3), (1, 3), (2, 3)]
+    back = merge_slices(wire[::-1])
+    assert (back.slice_index, back.slice_count) == (0, 1)
+    for name in ("ship_ids", "track_age", "y_pred", "innovation", "innovation_cov", "u", "z"):
+        assert_array_equal(getattr(back, name), getattr(b, name))
+    assert_array_equal(back.measured, b.measured)
+    some = merge_slices([wire[0], wire[2]])
+    assert set(some.ship_ids) == set(parts[0].ship_ids) | set(parts[2].ship_ids)
+    with pytest.raises(ValueError, match="two slices"):
+        merge_slices([wire[1], wire[1]])
+    with pytest.raises(ValueError, match="different"):
+        merge_slices([wire[0], dataclasses.replace(wire[1], step=43)])
+    wrong = dataclasses.replace(parts[1], slice_index=0)  # slice 1's ships said to be slice 0
+    with pytest.raises(DecodeError) as e:
+        decode_estimates(encode_estimates(wrong))
+    assert e.value.reason == "bad_slice"
+    empty = _batch(rng, 0)
+    for bad in ((3, 3), (0, 0), (0, MAX_SLICES + 1)):
+        payload = encode_estimates(
+            dataclasses.replace(empty, slice_index=bad[0], slice_count=bad[1])
+        )
+        with pytest.raises(DecodeError) as e:
+            decode_estimates(payload)
+        assert e.value.reason == "bad_slice", bad
+    assert split_slices(b, 1) == [b]
+    with pytest.raises(ValueError):
+        split_slices(b, 0)
 
 
 def test_empty_batch(rng):
@@ -173,7 +232,7 @@ def test_fault_command_validation():
     with pytest.raises(ValueError, match="param"):
         FaultCommand(filter_id=1, param="x11", change=0.01)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="schema_version"):
-        FaultCommand(schema_version=4, filter_id=1, param="d11", change=0.01)
+        FaultCommand(schema_version=5, filter_id=1, param="d11", change=0.01)
     assert FaultCommand(schema_version=1, filter_id=1, param="d11", change=0.01).filter_id == 1
 
 

@@ -18,8 +18,9 @@ from fdi_service.cluster.partials import (
 from fdi_service.cluster.shards import ShardSpec, shard_of
 from fdi_service.cluster.signed import CalibrationMessage, SignatureError, sign, verify
 from fdi_service.monitor import Monitor, MonitorConfig
+from fdi_service.monitor.alignment import Rejected
 from fdi_service.monitor.sums import TrackCounts, WindowSums
-from fdi_service.schema import Diagnosis, FaultCommand
+from fdi_service.schema import Diagnosis, FaultCommand, split_slices
 from vessel_sim.fleet import Fleet, FleetConfig
 
 KEY = b"a test key of at least sixteen bytes"
@@ -28,10 +29,12 @@ CFG = MonitorConfig(window=1000, calibration_steps=800, warmup=300)
 
 
 def _sharded(
-    counts: tuple[int, ...], steps: int, fault_at: float | None = 1300.0
+    counts: tuple[int, ...], steps: int, fault_at: float | None = 1300.0, slices: int = 1
 ) -> tuple[list[Diagnosis], dict[int, list[Diagnosis]]]:
     """On one run: the single process's diagnoses, and those of n shards + aggregator for
-    each n in ``counts``."""
+    each n in ``counts``. With ``slices`` > 1 the batches come cut in that many slices, in
+    reverse order: the single process and the aggregators take every slice, a shard the
+    slices its subscription gives it (slice K of N, when N is the slice count)."""
     fleet = Fleet(FleetConfig(ships=8, path="eight", seed=5))
     if fault_at is not None:
         fleet.inject(FaultCommand(filter_id=2, param="d11", change=0.02, at=fault_at))
@@ -48,12 +51,16 @@ def _sharded(
     out: dict[int, list[Diagnosis]] = {n: [] for n in counts}
     sent: set[int] = set()
     for _ in range(steps):
-        for e in fleet.step().estimates:
-            one += single.ingest(e)
-            for n in counts:
-                aggs[n].ingest(e)
-                for s, m in zip(specs[n], shards[n], strict=True):
-                    m.ingest(s.take(e))
+        for whole in fleet.step().estimates:
+            for e in split_slices(whole, slices)[::-1]:
+                one += single.ingest(e)
+                for n in counts:
+                    aggs[n].ingest(e)
+                    for s, m in zip(specs[n], shards[n], strict=True):
+                        if slices == 1:
+                            m.ingest(s.take(e))
+                        elif s.takes_slice(e.slice_index, e.slice_count):
+                            m.ingest(e)
         for n in counts:
             afm = aggs[n].fleets["default"]
             if afm.phase == "monitoring" and n not in sent:
@@ -81,24 +88,28 @@ def runs() -> tuple[list[Diagnosis], dict[int, list[Diagnosis]]]:
     return _sharded((1, 2), 1800)
 
 
+def _same_windows(a: list[Diagnosis], b: list[Diagnosis], rel: float = 1e-6) -> None:
+    """The same windows, statistics to ``rel``, and the same decisions."""
+    assert len(a) == len(b) >= 4
+    for x, y in zip(a, b, strict=True):
+        assert (x.window_index, x.step_end, x.n_samples) == (
+            y.window_index,
+            y.step_end,
+            y.n_samples,
+        )
+        assert [r.statistic for r in x.bank] == pytest.approx(
+            [r.statistic for r in y.bank], rel=rel
+        )
+        assert [r.statistic for r in x.physical] == pytest.approx(
+            [r.statistic for r in y.physical], rel=rel, abs=1e-9
+        )
+        assert x.global_ is not None and y.global_ is not None
+        assert x.global_.statistic == pytest.approx(y.global_.statistic, rel=rel)
+        assert x.isolated == y.isolated and x.status == y.status
+
+
 def test_two_shards_add_up_to_one(runs):
-    one, two = runs[1][1], runs[1][2]
-    assert len(one) == len(two) >= 4
-    for a, b in zip(one, two, strict=True):
-        assert (a.window_index, a.step_end, a.n_samples) == (
-            b.window_index,
-            b.step_end,
-            b.n_samples,
-        )
-        assert [r.statistic for r in a.bank] == pytest.approx(
-            [r.statistic for r in b.bank], rel=1e-8
-        )
-        assert [r.statistic for r in a.physical] == pytest.approx(
-            [r.statistic for r in b.physical], rel=1e-8, abs=1e-9
-        )
-        assert a.global_ is not None and b.global_ is not None
-        assert a.global_.statistic == pytest.approx(b.global_.statistic, rel=1e-8)
-        assert a.isolated == b.isolated and a.status == b.status
+    _same_windows(runs[1][1], runs[1][2], rel=1e-8)
 
 
 def test_the_shards_isolate_the_fault_as_one_process_does(runs):
@@ -112,6 +123,59 @@ def test_the_shards_isolate_the_fault_as_one_process_does(runs):
     # at least N samples pooled over ships, and less than N and one block (8 ships x 10)
     assert {d.n_samples for d in single} == {CFG.window}
     assert all(CFG.window <= d.n_samples < CFG.window + 8 * BLOCK for d in two)
+
+
+def test_sliced_batches_give_the_windows_of_whole_ones(runs):
+    """Batches cut in 2 slices (schema version 4): the single process merges them and
+    gives the windows of whole batches; each of 2 shards takes its own slice only (what
+    its subscription to slice K of 2 brings) and the aggregator's windows are those of the
+    shards that masked whole batches."""
+    one, by_count = _sharded((2,), 1800, slices=2)
+    _same_windows(one, runs[0])
+    _same_windows(by_count[2], runs[1][2])
+
+
+def test_a_missing_slice_and_a_foreign_one():
+    """A step whose slice never comes is processed at the delay with the slices that came
+    (counted partial); a shard refuses a slice of another shard's ships; an aggregator of 2
+    says once per filter that batches cut 3 ways reach none of its shards."""
+    fleet = Fleet(FleetConfig(ships=8, path="eight", seed=5))
+    m = Monitor(CFG)
+    for d in fleet.descriptors():
+        m.add_descriptor(d)
+    fm = m.fleets["default"]
+    lost = None
+    for k in range(20):
+        for whole in fleet.step().estimates:
+            for e in split_slices(whole, 3):
+                if k == 5 and whole.filter_id == 1 and e.slice_index == 2:
+                    lost = e
+                    continue
+                m.ingest(e)
+    assert lost is not None and lost.ship_ids.size > 0
+    assert fm.aligner.partial == 1 and not fm.aligner.parts
+    assert fm.last_processed >= 5 + CFG.max_delay_steps
+    shard = Monitor(CFG, shard=ShardSpec(0, 3))
+    agg = Monitor(CFG, aggregate=2, block_steps=BLOCK)
+    for d in fleet.descriptors():
+        shard.add_descriptor(d)
+        agg.add_descriptor(d)
+    parts = split_slices(fleet.step().estimates[0], 3)
+    with pytest.raises(Rejected) as e:
+        shard.ingest(parts[1])
+    assert e.value.reason == "other_slice"
+    shard.ingest(parts[0])
+    with pytest.raises(Rejected) as e:
+        shard.ingest(parts[0])
+    assert e.value.reason == "duplicate"
+    for p in parts:
+        agg.ingest(p)
+    afm = agg.fleets["default"]
+    assert [n.kind for n in afm.notices] == ["slices_mismatch"]
+    assert "publish with --slices 2" in afm.notices[0].summary
+    assert afm.slices_mismatch == {parts[0].filter_id: 3}
+    afm.note_slicing(parts[0].filter_id, 2)  # the publisher now cuts them 2 ways: cleared
+    assert afm.slices_mismatch == {} and len(afm.notices) == 1
 
 
 def test_the_hash_spreads_ships_and_is_stable():

@@ -16,7 +16,7 @@ import threading
 from collections.abc import Sequence
 from typing import Any
 
-from fdi_service.schema import check_fleet_name
+from fdi_service.schema import MAX_SLICES, check_fleet_name
 from fdi_service.zenoh_config import add_zenoh_arguments, default_endpoints, zenoh_config
 
 from .faults import fault_command
@@ -186,6 +186,7 @@ def _replay(a: argparse.Namespace) -> int:
         _zenoh_conf(a),
         replay,
         publish_truth=False,
+        slices=a.slices,
         descriptor_every=a.descriptor_every,
         fault_injection=fault_refusal(a),
     ) as bus:
@@ -331,6 +332,17 @@ def _run_arguments(r: argparse.ArgumentParser) -> None:
     _session_arguments(r)
 
 
+def _slice_count(text: str) -> int:
+    """``--slices``: an integer from 1 to MAX_SLICES."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if not 1 <= n <= MAX_SLICES:
+        raise argparse.ArgumentTypeError(f"{n} slices: 1 to {MAX_SLICES}")
+    return n
+
+
 def _session_arguments(r: argparse.ArgumentParser) -> None:
     """The Zenoh session, the wait for the monitor and the linger of ``run`` and ``replay``,
     and who may send fault commands."""
@@ -366,6 +378,16 @@ def _session_arguments(r: argparse.ArgumentParser) -> None:
         metavar="STEPS",
         help="put every filter's descriptor again every STEPS steps (default 200); a monitor "
         "that holds a changed descriptor from another peer withdraws it when this one comes",
+    )
+    r.add_argument(
+        "--slices",
+        type=_slice_count,
+        default=1,
+        metavar="N",
+        help=f"cut each filter's batch of a step in N slices of ships, each on its own key "
+        f"(.../estimates/N/s, schema version 4), so that shard K of N (fdi-service --shard "
+        f"K/N) receives slice K only; N is the shards' count (default 1: whole batches; "
+        f"at most {MAX_SLICES})",
     )
     r.add_argument("--log-level", default="INFO")
 
@@ -439,6 +461,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         _zenoh_conf(a),
         fleet,
         publish_truth=not a.no_truth,
+        slices=a.slices,
         descriptor_every=a.descriptor_every,
         fault_injection=fault_refusal(a),
     ) as bus:

@@ -4,6 +4,8 @@
   ``descriptor_every`` steps, and answered by a queryable on the same keys;
 - estimate batches (binary) on ``fleet/{fleet}/filters/{l}/estimates``, reliable, with
   blocking congestion control so a slow monitor slows the simulator instead of losing data;
+  with ``slices`` N > 1 each batch is cut in N slices of ships (schema version 4), slice s on
+  ``.../estimates/N/s``, so that shard K of N receives slice K only;
 - ground truth (JSON, evaluation only) on ``fleet/{fleet}/ships/{ship}/truth``;
 - fault commands: a queryable on ``fleet/{fleet}/control/faults`` (a query carrying a
   FaultCommand as JSON payload is answered with the FaultAck), and plain puts on that key.
@@ -19,6 +21,7 @@ from typing import Any
 from pydantic import ValidationError
 
 from fdi_service.schema import (
+    MAX_SLICES,
     FaultAck,
     FaultCommand,
     ShipTruth,
@@ -27,6 +30,7 @@ from fdi_service.schema import (
     estimates_key,
     faults_key,
     new_source_id,
+    split_slices,
     truth_key,
 )
 
@@ -49,8 +53,13 @@ class SimulatorBus:
         publish_truth: bool = True,
         descriptor_every: int = 200,
         fault_injection: str | None = None,
+        slices: int = 1,
     ) -> None:
+        if not 1 <= slices <= MAX_SLICES:
+            raise ValueError(f"slices {slices}: 1 to {MAX_SLICES}")
         self.conf = conf
+        #: the slices each filter's batch of a step is cut in (1: whole batches)
+        self.slices = slices
         self.fleet = fleet
         #: None: fault commands are applied; else why they are refused (--fault-injection)
         self.faults_refused = fault_injection
@@ -61,7 +70,7 @@ class SimulatorBus:
         self.source = new_source_id()
         self._session: Any = None
         self._entities: list[Any] = []
-        self._pubs: list[Any] = []
+        self._pubs: list[list[Any]] = []  # per filter, per slice
         self.acks: list[FaultAck] = []
 
     def __enter__(self) -> SimulatorBus:
@@ -71,11 +80,14 @@ class SimulatorBus:
         self._session = zenoh.open(self.conf)
         s = self._session
         self._pubs = [
-            s.declare_publisher(
-                estimates_key(name, l),
-                congestion_control=zenoh.CongestionControl.BLOCK,
-                reliability=zenoh.Reliability.RELIABLE,
-            )
+            [
+                s.declare_publisher(
+                    estimates_key(name, l, k, self.slices),
+                    congestion_control=zenoh.CongestionControl.BLOCK,
+                    reliability=zenoh.Reliability.RELIABLE,
+                )
+                for k in range(self.slices)
+            ]
             for l in range(self.fleet.n_filters)
         ]
         self._descriptors = {
@@ -89,7 +101,7 @@ class SimulatorBus:
         return self
 
     def __exit__(self, *exc: object) -> None:
-        for e in self._entities + self._pubs:
+        for e in self._entities + [p for pubs in self._pubs for p in pubs]:
             e.undeclare()
         self._entities, self._pubs = [], []
         if self._session is not None:
@@ -146,7 +158,7 @@ class SimulatorBus:
         """Wait until every estimate publisher has a matching subscriber (or timeout [s])."""
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
-            if all(p.matching_status.matching for p in self._pubs):
+            if all(p.matching_status.matching for pubs in self._pubs for p in pubs):
                 return True
             time.sleep(0.05)
         return False
@@ -163,7 +175,9 @@ class SimulatorBus:
             with self.lock:
                 r = self.fleet.step()
             for est in r.estimates:
-                self._pubs[est.filter_id].put(encode_estimates(est, self.source))
+                pubs = self._pubs[est.filter_id]
+                for part in split_slices(est, self.slices):  # empty slices too: complete
+                    pubs[part.slice_index].put(encode_estimates(part, self.source))
             if self.publish_truth and not isinstance(r, ReplayStep):
                 for s_id in range(self.fleet.n_vessels):
                     truth = ShipTruth(

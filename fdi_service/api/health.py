@@ -76,6 +76,12 @@ def _ingest_metrics(rt: ServiceRuntime, uptime: float) -> list[str]:
         ],
     )
     lines += family(
+        "fdi_ingest_estimate_bytes_total",
+        "counter",
+        "Payload bytes of the estimate batches received.",
+        [f"fdi_ingest_estimate_bytes_total {snap['estimate_bytes']}"],
+    )
+    lines += family(
         "fdi_ingest_dropped_total",
         "counter",
         "Messages dropped, by reason.",

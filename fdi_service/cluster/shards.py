@@ -6,30 +6,16 @@ import dataclasses
 import functools
 import re
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
-from ..schema import EstimateArrays
+from ..schema import EstimateArrays, ship_slice
 
 __all__ = ["ShardSpec", "shard_of"]
 
-_M1 = np.uint64(0xBF58476D1CE4E5B9)
-_M2 = np.uint64(0x94D049BB133111EB)
-
-
-def shard_of(ship_ids: npt.NDArray[np.integer[Any]], n: int) -> npt.NDArray[np.int64]:
-    """The shard (0 .. n-1) of each ship id: the splitmix64 finaliser of the id, modulo n.
-
-    Stable across processes, hosts and versions (no Python ``hash`` salt), and even over
-    ids that share their last digits (MMSI blocks of one flag state or operator).
-    """
-    x = np.asarray(ship_ids).astype(np.uint64)
-    x = (x ^ (x >> np.uint64(30))) * _M1
-    x = (x ^ (x >> np.uint64(27))) * _M2
-    x ^= x >> np.uint64(31)
-    return (x % np.uint64(n)).astype(np.int64)
+#: the ship -> shard hash is the publishers' ship -> slice hash: shard K of N takes slice K of N
+shard_of = ship_slice
 
 
 @functools.lru_cache(maxsize=256)
@@ -63,6 +49,16 @@ class ShardSpec:
         """Which of ``ship_ids`` this shard takes (read-only: a filter's batches bring the
         same ids step after step, and their answer is kept)."""
         return _mine(np.ascontiguousarray(ship_ids, np.int64).tobytes(), self.index, self.count)
+
+    def takes_slice(self, index: int, count: int) -> bool:
+        """Whether slice ``index`` of ``count`` holds ships of this shard: slice K of N, or
+        any slice of a count N does not divide (whose ships are then masked)."""
+        return count % self.count != 0 or index % self.count == self.index
+
+    def slices_taken(self, count: int) -> int:
+        """How many of a step's ``count`` slices of a filter hold this shard's ships (the
+        slices :meth:`takes_slice` takes)."""
+        return count // self.count if count % self.count == 0 else count
 
     def take(self, b: EstimateArrays) -> EstimateArrays:
         """The rows of batch ``b`` of this shard's ships (what a shard's decoder keeps)."""

@@ -3,14 +3,21 @@
 A step is processed when every filter of the grid has reported it, or once a batch
 ``max_delay_steps`` newer has arrived (:class:`StepAligner`). A source that restarts its step
 count, or jumps ahead, is believed only once every filter confirms it.
+
+A publisher may cut a filter's batch of a step in slices of ships (schema version 4,
+:func:`~fdi_service.schema.split_slices`). The filter has reported the step when every
+slice this reader takes has come (``slices_taken``: all of them, or a shard's); they are
+merged into one batch (:func:`~fdi_service.schema.merge_slices`). A step released by the
+delay with some slices missing takes the slices that came, and counts the filter's batch
+in ``partial``: its missing ships are not tracked that step, as a ship a batch leaves out.
 """
 
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
-from ..schema import EstimateArrays
+from ..schema import EstimateArrays, merge_slices
 
 __all__ = [
     "CONFIRM_STEPS",
@@ -49,13 +56,27 @@ class StepAligner:
         Filters of the grid.
     max_delay_steps : int
         How far a step may lag behind the newest before it is processed [steps].
+    slices_taken : callable, optional
+        How many of a filter's ``S`` slices of a step this reader takes (default: all S;
+        a shard's :meth:`~fdi_service.cluster.shards.ShardSpec.slices_taken`).
     """
 
-    def __init__(self, fleet: str, n_filters: int, max_delay_steps: int) -> None:
+    def __init__(
+        self,
+        fleet: str,
+        n_filters: int,
+        max_delay_steps: int,
+        slices_taken: Callable[[int], int] | None = None,
+    ) -> None:
         self.fleet = fleet
         self.n_filters = n_filters
         self.max_delay_steps = max_delay_steps
+        self.slices_taken = slices_taken or (lambda count: count)
         self.pending: dict[int, dict[int, EstimateArrays]] = {}
+        #: the slices of a filter's step that came so far, while some are missing
+        self.parts: dict[int, dict[int, list[EstimateArrays]]] = {}
+        #: filters' batches of a step processed with some of their slices missing
+        self.partial = 0
         self.last_processed = -1
         #: filters whose batches came from far behind (a restart once all of them do)
         self._stale: dict[int, tuple[int, int]] = {}
@@ -103,7 +124,23 @@ class StepAligner:
         slot = self.pending.setdefault(b.step, {})
         if b.filter_id in slot:
             raise Rejected("duplicate", f"{self.fleet}/{b.filter_id} step {b.step} twice")
-        slot[b.filter_id] = b
+        want = self.slices_taken(b.slice_count) if b.slice_count > 1 else 1
+        if want <= 1:
+            slot[b.filter_id] = b if b.slice_count == 1 else merge_slices([b])
+            return restarted
+        parts = self.parts.setdefault(b.step, {}).setdefault(b.filter_id, [])
+        if any(p.slice_index == b.slice_index or p.slice_count != b.slice_count for p in parts):
+            raise Rejected(
+                "duplicate",
+                f"{self.fleet}/{b.filter_id} step {b.step}: slice {b.slice_index} of "
+                f"{b.slice_count} twice, or slices of two counts",
+            )
+        parts.append(b)
+        if len(parts) == want:
+            slot[b.filter_id] = merge_slices(parts)
+            del self.parts[b.step][b.filter_id]
+            if not self.parts[b.step]:
+                del self.parts[b.step]
         return restarted
 
     def ready(self, all_described: bool) -> Iterator[tuple[int, dict[int, EstimateArrays]]]:
@@ -126,7 +163,11 @@ class StepAligner:
             s = min(self.pending)
             if len(self.pending[s]) < self.n_filters and newest - s < wait:
                 break
-            yield s, self.pending.pop(s)
+            batches = self.pending.pop(s)
+            for l, parts in sorted(self.parts.pop(s, {}).items()):
+                batches[l] = merge_slices(parts)  # released by the delay: the slices that came
+                self.partial += 1
+            yield s, batches
             self.last_processed = s
 
     def restart(self, step: int) -> None:
@@ -138,6 +179,7 @@ class StepAligner:
             self.last_processed,
         )
         self.pending.clear()
+        self.parts.clear()
         self.last_processed = -1
 
 

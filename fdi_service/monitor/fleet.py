@@ -126,6 +126,9 @@ class FleetMonitor:
         #: this monitor's part in a sharded deployment (:mod:`.roles`); None: one process
         self.shard: ShardRole | None = None
         self.aggregator: AggregatorRole | None = None
+        #: an aggregator's: the filters whose batches come in a slice count its shards do
+        #: not subscribe to, and that count (:meth:`note_slicing`)
+        self.slices_mismatch: dict[int, int] = {}
         for d in descriptors:
             self.add_descriptor(d)
 
@@ -481,6 +484,16 @@ class FleetMonitor:
                 f"inputs; the descriptor declares {list(d.output_channels)} and "
                 f"{list(d.input_channels)}",
             )
+        if self.aggregator is not None:
+            self.note_slicing(b.filter_id, b.slice_count, b.source)
+        if b.slice_count > 1 and self.shard is not None:
+            spec = self.shard.spec
+            if not spec.takes_slice(b.slice_index, b.slice_count):
+                raise Rejected(
+                    "other_slice",
+                    f"{self.fleet}/{b.filter_id}: slice {b.slice_index} of {b.slice_count} "
+                    f"holds no ship of shard {spec}",
+                )
         self._check_source(b)
         if self.aligner.accept(b):
             # the source restarted its step count (a simulator or fusion centre came back):
@@ -488,6 +501,30 @@ class FleetMonitor:
             # under way and the history are kept
             self.rings.reset()
             self.restarts += 1
+
+    def note_slicing(self, filter_id: int, count: int, source: int | None = None) -> None:
+        """An aggregator's: filter ``filter_id``'s batches come in ``count`` slices (1:
+        whole). A count other than the shards' reaches none of them (shard K subscribes to
+        slice K of N): noted in :attr:`slices_mismatch` and said once in a notice; a batch of
+        the right count clears it."""
+        agg = self.aggregator
+        if agg is None:
+            return
+        if count == 1 or count == agg.n_shards:
+            self.slices_mismatch.pop(filter_id, None)
+            return
+        if self.slices_mismatch.get(filter_id) == count:
+            return
+        self.slices_mismatch[filter_id] = count
+        n = agg.n_shards
+        self._notice(
+            "slices_mismatch",
+            f"filter {filter_id}: its batches come in {count} slices, and the {n} shards "
+            f"subscribe to slice K of {n}: they get none of them (publish with --slices {n}, "
+            "or unsliced)",
+            filter_id,
+            source,
+        )
 
     def _check_source(self, b: EstimateArrays) -> None:
         """Take only the batches of the filter's own source (:mod:`.sources`)."""

@@ -53,6 +53,7 @@ class Monitor:
         fm = self.fleets[d.fleet] = FleetMonitor(d.fleet, self.cfg, [d])
         if self.shard is not None:
             fm.shard = ShardRole(self.shard, self.source, self.block_steps)
+            fm.aligner.slices_taken = self.shard.slices_taken
         if self.aggregate is not None:
             fm.aggregator = AggregatorRole(self.aggregate, self.block_steps)
 

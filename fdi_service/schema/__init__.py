@@ -9,10 +9,12 @@ codec), :mod:`.reports` (results, diagnosis, health), :mod:`.api` (HTTP bodies).
 
 This package is imported by ``vessel_sim`` and ``clients``; it imports nothing of theirs.
 
-Zenoh key space (versions 1 to 3, see docs/api.md):
+Zenoh key space (versions 1 to 4, see docs/api.md):
 
 - ``fleet/{fleet}/filters/{filter}/descriptor``  -- :class:`FilterDescriptor` (JSON; queryable)
 - ``fleet/{fleet}/filters/{filter}/estimates``   -- estimate batch (binary)
+- ``fleet/{fleet}/filters/{filter}/estimates/{S}/{s}`` -- slice s of S of a batch (binary,
+  version 4: the ships whose :func:`ship_slice` is s; a shard K/S takes slice K only)
 - ``fleet/{fleet}/ships/{ship}/truth``            -- :class:`ShipTruth` (JSON, evaluation only)
 - ``fleet/{fleet}/control/faults``               -- :class:`FaultCommand` (JSON; queryable
   replying :class:`FaultAck`)
@@ -44,6 +46,7 @@ from .api import (
 from .base import (
     ACCEPTED_VERSIONS,
     KIND_SPECS,
+    MAX_SLICES,
     OUTPUT_NAMES,
     PHYSICAL_PARAMETERS,
     SCHEMA_VERSION,
@@ -61,6 +64,7 @@ from .base import (
     liveliness_key,
     new_source_id,
     parse_change,
+    ship_slice,
     truth_key,
 )
 from .estimates import (
@@ -71,6 +75,8 @@ from .estimates import (
     ShipEstimate,
     decode_estimates,
     encode_estimates,
+    merge_slices,
+    split_slices,
 )
 from .messages import (
     FAULT_KINDS,
@@ -164,6 +170,10 @@ __all__ = [
     "descriptor_key",
     "encode_estimates",
     "estimates_key",
+    "ship_slice",
+    "MAX_SLICES",
+    "split_slices",
+    "merge_slices",
     "faults_key",
     "health_key",
     "liveliness_key",

@@ -28,6 +28,11 @@ __all__ = [
 # ---------------------------------------------------------------- REST API bodies
 class IngestInfo(BaseModel):
     received: int
+    estimate_bytes: int = Field(
+        0,
+        description="Payload bytes of the estimate batches received since start [B] (a shard "
+        "receives its slice's share of sliced batches, all of whole ones)",
+    )
     processed: int
     dropped: dict[str, int] = Field(description="Dropped messages by reason")
     dropped_total: int
@@ -138,6 +143,16 @@ class FleetInfo(BaseModel):
     samples_seen: int
     windows: int
     restarts: int = Field(description="Times the source's step count restarted")
+    partial_batches: int = Field(
+        0,
+        description="Filters' steps processed with some of their slices missing (sliced "
+        "batches, schema version 4: the missing ships untracked that step)",
+    )
+    slices_mismatch: dict[str, int] = Field(
+        default_factory=dict,
+        description="An aggregator's: per filter, the slice count of batches its shards do "
+        "not subscribe to (publish with --slices N, N the shards)",
+    )
     last_step: int = Field(description="Newest step processed (-1: none since start) [steps]")
 
 

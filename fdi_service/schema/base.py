@@ -6,13 +6,17 @@ import math
 import re
 import secrets
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
+import numpy as np
+import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, field_validator
 
 __all__ = [
     "SCHEMA_VERSION",
     "ACCEPTED_VERSIONS",
+    "MAX_SLICES",
+    "ship_slice",
     "alarm_id",
     "OUTPUT_NAMES",
     "KindSpec",
@@ -36,11 +40,17 @@ __all__ = [
 #: the version this code writes: 2 added the kinematic and linear model kinds, declared
 #: outputs and inputs, the per-ship measured flag and the grid's geodetic reference; 3 added
 #: the publisher's source id to estimate batches (a second publisher on one fleet is told
-#: apart) and the fleet notices on ``fdi/{fleet}/alarms/notice``
-SCHEMA_VERSION = 3
+#: apart) and the fleet notices on ``fdi/{fleet}/alarms/notice``; 4 added the ship slice of
+#: an estimate batch (slice s of S, by :func:`ship_slice`) and its key
+#: ``fleet/{fleet}/filters/{filter}/estimates/{S}/{s}``, so that a shard subscribes to its
+#: ships only
+SCHEMA_VERSION = 4
 #: the versions it reads (a version-1 message is a ship3dof/usv filter measuring x, y, psi
-#: with a 3-vector input every step; a version-1 or -2 batch has source 0, "not said")
-ACCEPTED_VERSIONS: tuple[int, ...] = (1, 2, 3)
+#: with a 3-vector input every step; a version-1 or -2 batch has source 0, "not said"; a
+#: version-1 to -3 batch is whole: slice 0 of 1)
+ACCEPTED_VERSIONS: tuple[int, ...] = (1, 2, 3, 4)
+#: the most slices a publisher may cut a filter's batches into (a slice count is a shard count)
+MAX_SLICES = 256
 
 
 def new_source_id() -> int:
@@ -117,8 +127,34 @@ def descriptor_key(fleet: str, filter_id: int | str) -> str:
     return f"fleet/{fleet}/filters/{filter_id}/descriptor"
 
 
-def estimates_key(fleet: str, filter_id: int | str) -> str:
-    return f"fleet/{fleet}/filters/{filter_id}/estimates"
+def estimates_key(
+    fleet: str, filter_id: int | str, slice_index: int | str = 0, slice_count: int | str = 1
+) -> str:
+    """The key of a filter's estimate batches; of slice ``slice_index`` of ``slice_count``
+    (:func:`ship_slice`) when the publisher cuts them (``.../estimates/{S}/{s}``, version 4);
+    ``slice_index="*"`` and a count: the key expression of every slice of that count."""
+    key = f"fleet/{fleet}/filters/{filter_id}/estimates"
+    return key if slice_count == 1 else f"{key}/{slice_count}/{slice_index}"
+
+
+_M1 = np.uint64(0xBF58476D1CE4E5B9)
+_M2 = np.uint64(0x94D049BB133111EB)
+
+
+def ship_slice(ship_ids: npt.NDArray[np.integer[Any]], n: int) -> npt.NDArray[np.int64]:
+    """The slice (0 .. n-1) of each ship id: the splitmix64 finaliser of the id, modulo n.
+
+    A publisher that cuts its batches in n slices puts each ship in this slice, and shard
+    K of n (``fdi-service --shard K/n``) takes the ships of slice K, so the two agree
+    without talking. Stable across processes, hosts and versions (no Python ``hash``
+    salt), and even over ids that share their last digits (MMSI blocks of one flag state
+    or operator).
+    """
+    x = np.asarray(ship_ids).astype(np.uint64)
+    x = (x ^ (x >> np.uint64(30))) * _M1
+    x = (x ^ (x >> np.uint64(27))) * _M2
+    x ^= x >> np.uint64(31)
+    return (x % np.uint64(n)).astype(np.int64)
 
 
 def truth_key(fleet: str, ship: int | str) -> str:

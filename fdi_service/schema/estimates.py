@@ -3,16 +3,25 @@ path (:func:`encode_estimates` / :func:`decode_estimates`)."""
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import struct
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from .base import ACCEPTED_VERSIONS, SCHEMA_VERSION, _Message, check_fleet_name
+from .base import (
+    ACCEPTED_VERSIONS,
+    MAX_SLICES,
+    SCHEMA_VERSION,
+    _Message,
+    check_fleet_name,
+    ship_slice,
+)
 
 __all__ = [
     "ShipEstimate",
@@ -22,6 +31,8 @@ __all__ = [
     "MAX_SHIPS_PER_BATCH",
     "encode_estimates",
     "decode_estimates",
+    "split_slices",
+    "merge_slices",
 ]
 
 
@@ -75,6 +86,9 @@ class EstimateArrays:
     ``track_age (n,)``, ``measured (n,)`` bool, ``y_pred, innovation, z (n, c)``,
     ``innovation_cov (n, c, c)``, ``u (n, q)`` (version-1 batches: c = q = 3, all measured).
     ``source`` is the publisher's id (0: not said, as in version-1 and -2 batches).
+    ``slice_index`` of ``slice_count``: which ships of the filter's step the batch holds,
+    those whose :func:`~fdi_service.schema.base.ship_slice` is ``slice_index`` (version 4;
+    0 of 1, every ship, before).
     """
 
     fleet: str
@@ -90,6 +104,8 @@ class EstimateArrays:
     z: npt.NDArray[np.float64]
     measured: npt.NDArray[np.bool_] | None = None
     source: int = 0
+    slice_index: int = 0
+    slice_count: int = 1
 
     @property
     def n_outputs(self) -> int:
@@ -173,6 +189,7 @@ _MAGIC = b"FDIE"
 _HEAD = struct.Struct("<4sHHIqdIH")  # magic, version, flags, filter, step, time, n, fleet len
 _DIMS = struct.Struct("<BB")  # version 2: outputs c, inputs q
 _SOURCE = struct.Struct("<Q")  # version 3: the publisher's source id
+_SLICE = struct.Struct("<HH")  # version 4: slice index s, slice count S
 MAX_SHIPS_PER_BATCH = 100_000
 
 
@@ -185,11 +202,13 @@ def encode_estimates(b: EstimateArrays, source: int | None = None) -> bytes:
 
     Layout (little-endian): ``<4sHHIqdIH`` header (magic ``FDIE``, schema version, flags,
     filter id, step, time [s], n ships, fleet-name length), ``<BB`` (c outputs, q inputs),
-    ``<Q`` the publisher's source id, the UTF-8 fleet name, ``int64[n]`` ship ids,
+    ``<Q`` the publisher's source id, ``<HH`` the slice s of S (version 4), the UTF-8
+    fleet name, ``int64[n]`` ship ids,
     ``int64[n]`` track ages, ``uint8[n]`` measured flags, then
     ``float64[n, 3c + c(c+1)/2 + q]`` rows of y_pred (c), innovation (c), the upper triangle
-    of S row-wise, u (q) and z (c). Read by :func:`decode_estimates` also: version 2 (no
-    source id) and version 1 (c = q = 3, no dimension bytes, no flags, no source id).
+    of S row-wise, u (q) and z (c). Read by :func:`decode_estimates` also: version 3 (no
+    slice: the whole batch), version 2 (no source id either) and version 1 (c = q = 3, no
+    dimension bytes, no flags, no source id).
     ``source`` (default: ``b.source``) is the publisher's id (:func:`new_source_id`).
     """
     fleet = b.fleet.encode()
@@ -212,6 +231,7 @@ def encode_estimates(b: EstimateArrays, source: int | None = None) -> bytes:
             head,
             _DIMS.pack(c, q),
             _SOURCE.pack(b.source if source is None else source),
+            _SLICE.pack(b.slice_index, b.slice_count),
             fleet,
             np.ascontiguousarray(b.ship_ids, dtype="<i8").tobytes(),
             np.ascontiguousarray(b.track_age, dtype="<i8").tobytes(),
@@ -242,6 +262,13 @@ def _fleet_name(raw: bytes) -> str:
         raise DecodeError("bad_fleet", str(exc)) from None
 
 
+@functools.lru_cache(maxsize=1024)
+def _in_slice(ids: bytes, index: int, count: int) -> bool:
+    """Whether every int64 id of ``ids`` is in slice ``index`` of ``count`` (a publisher
+    sends the same ids step after step: the answer is kept)."""
+    return bool((ship_slice(np.frombuffer(ids, np.int64), count) == index).all())
+
+
 def _positive_definite(cov: npt.NDArray[np.float64]) -> bool:
     """Whether every matrix of the (n, c, c) stack is positive definite (c <= 3: Sylvester's
     leading minors in closed form; larger: a Cholesky per stack)."""
@@ -266,13 +293,15 @@ def _positive_definite(cov: npt.NDArray[np.float64]) -> bool:
     return True
 
 
-def _dims_and_source(payload: bytes, version: int, n: int) -> tuple[int, int, int, int, int]:
+def _dims_and_source(
+    payload: bytes, version: int, n: int
+) -> tuple[int, int, int, int, tuple[int, int], int]:
     """What follows the header, by schema version: outputs c, inputs q, the bytes of the
-    measured flags, the source id, and the offset after them (DecodeError: truncated,
-    bad_dims)."""
+    measured flags, the source id, the slice (s, S), and the offset after them
+    (DecodeError: truncated, bad_dims, bad_slice)."""
     off = _HEAD.size
     if version == 1:
-        return 3, 3, 0, 0, off
+        return 3, 3, 0, 0, (0, 1), off
     if len(payload) < off + _DIMS.size:
         raise DecodeError("truncated", "no dimension bytes after the header")
     c, q = _DIMS.unpack_from(payload, off)
@@ -283,9 +312,19 @@ def _dims_and_source(payload: bytes, version: int, n: int) -> tuple[int, int, in
             raise DecodeError("truncated", "no source id after the dimension bytes")
         (source,) = _SOURCE.unpack_from(payload, off)
         off += _SOURCE.size
+    part = (0, 1)
+    if version >= 4:
+        if len(payload) < off + _SLICE.size:
+            raise DecodeError("truncated", "no slice after the source id")
+        part = _SLICE.unpack_from(payload, off)
+        off += _SLICE.size
+        if not (1 <= part[1] <= MAX_SLICES and part[0] < part[1]):
+            raise DecodeError(
+                "bad_slice", f"slice {part[0]} of {part[1]} (1 to {MAX_SLICES} slices, s < S)"
+            )
     if not (1 <= c <= 3 and q <= 3):
         raise DecodeError("bad_dims", f"{c} outputs and {q} inputs (1-3 and 0-3 allowed)")
-    return c, q, n, source, off
+    return c, q, n, source, part, off
 
 
 def decode_estimates(
@@ -302,8 +341,8 @@ def decode_estimates(
     ------
     DecodeError
         With ``reason`` one of ``truncated``, ``bad_magic``, ``bad_version``, ``too_large``,
-        ``bad_length``, ``bad_fleet``, ``bad_ids``, ``bad_dims``, ``non_finite``,
-        ``bad_covariance``.
+        ``bad_length``, ``bad_fleet``, ``bad_ids``, ``bad_dims``, ``bad_slice``,
+        ``non_finite``, ``bad_covariance``.
     """
     if len(payload) < _HEAD.size:
         raise DecodeError("truncated", f"{len(payload)} bytes is shorter than the header")
@@ -316,7 +355,7 @@ def decode_estimates(
         )
     if n > MAX_SHIPS_PER_BATCH:
         raise DecodeError("too_large", f"{n} ships in one batch (max {MAX_SHIPS_PER_BATCH})")
-    c, q, flag_bytes, source, off = _dims_and_source(payload, version, n)
+    c, q, flag_bytes, source, part, off = _dims_and_source(payload, version, n)
     width = _floats_per_ship(c, q)
     expected = off + flen + 16 * n + flag_bytes + 8 * width * n
     if len(payload) != expected:
@@ -335,11 +374,16 @@ def decode_estimates(
         measured = flag.astype(bool)
         off += n
     rows = np.frombuffer(payload, "<f8", n * width, off).reshape(n, width)
+    if part[1] > 1 and n and not _in_slice(ids.tobytes(), *part):
+        raise DecodeError(
+            "bad_slice", f"a ship of the batch is not of slice {part[0]} of {part[1]}"
+        )
     if keep is not None:
         mask = keep(ids)
-        ids, age, rows = ids[mask], age[mask], rows[mask]
-        measured = None if measured is None else measured[mask]
-        n = int(ids.size)
+        if not mask.all():  # a slice of the shard's own ships is taken whole
+            ids, age, rows = ids[mask], age[mask], rows[mask]
+            measured = None if measured is None else measured[mask]
+            n = int(ids.size)
     if step < 0 or (n and (ids.min() < 0 or age.min() < 0)):
         raise DecodeError("bad_ids", "negative step, ship id or track age")
     # publishers send ids in order; only an unordered batch needs the sort
@@ -366,4 +410,61 @@ def decode_estimates(
         z=rows[:, a + q : a + q + c].copy(),
         measured=measured,
         source=int(source),
+        slice_index=int(part[0]),
+        slice_count=int(part[1]),
     )
+
+
+_ROWS = ("ship_ids", "track_age", "y_pred", "innovation", "innovation_cov", "u", "z")
+
+
+def split_slices(b: EstimateArrays, count: int) -> list[EstimateArrays]:
+    """Batch ``b`` cut in ``count`` slices by :func:`~fdi_service.schema.base.ship_slice`:
+    slice s holds the ships of slice s, in ``b``'s order, and is put on
+    ``estimates_key(fleet, filter, s, count)``. Every slice is returned, empty ones too: a
+    reader knows a step's slice is complete when it comes, not when a timeout says so."""
+    if not 1 <= count <= MAX_SLICES:
+        raise ValueError(f"{count} slices: 1 to {MAX_SLICES}")
+    if count == 1:
+        return [b]
+    of = ship_slice(b.ship_ids, count)
+    out = []
+    for s in range(count):
+        m = of == s
+        rows = {name: getattr(b, name)[m] for name in _ROWS}
+        meas = None if b.measured is None else b.measured[m]
+        out.append(dataclasses.replace(b, **rows, measured=meas, slice_index=s, slice_count=count))
+    return out
+
+
+def merge_slices(parts: list[EstimateArrays]) -> EstimateArrays:
+    """The slices of one filter's step (some of them, or all) as one batch, the ships in
+    ascending id order (as publishers send them), slice 0 of 1.
+
+    Raises
+    ------
+    ValueError
+        If the parts are not of one fleet, filter, step and source, or share a ship.
+    """
+    if not parts:
+        raise ValueError("no slices to merge")
+    first = parts[0]
+    key = (first.fleet, first.filter_id, first.step, first.source)
+    if any((p.fleet, p.filter_id, p.step, p.source) != key for p in parts):
+        raise ValueError("slices of different batches")
+    if len(parts) == 1:
+        return dataclasses.replace(first, slice_index=0, slice_count=1)
+    ids = np.concatenate([p.ship_ids for p in parts])
+    order = np.argsort(ids, kind="stable")
+    if ids.size > 1 and not bool(np.all(np.diff(ids[order]) > 0)):
+        raise ValueError("a ship in two slices of one batch")
+    rows: dict[str, Any] = {
+        name: np.concatenate([getattr(p, name) for p in parts])[order] for name in _ROWS
+    }
+    flags = [p.measured for p in parts]
+    meas = (
+        None
+        if all(f is None for f in flags)
+        else np.concatenate([p.measured_mask for p in parts])[order]
+    )
+    return dataclasses.replace(first, **rows, measured=meas, slice_index=0, slice_count=1)

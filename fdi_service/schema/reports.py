@@ -333,7 +333,11 @@ class AlarmEvent(_Message):
 
 
 NoticeKind = Literal[
-    "descriptor_changed", "descriptor_confirmed", "second_source", "source_takeover"
+    "descriptor_changed",
+    "descriptor_confirmed",
+    "second_source",
+    "source_takeover",
+    "slices_mismatch",
 ]
 
 
@@ -347,7 +351,10 @@ class FleetNotice(_Message):
     - ``second_source``: a second publisher (another source id) sends a filter's batches;
       they are dropped as ``other_source``;
     - ``source_takeover``: a new source took a filter over from a silent one (a publisher
-      that restarted).
+      that restarted);
+    - ``slices_mismatch`` (version 4): an aggregator of N shards sees a filter's batches cut
+      in a number of slices that is not N: shard K subscribes to slice K of N only, so the
+      shards get none of them (start the publisher with ``--slices N``, or none).
     """
 
     fleet: str
