@@ -59,6 +59,11 @@ def turned(c: Array, s: Array, v: Array) -> Array:
     return out
 
 
+#: the heading each vector of body_regressors' stack is turned into, as an index of its
+#: cosines (0, 1, 2: the headings at k-3, k-2, k-1)
+_HEADING_OF = np.array([2, 1, 0, 2, 1, 2, 1])
+
+
 def body_regressors(hy: Array, he: Array, hu: Array, z: Array | None = None) -> tuple[Array, Array]:
     """Regressors and target of a local filter's own-output model in its body frame.
 
@@ -89,22 +94,30 @@ def body_regressors(hy: Array, he: Array, hu: Array, z: Array | None = None) -> 
 
     Returns
     -------
-    phi : (..., 3, 20) array
+    phi : (..., 3, 28) array
     target : (..., 3) array
     """
     k = 4
     cos, sin = np.cos(hy[..., 1:k, 2]), np.sin(hy[..., 1:k, 2])  # the headings at k-3 .. k-1
-
-    def rot(j: int, v: Array) -> Array:  # R(psi(j))^T v
-        return turned(cos[..., j - 1], sin[..., j - 1], v)
-
-    def beta(j: int) -> Array:
-        return rot(j - 1, hy[..., j, :] - hy[..., j - 1, :])
-
-    target = beta(k) if z is None else rot(k - 1, z - hy[..., k - 1, :])
-    b1, b2 = beta(k - 1), beta(k - 2)
-    u1, u2 = rot(k - 1, hu[..., k - 1, :]), rot(k - 2, hu[..., k - 2, :])
-    e1, e2 = rot(k - 1, he[..., k - 1, :]), rot(k - 2, he[..., k - 2, :])
+    # the seven vectors, each turned into the heading of its sample, as one stack (one
+    # rotation instead of seven: at a few ships a step, numpy's per-call cost dominated):
+    # beta(k) (or the measured increment), beta(k-1) and beta(k-2), where
+    # beta(j) = R(psi(j-1))^T (y(j) - y(j-1)); u and e at k-1 and k-2
+    d = np.diff(hy, axis=-2)  # d[..., j - 1] = y(j) - y(j-1)
+    first = d[..., k - 1, :] if z is None else z - hy[..., k - 1, :]
+    vs = np.concatenate(
+        [
+            first[..., None, :],
+            d[..., [k - 2, k - 3], :],
+            hu[..., [k - 1, k - 2], :],
+            he[..., [k - 1, k - 2], :],
+        ],
+        axis=-2,
+    )
+    r = turned(cos[..., _HEADING_OF], sin[..., _HEADING_OF], vs)
+    target = r[..., 0, :]
+    b1, e1, e2 = r[..., 1, :], r[..., 5, :], r[..., 6, :]
+    u1 = r[..., 3, :]
     r1 = b1[..., 2:3]
     # the frame turns: by the yaw increment between samples, and by the heading correction
     # K eps_psi of the measurement update (the filter moves along its posterior heading)
@@ -119,6 +132,7 @@ def body_regressors(hy: Array, he: Array, hu: Array, z: Array | None = None) -> 
         ],
         axis=-1,
     )
-    reg = np.concatenate([b1, b2, u1, u2, e1, e2, turn], axis=-1)
+    lead = r.shape[:-2]
+    reg = np.concatenate([r[..., 1:, :].reshape(*lead, 18), turn], axis=-1)
     phi = np.repeat(reg[..., None, :], 3, axis=-2)  # the same regressors for each output
     return phi, target

@@ -633,17 +633,24 @@ def fused_rows(
         psi_c = np.angle(np.einsum("ml,lm->m", w, np.exp(1j * hy[:, :, HISTORY - 1, 2])))
         ref = hy[:, :, HISTORY - 1 : HISTORY, :]
         cos, sin = np.cos(psi_c)[None, :, None], np.sin(psi_c)[None, :, None]
-
-        def rot(a: Array) -> Array:
-            return turned(cos, sin, a)
-
-        phi_all, base_all = regressors(
-            rot(hy[:, :, :HISTORY, :] - ref),
-            rot(hu[:, :, HISTORY - 1 : HISTORY, :])[:, :, 0],
-            rot(he[:, :, HISTORY - 1 : HISTORY, :])[:, :, 0],
-            "increments",
+        # the history, u and e at k-1 and the target, turned as one stack (one rotation)
+        turn = turned(
+            cos,
+            sin,
+            np.concatenate(
+                [
+                    hy[:, :, :HISTORY, :] - ref,
+                    hu[:, :, HISTORY - 1 : HISTORY, :],
+                    he[:, :, HISTORY - 1 : HISTORY, :],
+                    (tgt_src - ref[:, :, 0])[:, :, None],
+                ],
+                axis=2,
+            ),
         )
-        tgt_src = turned(cos[..., 0], sin[..., 0], tgt_src - ref[:, :, 0])
+        phi_all, base_all = regressors(
+            turn[:, :, :HISTORY], turn[:, :, HISTORY], turn[:, :, HISTORY + 1], "increments"
+        )
+        tgt_src = turn[:, :, HISTORY + 2]
     else:
         phi_all, base_all = regressors(
             hy[:, :, :HISTORY, :], hu[:, :, HISTORY - 1, :], he[:, :, HISTORY - 1, :], basis
