@@ -70,9 +70,13 @@ class DrillRun:
     shard_gone_after: int
     #: the publisher's slices per batch (1: whole batches)
     slices: int = 1
-    #: estimate batches' payload bytes received by shard 0, shard 1 and the standby (which
-    #: subscribes to every batch) when shard 1 was killed [B]
+    #: estimate batches' payload bytes received by shard 0, shard 1 and the standby when
+    #: shard 1 was killed, and the whole stream's (every batch and slice, as the listener on
+    #: host 1 got them) [B]
     received_bytes: dict[str, int] = field(default_factory=dict)
+    #: whether the standby still subscribed to the estimate batches then (it should not: its
+    #: fleet was calibrated, the shards take them)
+    standby_receives: bool = True
     notes: list[str] = field(default_factory=list)
 
     @property
@@ -140,8 +144,9 @@ class _Proc:
 
 
 class _Alarms(threading.Thread):
-    """Every alarm put on ``fdi/default/alarms/*`` through ``router``, and what the clients'
-    Listener passes on (bounded: it stops on ``stop`` or after 900 s)."""
+    """Every alarm put on ``fdi/default/alarms/*`` through ``router``, what the clients'
+    Listener passes on, and the bytes of every estimate batch and slice (the whole stream,
+    as one process would receive it); bounded: it stops on ``stop`` or after 900 s."""
 
     def __init__(self, router: str) -> None:
         super().__init__(daemon=True)
@@ -149,19 +154,28 @@ class _Alarms(threading.Thread):
         self.got: list[dict[str, Any]] = []
         self.passed: list[AlarmEvent] = []
         self.repeated = 0
+        self.stream_bytes = 0
+
+    def _count(self, sample: Any) -> None:
+        self.stream_bytes += len(sample.payload.to_bytes())
 
     def run(self) -> None:
         import zenoh
 
         with zenoh.open(zenoh_config(connect=[self.router], mode="client")) as s:
-            sub: Any = s.declare_subscriber(
-                "fdi/default/alarms/*", lambda x: self.got.append(json.loads(x.payload.to_bytes()))
-            )
+            subs: list[Any] = [
+                s.declare_subscriber(
+                    "fdi/default/alarms/*",
+                    lambda x: self.got.append(json.loads(x.payload.to_bytes())),
+                ),
+                s.declare_subscriber("fleet/default/filters/*/estimates/**", self._count),
+            ]
             with Listener(s, "default", on_alarm=self.passed.append) as lis:
                 self.ready.set()
                 self.stop.wait(900)
                 self.repeated = lis.repeated
-            sub.undeclare()
+            for sub in subs:
+                sub.undeclare()
 
 
 def _stored(db: Path) -> list[Diagnosis]:
@@ -261,7 +275,10 @@ def drill(
         until("three windows more", lambda: len(standby.reports()) >= at_takeover + 3, 300)
         shard_gone_after = max(r["window_index"] for r in standby.reports())
         received = {p.name: int(p.health()["ingest"]["estimate_bytes"]) for p in procs[:2]}
-        received["standby"] = int(standby.health()["ingest"]["estimate_bytes"])
+        standby_health = standby.health()
+        received["standby"] = int(standby_health["ingest"]["estimate_bytes"])
+        received["stream"] = alarms.stream_bytes
+        standby_receives = bool(standby_health["deployment"]["receives_estimates"])
         say("  killing shard 1 (-9)")
         procs[1].kill()
         if sim.wait(timeout=600) != 0:
@@ -303,5 +320,6 @@ def drill(
         shard_gone_after=shard_gone_after,
         slices=slices,
         received_bytes=received,
+        standby_receives=standby_receives,
         notes=notes,
     )

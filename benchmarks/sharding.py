@@ -335,6 +335,8 @@ class Failover:
     isolated_after_onset: bool
     incomplete_windows: int
     incomplete_said_healthy: int
+    #: estimate bytes shard 0, shard 1 and the standby received, and the whole stream [B]
+    received_bytes: dict[str, int] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
 
 
@@ -356,6 +358,7 @@ def failover(steps: int = 3900, onset: float = 2100.0, speed: float = 40.0) -> F
         isolated_after_onset=bool(after) and all(r.isolated[:1] == [2] for r in after),
         incomplete_windows=len(gone),
         incomplete_said_healthy=sum("healthy" in r.status.values() for r in gone),
+        received_bytes=run.received_bytes,
         notes=run.notes,
     )
 
@@ -476,6 +479,15 @@ def main(argv: list[str] | None = None) -> int:
             f"{fo.isolated_after_onset}; shard killed: {fo.incomplete_windows} incomplete "
             f"windows, {fo.incomplete_said_healthy} of them said healthy"
         )
+        got = fo.received_bytes
+        if got.get("stream"):
+            print(
+                "  estimate bytes received (whole batches), against the stream's "
+                f"{got['stream'] / 1e6:.2f} MB: "
+                + ", ".join(
+                    f"{k} {100 * v / got['stream']:.0f} %" for k, v in got.items() if k != "stream"
+                )
+            )
     RESULTS.mkdir(exist_ok=True)
     name = "sharding_quick.json" if a.quick else "sharding.json"
     if a.failover_only or a.no_failover:

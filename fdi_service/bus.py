@@ -68,6 +68,9 @@ class ZenohBus:
         self.runtime = runtime
         self._session: Any = None
         self._entities: list[Any] = []
+        #: the subscribers of the estimate batches (estimate_subscriptions); none while an
+        #: aggregator's fleets are all calibrated (ServiceRuntime._follow_estimates)
+        self._estimates: list[Any] = []
         self._asked: dict[str, float] = {}
 
     def start(self) -> None:
@@ -76,13 +79,8 @@ class ZenohBus:
 
         self._session = zenoh.open(self.conf)
         f, rt = self.fleet, self.runtime
+        self._want_estimates(True)
         self._entities = [
-            *(
-                self._session.declare_subscriber(key, lambda s: self._submit("estimates", s))
-                for key in estimate_subscriptions(
-                    f, None if rt.deployment is None else rt.deployment.role.shard
-                )
-            ),
             self._session.declare_subscriber(
                 f"fleet/{f}/filters/*/descriptor", lambda s: self._submit("descriptor", s)
             ),
@@ -94,6 +92,7 @@ class ZenohBus:
             self._entities += self._cluster(rt.deployment)
         rt.outbox = self._session
         rt.request_descriptor = self._ask_descriptor
+        rt.estimates_wanted = self._want_estimates
         rt.start()
         self._query_descriptors(f"fleet/{f}/filters/*/descriptor")
 
@@ -101,9 +100,10 @@ class ZenohBus:
         """Stop the runtime's worker, then close the session."""
         self.runtime.stop()
         self.runtime.outbox = None
-        for e in self._entities:
+        self.runtime.estimates_wanted = None
+        for e in self._entities + self._estimates:
             e.undeclare()
-        self._entities = []
+        self._entities, self._estimates = [], []
         if self._session is not None:
             self._session.close()
             self._session = None
@@ -114,6 +114,23 @@ class ZenohBus:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
+
+    def _want_estimates(self, on: bool) -> None:
+        """Subscribe to the estimate batches, or undeclare those subscribers (the worker
+        thread's call, or start's)."""
+        session, rt = self._session, self.runtime
+        if on and not self._estimates and session is not None:
+            shard = None if rt.deployment is None else rt.deployment.role.shard
+            self._estimates = [
+                session.declare_subscriber(key, lambda s: self._submit("estimates", s))
+                for key in estimate_subscriptions(self.fleet, shard)
+            ]
+            log.info("subscribed to the estimate batches of fleet %s", self.fleet)
+        elif not on and self._estimates:
+            for sub in self._estimates:
+                sub.undeclare()
+            self._estimates = []
+            log.info("every fleet calibrated: the estimate batches are left to the shards")
 
     def _cluster(self, dep: Deployment) -> list[Any]:
         """A shard's or an aggregator's subscribers, queryable and token (:mod:`.deployment`)."""

@@ -172,6 +172,11 @@ class ServiceRuntime:
         self.deployment: Deployment | None = None
         #: batches an aggregator left to its shards (calibrated fleets), not decoded
         self.left_to_shards = 0
+        #: asks the transport to subscribe to the estimate batches or not (set by the
+        #: transport; an aggregator's, on the worker thread: :meth:`_follow_estimates`)
+        self.estimates_wanted: Callable[[bool], None] | None = None
+        #: whether the transport brings this process the estimate batches
+        self.receives_estimates = True
 
     # ---------------------------------------------------------------- lifecycle
     def start(self) -> None:
@@ -347,6 +352,25 @@ class ServiceRuntime:
             except Exception as exc:  # the worker must survive any single bad message
                 self.counters.drop("internal_error", f"{type(exc).__name__}: {exc}")
                 log.exception("error while handling a message on %s", key)
+            self._follow_estimates()
+
+    def _follow_estimates(self) -> None:
+        """An aggregator needs the estimate batches only while some fleet has no calibration
+        (its reference period, a recalibration, a new fleet), or comes in slices the shards
+        do not take (until the publisher puts that right): once every fleet is monitored,
+        the shards take them, and the transport stops bringing them to this host (the whole
+        stream, which with ship-slice keys no shard receives). Called on the worker after
+        each message; the transport is told only when the answer changes."""
+        dep, tell = self.deployment, self.estimates_wanted
+        if tell is None or dep is None or dep.role.kind != "aggregator":
+            return
+        fleets = self.monitor.fleets
+        want = not fleets or any(
+            fm.phase != "monitoring" or fm.slices_mismatch for fm in fleets.values()
+        )  # a wrong slicing is watched until it is put right
+        if want != self.receives_estimates:
+            self.receives_estimates = want
+            tell(want)
 
     def _descriptor(self, payload: bytes) -> None:
         try:

@@ -24,11 +24,13 @@ def test_two_shards_an_aggregator_and_a_standby_through_a_router(tmp_path: Path)
     run = drill(tmp_path, steps=3900, onset=ONSET, speed=40.0, slices=2, say=lambda _: None)
     reports, theirs = run.standby, run.active
     # the simulator cut its batches in 2 slices: each shard received its own slice only (the
-    # hash puts 7 of the ships 0-7 in slice 0), the standby both; whole batches would have
-    # brought each shard all of the standby's bytes
+    # hash puts 7 of the ships 0-7 in slice 0), the two together the stream once; whole
+    # batches would have brought each shard the whole stream. The standby received the
+    # stream only until its fleet was calibrated, then left it to the shards.
     got = run.received_bytes
-    assert 0 < got["shard1"] < 0.3 * got["standby"], got
-    assert got["shard0"] + got["shard1"] < 1.05 * got["standby"], got
+    assert 0 < got["shard1"] < 0.3 * got["stream"], got
+    assert got["shard0"] + got["shard1"] < 1.05 * got["stream"], got
+    assert 0 < got["standby"] < 0.8 * got["stream"] and not run.standby_receives, got
     # the standby took over before a window closed without an active aggregator's alarms
     assert run.windows_at_takeover - run.windows_at_kill <= 1, run
     # the standby wrote every window the active one did, the same

@@ -5,6 +5,8 @@ both isolate the d11 fault as the single process does."""
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -17,10 +19,19 @@ from fdi_service.cluster.partials import (
 )
 from fdi_service.cluster.shards import ShardSpec, shard_of
 from fdi_service.cluster.signed import CalibrationMessage, SignatureError, sign, verify
+from fdi_service.deployment import Deployment, Role
 from fdi_service.monitor import Monitor, MonitorConfig
 from fdi_service.monitor.alignment import Rejected
 from fdi_service.monitor.sums import TrackCounts, WindowSums
-from fdi_service.schema import Diagnosis, FaultCommand, split_slices
+from fdi_service.runtime import ServiceRuntime
+from fdi_service.schema import (
+    Diagnosis,
+    FaultCommand,
+    encode_estimates,
+    estimates_key,
+    split_slices,
+)
+from fdi_service.store import ReportStore
 from vessel_sim.fleet import Fleet, FleetConfig
 
 KEY = b"a test key of at least sixteen bytes"
@@ -176,6 +187,53 @@ def test_a_missing_slice_and_a_foreign_one():
     assert afm.slices_mismatch == {parts[0].filter_id: 3}
     afm.note_slicing(parts[0].filter_id, 2)  # the publisher now cuts them 2 ways: cleared
     assert afm.slices_mismatch == {} and len(afm.notices) == 1
+
+
+def _until(ok, what: str, timeout: float = 120.0) -> None:
+    """Wait for the runtime's worker (bounded: a count it reaches, not a time)."""
+    deadline = time.monotonic() + timeout
+    while not ok():
+        assert time.monotonic() < deadline, what
+        time.sleep(0.02)
+
+
+def test_an_aggregator_leaves_the_stream_to_its_shards_once_calibrated(tmp_path):
+    """The runtime of an aggregator of 2 (no transport: its subscription is a callback)
+    receives the batches until its fleet is calibrated, then asks for none; batches cut 3
+    ways, which its shards do not take, make it watch again (a /health problem) until they
+    come in 2 slices."""
+    fleet = Fleet(FleetConfig(ships=8, path="eight", seed=5))
+    rt = ServiceRuntime(
+        Monitor(CFG, aggregate=2, block_steps=BLOCK), ReportStore(tmp_path / "a.db")
+    )
+    rt.deployment = Deployment(rt, Role("aggregator", None, 2), KEY, BLOCK, "rank-1")
+    calls: list[bool] = []
+    rt.estimates_wanted = calls.append
+    rt.start()
+    try:
+        for d in fleet.descriptors():
+            rt.submit("descriptor", "", d.model_dump_json().encode())
+
+        def send(steps: int, slices: int) -> None:
+            for _ in range(steps):
+                for whole in fleet.step().estimates:
+                    for e in split_slices(whole, slices):
+                        key = estimates_key("default", e.filter_id, e.slice_index, e.slice_count)
+                        rt.submit("estimates", key, encode_estimates(e))
+
+        send(CFG.warmup + CFG.calibration_steps + 50, 1)
+        _until(lambda: calls == [False], f"the stream left to the shards: {calls}")
+        left = rt.left_to_shards
+        send(5, 3)
+        _until(lambda: rt.left_to_shards == left + 5 * 4 * 3, "15 steps of slices")
+        assert calls == [False, True] and rt.receives_estimates
+        assert sum("slices" in p for p in rt.problems()) == 4, rt.problems()
+        send(5, 2)
+        _until(lambda: rt.left_to_shards == left + 100, "10 steps of slices")
+        assert calls == [False, True, False]
+        assert not any("slices" in p for p in rt.problems())  # its shards are down: no tokens
+    finally:
+        rt.stop()
 
 
 def test_the_hash_spreads_ships_and_is_stable():

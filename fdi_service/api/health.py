@@ -41,7 +41,11 @@ def router(auth: Auth) -> APIRouter:
             fleets=rt.fleet_names(),
             deployment=None
             if rt.deployment is None
-            else DeploymentInfo(**rt.deployment.describe(), left_to_shards=rt.left_to_shards),
+            else DeploymentInfo(
+                **rt.deployment.describe(),
+                left_to_shards=rt.left_to_shards,
+                receives_estimates=rt.receives_estimates,
+            ),
         )
 
     @r.get("/metrics", response_class=PlainTextResponse)

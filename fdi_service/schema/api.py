@@ -76,6 +76,11 @@ class DeploymentInfo(BaseModel):
     left_to_shards: int = Field(
         0, description="Batches an aggregator left undecoded to its shards (calibrated fleets)"
     )
+    receives_estimates: bool = Field(
+        True,
+        description="An aggregator's: whether it subscribes to the estimate batches (only "
+        "while some fleet has no calibration: then the shards alone receive them)",
+    )
 
 
 class Health(BaseModel):
