@@ -16,6 +16,7 @@ then subscribes to its own slice. Every wait is bounded; a wait that fails raise
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import signal
@@ -186,21 +187,11 @@ def _stored(db: Path) -> list[Diagnosis]:
         store.close()
 
 
-def drill(
+def _two_hosts(
     work: Path,
-    *,
-    steps: int = 3900,
-    onset: float = 2100.0,
-    speed: float = 40.0,
-    slices: int = 1,
-    say: Callable[[str], None] = print,
-) -> DrillRun:
-    """Run the drill of the module docstring in the empty folder ``work`` (its databases,
-    configurations and logs stay there); ``say`` gets a line at each stage. With ``slices``
-    2 the simulator cuts its batches in 2 slices (``--slices 2``): each shard subscribes to
-    its own."""
-    key = work / "cluster.key"
-    key.write_text(KEY + "\n")
+) -> tuple[list[str], list[subprocess.Popen[bytes]], list[tuple[str, str]]]:
+    """The drill's two simulated hosts: their routers' endpoints, the routers (the second
+    connected to the first), and each host's client configuration (``--zenoh-config``)."""
     eps = [f"tcp/127.0.0.1:{free_port()}" for _ in (0, 1)]
     routers = [
         subprocess.Popen(
@@ -223,21 +214,73 @@ def drill(
         conf = work / f"host{h}.json5"
         conf.write_text(json.dumps({"mode": "client", "connect": {"endpoints": [eps[h]]}}))
         hosts.append(("--zenoh-config", str(conf)))
+    return eps, routers, hosts
+
+
+def _received(shards: list[_Proc], standby: _Proc, alarms: _Alarms) -> tuple[dict[str, int], bool]:
+    """The estimate bytes each shard and the standby received, and the stream's (the
+    listener's); whether the standby still subscribes to the batches."""
+    got = {p.name: int(p.health()["ingest"]["estimate_bytes"]) for p in shards}
+    health = standby.health()
+    got["standby"] = int(health["ingest"]["estimate_bytes"])
+    got["stream"] = alarms.stream_bytes
+    return got, bool(health["deployment"]["receives_estimates"])
+
+
+def _until(procs: list[_Proc], what: str, ok: Callable[[], Any], timeout: float) -> Any:
+    """``ok()`` once it is true, polled for up to ``timeout`` [s]; DrillError with the tails
+    of the processes' logs if it never is."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        v = ok()
+        if v:
+            return v
+        time.sleep(0.3)
+    logs = "".join(f"\n--- {p.name}\n{p.log_path.read_text()[-2000:]}" for p in procs)
+    raise DrillError(f"{what}: not within {timeout} s{logs}")
+
+
+def _stop_all(
+    alarms: _Alarms,
+    sim: subprocess.Popen[bytes] | None,
+    procs: list[_Proc],
+    routers: list[subprocess.Popen[bytes]],
+) -> None:
+    """End the drill's listener, simulator, services and routers (each wait bounded)."""
+    alarms.stop.set()
+    if sim is not None and sim.poll() is None:
+        sim.kill()
+        sim.wait()
+    for p in procs:
+        p.stop()
+    for r in routers:
+        r.terminate()
+        r.wait(timeout=15)
+    alarms.join(timeout=10)
+
+
+def drill(
+    work: Path,
+    *,
+    steps: int = 3900,
+    onset: float = 2100.0,
+    speed: float = 40.0,
+    slices: int = 1,
+    say: Callable[[str], None] = print,
+) -> DrillRun:
+    """Run the drill of the module docstring in the empty folder ``work`` (its databases,
+    configurations and logs stay there); ``say`` gets a line at each stage. With ``slices``
+    2 the simulator cuts its batches in 2 slices (``--slices 2``): each shard subscribes to
+    its own."""
+    key = work / "cluster.key"
+    key.write_text(KEY + "\n")
+    eps, routers, hosts = _two_hosts(work)
     common = ("--cluster-key-file", str(key))
     procs: list[_Proc] = []
     alarms = _Alarms(eps[1])
     sim: subprocess.Popen[bytes] | None = None
 
-    def until(what: str, ok: Callable[[], Any], timeout: float) -> Any:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            v = ok()
-            if v:
-                return v
-            time.sleep(0.3)
-        logs = "".join(f"\n--- {p.name}\n{p.log_path.read_text()[-2000:]}" for p in procs)
-        raise DrillError(f"{what}: not within {timeout} s{logs}")
-
+    until = functools.partial(_until, procs)
     try:
         say("  two routers; shards 0 and 1, the active aggregator, the standby")
         for k in (0, 1):  # shard 0 on host 0, shard 1 on host 1
@@ -274,11 +317,7 @@ def drill(
         at_takeover = len(standby.reports())
         until("three windows more", lambda: len(standby.reports()) >= at_takeover + 3, 300)
         shard_gone_after = max(r["window_index"] for r in standby.reports())
-        received = {p.name: int(p.health()["ingest"]["estimate_bytes"]) for p in procs[:2]}
-        standby_health = standby.health()
-        received["standby"] = int(standby_health["ingest"]["estimate_bytes"])
-        received["stream"] = alarms.stream_bytes
-        standby_receives = bool(standby_health["deployment"]["receives_estimates"])
+        received, standby_receives = _received(procs[:2], standby, alarms)
         say("  killing shard 1 (-9)")
         procs[1].kill()
         if sim.wait(timeout=600) != 0:
@@ -296,16 +335,7 @@ def drill(
         except DrillError:
             notes.append("some alarms did not reach the listener in 30 s")
     finally:
-        alarms.stop.set()
-        if sim is not None and sim.poll() is None:
-            sim.kill()
-            sim.wait()
-        for p in procs:
-            p.stop()
-        for r in routers:
-            r.terminate()
-            r.wait(timeout=15)
-    alarms.join(timeout=10)
+        _stop_all(alarms, sim, procs, routers)
     return DrillRun(
         onset=onset,
         standby=_stored(standby.db),

@@ -407,6 +407,53 @@ def _parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _say_throughput(tp: Throughput) -> None:
+    """Print the throughput figures of :func:`rates`."""
+    shards_s = ", ".join(f"{x:.1f}" for x in tp.shard_s)
+    print(
+        f"throughput: one process {tp.single_rate:,.0f} samples/s; 2 shards "
+        f"{tp.sharded_rate:,.0f} samples/s = {tp.ratio:.2f}x (target >= 1.8x on 2 cores); "
+        f"one process {tp.single_s:.1f} s, each shard {shards_s} s at once, shard 0 alone "
+        f"{tp.shard_alone_s:.1f} s"
+    )
+    print(f"  ships per shard (the stable hash): {tp.shard_ships}")
+    print(
+        f"  estimate bytes per step each shard receives: whole batches "
+        f"{tp.whole_bytes_per_step / 1e3:,.0f} kB; cut in 2 slices (--slices 2) "
+        + " / ".join(f"{x / 1e3:,.0f}" for x in tp.slice_bytes_per_step)
+        + " kB"
+    )
+    print(
+        "  every round, one process / 2 shards [s]: "
+        + ", ".join(
+            f"{a:.1f} / {b:.1f}"
+            for a, b in zip(tp.single_rounds_s, tp.sharded_rounds_s, strict=True)
+        )
+    )
+
+
+def _say_failover(fo: Failover) -> None:
+    """Print the figures of :func:`failover`."""
+    print(
+        f"failover: takeover {fo.takeover_s:.1f} s after the kill, "
+        f"{fo.takeover_windows} window(s) closed before it; alarms {fo.alarms_expected} "
+        f"expected, {fo.alarms_lost} lost, {fo.alarms_twice} twice; the standby's reports "
+        f"{'are' if fo.reports_identical else 'are NOT'} the active one's "
+        f"({fo.windows_compared} windows); d11 isolated after the onset: "
+        f"{fo.isolated_after_onset}; shard killed: {fo.incomplete_windows} incomplete "
+        f"windows, {fo.incomplete_said_healthy} of them said healthy"
+    )
+    got = fo.received_bytes
+    if got.get("stream"):
+        print(
+            "  estimate bytes received (whole batches), against the stream's "
+            f"{got['stream'] / 1e6:.2f} MB: "
+            + ", ".join(
+                f"{k} {100 * v / got['stream']:.0f} %" for k, v in got.items() if k != "stream"
+            )
+        )
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = _parser()
     a = ap.parse_args(argv)
@@ -423,27 +470,7 @@ def main(argv: list[str] | None = None) -> int:
     if not a.failover_only:
         tp, costs = throughput(traffic(ships, 260 + measured, window=20 * ships))
     if tp is not None:
-        shards_s = ", ".join(f"{x:.1f}" for x in tp.shard_s)
-        print(
-            f"throughput: one process {tp.single_rate:,.0f} samples/s; 2 shards "
-            f"{tp.sharded_rate:,.0f} samples/s = {tp.ratio:.2f}x (target >= 1.8x on 2 cores); "
-            f"one process {tp.single_s:.1f} s, each shard {shards_s} s at once, shard 0 alone "
-            f"{tp.shard_alone_s:.1f} s"
-        )
-        print(f"  ships per shard (the stable hash): {tp.shard_ships}")
-        print(
-            f"  estimate bytes per step each shard receives: whole batches "
-            f"{tp.whole_bytes_per_step / 1e3:,.0f} kB; cut in 2 slices (--slices 2) "
-            + " / ".join(f"{x / 1e3:,.0f}" for x in tp.slice_bytes_per_step)
-            + " kB"
-        )
-        print(
-            "  every round, one process / 2 shards [s]: "
-            + ", ".join(
-                f"{a:.1f} / {b:.1f}"
-                for a, b in zip(tp.single_rounds_s, tp.sharded_rounds_s, strict=True)
-            )
-        )
+        _say_throughput(tp)
         print("aggregator per window against shards (target < 5 % of a shard's at 8):")
     for c in costs:
         print(
@@ -470,24 +497,7 @@ def main(argv: list[str] | None = None) -> int:
             flush=True,
         )
         fo = failover()
-        print(
-            f"failover: takeover {fo.takeover_s:.1f} s after the kill, "
-            f"{fo.takeover_windows} window(s) closed before it; alarms {fo.alarms_expected} "
-            f"expected, {fo.alarms_lost} lost, {fo.alarms_twice} twice; the standby's reports "
-            f"{'are' if fo.reports_identical else 'are NOT'} the active one's "
-            f"({fo.windows_compared} windows); d11 isolated after the onset: "
-            f"{fo.isolated_after_onset}; shard killed: {fo.incomplete_windows} incomplete "
-            f"windows, {fo.incomplete_said_healthy} of them said healthy"
-        )
-        got = fo.received_bytes
-        if got.get("stream"):
-            print(
-                "  estimate bytes received (whole batches), against the stream's "
-                f"{got['stream'] / 1e6:.2f} MB: "
-                + ", ".join(
-                    f"{k} {100 * v / got['stream']:.0f} %" for k, v in got.items() if k != "stream"
-                )
-            )
+        _say_failover(fo)
     RESULTS.mkdir(exist_ok=True)
     name = "sharding_quick.json" if a.quick else "sharding.json"
     if a.failover_only or a.no_failover:

@@ -43,10 +43,10 @@ import numpy.typing as npt
 from pydantic import ValidationError
 
 from fdi_service.schema import (
-    MAX_SLICES,
     DecodeError,
     EstimateArrays,
     FilterDescriptor,
+    check_slice_count,
     decode_estimates,
     descriptor_key,
     encode_estimates,
@@ -109,9 +109,7 @@ class Reporter:
         source: int | None = None,
         slices: int = 1,
     ) -> None:
-        if not 1 <= slices <= MAX_SLICES:
-            raise ValueError(f"slices {slices}: 1 to {MAX_SLICES}")
-        self.slices = slices
+        self.slices = check_slice_count(slices)
         try:
             self.descriptor = FilterDescriptor.model_validate(
                 descriptor.model_dump() if isinstance(descriptor, FilterDescriptor) else descriptor

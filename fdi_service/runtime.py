@@ -1,6 +1,6 @@
 """The service's runtime: the ingest queue and its worker, the monitor behind its lock, the
 commit of every result to SQLite, the restore of a fleet's saved state, and the read model
-that the HTTP API and the transport answer from.
+that the HTTP API and the transport answer from (its snapshots: :mod:`.readmodel`).
 
 Transports (:mod:`fdi_service.bus` for Zenoh) only hand raw messages to :meth:`submit` and
 publish what the runtime gives their :class:`Outbox`; one worker thread decodes, validates
@@ -36,8 +36,7 @@ import time
 import uuid
 from collections import defaultdict, deque
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Protocol, TypeVar
+from typing import TYPE_CHECKING, Protocol, TypeVar
 
 import numpy as np
 import numpy.typing as npt
@@ -47,24 +46,21 @@ from .events import EventHub
 from .ingest import TRIM_SECONDS, IngestCounters, IngestQueue, release_memory
 from .metrics import Histogram, RateWindow
 from .monitor import FleetMonitor, Monitor, MonitorConfig, Phase, Rejected
-from .monitor.sources import source_name
+from .readmodel import FleetView, fleet_problems, fleet_view, window_event
 from .schema import (
     AlarmEvent,
-    CalibrationInfo,
     DecodeError,
     Diagnosis,
     EstimateArrays,
     FilterDescriptor,
-    FilterStatus,
-    FleetInfo,
     FleetNotice,
-    OtherSourceInfo,
     StatusChange,
     alarms_key,
     decode_estimates,
     descriptor_key,
     estimates_key,
     health_key,
+    parse_estimates_key,
 )
 from .store import ReportStore
 
@@ -83,19 +79,6 @@ class Outbox(Protocol):
     """Where the runtime publishes (a transport's session)."""
 
     def put(self, key: str, body: bytes | str) -> None: ...
-
-
-@dataclass(frozen=True)
-class FleetView:
-    """What the API reads of one fleet: a snapshot taken under the monitor's lock."""
-
-    info: FleetInfo
-    phase: Phase
-    samples_seen: int
-    latest: Diagnosis | None
-    calibration: CalibrationInfo | None
-    config: MonitorConfig
-    status: dict[int, FilterStatus]
 
 
 class ServiceRuntime:
@@ -231,43 +214,19 @@ class ServiceRuntime:
             )
         with self._lock:
             for name, fm in sorted(self.monitor.fleets.items()):
-                out.extend(
-                    f"fleet {name} filter {l}: a changed descriptor ({what}, step {step}) "
-                    "waits for its source to confirm it; monitored on the calibrated one"
-                    for l, (_, step, what) in sorted(fm.pending.items())
-                )
-                out.extend(
-                    f"fleet {name}: a second source ({source_name(o.source)}) publishes "
-                    f"filters {sorted(o.batches)}: {o.total} batches dropped (other_source), "
-                    f"the first source kept"
-                    for o in fm.sources.active(fm.n_filters)
-                )
-                out.extend(
-                    f"fleet {name} filter {l}: its batches come in {count} slices; the shards "
-                    f"take slice K of {fm.aggregator.n_shards} and get none of them (publish "
-                    f"with --slices {fm.aggregator.n_shards}, or unsliced)"
-                    for l, count in sorted(fm.slices_mismatch.items())
-                    if fm.aggregator is not None
-                )
-                if fm.phase == "calibration_failed":
-                    out.append(f"fleet {name}: calibration failed: {fm.calibration_error}")
-                elif fm.unmonitored:
-                    out.extend(
-                        f"fleet {name} filter {l}: unmonitored: {why}"
-                        for l, why in sorted(fm.unmonitored.items())
-                    )
+                out.extend(fleet_problems(name, fm))
         return out
 
     def views(self) -> list[FleetView]:
         """Every fleet's view, by name."""
         with self._lock:
-            return [_view(fm) for _, fm in sorted(self.monitor.fleets.items())]
+            return [fleet_view(fm) for _, fm in sorted(self.monitor.fleets.items())]
 
     def view(self, fleet: str) -> FleetView | None:
         """The fleet's view, or None if it is not monitored."""
         with self._lock:
             fm = self.monitor.fleets.get(fleet)
-            return None if fm is None else _view(fm)
+            return None if fm is None else fleet_view(fm)
 
     def tracks(self, fleet: str, ship: int | None) -> dict[int, npt.NDArray[np.float64]] | None:
         """The fleet's recent fused tracks (FleetMonitor.fused_tracks), or None."""
@@ -451,17 +410,15 @@ class ServiceRuntime:
         if dep is not None and dep.role.shard is not None:
             keep = dep.role.shard.mine
         elif dep is not None and dep.role.kind == "aggregator":
-            parts = key.split("/")
-            fm = self.monitor.fleets.get(parts[1] if len(parts) in (5, 7) else "")
-            if fm is not None and fm.phase == "monitoring":  # read by the lock-free flag
+            at = parse_estimates_key(key)
+            fm = None if at is None else self.monitor.fleets.get(at[0])
+            if at is not None and fm is not None and fm.phase == "monitoring":  # lock-free read
                 self.left_to_shards += 1
                 self.counters.process()
-                count = int(parts[5]) if len(parts) == 7 and parts[5].isdigit() else 1
-                if parts[3].isdigit() and (int(parts[3]) in fm.slices_mismatch) != (
-                    count not in (1, dep.role.n_shards)
-                ):  # the slicing's verdict changes (rare): under the lock
+                agg = fm.aggregator
+                if agg is not None and agg.slices.changes(at[1], at[3]):  # rare: under the lock
                     with self._lock:
-                        fm.note_slicing(int(parts[3]), count)
+                        fm.note_slicing(at[1], at[3])
                         changes = self._commit([])
                     self._announce([], changes)
                 return
@@ -667,65 +624,3 @@ class ServiceRuntime:
                 out.put(alarms_key(d.fleet, "unisolated"), ev.model_dump_json())
             if not force:
                 self.hub.publish("alarm", d.fleet, ev)
-
-
-def _view(fm: FleetMonitor) -> FleetView:
-    return FleetView(
-        info=FleetInfo(
-            fleet=fm.fleet,
-            n_filters=fm.n_filters,
-            grid=next(iter(fm.descriptors.values())).grid,
-            cell_spread=fm.spread,
-            state=fm.phase,
-            unmonitored={str(l): r for l, r in sorted(fm.unmonitored.items())},
-            calibration_error=fm.calibration_error,
-            calibration_failures=fm.calibration_failures,
-            pending_descriptors={
-                str(l): f"{what} (at step {step})"
-                for l, (_, step, what) in sorted(fm.pending.items())
-            },
-            descriptor_changes=fm.descriptor_changes,
-            sources={str(l): source_name(s) for l, s in sorted(fm.sources.current.items())},
-            other_sources=[
-                OtherSourceInfo(
-                    source=source_name(o.source),
-                    filters=sorted(o.batches),
-                    batches=o.total,
-                    last_step=o.last_step,
-                    active=fm.sources.is_active(o, fm.n_filters),
-                )
-                for o in fm.sources.newest_first()
-            ],
-            source_takeovers=fm.sources.switches,
-            samples_seen=fm.samples_seen,
-            windows=fm.windows_done,
-            restarts=fm.restarts,
-            partial_batches=fm.aligner.partial,
-            slices_mismatch={str(l): n for l, n in sorted(fm.slices_mismatch.items())},
-            last_step=fm.last_processed,
-        ),
-        phase=fm.phase,
-        samples_seen=fm.samples_seen,
-        latest=fm.latest,
-        calibration=fm.calibration,
-        config=fm.cfg,
-        status=dict(fm.status),
-    )
-
-
-def window_event(d: Diagnosis) -> dict[str, Any]:
-    """The compact form of a window's report on the event stream (the dashboard's feed)."""
-    return {
-        "fleet": d.fleet,
-        "window_index": d.window_index,
-        "window_end": d.window_end,
-        "alarm": d.alarm,
-        "isolated": d.isolated,
-        "raised_by": d.raised_by,
-        "status": d.status,
-        "summary": d.summary,
-        "bank": [
-            {"filter_id": r.filter_id, "statistic": r.statistic, "threshold": r.threshold}
-            for r in d.bank
-        ],
-    }

@@ -16,7 +16,7 @@ import threading
 from collections.abc import Sequence
 from typing import Any
 
-from fdi_service.schema import MAX_SLICES, check_fleet_name
+from fdi_service.schema import MAX_SLICES, check_fleet_name, check_slice_count
 from fdi_service.zenoh_config import add_zenoh_arguments, default_endpoints, zenoh_config
 
 from .faults import fault_command
@@ -338,9 +338,10 @@ def _slice_count(text: str) -> int:
         n = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if not 1 <= n <= MAX_SLICES:
-        raise argparse.ArgumentTypeError(f"{n} slices: 1 to {MAX_SLICES}")
-    return n
+    try:
+        return check_slice_count(n)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def _session_arguments(r: argparse.ArgumentParser) -> None:

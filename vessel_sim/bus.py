@@ -21,10 +21,10 @@ from typing import Any
 from pydantic import ValidationError
 
 from fdi_service.schema import (
-    MAX_SLICES,
     FaultAck,
     FaultCommand,
     ShipTruth,
+    check_slice_count,
     descriptor_key,
     encode_estimates,
     estimates_key,
@@ -55,11 +55,9 @@ class SimulatorBus:
         fault_injection: str | None = None,
         slices: int = 1,
     ) -> None:
-        if not 1 <= slices <= MAX_SLICES:
-            raise ValueError(f"slices {slices}: 1 to {MAX_SLICES}")
         self.conf = conf
         #: the slices each filter's batch of a step is cut in (1: whole batches)
-        self.slices = slices
+        self.slices = check_slice_count(slices)
         self.fleet = fleet
         #: None: fault commands are applied; else why they are refused (--fault-injection)
         self.faults_refused = fault_injection

@@ -126,9 +126,6 @@ class FleetMonitor:
         #: this monitor's part in a sharded deployment (:mod:`.roles`); None: one process
         self.shard: ShardRole | None = None
         self.aggregator: AggregatorRole | None = None
-        #: an aggregator's: the filters whose batches come in a slice count its shards do
-        #: not subscribe to, and that count (:meth:`note_slicing`)
-        self.slices_mismatch: dict[int, int] = {}
         for d in descriptors:
             self.add_descriptor(d)
 
@@ -395,16 +392,8 @@ class FleetMonitor:
         return False
 
     def export_state(self) -> bytes:
-        """The calibrated models and reference figures, for :meth:`restore_state`."""
-        if self.phase != "monitoring":
-            raise RuntimeError(f"fleet {self.fleet} is not calibrated")
-        return saved.pack(
-            self.cfg.calibration_key(),
-            self.descriptors,
-            **{k: v for family in self._families for k, v in family.export().items()},
-            ref_steps=self.reference.steps,
-            calibration=self.calibration,
-        )
+        """The calibrated models and reference figures (:func:`.state.export_fleet`)."""
+        return saved.export_fleet(self)
 
     def restore_state(
         self,
@@ -412,38 +401,9 @@ class FleetMonitor:
         status: dict[str, FilterStatus] | None = None,
         summary: str = "calibration restored after a restart",
     ) -> bool:
-        """Monitor with a calibration saved by :meth:`export_state`.
-
-        ``status`` (a saved report's) gives the filters' statuses; default healthy. Returns
-        False (and changes nothing) if the state was made with other options or in another
-        format; a descriptor that differs from the saved calibration's at the restore starts
-        a recalibration (one that differs later is held: :meth:`add_descriptor`).
-        """
-        st = saved.unpack(blob, self.cfg.calibration_key())
-        if st is None:
-            return False
-        for family in self._families:
-            family.restore(st)
-        self.reference.steps = st["ref_steps"]
-        self.calibration = st["calibration"]
-        self.gate.calibrated_for = dict(st["descriptors"])
-        self.phase = "monitoring"
-        self.reference.clear()
-        self.unmonitored = (
-            {}
-            if self.calibration is None
-            else {int(k): v for k, v in self.calibration.unmonitored.items()}
-        )
-        restored: dict[int, FilterStatus] = dict.fromkeys(range(self.n_filters), "healthy")
-        restored.update({int(k): v for k, v in (status or {}).items() if int(k) in restored})
-        restored.update(dict.fromkeys(self.unmonitored, "unmonitored"))
-        self._set_status(restored, summary=summary)
-        for l, d in self.descriptors.items():
-            key = saved.descriptor_key(d)
-            if self.gate.calibrated_for.get(l, key) != key:
-                self.recalibrate()
-                return False
-        return True
+        """Monitor with a calibration saved by :meth:`export_state`
+        (:func:`.state.restore_fleet`; False if it was not restored)."""
+        return saved.restore_fleet(self, blob, status, summary)
 
     def resume(self, latest: Diagnosis) -> None:
         """Continue the window count of a report saved before a restart; it is the latest."""
@@ -484,16 +444,9 @@ class FleetMonitor:
                 f"inputs; the descriptor declares {list(d.output_channels)} and "
                 f"{list(d.input_channels)}",
             )
-        if self.aggregator is not None:
-            self.note_slicing(b.filter_id, b.slice_count, b.source)
-        if b.slice_count > 1 and self.shard is not None:
-            spec = self.shard.spec
-            if not spec.takes_slice(b.slice_index, b.slice_count):
-                raise Rejected(
-                    "other_slice",
-                    f"{self.fleet}/{b.filter_id}: slice {b.slice_index} of {b.slice_count} "
-                    f"holds no ship of shard {spec}",
-                )
+        self.note_slicing(b.filter_id, b.slice_count, b.source)
+        if self.shard is not None:
+            self.shard.check_slice(self.fleet, b)
         self._check_source(b)
         if self.aligner.accept(b):
             # the source restarted its step count (a simulator or fusion centre came back):
@@ -504,27 +457,17 @@ class FleetMonitor:
 
     def note_slicing(self, filter_id: int, count: int, source: int | None = None) -> None:
         """An aggregator's: filter ``filter_id``'s batches come in ``count`` slices (1:
-        whole). A count other than the shards' reaches none of them (shard K subscribes to
-        slice K of N): noted in :attr:`slices_mismatch` and said once in a notice; a batch of
-        the right count clears it."""
+        whole); a notice when its shards do not take that count (:class:`.roles.SliceWatch`)."""
         agg = self.aggregator
-        if agg is None:
-            return
-        if count == 1 or count == agg.n_shards:
-            self.slices_mismatch.pop(filter_id, None)
-            return
-        if self.slices_mismatch.get(filter_id) == count:
-            return
-        self.slices_mismatch[filter_id] = count
-        n = agg.n_shards
-        self._notice(
-            "slices_mismatch",
-            f"filter {filter_id}: its batches come in {count} slices, and the {n} shards "
-            f"subscribe to slice K of {n}: they get none of them (publish with --slices {n}, "
-            "or unsliced)",
-            filter_id,
-            source,
-        )
+        summary = None if agg is None else agg.slices.note(filter_id, count)
+        if summary is not None:
+            self._notice("slices_mismatch", summary, filter_id, source)
+
+    @property
+    def slices_mismatch(self) -> dict[int, int]:
+        """An aggregator's filters whose batches come in a slice count its shards do not
+        take, and that count (empty for any other monitor)."""
+        return {} if self.aggregator is None else self.aggregator.slices.mismatch
 
     def _check_source(self, b: EstimateArrays) -> None:
         """Take only the batches of the filter's own source (:mod:`.sources`)."""

@@ -5,7 +5,8 @@
   hands out its sums per block of ``block_steps`` steps (:meth:`ShardRole.roll`).
 - :class:`AggregatorRole`: the monitor calibrates on every ship during the reference
   period, as one process does; afterwards it takes no batches, only the shards' partials,
-  which its :class:`~fdi_service.cluster.joiner.BlockJoiner` joins into blocks.
+  which its :class:`~fdi_service.cluster.joiner.BlockJoiner` joins into blocks, and
+  watches how the publishers cut their batches (:class:`SliceWatch`).
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 from ..cluster.shards import ShardSpec
-from ..schema import Diagnosis, FilterStatus
+from ..schema import Diagnosis, EstimateArrays, FilterStatus
 from .alignment import Rejected
 from .config import MonitorConfig
 from .sums import WindowSums
@@ -25,7 +26,7 @@ if TYPE_CHECKING:  # the cluster's modules build on .sums: imported where used
     from ..cluster.signed import CalibrationMessage
     from .fleet import FleetMonitor
 
-__all__ = ["AggregatorRole", "ShardRole"]
+__all__ = ["AggregatorRole", "ShardRole", "SliceWatch"]
 
 
 @dataclass
@@ -40,6 +41,15 @@ class ShardRole:
     #: the block being filled (the monitor's open window sums)
     block: int | None = None
     out: list[Partial] = field(default_factory=list)
+
+    def check_slice(self, fleet: str, b: EstimateArrays) -> None:
+        """Take a slice of this shard's ships only (Rejected ``other_slice``)."""
+        if b.slice_count > 1 and not self.spec.takes_slice(b.slice_index, b.slice_count):
+            raise Rejected(
+                "other_slice",
+                f"{fleet}/{b.filter_id}: slice {b.slice_index} of {b.slice_count} holds no "
+                f"ship of shard {self.spec}",
+            )
 
     def roll(self, fm: FleetMonitor, k: int) -> bool:
         """Step k is about to be added: hand out the block it closes; whether step k is
@@ -78,6 +88,52 @@ class ShardRole:
         return True
 
 
+class SliceWatch:
+    """An aggregator's watch on how its filters' batches are cut (schema version 4).
+
+    Shard K of N subscribes to the whole batches and to slice K of N only, so batches cut
+    in any other number of slices reach none of the shards, and no window comes out. The
+    aggregator sees them while it takes batches (:mod:`fdi_service.runtime` keeps it
+    subscribed while a filter's slicing is wrong), and says so until it is put right.
+    """
+
+    def __init__(self, n_shards: int) -> None:
+        self.n_shards = n_shards
+        #: the filters whose batches come in a slice count the shards do not take, and that
+        #: count
+        self.mismatch: dict[int, int] = {}
+
+    def changes(self, filter_id: int, count: int) -> bool:
+        """Whether a batch of ``filter_id`` in ``count`` slices (1: whole) changes what the
+        watch says of the filter."""
+        wrong = count not in (1, self.n_shards)
+        return self.mismatch.get(filter_id) != (count if wrong else None)
+
+    def note(self, filter_id: int, count: int) -> str | None:
+        """Take a batch's slice count; the filter's :meth:`advice` when its slicing has
+        just turned wrong (a notice's summary), else None."""
+        if not self.changes(filter_id, count):
+            return None
+        if count in (1, self.n_shards):
+            del self.mismatch[filter_id]
+            return None
+        self.mismatch[filter_id] = count
+        return self.advice(filter_id, count)
+
+    def advice(self, filter_id: int, count: int) -> str:
+        """What is wrong with a filter's slicing, and what to do."""
+        n = self.n_shards
+        return (
+            f"filter {filter_id}: its batches come in {count} slices, and the {n} shards "
+            f"subscribe to slice K of {n}: they get none of them (publish with --slices {n}, "
+            "or unsliced)"
+        )
+
+    def problems(self) -> list[str]:
+        """The :meth:`advice` of every filter whose slicing is wrong (its health's lines)."""
+        return [self.advice(l, count) for l, count in sorted(self.mismatch.items())]
+
+
 @dataclass
 class AggregatorRole:
     """The aggregator of ``n_shards`` shards, with blocks of ``block_steps`` steps."""
@@ -87,6 +143,10 @@ class AggregatorRole:
     joiner: BlockJoiner | None = None
     #: shards whose liveliness token is up
     alive: set[int] = field(default_factory=set)
+    slices: SliceWatch = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.slices = SliceWatch(self.n_shards)
 
     def begin(self, first_block: int) -> BlockJoiner:
         """Join blocks from ``first_block`` on (a new calibration's)."""

@@ -8,11 +8,14 @@ state of another :data:`STATE_FORMAT`, or made with other calibration options, i
 from __future__ import annotations
 
 import pickle
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from ..schema import FilterDescriptor
+from ..schema import FilterDescriptor, FilterStatus
 
-__all__ = ["STATE_FORMAT", "descriptor_key", "pack", "unpack"]
+if TYPE_CHECKING:
+    from .fleet import FleetMonitor
+
+__all__ = ["STATE_FORMAT", "descriptor_key", "export_fleet", "pack", "restore_fleet", "unpack"]
 
 #: version of the saved state's format; a saved state of another is not restored
 STATE_FORMAT = 7
@@ -45,3 +48,51 @@ def unpack(blob: bytes, config_key: dict[str, Any]) -> dict[str, Any] | None:
     if st.get("format") != STATE_FORMAT or st["config"] != config_key:
         return None
     return st
+
+
+def export_fleet(fm: FleetMonitor) -> bytes:
+    """Fleet ``fm``'s calibrated models and reference figures, for :func:`restore_fleet`."""
+    if fm.phase != "monitoring":
+        raise RuntimeError(f"fleet {fm.fleet} is not calibrated")
+    return pack(
+        fm.cfg.calibration_key(),
+        fm.descriptors,
+        **{k: v for family in fm._families for k, v in family.export().items()},
+        ref_steps=fm.reference.steps,
+        calibration=fm.calibration,
+    )
+
+
+def restore_fleet(
+    fm: FleetMonitor, blob: bytes, status: dict[str, FilterStatus] | None, summary: str
+) -> bool:
+    """Fleet ``fm`` monitors with a calibration saved by :func:`export_fleet`.
+
+    ``status`` (a saved report's) gives the filters' statuses; default healthy. Returns
+    False (and changes nothing) if the state was made with other options or in another
+    format; a descriptor that differs from the saved calibration's at the restore starts
+    a recalibration (one that differs later is held: ``FleetMonitor.add_descriptor``).
+    """
+    st = unpack(blob, fm.cfg.calibration_key())
+    if st is None:
+        return False
+    for family in fm._families:
+        family.restore(st)
+    fm.reference.steps = st["ref_steps"]
+    fm.calibration = st["calibration"]
+    fm.gate.calibrated_for = dict(st["descriptors"])
+    fm.phase = "monitoring"
+    fm.reference.clear()
+    fm.unmonitored = (
+        {} if fm.calibration is None else {int(k): v for k, v in fm.calibration.unmonitored.items()}
+    )
+    restored: dict[int, FilterStatus] = dict.fromkeys(range(fm.n_filters), "healthy")
+    restored.update({int(k): v for k, v in (status or {}).items() if int(k) in restored})
+    restored.update(dict.fromkeys(fm.unmonitored, "unmonitored"))
+    fm._set_status(restored, summary=summary)
+    for l, d in fm.descriptors.items():
+        key = descriptor_key(d)
+        if fm.gate.calibrated_for.get(l, key) != key:
+            fm.recalibrate()
+            return False
+    return True

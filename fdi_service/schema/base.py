@@ -26,8 +26,10 @@ __all__ = [
     "FilterStatus",
     "parse_change",
     "check_fleet_name",
+    "check_slice_count",
     "descriptor_key",
     "estimates_key",
+    "parse_estimates_key",
     "truth_key",
     "faults_key",
     "alarms_key",
@@ -115,6 +117,14 @@ def parse_change(text: str) -> float:
     return value
 
 
+def check_slice_count(count: int) -> int:
+    """Return ``count`` if a publisher may cut its batches in that many slices (1 to
+    MAX_SLICES); ValueError otherwise."""
+    if not 1 <= count <= MAX_SLICES:
+        raise ValueError(f"{count} slices: 1 to {MAX_SLICES}")
+    return count
+
+
 def check_fleet_name(name: str) -> str:
     """Return ``name`` if it is a valid fleet id (letters, digits, ``_``, ``-``; 1-64 chars)."""
     if not _NAME_RE.match(name):
@@ -135,6 +145,18 @@ def estimates_key(
     ``slice_index="*"`` and a count: the key expression of every slice of that count."""
     key = f"fleet/{fleet}/filters/{filter_id}/estimates"
     return key if slice_count == 1 else f"{key}/{slice_count}/{slice_index}"
+
+
+def parse_estimates_key(key: str) -> tuple[str, int, int, int] | None:
+    """:func:`estimates_key`'s fleet, filter id, slice index and slice count back from the
+    key; None if ``key`` is not an estimate batch's."""
+    parts = key.split("/")
+    if len(parts) not in (5, 7) or parts[0] != "fleet" or parts[2] != "filters":
+        return None
+    if parts[4] != "estimates" or not all(p.isdigit() for p in parts[3:4] + parts[5:]):
+        return None
+    count, index = (int(parts[5]), int(parts[6])) if len(parts) == 7 else (1, 0)
+    return parts[1], int(parts[3]), index, count
 
 
 _M1 = np.uint64(0xBF58476D1CE4E5B9)

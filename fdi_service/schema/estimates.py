@@ -20,6 +20,7 @@ from .base import (
     SCHEMA_VERSION,
     _Message,
     check_fleet_name,
+    check_slice_count,
     ship_slice,
 )
 
@@ -423,9 +424,7 @@ def split_slices(b: EstimateArrays, count: int) -> list[EstimateArrays]:
     slice s holds the ships of slice s, in ``b``'s order, and is put on
     ``estimates_key(fleet, filter, s, count)``. Every slice is returned, empty ones too: a
     reader knows a step's slice is complete when it comes, not when a timeout says so."""
-    if not 1 <= count <= MAX_SLICES:
-        raise ValueError(f"{count} slices: 1 to {MAX_SLICES}")
-    if count == 1:
+    if check_slice_count(count) == 1:
         return [b]
     of = ship_slice(b.ship_ids, count)
     out = []
