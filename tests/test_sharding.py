@@ -221,15 +221,22 @@ def test_an_aggregator_leaves_the_stream_to_its_shards_once_calibrated(tmp_path)
                         key = estimates_key("default", e.filter_id, e.slice_index, e.slice_count)
                         rt.submit("estimates", key, encode_estimates(e))
 
+        def drained() -> bool:  # every message submitted so far handled by the worker
+            c = rt.counters.snapshot()
+            return bool(c["processed"] + c["dropped_total"] == c["received"])
+
         send(CFG.warmup + CFG.calibration_steps + 50, 1)
-        _until(lambda: calls == [False], f"the stream left to the shards: {calls}")
+        _until(drained, "the reference period and 50 steps more")
+        assert calls == [False], f"the stream left to the shards: {calls}"
         left = rt.left_to_shards
         send(5, 3)
-        _until(lambda: rt.left_to_shards == left + 5 * 4 * 3, "15 steps of slices")
+        _until(drained, "5 steps in 3 slices")
+        assert rt.left_to_shards == left + 5 * 4 * 3
         assert calls == [False, True] and rt.receives_estimates
         assert sum("slices" in p for p in rt.problems()) == 4, rt.problems()
         send(5, 2)
-        _until(lambda: rt.left_to_shards == left + 100, "10 steps of slices")
+        _until(drained, "5 steps in 2 slices")
+        assert rt.left_to_shards == left + 100
         assert calls == [False, True, False]
         assert not any("slices" in p for p in rt.problems())  # its shards are down: no tokens
     finally:
