@@ -162,9 +162,15 @@ def _rounds(tp: dict[str, Any]) -> str:
     if not single:
         return ""
     each = ", ".join(f"{a:.1f} / {b:.1f}" for a, b in zip(single, sharded, strict=True))
+    own = tp.get("round_ratios") or []
+    spread = (
+        f" Each round's own ratio {min(own):.2f}-{max(own):.2f}x, median {tp['median_ratio']:.2f}x."
+        if own
+        else ""
+    )
     return (
         f" Each side's best of {len(single)} rounds in turn; every round, one process / "
-        f"2 shards [s]: {each}."
+        f"2 shards [s]: {each}.{spread}"
     )
 
 

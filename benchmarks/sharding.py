@@ -4,15 +4,16 @@ kill -9 does, each beside the one-process baseline of the same run.
 1. **Throughput** (compute, no transport): the seeded fleet's batches are made and encoded
    first; then one process monitors them all, and 2 shard processes monitor their ships at
    once (each decodes every batch with its keep mask, validates and monitors its own ships;
-   a barrier starts their measured steps together). samples/s = (filter, ship) samples of
-   the measured steps / the time of the slowest shard (of the one process), each side's
-   best of 3 rounds taken in turn (the machine's neighbours slow a run by 10-30 %);
-   target >= 1.8x the single process on 2 cores. The Zenoh side (every shard receives every
-   batch) is not in this figure: see the failover run and the Deployment page. The same
-   for larger fleets (``--fleets``, default 2,000 ships): a step has a fixed cost (every
-   batch decoded, the numpy calls per filter) that each shard pays whole, so the ratio
-   grows with the ships per shard; and the stable hash need not split the ships evenly
-   (each figure gives its split).
+   a barrier starts their measured steps together), each side in processes forked for the
+   round. samples/s = (filter, ship) samples of the measured steps / the time of the
+   slowest shard (of the one process), each side's best of 5 rounds taken in turn (the
+   machine's neighbours slow a run by 10-30 %), with each round's own ratio and their
+   median beside it; target >= 1.8x the single process on 2 cores. The Zenoh side (every
+   shard receives every batch) is not in this figure: see the failover run and the
+   Deployment page. The same for larger fleets (``--fleets``, default 2,000 ships): a step
+   has a fixed cost (every batch decoded, the numpy calls per filter) that each shard pays
+   whole, so the ratio grows with the ships per shard; and the stable hash need not split
+   the ships evenly (each figure gives its split).
 2. **Aggregator cost per window** against the number of shards (1, 2, 4, 8): the shards'
    partials of the measured steps are decoded and joined, and every window tested, in one
    process; the figure is its time per window over a shard's (the slowest one's) time per
@@ -71,8 +72,10 @@ from .deployment import drill
 
 RESULTS = Path(__file__).parent / "results"
 BLOCK = 10
-#: rounds of the one process and the 2 shards in turn; each side's best is its figure
-ROUNDS = 3
+#: rounds of the one process and the 2 shards in turn; each side's best is its figure (a
+#: round of 1,000 ships takes some 15 s, and 3 rounds left the ratio 0.1-0.2 apart from one
+#: run to the next on this machine)
+ROUNDS = 5
 
 
 @dataclass
@@ -170,6 +173,11 @@ def _shard_job(args: tuple[ShardSpec, CalibrationMessage, int]) -> tuple[float, 
     return shard(_T, *args, barrier=_BARRIER)
 
 
+def _single_job(start: int) -> tuple[float, int, int]:
+    assert _T is not None
+    return single(_T, start)
+
+
 @dataclass
 class Throughput:
     single_rate: float
@@ -188,6 +196,9 @@ class Throughput:
     #: every round's time of the one process, and of the 2 shards at once (the slower) [s]
     single_rounds_s: list[float] = field(default_factory=list)
     sharded_rounds_s: list[float] = field(default_factory=list)
+    #: each round's own ratio (its one process against its 2 shards), and their median
+    round_ratios: list[float] = field(default_factory=list)
+    median_ratio: float = 0.0
     #: estimate bytes per step a shard receives: whole batches (every shard all of them),
     #: and each shard's slice when the publisher cuts them in 2 (``--slices 2``) [B]
     whole_bytes_per_step: float = 0.0
@@ -221,7 +232,10 @@ def rates(
     """One process, then 2 shards at once, ``rounds`` times in turn, then shard 0 alone, on
     ``t``'s measured steps; the aggregator calibrated for 2 shards, its calibration and the
     first measured step. Each side's figure is its best round: the machine's neighbours
-    slow a run by 10-30 %, and taking turns gives both sides the same chances."""
+    slow a run by 10-30 %, and taking turns gives both sides the same chances. The one
+    process runs in a process forked for the round, as each shard does, so that both sides
+    start from the same state of memory (the one process used to run in the benchmark's
+    own, beside the traffic it made)."""
     global _T
     _T = t
     agg0, msg, start = calibrate(t, 2)
@@ -231,7 +245,8 @@ def rates(
     n_single = n_sharded = 0
     for i in range(rounds):
         print(f"  round {i + 1}/{rounds}: one process ...", flush=True)
-        s_single, n_single, _ = single(t, start)
+        with ctx.Pool(1) as pool:
+            s_single, n_single, _ = pool.apply(_single_job, (start,))
         singles.append(s_single)
         print(f"  round {i + 1}/{rounds}: 2 shards in 2 processes at once ...", flush=True)
         _BARRIER = ctx.Barrier(2)
@@ -243,7 +258,8 @@ def rates(
     best = min(range(rounds), key=lambda i: max(runs[i]))
     wall, s_single = max(runs[best]), min(singles)
     print("  shard 0 alone ...", flush=True)
-    alone = shard(t, ShardSpec(0, 2), msg, start)[0]
+    with ctx.Pool(1) as pool:
+        alone = pool.apply(_shard_job, ((ShardSpec(0, 2), msg, start),))[0]
     ids = np.unique(np.concatenate([decode_estimates(p).ship_ids for p in t.steps[start]]))
     whole, per_slice = slice_bytes(t, start)
     tp = Throughput(
@@ -257,6 +273,8 @@ def rates(
         shard_alone_s=alone,
         single_rounds_s=singles,
         sharded_rounds_s=[max(r) for r in runs],
+        round_ratios=[a / max(r) for a, r in zip(singles, runs, strict=True)],
+        median_ratio=float(np.median([a / max(r) for a, r in zip(singles, runs, strict=True)])),
         ships=int(ids.size),
         shard_ships=np.bincount(shard_of(ids, 2), minlength=2).tolist(),
         whole_bytes_per_step=whole,
@@ -378,7 +396,8 @@ def larger_fleets(fleets: list[int], measured: int) -> list[Throughput]:
             f"{big.sharded_rate:,.0f} samples/s = {big.ratio:.2f}x; ships per shard "
             f"{big.shard_ships}; one process {big.single_s:.1f} s, each shard "
             + ", ".join(f"{x:.1f}" for x in big.shard_s)
-            + " s at once",
+            + f" s at once; each round's own ratio {min(big.round_ratios):.2f}-"
+            f"{max(big.round_ratios):.2f}x, median {big.median_ratio:.2f}x",
             flush=True,
         )
     return out
@@ -429,6 +448,8 @@ def _say_throughput(tp: Throughput) -> None:
             f"{a:.1f} / {b:.1f}"
             for a, b in zip(tp.single_rounds_s, tp.sharded_rounds_s, strict=True)
         )
+        + f"; each round's own ratio {min(tp.round_ratios):.2f}-{max(tp.round_ratios):.2f}x, "
+        f"median {tp.median_ratio:.2f}x"
     )
 
 

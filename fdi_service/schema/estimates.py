@@ -199,7 +199,7 @@ def _floats_per_ship(c: int, q: int) -> int:
 
 
 def encode_estimates(b: EstimateArrays, source: int | None = None) -> bytes:
-    """Binary form (schema version 3) of an estimate batch.
+    """Binary form (schema version 4, SCHEMA_VERSION) of an estimate batch.
 
     Layout (little-endian): ``<4sHHIqdIH`` header (magic ``FDIE``, schema version, flags,
     filter id, step, time [s], n ships, fleet-name length), ``<BB`` (c outputs, q inputs),
@@ -332,7 +332,7 @@ def decode_estimates(
     payload: bytes,
     keep: Callable[[npt.NDArray[np.int64]], npt.NDArray[np.bool_]] | None = None,
 ) -> EstimateArrays:
-    """Parse and validate a binary estimate batch (schema version 1, 2 or 3).
+    """Parse and validate a binary estimate batch (schema version 1, 2, 3 or 4).
 
     ``keep`` (a shard's, :func:`fdi_service.cluster.shards.ShardSpec.mine`) marks the ships
     to take from their ids: the other ships' rows are neither copied nor validated (the
