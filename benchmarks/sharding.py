@@ -260,6 +260,7 @@ def rates(
     print("  shard 0 alone ...", flush=True)
     with ctx.Pool(1) as pool:
         alone = pool.apply(_shard_job, ((ShardSpec(0, 2), msg, start),))[0]
+    own = [a / max(r) for a, r in zip(singles, runs, strict=True)]  # each round's ratio
     ids = np.unique(np.concatenate([decode_estimates(p).ship_ids for p in t.steps[start]]))
     whole, per_slice = slice_bytes(t, start)
     tp = Throughput(
@@ -273,8 +274,8 @@ def rates(
         shard_alone_s=alone,
         single_rounds_s=singles,
         sharded_rounds_s=[max(r) for r in runs],
-        round_ratios=[a / max(r) for a, r in zip(singles, runs, strict=True)],
-        median_ratio=float(np.median([a / max(r) for a, r in zip(singles, runs, strict=True)])),
+        round_ratios=own,
+        median_ratio=float(np.median(own)),
         ships=int(ids.size),
         shard_ships=np.bincount(shard_of(ids, 2), minlength=2).tolist(),
         whole_bytes_per_step=whole,
