@@ -251,12 +251,17 @@ def _stop_all(
     if sim is not None and sim.poll() is None:
         sim.kill()
         sim.wait()
+    _stop_procs(procs, routers)
+    alarms.join(timeout=10)
+
+
+def _stop_procs(procs: list[_Proc], routers: list[subprocess.Popen[bytes]] | None = None) -> None:
+    """End the services, then the routers (each wait bounded)."""
     for p in procs:
         p.stop()
-    for r in routers:
+    for r in routers or []:
         r.terminate()
         r.wait(timeout=15)
-    alarms.join(timeout=10)
 
 
 def drill(

@@ -222,6 +222,19 @@ def _sharding(sh: dict[str, Any]) -> list[str]:
             "",
             *_table([*head[:1], "ships", *head[1:]], _agg_rows(sh["coastline"], n)),
         ]
+    rt = sh.get("routed")
+    if rt:
+        one, two = rt["single"], rt["sharded"]
+        out += [
+            f"Through two `fdi-router` routers on loopback (the failover's layout): one process "
+            f"{one['rate']:,.0f} samples/s on whole batches, 2 shards {two['rate']:,.0f} "
+            f"samples/s on 2 slices = {rt['ratio']:.2f}x ({one['steps']} and {two['steps']} "
+            f"measured steps; {one['dropped']} and {two['dropped']} messages dropped). The "
+            f"routers' CPU over the span: {one['routers_cpu_s']:.1f} s and "
+            f"{two['routers_cpu_s']:.1f} s; the publisher's {one['publisher_cpu_s']:.1f} s and "
+            f"{two['publisher_cpu_s']:.1f} s.",
+            "",
+        ]
     if fo is not None:
         out += [
             f"Failover: takeover {fo['takeover_s']:.1f} s after the kill -9, "

@@ -21,7 +21,11 @@ kill -9 does, each beside the one-process baseline of the same run.
    The same with the fleet growing with the shards (``--per-shard`` ships each, 1,250:
    10,000 ships on 8 shards, the coastline of issue 22): each shard as loaded as the
    others, which is how hosts are added.
-3. **Failover**, as real processes on two simulated hosts: an ``fdi-router`` each (on
+3. **Throughput through two routers** (:mod:`benchmarks.routed`, ``--no-routed`` skips
+   it): the same traffic fed over Zenoh, through the failover's two ``fdi-router`` routers,
+   to one process (whole batches) and then to 2 shards and their aggregator (the batches
+   in 2 slices); the routers' and the publisher's CPU time beside it.
+4. **Failover**, as real processes on two simulated hosts: an ``fdi-router`` each (on
    loopback, the second connected to the first), every process a Zenoh *client* of its
    host's router, so that they meet only through the routers. Host 0: shard 0, the active
    aggregator, the simulator (d11 +1 % in filter 2); host 1: shard 1, the standby, the
@@ -33,7 +37,8 @@ kill -9 does, each beside the one-process baseline of the same run.
 
     python -m benchmarks.sharding           # 1,000 ships x 4 filters, 600 measured steps;
                                             # then 2,000 ships (--fleets) for the throughput
-    python -m benchmarks.sharding --quick   # 300 ships, 200 steps; the failover run (CI)
+    python -m benchmarks.sharding --quick   # 300 ships, 200 steps; the routed and failover
+                                            # runs (CI)
 """
 
 from __future__ import annotations
@@ -69,6 +74,7 @@ from fdi_service.schema import (
 from vessel_sim.fleet import Fleet, FleetConfig
 
 from .deployment import drill
+from .routed import Routed, routed
 
 RESULTS = Path(__file__).parent / "results"
 BLOCK = 10
@@ -410,6 +416,9 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--no-failover", action="store_true", help="skip the process run")
     ap.add_argument("--failover-only", action="store_true", help="only the process run")
     ap.add_argument(
+        "--no-routed", action="store_true", help="skip the throughput through two routers"
+    )
+    ap.add_argument(
         "--per-shard",
         type=int,
         default=None,
@@ -454,6 +463,25 @@ def _say_throughput(tp: Throughput) -> None:
     )
 
 
+def _options(cfg: MonitorConfig) -> list[str]:
+    """The ``fdi-service`` options of the monitors' method options ``cfg``."""
+    return [
+        "--window", str(cfg.window), "--calibration-steps", str(cfg.calibration_steps),
+        "--warmup", str(cfg.warmup), "--partial-steps", str(BLOCK),
+    ]  # fmt: skip
+
+
+def _say_routed(r: Routed) -> None:
+    """Print the figures of :func:`benchmarks.routed.routed`."""
+    for name, s in (("one process", r.single), ("2 shards", r.sharded)):
+        print(
+            f"  {name}: {s.rate:,.0f} samples/s ({s.samples:,} samples of {s.steps} steps in "
+            f"{s.seconds:.1f} s; {s.dropped} dropped); the routers' CPU {s.routers_cpu_s:.1f} s, "
+            f"the publisher's {s.publisher_cpu_s:.1f} s"
+        )
+    print(f"  through the routers, 2 shards = {r.ratio:.2f}x one process")
+
+
 def _say_failover(fo: Failover) -> None:
     """Print the figures of :func:`failover`."""
     print(
@@ -489,16 +517,21 @@ def main(argv: list[str] | None = None) -> int:
     print(f"sharding: {ships} ships x 4 filters, {measured} steps measured", flush=True)
     tp: Throughput | None = None
     costs: list[AggregatorCost] = []
+    rt: Routed | None = None
     if not a.failover_only:
-        tp, costs = throughput(traffic(ships, 260 + measured, window=20 * ships))
-    if tp is not None:
+        t = traffic(ships, 260 + measured, window=20 * ships)
+        tp, costs = throughput(t)
         _say_throughput(tp)
         print("aggregator per window against shards (target < 5 % of a shard's at 8):")
-    for c in costs:
-        print(
-            f"  {c.shards} shard(s): aggregator {c.aggregator_ms:7.2f} ms, slowest shard "
-            f"{c.shard_ms:8.2f} ms per window ({c.windows} windows): {100 * c.ratio:5.1f} %"
-        )
+        for c in costs:
+            print(
+                f"  {c.shards} shard(s): aggregator {c.aggregator_ms:7.2f} ms, slowest shard "
+                f"{c.shard_ms:8.2f} ms per window ({c.windows} windows): {100 * c.ratio:5.1f} %"
+            )
+        if not a.no_routed:
+            print("throughput through two routers (the failover's layout), over Zenoh:")
+            rt = routed(t.steps, t.descriptors, _options(t.cfg))
+            _say_routed(rt)
     larger = [] if a.failover_only else larger_fleets(fleets, measured)
     coast: list[AggregatorCost] = []
     if not a.failover_only and per_shard > 0:
@@ -533,6 +566,7 @@ def main(argv: list[str] | None = None) -> int:
         "coastline_per_shard": per_shard,
         "coastline": [asdict(c) for c in coast],
         "failover": None if fo is None else asdict(fo),
+        "routed": None if rt is None else asdict(rt),
     }
     (RESULTS / name).write_text(json.dumps(body, indent=2) + "\n")
     ok = fo is None or (
