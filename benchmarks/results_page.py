@@ -222,19 +222,10 @@ def _sharding(sh: dict[str, Any]) -> list[str]:
             "",
             *_table([*head[:1], "ships", *head[1:]], _agg_rows(sh["coastline"], n)),
         ]
-    rt = sh.get("routed")
-    if rt:
-        one, two = rt["single"], rt["sharded"]
-        out += [
-            f"Through two `fdi-router` routers on loopback (the failover's layout): one process "
-            f"{one['rate']:,.0f} samples/s on whole batches, 2 shards {two['rate']:,.0f} "
-            f"samples/s on 2 slices = {rt['ratio']:.2f}x ({one['steps']} and {two['steps']} "
-            f"measured steps; {one['dropped']} and {two['dropped']} messages dropped). The "
-            f"routers' CPU over the span: {one['routers_cpu_s']:.1f} s and "
-            f"{two['routers_cpu_s']:.1f} s; the publisher's {one['publisher_cpu_s']:.1f} s and "
-            f"{two['publisher_cpu_s']:.1f} s.",
-            "",
-        ]
+    out += _routed(sh.get("routed"), "in the full run")
+    part = RESULTS / "sharding_routed.json"
+    if part.exists():
+        out += _routed(json.loads(part.read_text())["routed"], "in a later `--routed-only` run")
     if fo is not None:
         out += [
             f"Failover: takeover {fo['takeover_s']:.1f} s after the kill -9, "
@@ -271,6 +262,29 @@ def _large_grids(rows: list[dict[str, Any]]) -> list[str]:
                 for r in rows
             ],
         ),
+    ]
+
+
+def _routed(rt: dict[str, Any] | None, when: str) -> list[str]:
+    """The paragraph of a run of ``benchmarks.routed`` (none without one)."""
+    if not rt:
+        return []
+    one, two = rt["single"], rt["sharded"]
+    faults = [
+        f"{n} {f / s['steps']:,.0f}"
+        for s in (one, two)
+        for n, f in s.get("services_faults", {}).items()
+    ]
+    return [
+        f"Through two `fdi-router` routers on loopback (the failover's layout), {when}: one "
+        f"process {one['rate']:,.0f} samples/s on whole batches, 2 shards {two['rate']:,.0f} "
+        f"samples/s on 2 slices = {rt['ratio']:.2f}x ({one['steps']} and {two['steps']} "
+        f"measured steps; {one['dropped']} and {two['dropped']} messages dropped). The "
+        f"routers' CPU over the span: {one['routers_cpu_s']:.1f} s and "
+        f"{two['routers_cpu_s']:.1f} s; the publisher's {one['publisher_cpu_s']:.1f} s and "
+        f"{two['publisher_cpu_s']:.1f} s."
+        + (f" Page faults a step: {', '.join(faults)}." if faults else ""),
+        "",
     ]
 
 

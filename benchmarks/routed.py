@@ -72,6 +72,11 @@ class RoutedSide:
     publisher_cpu_s: float
     #: each service's CPU seconds over the span (a monitor that kept busy: about ``seconds``)
     services_cpu_s: dict[str, float] = field(default_factory=dict)
+    #: each service's system (kernel) share of that CPU time [s]
+    services_system_s: dict[str, float] = field(default_factory=dict)
+    #: each service's minor page faults over the span (memory handed back to the OS and
+    #: touched again: :func:`fdi_service.ingest.tune_malloc`)
+    services_faults: dict[str, int] = field(default_factory=dict)
 
 
 @dataclass
@@ -82,10 +87,16 @@ class Routed:
     ratio: float
 
 
-def _cpu_s(pid: int) -> float:
-    """A process's user + system CPU time so far [s] (/proc, in clock ticks)."""
+def _usage(pid: int) -> tuple[float, float, int]:
+    """A process's CPU time so far, its system share [s], and its minor page faults (/proc)."""
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    tick = os.sysconf("SC_CLK_TCK")
+    return (int(fields[11]) + int(fields[12])) / tick, int(fields[12]) / tick, int(fields[7])
+
+
+def _cpu_s(pid: int) -> float:
+    """A process's user + system CPU time so far [s]."""
+    return _usage(pid)[0]
 
 
 def _ingest(p: _Proc) -> dict[str, Any]:
@@ -169,7 +180,7 @@ def _side(
             expected = sum(int(decode_estimates(pl).ship_ids.size) for s in measured for _, pl in s)
             base = sum(_ingest(p)["samples_total"] for p in counted)
             cpu0 = sum(_cpu_s(r) for r in routers)
-            own0 = {p.name: _cpu_s(p.p.pid) for p in procs}
+            own0 = {p.name: _usage(p.p.pid) for p in procs}
             say(f"  {lay.name}: {len(measured)} measured steps ...")
             pub0, t0 = time.process_time(), time.monotonic()
             for s in measured:
@@ -182,11 +193,18 @@ def _side(
                 time.sleep(0.05)
             dt = time.monotonic() - t0
             routers_s = sum(_cpu_s(r) for r in routers) - cpu0
-            own = {p.name: round(_cpu_s(p.p.pid) - own0[p.name], 2) for p in procs}
+            own1 = {p.name: _usage(p.p.pid) for p in procs}
             dropped = sum(int(_ingest(p)["dropped_total"]) for p in counted)
     finally:
         _stop_procs(procs)
-    return RoutedSide(len(measured), expected, dt, expected / dt, dropped, routers_s, pub_s, own)
+    cpu, sys_s, faults = (
+        {n: own1[n][i] - own0[n][i] for n in own0} for i in range(3)
+    )  # fmt: skip
+    return RoutedSide(
+        len(measured), expected, dt, expected / dt, dropped, routers_s, pub_s,
+        {n: round(v, 2) for n, v in cpu.items()}, {n: round(v, 2) for n, v in sys_s.items()},
+        {n: int(v) for n, v in faults.items()},
+    )  # fmt: skip
 
 
 def _sliced(steps: list[list[bytes]], n: int) -> Steps:

@@ -419,6 +419,11 @@ def _parser() -> argparse.ArgumentParser:
         "--no-routed", action="store_true", help="skip the throughput through two routers"
     )
     ap.add_argument(
+        "--routed-only",
+        action="store_true",
+        help="only the throughput through two routers (results/sharding_routed.json)",
+    )
+    ap.add_argument(
         "--per-shard",
         type=int,
         default=None,
@@ -479,6 +484,11 @@ def _say_routed(r: Routed) -> None:
             f"{s.seconds:.1f} s; {s.dropped} dropped); the routers' CPU {s.routers_cpu_s:.1f} s, "
             f"the publisher's {s.publisher_cpu_s:.1f} s"
         )
+        for who, cpu in s.services_cpu_s.items():
+            print(
+                f"    {who}: CPU {cpu:.1f} s ({s.services_system_s.get(who, 0.0):.2f} s system), "
+                f"{s.services_faults.get(who, 0) / s.steps:,.0f} page faults a step"
+            )
     print(f"  through the routers, 2 shards = {r.ratio:.2f}x one process")
 
 
@@ -504,6 +514,19 @@ def _say_failover(fo: Failover) -> None:
         )
 
 
+def _routed_only(ships: int, measured: int, quick: bool) -> int:
+    """``--routed-only``: the traffic, then :func:`benchmarks.routed.routed` alone."""
+    t = traffic(ships, 260 + measured, window=20 * ships)
+    print("throughput through two routers (the failover's layout), over Zenoh:")
+    rt = routed(t.steps, t.descriptors, _options(t.cfg))
+    _say_routed(rt)
+    RESULTS.mkdir(exist_ok=True)
+    name = "sharding_routed_quick.json" if quick else "sharding_routed.json"
+    body = {"ships": ships, "measured_steps": measured, "routed": asdict(rt)}
+    (RESULTS / name).write_text(json.dumps(body, indent=2) + "\n")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = _parser()
     a = ap.parse_args(argv)
@@ -515,6 +538,8 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--fleets: {spec!r} is not a comma-separated list of ship counts")
     per_shard = a.per_shard if a.per_shard is not None else (40 if a.quick else 1250)
     print(f"sharding: {ships} ships x 4 filters, {measured} steps measured", flush=True)
+    if a.routed_only:
+        return _routed_only(ships, measured, a.quick)
     tp: Throughput | None = None
     costs: list[AggregatorCost] = []
     rt: Routed | None = None

@@ -29,6 +29,7 @@ from .cluster.shards import ShardSpec
 from .cluster.signed import read_key
 from .deployment import Deployment, Role
 from .httpserver import HttpLimits, serve
+from .ingest import tune_malloc
 from .monitor import Monitor, MonitorConfig
 from .options import ServiceOptions, add_arguments
 from .runtime import ServiceRuntime
@@ -296,6 +297,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     # of 5 ms: the same request latency under load, but with 5 ms the worker fell behind
     # (benchmarks/api_load.py, docs/benchmarks.md "Load")
     sys.setswitchinterval(SWITCH_INTERVAL)
+    tune_malloc()
     handler = logging.StreamHandler()
     handler.setFormatter(
         JsonFormatter()

@@ -13,12 +13,21 @@ import ctypes
 import ctypes.util
 import functools
 import logging
+import os
 import threading
 import time
 from collections import defaultdict, deque
 from typing import Any
 
-__all__ = ["TRIM_SECONDS", "IngestCounters", "IngestQueue", "release_memory"]
+__all__ = [
+    "MMAP_THRESHOLD",
+    "TRIM_SECONDS",
+    "TRIM_THRESHOLD",
+    "IngestCounters",
+    "IngestQueue",
+    "release_memory",
+    "tune_malloc",
+]
 
 log = logging.getLogger(__name__)
 #: how often the worker hands freed heap back to the OS (release_memory) [s]: without it
@@ -26,6 +35,15 @@ log = logging.getLogger(__name__)
 #: upwards, so large arrays come from the heap); a trim costs milliseconds, so once a second
 #: is about 1 % of the worker's time (docs/benchmarks.md, "Fleet scale")
 TRIM_SECONDS = 1.0
+#: the smallest allocation glibc maps on its own instead of taking from the heap [bytes]:
+#: the largest it accepts (HEAP_MAX / 2 on 64-bit), the ceiling its dynamic rule climbs to
+MMAP_THRESHOLD = 32 * 1024 * 1024
+#: the free top of a heap glibc keeps instead of handing back at once [bytes]: above a
+#: step's temporaries, so that a heap is not shrunk and grown again within every step
+#: (release_memory still hands everything free back every TRIM_SECONDS)
+TRIM_THRESHOLD = 256 * 1024 * 1024
+#: glibc's mallopt parameters
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
 
 
 class IngestCounters:
@@ -139,3 +157,25 @@ class IngestQueue:
             self.bytes -= nbytes
             self._cond.notify_all()
             return item
+
+
+def tune_malloc() -> bool:
+    """Fix glibc's mmap and trim thresholds (MMAP_THRESHOLD, TRIM_THRESHOLD) for the process;
+    whether they were taken (False off glibc, or with ``FDI_MALLOC_TUNING=off``).
+
+    The worker is a thread, so its arrays come from one of glibc's thread arenas. With the
+    default, dynamic thresholds, a shard's per-step temporaries went back to the OS and were
+    faulted in again at every step: measured through the routers (``benchmarks.routed``),
+    a shard of about 500 ships took some 1,100 minor page faults a step and a quarter of its
+    CPU as system time; with both thresholds fixed, about 55 a step and 3-4 %. One of the two
+    alone is not enough: setting either turns glibc's dynamic rule off for both, leaving the
+    other at its 128 kB default. Call once, at the start of a service process
+    (``fdi-service`` does).
+    """
+    libc = _libc()
+    if os.environ.get("FDI_MALLOC_TUNING", "on") == "off" or libc is None:
+        return False
+    if not hasattr(libc, "mallopt"):
+        return False
+    ok = libc.mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD) == 1
+    return bool(libc.mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD) == 1 and ok)
