@@ -18,6 +18,8 @@ transport takes them. The figure is the measured steps' samples over the time fr
 first put to the moment the monitors' own counters (``fdi_ingest_samples_total``) hold them
 all. The routers' and the publisher's CPU time over that span is measured too: on one
 machine they take a share of the same cores as the monitors, which separate hosts would not.
+So are each service's CPU time, its system share and its minor page faults: a worker whose
+heap goes back to the OS at every step shows there (:func:`fdi_service.ingest.tune_malloc`).
 """
 
 from __future__ import annotations
