@@ -129,6 +129,9 @@ class _Proc:
     def deployment(self) -> dict[str, Any]:
         return dict(self.health()["deployment"])
 
+    def ingest(self) -> dict[str, Any]:
+        return dict(self.health()["ingest"])
+
     def reports(self) -> list[dict[str, Any]]:
         r = httpx.get(f"{self.api}/fleets/default/reports", params={"limit": 1000}, timeout=10)
         return list(reversed(r.json())) if r.status_code == 200 else []
@@ -220,7 +223,7 @@ def _two_hosts(
 def _received(shards: list[_Proc], standby: _Proc, alarms: _Alarms) -> tuple[dict[str, int], bool]:
     """The estimate bytes each shard and the standby received, and the stream's (the
     listener's); whether the standby still subscribes to the batches."""
-    got = {p.name: int(p.health()["ingest"]["estimate_bytes"]) for p in shards}
+    got = {p.name: int(p.ingest()["estimate_bytes"]) for p in shards}
     health = standby.health()
     got["standby"] = int(health["ingest"]["estimate_bytes"])
     got["stream"] = alarms.stream_bytes

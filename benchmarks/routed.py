@@ -101,10 +101,6 @@ def _cpu_s(pid: int) -> float:
     return _usage(pid)[0]
 
 
-def _ingest(p: _Proc) -> dict[str, Any]:
-    return dict(p.health()["ingest"])
-
-
 def _last_step(p: _Proc) -> int:
     """The fleet's last processed step at ``p`` (-1 before any)."""
     fleets = httpx.get(f"{p.api}/fleets", timeout=30).json()
@@ -158,7 +154,7 @@ def _calibrate(
             said += 1
             say(f"  {lay.name}: {k} steps put, not yet ready")
     _until(procs, f"{lay.name}: the queued steps taken", lambda: all(
-        _ingest(p)["queue_depth"] == 0 for p in counted), 120)  # fmt: skip
+        p.ingest()["queue_depth"] == 0 for p in counted), 120)  # fmt: skip
     return k
 
 
@@ -180,7 +176,7 @@ def _side(
             k = _calibrate(lay, procs, counted, steps, pubs, say)
             measured = steps[k:]
             expected = sum(int(decode_estimates(pl).ship_ids.size) for s in measured for _, pl in s)
-            base = sum(_ingest(p)["samples_total"] for p in counted)
+            base = sum(p.ingest()["samples_total"] for p in counted)
             cpu0 = sum(_cpu_s(r) for r in routers)
             own0 = {p.name: _usage(p.p.pid) for p in procs}
             say(f"  {lay.name}: {len(measured)} measured steps ...")
@@ -189,14 +185,14 @@ def _side(
                 for key, payload in s:
                     pubs[key].put(payload)
             pub_s = time.process_time() - pub0
-            while sum(_ingest(p)["samples_total"] for p in counted) - base < expected:
+            while sum(p.ingest()["samples_total"] for p in counted) - base < expected:
                 if time.monotonic() - t0 > WAIT_S:
                     raise RuntimeError(f"{lay.name}: measured steps not processed in {WAIT_S} s")
                 time.sleep(0.05)
             dt = time.monotonic() - t0
             routers_s = sum(_cpu_s(r) for r in routers) - cpu0
             own1 = {p.name: _usage(p.p.pid) for p in procs}
-            dropped = sum(int(_ingest(p)["dropped_total"]) for p in counted)
+            dropped = sum(int(p.ingest()["dropped_total"]) for p in counted)
     finally:
         _stop_procs(procs)
     cpu, sys_s, faults = (

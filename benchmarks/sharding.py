@@ -403,8 +403,7 @@ def larger_fleets(fleets: list[int], measured: int) -> list[Throughput]:
             f"{big.sharded_rate:,.0f} samples/s = {big.ratio:.2f}x; ships per shard "
             f"{big.shard_ships}; one process {big.single_s:.1f} s, each shard "
             + ", ".join(f"{x:.1f}" for x in big.shard_s)
-            + f" s at once; each round's own ratio {min(big.round_ratios):.2f}-"
-            f"{max(big.round_ratios):.2f}x, median {big.median_ratio:.2f}x",
+            + f" s at once; {_spread(big)}",
             flush=True,
         )
     return out
@@ -463,9 +462,14 @@ def _say_throughput(tp: Throughput) -> None:
             f"{a:.1f} / {b:.1f}"
             for a, b in zip(tp.single_rounds_s, tp.sharded_rounds_s, strict=True)
         )
-        + f"; each round's own ratio {min(tp.round_ratios):.2f}-{max(tp.round_ratios):.2f}x, "
-        f"median {tp.median_ratio:.2f}x"
+        + f"; {_spread(tp)}"
     )
+
+
+def _spread(tp: Throughput) -> str:
+    """The range of the rounds' own ratios of ``tp``, and their median."""
+    lo, hi = min(tp.round_ratios), max(tp.round_ratios)
+    return f"each round's own ratio {lo:.2f}-{hi:.2f}x, median {tp.median_ratio:.2f}x"
 
 
 def _options(cfg: MonitorConfig) -> list[str]:
@@ -514,12 +518,17 @@ def _say_failover(fo: Failover) -> None:
         )
 
 
-def _routed_only(ships: int, measured: int, quick: bool) -> int:
-    """``--routed-only``: the traffic, then :func:`benchmarks.routed.routed` alone."""
-    t = traffic(ships, 260 + measured, window=20 * ships)
+def _routed(t: Traffic) -> Routed:
+    """:func:`benchmarks.routed.routed` on ``t``, its figures printed."""
     print("throughput through two routers (the failover's layout), over Zenoh:")
     rt = routed(t.steps, t.descriptors, _options(t.cfg))
     _say_routed(rt)
+    return rt
+
+
+def _routed_only(ships: int, measured: int, quick: bool) -> int:
+    """``--routed-only``: the traffic, then :func:`benchmarks.routed.routed` alone."""
+    rt = _routed(traffic(ships, 260 + measured, window=20 * ships))
     RESULTS.mkdir(exist_ok=True)
     name = "sharding_routed_quick.json" if quick else "sharding_routed.json"
     body = {"ships": ships, "measured_steps": measured, "routed": asdict(rt)}
@@ -554,9 +563,7 @@ def main(argv: list[str] | None = None) -> int:
                 f"{c.shard_ms:8.2f} ms per window ({c.windows} windows): {100 * c.ratio:5.1f} %"
             )
         if not a.no_routed:
-            print("throughput through two routers (the failover's layout), over Zenoh:")
-            rt = routed(t.steps, t.descriptors, _options(t.cfg))
-            _say_routed(rt)
+            rt = _routed(t)
     larger = [] if a.failover_only else larger_fleets(fleets, measured)
     coast: list[AggregatorCost] = []
     if not a.failover_only and per_shard > 0:

@@ -173,9 +173,9 @@ def tune_malloc() -> bool:
     (``fdi-service`` does).
     """
     libc = _libc()
-    if os.environ.get("FDI_MALLOC_TUNING", "on") == "off" or libc is None:
+    off = os.environ.get("FDI_MALLOC_TUNING", "on") == "off"
+    if off or libc is None or not hasattr(libc, "mallopt"):
         return False
-    if not hasattr(libc, "mallopt"):
-        return False
-    ok = libc.mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD) == 1
-    return bool(libc.mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD) == 1 and ok)
+    mmap_ok = libc.mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD) == 1
+    trim_ok = libc.mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD) == 1
+    return bool(mmap_ok and trim_ok)
