@@ -61,3 +61,40 @@ def test_the_contract_does_not_pull_the_service():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stdout + out.stderr
+
+
+#: the service's heavy scipy parts it does without (issue 7: some 40 MB of resident set for
+#: scipy.stats, more with scipy.signal); fdi_service.core.quantiles has what it needed of them
+_HEAVY = ("scipy.stats", "scipy.signal")
+
+
+def _imported_names(path: Path) -> set[str]:
+    """Every module or ``module.name`` a file imports, ``from a import b`` as ``a.b``."""
+    out: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            out |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            out |= {node.module} | {f"{node.module}.{a.name}" for a in node.names}
+    return out
+
+
+def test_service_does_not_import_scipy_stats():
+    """No module of the service imports them, at its top or in a function."""
+    heavy = {
+        str(path.relative_to(ROOT)): names
+        for path in sorted((ROOT / "fdi_service").rglob("*.py"))
+        if (names := sorted(n for n in _imported_names(path) if n.startswith(_HEAVY)))
+    }
+    assert not heavy, heavy
+
+
+def test_service_start_leaves_out_scipy_stats():
+    """What ``fdi-service`` imports at start loads neither, through a library either."""
+    code = (
+        "import sys, fdi_service.__main__; "
+        f"bad = [m for m in {_HEAVY!r} if m in sys.modules]; "
+        "print(bad); sys.exit(1 if bad else 0)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stdout + out.stderr

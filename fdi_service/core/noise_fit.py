@@ -15,7 +15,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-from scipy import interpolate, stats
+from scipy import interpolate
+
+from .quantiles import chi2_ppf
 
 __all__ = ["MODEL_ERROR", "NOISE_KINDS", "PROFILE", "NoiseFit", "fit_noise", "misfit_bound"]
 
@@ -28,7 +30,7 @@ MODEL_ERROR = 0.01
 #: the index of log det S among the scores (its floor is per channel)
 LOGDET = 2
 #: the profile interval: misfit within chi2_1(0.95) of the best
-PROFILE = float(stats.chi2.ppf(0.95, 1))
+PROFILE = chi2_ppf(0.95, 1)
 #: points per factor of 2 of the fit's dense grid in log k
 _DENSITY = 100
 
@@ -36,7 +38,7 @@ _DENSITY = 100
 def misfit_bound(p: int) -> float:
     """A misfit above this (chi2_{p-1}, 0.999: p scores, one factor fitted) means no single
     factor explains the shift."""
-    return float(stats.chi2.ppf(0.999, p - 1))
+    return chi2_ppf(0.999, p - 1)
 
 
 @dataclass(frozen=True)

@@ -50,7 +50,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import special, stats
+from scipy import special
+
+from .quantiles import t_logsf
 
 #: fewest learned windows that define the predictive null (the t distribution has K - 1 dof)
 MIN_WINDOWS = 3
@@ -123,7 +125,7 @@ class LearnedNull:
         k = self.count
         scale = max(self.log_sd, 1e-12) * np.sqrt(1.0 + 1.0 / k)
         z = (np.log(max(ratio, _TINY)) - self.log_mean) / scale
-        return float(stats.t.logsf(z, min(k - 1, tail_dof)))
+        return t_logsf(z, min(k - 1, tail_dof))
 
     def chi2_equivalent(self, ratio: float, dof: int, tail_dof: float = np.inf) -> float:
         """The chi2(dof) value whose p-value is that of ``ratio`` under the learned null.

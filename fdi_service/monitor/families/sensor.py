@@ -65,11 +65,11 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-from scipy import stats
 
 from ...core.allocation import filter_levels
 from ...core.errors import CalibrationError
 from ...core.lsa import Calibration, LocalTests, calibrate
+from ...core.quantiles import chi2_ppf
 from ...core.surrogate import HISTORY
 from ...schema import SensorTestResult
 from ..reference import ReferenceBuffer
@@ -92,7 +92,7 @@ _NO_ANGLE = [0, 1, 3]
 MIN_SHIPS = 20
 #: a sub-model's misfit is judged at this level; the other must be worse by chi2_1(0.95)
 _NAMING = 0.999
-_SEPARATION = float(stats.chi2.ppf(0.95, 1))
+_SEPARATION = chi2_ppf(0.95, 1)
 
 
 def sensor_rows(
@@ -370,7 +370,7 @@ def _kind(
     p = len(names)
     mis = {k: g - tests.sensitivity_test(x, rows, 0.5).statistic for k, rows in subs.items()}
     best = min(mis, key=lambda k: mis[k])
-    if mis[best] > stats.chi2.ppf(_NAMING, p - len(subs[best])):
+    if mis[best] > chi2_ppf(_NAMING, p - len(subs[best])):
         return None
     if any(mis[k] - mis[best] < _SEPARATION for k in mis if k != best):
         return None
