@@ -170,7 +170,22 @@ def _rounds(tp: dict[str, Any]) -> str:
     )
     return (
         f" Each side's best of {len(single)} rounds in turn; every round, one process / "
-        f"2 shards [s]: {each}.{spread}"
+        f"2 shards [s]: {each}.{spread}" + _machine(tp)
+    )
+
+
+def _machine(tp: dict[str, Any]) -> str:
+    """The parallel probe's rounds and the interleaved share of the work, where measured."""
+    c, inter = tp.get("ceiling_rounds") or [], tp.get("interleaved_s") or []
+    if not c or not inter:
+        return ""
+    return (
+        f" The parallel probe (a pure-Python loop, alone and 2 at once) the same rounds: "
+        f"{min(c):.2f}-{max(c):.2f}x, median {tp['ceiling_median']:.2f}x, what the machine "
+        f"gave perfectly parallel work. Interleaved a step each in turn in one process, the "
+        f"one process took {inter[0]:.1f} s and the shards {inter[1]:.1f} and {inter[2]:.1f} s: "
+        f"the shards' share of the work is {tp['work_ratio']:.2f}x, what 2 hosts of their own "
+        f"give."
     )
 
 

@@ -8,12 +8,18 @@ kill -9 does, each beside the one-process baseline of the same run.
    round. samples/s = (filter, ship) samples of the measured steps / the time of the
    slowest shard (of the one process), each side's best of 5 rounds taken in turn (the
    machine's neighbours slow a run by 10-30 %), with each round's own ratio and their
-   median beside it; target >= 1.8x the single process on 2 cores. The Zenoh side (every
-   shard receives every batch) is not in this figure: see the failover run and the
-   Deployment page. The same for larger fleets (``--fleets``, default 2,000 ships): a step
-   has a fixed cost (every batch decoded, the numpy calls per filter) that each shard pays
-   whole, so the ratio grows with the ships per shard; and the stable hash need not split
-   the ships evenly (each figure gives its split).
+   median beside it; target >= 1.8x the single process on 2 cores. Beside it, two figures
+   that tell the software's part from the machine's: every round, a *parallel probe* (a
+   pure-Python loop that touches no memory, alone and then 2 at once: what the machine
+   gives perfectly parallel work; 1.2-2.0x a round in its runs on this machine), and once
+   the one process and the 2 shards *interleaved* a step each in turn in one process, so
+   that the host's changes of speed hit all three alike: the one process's time over the
+   slower shard's is the shards' share of the work, what 2 hosts of their own give. The
+   Zenoh side (every shard receives every batch) is not in this figure: see the failover
+   run and the Deployment page. The same for larger fleets (``--fleets``, default 2,000
+   ships): a step has a fixed cost (every batch decoded, the numpy calls per filter) that
+   each shard pays whole, so the ratio grows with the ships per shard; and the stable hash
+   need not split the ships evenly (each figure gives its split).
 2. **Aggregator cost per window** against the number of shards (1, 2, 4, 8): the shards'
    partials of the measured steps are decoded and joined, and every window tested, in one
    process; the figure is its time per window over a shard's (the slowest one's) time per
@@ -129,12 +135,27 @@ def calibrate(t: Traffic, n_shards: int) -> tuple[Monitor, CalibrationMessage, i
     raise RuntimeError("the aggregator did not calibrate: more steps are needed")
 
 
-def single(t: Traffic, start: int) -> tuple[float, int, int]:
-    """One process on every ship: seconds over the steps from ``start``, samples, windows."""
-    m = _monitor(t)
+def _ready(t: Traffic, start: int, spec: ShardSpec | None = None, msg: Any = None) -> Monitor:
+    """A monitor of every ship (of shard ``spec``'s, which then adopts calibration ``msg``)
+    fed the steps before ``start``."""
+    if spec is None:
+        m = _monitor(t)
+    else:
+        m = _monitor(t, shard=spec, source=f"shard-{spec.index}")
+    keep = None if spec is None else spec.mine
     for batches in t.steps[:start]:
         for p in batches:
-            m.ingest(decode_estimates(p))
+            m.ingest(decode_estimates(p, keep))
+    if spec is not None:
+        fm = m.fleets["default"]
+        assert fm.shard is not None
+        fm.shard.adopt(fm, msg)
+    return m
+
+
+def single(t: Traffic, start: int) -> tuple[float, int, int]:
+    """One process on every ship: seconds over the steps from ``start``, samples, windows."""
+    m = _ready(t, start)
     n, windows = 0, 0
     t0 = time.perf_counter()
     for batches in t.steps[start:]:
@@ -150,13 +171,7 @@ def shard(
 ) -> tuple[float, int, list[bytes]]:
     """Shard ``spec``: seconds over the steps from ``start``, its samples, its partials
     (``barrier``: waited for before the measured steps, so that shards run them at once)."""
-    m = _monitor(t, shard=spec, source=f"shard-{spec.index}")
-    fm = m.fleets["default"]
-    assert fm.shard is not None
-    for batches in t.steps[:start]:
-        for p in batches:
-            m.ingest(decode_estimates(p, spec.mine))
-    fm.shard.adopt(fm, msg)
+    m = _ready(t, start, spec, msg)
     if barrier is not None:
         barrier.wait()
     n = 0
@@ -167,7 +182,57 @@ def shard(
             n += b.ship_ids.size
             m.ingest(b)
     dt = time.perf_counter() - t0
-    return dt, n, [encode_partial(p) for p in fm.shard.take()]
+    shard_state = m.fleets["default"].shard
+    assert shard_state is not None
+    return dt, n, [encode_partial(p) for p in shard_state.take()]
+
+
+def interleaved(t: Traffic, msg: CalibrationMessage, start: int) -> tuple[float, float, float]:
+    """The one process and the 2 shards in one process, a step each in turn (the order
+    reversed every other step): seconds of each over the steps from ``start``.
+
+    The three see the same moments of the machine, so the host's changes of speed, which
+    move a side's time by 10-40 % from one round to the next here, hit all three alike.
+    The one process's time over the slower shard's is the shards' share of the work: what
+    2 shards on 2 hosts of their own would give, where no core is shared. Like
+    :func:`shard`, a shard's partials are taken after its steps, not timed."""
+    specs: list[ShardSpec | None] = [None, ShardSpec(0, 2), ShardSpec(1, 2)]
+    monitors = [_ready(t, start, sp, msg) for sp in specs]
+    keeps = [None if sp is None else sp.mine for sp in specs]
+    took = [0.0, 0.0, 0.0]
+    for k, batches in enumerate(t.steps[start:]):
+        for i in (0, 1, 2) if k % 2 == 0 else (2, 1, 0):
+            t0 = time.perf_counter()
+            for p in batches:
+                monitors[i].ingest(decode_estimates(p, keeps[i]))
+            took[i] += time.perf_counter() - t0
+    return took[0], took[1], took[2]
+
+
+#: iterations of the parallel probe's loop (some 0.5 s on this machine)
+PROBE = 8_000_000
+
+
+def probe() -> float:
+    """Seconds of a pure-Python loop that touches no memory and shares nothing: work that
+    2 cores run twice as fast as one, if the machine gives them whole (waits for
+    ``_BARRIER`` first, where set)."""
+    if _BARRIER is not None:
+        _BARRIER.wait()
+    t0 = time.perf_counter()
+    total = 0
+    for i in range(PROBE):
+        total += i
+    return time.perf_counter() - t0
+
+
+def _probe_job(_: int) -> float:
+    return probe()
+
+
+def _interleaved_job(args: tuple[CalibrationMessage, int]) -> tuple[float, float, float]:
+    assert _T is not None
+    return interleaved(_T, *args)
 
 
 _T: Traffic | None = None  # the traffic the forked workers read
@@ -205,6 +270,14 @@ class Throughput:
     #: each round's own ratio (its one process against its 2 shards), and their median
     round_ratios: list[float] = field(default_factory=list)
     median_ratio: float = 0.0
+    #: :func:`interleaved`: the one process's, shard 0's and shard 1's seconds, a step each
+    #: in turn in one process, and the one process's over the slower shard's
+    interleaved_s: list[float] = field(default_factory=list)
+    work_ratio: float = 0.0
+    #: the parallel probe every round: 2 x its time alone over its time 2 at once (what the
+    #: machine gives perfectly parallel work at that moment), and their median
+    ceiling_rounds: list[float] = field(default_factory=list)
+    ceiling_median: float = 0.0
     #: estimate bytes per step a shard receives: whole batches (every shard all of them),
     #: and each shard's slice when the publisher cuts them in 2 (``--slices 2``) [B]
     whole_bytes_per_step: float = 0.0
@@ -235,8 +308,9 @@ def throughput(t: Traffic) -> tuple[Throughput, list[AggregatorCost]]:
 def rates(
     t: Traffic, ctx: Any, rounds: int = ROUNDS
 ) -> tuple[Throughput, Monitor, CalibrationMessage, int]:
-    """One process, then 2 shards at once, ``rounds`` times in turn, then shard 0 alone, on
-    ``t``'s measured steps; the aggregator calibrated for 2 shards, its calibration and the
+    """The parallel probe, one process, then 2 shards at once, ``rounds`` times in turn,
+    then shard 0 alone and the three interleaved (:func:`interleaved`), on ``t``'s
+    measured steps; the aggregator calibrated for 2 shards, its calibration and the
     first measured step. Each side's figure is its best round: the machine's neighbours
     slow a run by 10-30 %, and taking turns gives both sides the same chances. The one
     process runs in a process forked for the round, as each shard does, so that both sides
@@ -249,7 +323,16 @@ def rates(
     singles: list[float] = []
     runs: list[list[float]] = []
     n_single = n_sharded = 0
+    ceilings: list[float] = []
     for i in range(rounds):
+        print(f"  round {i + 1}/{rounds}: the parallel probe alone, then 2 at once ...", flush=True)
+        with ctx.Pool(1) as pool:
+            alone_probe = pool.apply(_probe_job, (0,))
+        _BARRIER = ctx.Barrier(2)
+        with ctx.Pool(2) as pool:
+            both = pool.map(_probe_job, [0, 1])
+        _BARRIER = None
+        ceilings.append(2 * alone_probe / max(both))
         print(f"  round {i + 1}/{rounds}: one process ...", flush=True)
         with ctx.Pool(1) as pool:
             s_single, n_single, _ = pool.apply(_single_job, (start,))
@@ -266,6 +349,9 @@ def rates(
     print("  shard 0 alone ...", flush=True)
     with ctx.Pool(1) as pool:
         alone = pool.apply(_shard_job, ((ShardSpec(0, 2), msg, start),))[0]
+    print("  the one process and the 2 shards a step each in turn, in one process ...", flush=True)
+    with ctx.Pool(1) as pool:
+        inter = pool.apply(_interleaved_job, ((msg, start),))
     own = [a / max(r) for a, r in zip(singles, runs, strict=True)]  # each round's ratio
     ids = np.unique(np.concatenate([decode_estimates(p).ship_ids for p in t.steps[start]]))
     whole, per_slice = slice_bytes(t, start)
@@ -284,6 +370,10 @@ def rates(
         median_ratio=float(np.median(own)),
         ships=int(ids.size),
         shard_ships=np.bincount(shard_of(ids, 2), minlength=2).tolist(),
+        interleaved_s=list(inter),
+        work_ratio=inter[0] / max(inter[1:]),
+        ceiling_rounds=ceilings,
+        ceiling_median=float(np.median(ceilings)),
         whole_bytes_per_step=whole,
         slice_bytes_per_step=per_slice,
     )
@@ -467,9 +557,17 @@ def _say_throughput(tp: Throughput) -> None:
 
 
 def _spread(tp: Throughput) -> str:
-    """The range of the rounds' own ratios of ``tp``, and their median."""
+    """The range of the rounds' own ratios of ``tp``, and their median; the parallel
+    probe's, and the shards' share of the work (:func:`interleaved`)."""
     lo, hi = min(tp.round_ratios), max(tp.round_ratios)
-    return f"each round's own ratio {lo:.2f}-{hi:.2f}x, median {tp.median_ratio:.2f}x"
+    c = tp.ceiling_rounds
+    return (
+        f"each round's own ratio {lo:.2f}-{hi:.2f}x, median {tp.median_ratio:.2f}x; the "
+        f"parallel probe's {min(c):.2f}-{max(c):.2f}x, median {tp.ceiling_median:.2f}x; "
+        f"interleaved in one process, the one process {tp.interleaved_s[0]:.1f} s against "
+        f"the shards' {tp.interleaved_s[1]:.1f} and {tp.interleaved_s[2]:.1f} s: "
+        f"{tp.work_ratio:.2f}x (2 hosts of their own)"
+    )
 
 
 def _options(cfg: MonitorConfig) -> list[str]:
