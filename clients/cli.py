@@ -12,8 +12,11 @@ Exit codes: 0 success; 1 an error, a rejected request, a failed scenario or (``f
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import json
+import signal
 import sys
+import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -299,8 +302,61 @@ def _redraw(fleet: str, rows: list[FilterHealth], line: str) -> None:
     print(line, flush=True)
 
 
+#: after Ctrl-C or SIGTERM, the seconds that ``listen``'s teardown (the Listener's
+#: subscribers, the Zenoh session, the interpreter's exit) may take before every thread's
+#: traceback goes to stderr and the process exits with 1
+TEARDOWN_S = 20.0
+
+
+class _Stop:
+    """SIGINT and SIGTERM as a flag the main loop polls, not as an exception.
+
+    A ``KeyboardInterrupt`` is raised wherever the main thread happens to be: between a
+    lock's acquire and its release (a ``queue.Queue``'s, which a Zenoh callback thread then
+    waits on for ever), or inside a Zenoh call. Here the handler only sets an event; the
+    loop ends at its next poll (0.5 s at most) and the session closes on the normal path.
+    Once a signal came, ``faulthandler`` bounds the rest: if the process has not exited
+    ``TEARDOWN_S`` later, it prints every thread's traceback and exits (status 1), so a
+    teardown that hangs is seen and never leaves an operator's terminal or a script stuck.
+    Outside the main thread (``signal`` refuses it there) nothing is installed.
+    """
+
+    def __init__(self) -> None:
+        self.event = threading.Event()
+        self.signum = 0
+        self._old: dict[int, Any] = {}
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old[sig] = signal.signal(sig, self._on_signal)
+
+    def _on_signal(self, signum: int, _frame: object) -> None:
+        self.signum = signum
+        self.event.set()
+        faulthandler.dump_traceback_later(TEARDOWN_S, exit=True)
+        self.restore()  # a second Ctrl-C interrupts at once, as it did before
+
+    def restore(self) -> None:
+        """Give the signals back their earlier handlers."""
+        for sig, handler in self._old.items():
+            signal.signal(sig, handler)
+        self._old = {}
+
+    def status(self, code: int) -> int:
+        """``code``, or 128 + the signal's number if one stopped the run (130 for Ctrl-C)."""
+        return 128 + self.signum if self.signum else code
+
+
 def cmd_listen(a: argparse.Namespace) -> int:
-    """Alarms and health over Zenoh only: the current health first, then what comes."""
+    """Alarms and health over Zenoh only: the current health first, then what comes, until
+    ``--count`` messages, ``--duration`` or Ctrl-C / SIGTERM (exit status 130 / 143)."""
+    stop = _Stop()
+    try:
+        return stop.status(_listen(a, stop.event))
+    finally:
+        stop.restore()
+
+
+def _listen(a: argparse.Namespace, stop: threading.Event) -> int:
     import queue
 
     from .listener import Listener
@@ -320,7 +376,7 @@ def cmd_listen(a: argparse.Namespace) -> int:
     ):
         for h in lis.current():
             q.put(("health", h))
-        while a.count is None or n < a.count:
+        while (a.count is None or n < a.count) and not stop.is_set():
             left = None if t_end is None else t_end - time.monotonic()
             if left is not None and left <= 0:
                 break

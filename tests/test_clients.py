@@ -83,16 +83,21 @@ def test_watch_and_listen_follow_the_live_run(
          "--zenoh-connect", svc.endpoint],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV,
     )  # fmt: skip
-    r = fdi(svc, "watch", "--json", "--count", "3", timeout=180)
-    assert r.returncode == 0, r.stderr
-    events = [json.loads(line) for line in r.stdout.splitlines()]
-    assert sum(e["event"] == "window" for e in events) == 3
-    assert all({"id", "event", "data"} <= set(e) for e in events)
-    assert sim.wait(timeout=180) == 0
-    svc.wait_window_end(3600 - 51)
-    svc.wait_idle()
-    listen.send_signal(signal.SIGINT)
-    out, err = listen.communicate(timeout=60)
+    try:
+        r = fdi(svc, "watch", "--json", "--count", "3", timeout=180)
+        assert r.returncode == 0, r.stderr
+        events = [json.loads(line) for line in r.stdout.splitlines()]
+        assert sum(e["event"] == "window" for e in events) == 3
+        assert all({"id", "event", "data"} <= set(e) for e in events)
+        assert sim.wait(timeout=180) == 0
+        svc.wait_window_end(3600 - 51)
+        svc.wait_idle()
+        listen.send_signal(signal.SIGINT)
+        # within its 20 s teardown bound, or exit 1 with every thread's traceback in err
+        out, err = listen.communicate(timeout=60)
+    finally:
+        listen.kill()  # whatever failed above, no process or pipe outlives the test
+        listen.communicate()
     assert listen.returncode == 130, err  # Ctrl-C: what it had it printed
     msgs = [json.loads(line) for line in out.splitlines()]
     health = [m for m in msgs if m["kind"] == "health"]
