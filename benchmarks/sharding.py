@@ -60,6 +60,7 @@ import json
 import multiprocessing
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -236,7 +237,7 @@ def _interleaved_job(args: tuple[CalibrationMessage, int]) -> tuple[float, float
 
 
 _T: Traffic | None = None  # the traffic the forked workers read
-_BARRIER: Any = None  # shared by the shards measured at once
+_BARRIER: Any = None  # shared by the 2 processes that _at_once runs
 
 
 def _shard_job(args: tuple[ShardSpec, CalibrationMessage, int]) -> tuple[float, int, list[bytes]]:
@@ -247,6 +248,18 @@ def _shard_job(args: tuple[ShardSpec, CalibrationMessage, int]) -> tuple[float, 
 def _single_job(start: int) -> tuple[float, int, int]:
     assert _T is not None
     return single(_T, start)
+
+
+def _at_once(ctx: Any, job: Callable[[Any], Any], args: list[Any]) -> list[Any]:
+    """``job`` on each of the 2 ``args`` in 2 processes forked with ``_BARRIER`` set, which
+    the job waits for, so that both start their measured work at once."""
+    global _BARRIER
+    _BARRIER = ctx.Barrier(2)
+    try:
+        with ctx.Pool(2) as pool:
+            return pool.map(job, args)
+    finally:
+        _BARRIER = None
 
 
 @dataclass
@@ -319,7 +332,6 @@ def rates(
     global _T
     _T = t
     agg0, msg, start = calibrate(t, 2)
-    global _BARRIER
     singles: list[float] = []
     runs: list[list[float]] = []
     n_single = n_sharded = 0
@@ -328,20 +340,14 @@ def rates(
         print(f"  round {i + 1}/{rounds}: the parallel probe alone, then 2 at once ...", flush=True)
         with ctx.Pool(1) as pool:
             alone_probe = pool.apply(_probe_job, (0,))
-        _BARRIER = ctx.Barrier(2)
-        with ctx.Pool(2) as pool:
-            both = pool.map(_probe_job, [0, 1])
-        _BARRIER = None
+        both = _at_once(ctx, _probe_job, [0, 1])
         ceilings.append(2 * alone_probe / max(both))
         print(f"  round {i + 1}/{rounds}: one process ...", flush=True)
         with ctx.Pool(1) as pool:
             s_single, n_single, _ = pool.apply(_single_job, (start,))
         singles.append(s_single)
         print(f"  round {i + 1}/{rounds}: 2 shards in 2 processes at once ...", flush=True)
-        _BARRIER = ctx.Barrier(2)
-        with ctx.Pool(2) as pool:  # forked with the barrier: both start the steps at once
-            res = pool.map(_shard_job, [(ShardSpec(j, 2), msg, start) for j in (0, 1)])
-        _BARRIER = None
+        res = _at_once(ctx, _shard_job, [(ShardSpec(j, 2), msg, start) for j in (0, 1)])
         runs.append([r[0] for r in res])  # both from the barrier on
         n_sharded = sum(r[1] for r in res)
     best = min(range(rounds), key=lambda i: max(runs[i]))
